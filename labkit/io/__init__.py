@@ -1,0 +1,1 @@
+"""File formats: Photron exports (`photron`) and the HDF5 session store (`session`)."""

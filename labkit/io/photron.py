@@ -1,0 +1,286 @@
+"""Read Photron FASTCAM exports lazily: `.cih`/`.cihx` + `.mraw`, or an image-sequence export.
+
+    rec = photron.open("drop_0001.cihx")      # or the .mraw, or a .cih of a TIFF sequence
+    len(rec), rec.header.fps                  # frames, frames per second
+    frame = rec[0]                            # (H, W) or (H, W, 3) uint16, camera counts
+    block = rec[10:20]                        # (10, H, W[, 3]) uint16
+    for start, block in rec.iter_chunks():    # bounded memory over the whole file
+        ...
+
+Frames are decoded on access from a memory map; nothing is read at open time except the header
+and the file sizes, which must match the header exactly (a truncated or over-long `.mraw` is an
+error, never a partial result). Raw/Bayer exports return the CFA plane unless a CFA phase is given
+(`cfa="RGGB"` etc.), in which case frames are demosaiced to RGB with OpenCV.
+"""
+
+from __future__ import annotations
+
+import abc
+import re
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from ..errors import PhotronFormatError
+from . import mraw_codec
+from .cih import PhotronHeader, read_header
+
+#: CFA phases (colour of the top-left 2x2 block, row-major) -> OpenCV demosaic code giving RGB.
+#: OpenCV names Bayer codes after the second row's pattern, hence the apparent swap; the mapping is
+#: pinned by tests/test_photron.py::test_demosaic_phases.
+CFA_CODES = {
+    "RGGB": cv2.COLOR_BayerBG2RGB,
+    "BGGR": cv2.COLOR_BayerRG2RGB,
+    "GRBG": cv2.COLOR_BayerGB2RGB,
+    "GBRG": cv2.COLOR_BayerGR2RGB,
+}
+
+DEFAULT_CHUNK_BYTES = 64 * 2**20
+
+
+def find_partner_files(path: str | Path) -> tuple[Path, Path | None]:
+    """Resolve (header, mraw) from a path to either file of an export.
+
+    Raises PhotronFormatError naming the missing file when a partner is absent. For an image
+    sequence the mraw is None.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".mraw":
+        if not path.exists():
+            raise PhotronFormatError(f"{path}: file not found")
+        for ext in (".cihx", ".cih"):
+            cand = path.with_suffix(ext)
+            if cand.exists():
+                return cand, path
+        raise PhotronFormatError(f"{path}: no header beside it (expected {path.with_suffix('.cihx').name} "
+                                 f"or {path.with_suffix('.cih').name})")
+    if suffix in (".cih", ".cihx"):
+        if not path.exists():
+            raise PhotronFormatError(f"{path}: header file not found")
+        mraw = path.with_suffix(".mraw")
+        return path, mraw if mraw.exists() else None
+    if path.is_dir():
+        headers = sorted(path.glob("*.cihx")) + sorted(path.glob("*.cih"))
+        if len(headers) == 1:
+            return find_partner_files(headers[0])
+        raise PhotronFormatError(f"{path}: folder holds {len(headers)} Photron headers; name one")
+    raise PhotronFormatError(f"{path}: not a Photron export (expected .cih, .cihx or .mraw)")
+
+
+class Recording(abc.ABC):
+    """One Photron export: a header and lazily decoded frames.
+
+    Use `open()` rather than constructing this directly.
+    """
+
+    def __init__(self, header: PhotronHeader, header_path: Path, cfa: str | None = None):
+        self.header = header
+        self.header_path = header_path
+        if cfa is not None:
+            cfa = cfa.upper()
+            if cfa not in CFA_CODES:
+                raise PhotronFormatError(f"CFA phase {cfa!r} is not one of {sorted(CFA_CODES)}")
+            if header.color not in ("Raw", "Bayer"):
+                raise PhotronFormatError(
+                    f"{header_path}: a CFA phase was given but the export's colour type is {header.color!r}; "
+                    "only Raw/Bayer exports are demosaiced")
+        self.cfa = cfa
+
+    # -- shape ------------------------------------------------------------
+    def __len__(self) -> int:
+        return self.header.frames
+
+    @property
+    def frame_shape(self) -> tuple[int, ...]:
+        h = self.header
+        return (h.height, h.width, 3) if (h.color == "Color" or self.cfa) else (h.height, h.width)
+
+    @property
+    @abc.abstractmethod
+    def files(self) -> list[Path]:
+        """Every file that makes up the export (header first)."""
+
+    def __repr__(self) -> str:
+        h = self.header
+        return (f"<Recording {self.header_path.name}: {h.frames} x {h.width}x{h.height} {h.color} "
+                f"{h.bit_depth}-bit @ {h.fps:g} fps>")
+
+    # -- access -----------------------------------------------------------
+    def __getitem__(self, key):
+        n = len(self)
+        if isinstance(key, (int, np.integer)):
+            i = int(key) + n if key < 0 else int(key)
+            if not 0 <= i < n:
+                raise IndexError(f"frame {key} out of range for {n} frames")
+            return self._read(i, i + 1)[0]
+        if isinstance(key, slice):
+            start, stop, step = key.indices(n)
+            if step == 1:
+                return self._read(start, max(start, stop))
+            idx = range(start, stop, step)
+            out = np.empty((len(idx),) + self.frame_shape, np.uint16)
+            for k, i in enumerate(idx):
+                out[k] = self._read(i, i + 1)[0]
+            return out
+        raise TypeError(f"frames are indexed by int or slice, not {type(key).__name__}")
+
+    def iter_chunks(self, frames: int | None = None, max_bytes: int = DEFAULT_CHUNK_BYTES
+                    ) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield (first index, (k, H, W[, 3]) uint16 block) over the whole recording.
+
+        Memory stays bounded by one block: `frames` per block, or as many as fit in `max_bytes`
+        of decoded uint16 data.
+        """
+        if frames is None:
+            frames = max(1, max_bytes // (int(np.prod(self.frame_shape)) * 2))
+        for start in range(0, len(self), frames):
+            yield start, self._read(start, min(len(self), start + frames))
+
+    @abc.abstractmethod
+    def _read(self, a: int, b: int) -> np.ndarray:
+        """Decode frames a..b-1 into a (b-a, *frame_shape) uint16 array."""
+
+    def _demosaic(self, planes: np.ndarray) -> np.ndarray:
+        if not self.cfa:
+            return planes
+        out = np.empty(planes.shape + (3,), np.uint16)
+        for k, plane in enumerate(planes):
+            cv2.cvtColor(plane, CFA_CODES[self.cfa], dst=out[k])
+        return out
+
+
+class MrawRecording(Recording):
+    """An export whose frames live in one `.mraw` file."""
+
+    def __init__(self, header: PhotronHeader, header_path: Path, mraw_path: Path, cfa: str | None = None):
+        super().__init__(header, header_path, cfa)
+        self.mraw_path = mraw_path
+        expected = header.frames * header.frame_bytes
+        actual = mraw_path.stat().st_size
+        if actual != expected:
+            kind = "truncated" if actual < expected else "longer than its header says"
+            raise PhotronFormatError(
+                f"{mraw_path}: file is {kind}: {actual} bytes, but totalFrame={header.frames} frames of "
+                f"{header.width}x{header.height} at {header.bit_depth} bit need {expected} bytes")
+        self._mm: np.memmap | None = None
+
+    @property
+    def files(self) -> list[Path]:
+        return [self.header_path, self.mraw_path]
+
+    def _map(self) -> np.ndarray:
+        if self._mm is None:
+            if self.header.frames == 0:
+                self._mm = np.zeros(0, np.uint8)
+            else:
+                self._mm = np.memmap(self.mraw_path, dtype=np.uint8, mode="r")
+        return self._mm
+
+    def _read(self, a: int, b: int) -> np.ndarray:
+        h = self.header
+        fb = h.frame_bytes
+        raw = self._map()[a * fb:b * fb]
+        values = np.empty((b - a) * h.width * h.height * h.channels, np.uint16)
+        mraw_codec.unpack(np.ascontiguousarray(raw), h.channel_bits, out=values)
+        if h.channels == 3:
+            return values.reshape(b - a, h.height, h.width, 3)
+        return self._demosaic(values.reshape(b - a, h.height, h.width))
+
+    def close(self) -> None:
+        """Drop the memory map (frames can still be read; the map is reopened on demand)."""
+        self._mm = None
+
+
+class SequenceRecording(Recording):
+    """An image-sequence export: one TIFF/PNG/BMP/JPEG per frame, numbered, beside its header."""
+
+    def __init__(self, header: PhotronHeader, header_path: Path, cfa: str | None = None):
+        super().__init__(header, header_path, cfa)
+        self.frame_paths = self._find_frames()
+
+    def _find_frames(self) -> list[Path]:
+        stem = self.header_path.stem
+        exts = {"tiff": (".tif", ".tiff"), "tif": (".tif", ".tiff"), "png": (".png",), "bmp": (".bmp",),
+                "jpg": (".jpg", ".jpeg"), "jpeg": (".jpg", ".jpeg")}[self.header.file_format.lower()]
+        pattern = re.compile(re.escape(stem) + r"[_-]?(\d+)$")
+        numbered = []
+        for p in self.header_path.parent.iterdir():
+            m = pattern.match(p.stem)
+            if m and p.suffix.lower() in exts:
+                numbered.append((int(m.group(1)), p))
+        numbered.sort()
+        if len(numbered) != self.header.frames:
+            raise PhotronFormatError(
+                f"{self.header_path}: header says totalFrame={self.header.frames} but {len(numbered)} "
+                f"{'/'.join(exts)} files named {stem}<number> are beside it")
+        return [p for _, p in numbered]
+
+    @property
+    def files(self) -> list[Path]:
+        return [self.header_path, *self.frame_paths]
+
+    def _read(self, a: int, b: int) -> np.ndarray:
+        out = np.empty((b - a,) + self.frame_shape, np.uint16)
+        for k, p in enumerate(self.frame_paths[a:b]):
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise PhotronFormatError(f"{p}: image cannot be decoded")
+            if img.ndim == 3:
+                img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB if img.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
+            if img.shape[:2] != (self.header.height, self.header.width):
+                raise PhotronFormatError(
+                    f"{p}: image is {img.shape[1]}x{img.shape[0]}, header says "
+                    f"{self.header.width}x{self.header.height}")
+            if self.cfa and img.ndim == 2:
+                img = self._demosaic(img[None].astype(np.uint16))[0]
+            out[k] = img
+        return out
+
+
+def open(path: str | Path, cfa: str | None = None) -> Recording:  # noqa: A001 - mirrors io.open
+    """Open a Photron export for lazy reading.
+
+    Parameters
+    ----------
+    path : str or Path
+        The `.cih`/`.cihx` header, the `.mraw`, or a folder holding exactly one export.
+    cfa : {"RGGB", "BGGR", "GRBG", "GBRG"}, optional
+        CFA phase of a Raw/Bayer export; given, frames are demosaiced to (H, W, 3) RGB. It is a
+        property of the camera (a rig setting); left out, the raw CFA plane is returned as (H, W).
+
+    Raises
+    ------
+    PhotronFormatError
+        A partner file is missing, the header cannot be parsed, or the data size disagrees.
+    """
+    header_path, mraw_path = find_partner_files(path)
+    header = read_header(header_path)
+    if header.is_sequence:
+        return SequenceRecording(header, header_path, cfa)
+    if mraw_path is None:
+        raise PhotronFormatError(f"{header_path}: its frames file {header_path.with_suffix('.mraw').name} "
+                                 "is missing")
+    return MrawRecording(header, header_path, mraw_path, cfa)
+
+
+def cfa_check(plane: np.ndarray) -> float:
+    """How strongly a raw plane shows a 2x2 colour-filter pattern.
+
+    Returns the spread of the four 2x2 phase means relative to the overall mean: near 0 for a mono
+    sensor (the ball fixture gives < 0.02), clearly larger (> 0.1) for a Bayer sensor under a
+    coloured scene. Use it to check a rig's `cfa` setting before demosaicing.
+    """
+    p = np.asarray(plane, np.float64)
+    h, w = p.shape[0] // 2 * 2, p.shape[1] // 2 * 2
+    means = [p[i:h:2, j:w:2].mean() for i in (0, 1) for j in (0, 1)]
+    overall = float(np.mean(means))
+    return float(np.ptp(means) / overall) if overall > 0 else 0.0
+
+
+from .photron_write import MrawWriter, write, write_sequence  # noqa: E402  (one namespace for users)
+
+__all__ = ["open", "Recording", "MrawRecording", "SequenceRecording", "PhotronHeader", "read_header",
+           "MrawWriter", "write", "write_sequence", "cfa_check", "CFA_CODES"]
