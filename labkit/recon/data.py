@@ -1,0 +1,118 @@
+"""Load a synthetic dataset (labkit.synth.dataset) as network-ready tensors.
+
+Images go through the same preprocessing as real frames (unmix with the sensor's crosstalk,
+shadowgraph mask, masked channels + mask). Points are normalised to the view: with h the view's
+half-width, x_n = x/h, y_n = y/h, z_n = (z - z_c)/h, z_c the view's centre height.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..errors import ModelError
+from ..synth.dataset import load_manifest
+from ..synth.optics import Sensor
+from .preprocess import network_input, shadow_mask, unmix
+
+
+@dataclass
+class View:
+    """The square view a model works in: side fov_mm, bottom at z_bottom_mm, size_px pixels."""
+
+    fov_mm: float
+    z_bottom_mm: float
+    size_px: int
+
+    @property
+    def half(self) -> float:
+        return self.fov_mm / 2
+
+    @property
+    def z_center(self) -> float:
+        return self.z_bottom_mm + self.half
+
+    def normalise(self, pts_mm: np.ndarray) -> np.ndarray:
+        p = np.asarray(pts_mm, np.float32).copy()
+        p[..., 0] /= self.half
+        p[..., 1] /= self.half
+        p[..., 2] = (p[..., 2] - self.z_center) / self.half
+        return p
+
+    def denormalise(self, pts_n: np.ndarray) -> np.ndarray:
+        p = np.asarray(pts_n, np.float64).copy()
+        p[..., 0] *= self.half
+        p[..., 1] *= self.half
+        p[..., 2] = p[..., 2] * self.half + self.z_center
+        return p
+
+    @property
+    def substrate_row(self) -> float:
+        """Continuous image row of z = 0 (rows at or below it are substrate)."""
+        return (self.z_bottom_mm + self.fov_mm) / (self.fov_mm / self.size_px)
+
+    def to_dict(self) -> dict:
+        return {"fov_mm": self.fov_mm, "z_bottom_mm": self.z_bottom_mm, "size_px": self.size_px}
+
+
+def prepare_counts(counts: np.ndarray, variant: str, view: View, sensor: Sensor | None = None) -> np.ndarray:
+    """Camera counts (S, S, 3) of a view-cropped frame -> network input (C, S, S) float32."""
+    sensor = sensor or Sensor()
+    lights, _ = unmix(counts, sensor.crosstalk, dark=sensor.dark_counts)
+    blue = lights[..., 2]
+    background = float(np.percentile(blue, 95))
+    mask = shadow_mask(blue, background, substrate_row=view.substrate_row)
+    return network_input(lights, mask, variant, gain=sensor.full_scale)
+
+
+@dataclass
+class SplitData:
+    """Every sample of one split, in memory."""
+
+    inputs: np.ndarray  # (N, C, S, S) float16
+    points: np.ndarray  # (N, P, 3) float32, normalised
+    labels: np.ndarray  # (N, P) uint8
+    grid: np.ndarray  # (N, G^3/8) uint8 packed exact occupancy
+    meta: list  # per sample: case, t_s, rotation, volume
+
+    def __len__(self):
+        return len(self.inputs)
+
+
+def load_split(folder: str | Path, split: str, variant: str, limit: int | None = None,
+               progress=None) -> tuple[SplitData, View, dict]:
+    """Read one split ('train', 'val' or 'test') of a dataset folder."""
+    folder = Path(folder)
+    man = load_manifest(folder)
+    cfg = man["config"]
+    view = View(cfg["fov_mm"], cfg["z_bottom_mm"], cfg["size_px"])
+    shards = [s for s in man["shards"] if s["split"] == split and (folder / s["file"]).exists()]
+    if not shards:
+        raise ModelError(f"{folder}: no finished shards in split {split!r}")
+    inputs, points, labels, grids, meta = [], [], [], [], []
+    for k, s in enumerate(shards):
+        with h5py.File(folder / s["file"], "r") as f:
+            counts = f[f"counts_{variant}"][:]
+            rots = json.loads(f.attrs["rotations_deg"])
+            for r in range(len(counts)):
+                inputs.append(prepare_counts(counts[r], variant, view).astype(np.float16))
+                meta.append({"case": f.attrs["case"], "t_s": float(f.attrs["t_s"]), "rotation_deg": rots[r],
+                             "volume_mm3": float(f.attrs["volume_mm3"]), "shard": s["file"],
+                             "U0_m_s": float(f.attrs["U0_m_s"]), "alpha_deg": float(f.attrs["alpha_deg"]),
+                             "time_index": int(f.attrs["time_index"])})
+            points.append(view.normalise(f["points"][:]))
+            labels.append(f["labels"][:])
+            grids.append(f["grid"][:])
+        if progress:
+            progress(k + 1, len(shards))
+        if limit and len(inputs) >= limit:
+            break
+    data = SplitData(np.stack(inputs), np.concatenate(points), np.concatenate(labels), np.concatenate(grids), meta)
+    if limit:
+        data = SplitData(data.inputs[:limit], data.points[:limit], data.labels[:limit], data.grid[:limit],
+                         data.meta[:limit])
+    return data, view, man

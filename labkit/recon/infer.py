@@ -1,0 +1,207 @@
+"""Fast PIFu inference: near-surface (narrow-band) evaluation, marching cubes, meshes in mm.
+
+`extract(field, resolution)` evaluates an occupancy field on a coarse grid, then refines level by
+level only where the surface can be: cells whose corners disagree about inside/outside, dilated
+by one cell so that a surface passing between coarse samples is not lost. Elsewhere the finer
+grid takes trilinear interpolation of the coarser one, which keeps every sign (and so marching
+cubes' result) away from the band. Everything is array code: no per-cell Python loops, no dense
+boundary slabs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import trimesh
+from scipy import ndimage
+from skimage import measure
+
+from ..errors import ModelError
+from .data import View
+from .model import PIFu, PIFuConfig
+
+BUNDLED = Path(__file__).parent / "models"
+
+
+@dataclass
+class LoadedModel:
+    net: PIFu
+    view: View
+    variant: str
+    meta: dict
+    path: Path
+    sha256: str
+    device: torch.device
+
+
+def resolve_model(name: str | Path | None, variant: str = "C") -> Path:
+    """A model path: an explicit file, 'bundled-C'/'bundled-E', or (None) the bundled one of `variant`."""
+    if name is None or str(name).lower() in ("bundled", "bundled-c", "bundled-e"):
+        v = variant if name is None or str(name).lower() == "bundled" else str(name)[-1].upper()
+        p = BUNDLED / f"pifu_small_{v}.pt"
+        if not p.exists():
+            raise ModelError(f"the bundled {v} model is not installed ({p}); train one with 'labkit train'")
+        return p
+    p = Path(name)
+    if not p.exists():
+        raise ModelError(f"{p}: model file not found")
+    return p
+
+
+def load_model(name: str | Path | None = None, variant: str = "C", device: torch.device | None = None) -> LoadedModel:
+    """Load a model file written by labkit.recon.train.save_model."""
+    from .train import file_sha256, pick_device
+
+    path = resolve_model(name, variant)
+    device = device or pick_device()
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise ModelError(f"{path}: cannot be read as a model ({exc})") from None
+    if not isinstance(obj, dict) or obj.get("format") != "labkit-pifu":
+        raise ModelError(f"{path}: not a labkit PIFu model file")
+    cfg = PIFuConfig(**obj["config"])
+    net = PIFu(cfg)
+    net.load_state_dict(obj["state_dict"])
+    net.to(device).eval()
+    v = obj["view"]
+    return LoadedModel(net, View(v["fov_mm"], v["z_bottom_mm"], v["size_px"]), obj["variant"],
+                       {k: val for k, val in obj.items() if k != "state_dict"}, path, file_sha256(path), device)
+
+
+def network_field(model: LoadedModel, net_input: np.ndarray, chunk: int | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """Occupancy function of normalised points (n, 3) -> (n,) float32 for one image (C, S, S)."""
+    dev = model.device
+    chunk = chunk or (1 << 18 if dev.type == "cuda" else 1 << 16)
+    with torch.no_grad():
+        feats = model.net.features(torch.from_numpy(np.ascontiguousarray(net_input))[None].float().to(dev))[-1]
+
+    def f(points: np.ndarray) -> np.ndarray:
+        out = np.empty(len(points), np.float32)
+        with torch.no_grad():
+            for s in range(0, len(points), chunk):
+                p = torch.from_numpy(np.ascontiguousarray(points[s:s + chunk], np.float32)).to(dev)[None]
+                out[s:s + chunk] = model.net.query(feats, p)[0].float().cpu().numpy()
+        return out
+    return f
+
+
+def _grid_coords(idx: np.ndarray, n: int) -> np.ndarray:
+    """Normalised coordinates in [-1, 1] of integer grid indices (k, 3) on an (n+1)^3 grid."""
+    return (idx.astype(np.float32) / n) * 2.0 - 1.0
+
+
+@dataclass
+class FieldResult:
+    values: np.ndarray  # (R+1, R+1, R+1) occupancy on the final grid (x, y, z index order)
+    queries: int  # network queries made
+    resolution: int
+
+
+def extract_dense(field: Callable, resolution: int) -> FieldResult:
+    """Reference: query every point of the (R+1)^3 grid."""
+    n = resolution
+    ax = np.arange(n + 1)
+    I, J, K = np.meshgrid(ax, ax, ax, indexing="ij")
+    idx = np.stack([I.ravel(), J.ravel(), K.ravel()], 1)
+    vals = field(_grid_coords(idx, n)).reshape(n + 1, n + 1, n + 1)
+    return FieldResult(vals, idx.shape[0], n)
+
+
+def _upsample(vals: np.ndarray) -> np.ndarray:
+    t = torch.from_numpy(vals)[None, None]
+    n = vals.shape[0] - 1
+    return F.interpolate(t, size=(2 * n + 1,) * 3, mode="trilinear", align_corners=True)[0, 0].numpy()
+
+
+def extract_narrow_band(field: Callable, resolution: int, coarse: int = 32, level: float = 0.5,
+                        dilate: int = 1) -> FieldResult:
+    """Coarse-to-fine evaluation near the surface (see module docstring).
+
+    `resolution` must be `coarse` times a power of two.
+    """
+    steps = math.log2(resolution / coarse)
+    if steps < 0 or steps != int(steps):
+        raise ValueError(f"resolution {resolution} must be coarse ({coarse}) times a power of two")
+    first = extract_dense(field, coarse)
+    vals, queries, n = first.values, first.queries, coarse
+    for _ in range(int(steps)):
+        inside = vals > level
+        # cells (n^3) whose 8 corners disagree
+        cmin = np.ones((n, n, n), bool)
+        cmax = np.zeros((n, n, n), bool)
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    c = inside[dx:dx + n, dy:dy + n, dz:dz + n]
+                    cmin &= c
+                    cmax |= c
+        band = cmax & ~cmin
+        if dilate:
+            band = ndimage.binary_dilation(band, iterations=dilate)
+        fine = _upsample(vals)
+        nf = 2 * n
+        # fine points touching a band cell: each coarse cell covers fine indices 2i..2i+2
+        sel = np.zeros((nf + 1,) * 3, bool)
+        bi = np.argwhere(band)
+        if len(bi):
+            for dx in range(3):
+                for dy in range(3):
+                    for dz in range(3):
+                        sel[2 * bi[:, 0] + dx, 2 * bi[:, 1] + dy, 2 * bi[:, 2] + dz] = True
+        sel[::2, ::2, ::2] = False  # known from the coarser level
+        idx = np.argwhere(sel)
+        if len(idx):
+            fine[idx[:, 0], idx[:, 1], idx[:, 2]] = field(_grid_coords(idx, nf))
+        queries += len(idx)
+        vals, n = fine, nf
+    return FieldResult(vals, queries, n)
+
+
+def mesh_from_field(res: FieldResult, view: View, level: float = 0.5) -> trimesh.Trimesh:
+    """Marching cubes (scikit-image) -> watertight mesh in world mm."""
+    padded = np.pad(res.values, 1, constant_values=0.0)
+    if padded.max() <= level:
+        return trimesh.Trimesh()
+    verts, faces, _, _ = measure.marching_cubes(padded, level=level)
+    verts = verts - 1.0
+    norm = verts / res.resolution * 2.0 - 1.0
+    mm = view.denormalise(norm)
+    m = trimesh.Trimesh(mm, faces[:, ::-1], process=True)
+    if m.volume < 0:
+        m.invert()
+    return m
+
+
+def occupancy_iou(res: FieldResult, view: View, truth_contains: Callable, stride: int = 2, level: float = 0.5) -> float:
+    """3D-IoU between the reconstruction and a ground-truth inside test on the grid (every `stride`)."""
+    v = res.values[::stride, ::stride, ::stride]
+    n = res.resolution
+    ax = np.arange(0, n + 1, stride)
+    I, J, K = np.meshgrid(ax, ax, ax, indexing="ij")
+    idx = np.stack([I.ravel(), J.ravel(), K.ravel()], 1)
+    pts = view.denormalise(_grid_coords(idx, n))
+    gt = truth_contains(pts)
+    pr = v.ravel() > level
+    union = (gt | pr).sum()
+    return float((gt & pr).sum() / union) if union else 1.0
+
+
+def contours(mesh: trimesh.Trimesh) -> dict[str, np.ndarray]:
+    """In-plane (y = 0: x-z) and out-of-plane (x = 0: y-z) sections of a mesh, as (k, 2) mm polylines."""
+    out = {}
+    for name, normal, keep in (("in_plane_xz", (0, 1, 0), (0, 2)), ("out_of_plane_yz", (1, 0, 0), (1, 2))):
+        pts = np.zeros((0, 2))
+        if len(mesh.faces):
+            sec = mesh.section(plane_origin=(0, 0, 0), plane_normal=normal)
+            if sec is not None:
+                segs = sec.vertices[sec.vertex_nodes] if hasattr(sec, "vertex_nodes") else sec.vertices
+                pts = np.asarray(segs).reshape(-1, 3)[:, list(keep)]
+        out[name] = pts.astype(np.float32)
+    return out

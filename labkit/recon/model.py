@@ -1,0 +1,169 @@
+"""PIFu (Saito et al. 2019): stacked-hourglass image filter + pixel-aligned implicit MLP.
+
+One code path for the full-size network of the paper (4 stacks x 256 channels, MLP
+[257, 1024, 512, 256, 128, 1], 14.4 M parameters) and small CPU variants (`PIFuConfig.small()`).
+
+Query convention (orthographic camera): points are given in normalised view coordinates
+(x_n, y_n, z_n) in [-1, 1]: x_n = image column direction, z_n = up (image rows grow downwards, so
+the sampling grid's vertical coordinate is -z_n), y_n = depth along the camera axis, scaled like
+x_n. Features are sampled bilinearly with align_corners=True and the depth is appended as one
+channel, as in PIFu.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass
+class PIFuConfig:
+    """Network shape. The defaults are the original PIFu."""
+
+    in_channels: int = 4
+    stem_channels: int = 64
+    hg_channels: int = 256
+    stacks: int = 4
+    hg_depth: int = 2
+    mlp: list = field(default_factory=lambda: [257, 1024, 512, 256, 128, 1])
+    norm_groups: int = 32
+    variant: str = "C"
+
+    @classmethod
+    def small(cls, variant: str = "C", in_channels: int | None = None) -> "PIFuConfig":
+        """The CPU-friendly variant bundled with labkit: 2 stacks x 64 channels, MLP [65, 256, 128, 64, 1]."""
+        return cls(in_channels=in_channels or (4 if variant == "C" else 2), stem_channels=32,
+                   hg_channels=64, stacks=2, hg_depth=2, mlp=[65, 256, 128, 64, 1], norm_groups=8,
+                   variant=variant)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _norm(ch: int, groups: int) -> nn.GroupNorm:
+    return nn.GroupNorm(min(groups, ch // 4) if ch >= 8 else 1, ch)
+
+
+class ConvBlock(nn.Module):
+    """PIFu's residual block: three 3x3 convs of out/2, out/4, out/4 channels, concatenated."""
+
+    def __init__(self, cin: int, cout: int, groups: int):
+        super().__init__()
+        c2, c4 = cout // 2, cout // 4
+        self.n1, self.c1 = _norm(cin, groups), nn.Conv2d(cin, c2, 3, 1, 1, bias=False)
+        self.n2, self.c2 = _norm(c2, groups), nn.Conv2d(c2, c4, 3, 1, 1, bias=False)
+        self.n3, self.c3 = _norm(c4, groups), nn.Conv2d(c4, cout - c2 - c4, 3, 1, 1, bias=False)
+        self.skip = None if cin == cout else nn.Sequential(
+            _norm(cin, groups), nn.ReLU(True), nn.Conv2d(cin, cout, 1, bias=False))
+
+    def forward(self, x):
+        o1 = self.c1(F.relu(self.n1(x)))
+        o2 = self.c2(F.relu(self.n2(o1)))
+        o3 = self.c3(F.relu(self.n3(o2)))
+        out = torch.cat([o1, o2, o3], 1)
+        return out + (x if self.skip is None else self.skip(x))
+
+
+class HourGlass(nn.Module):
+    """Recursive hourglass: average-pool down, bicubic up, a ConvBlock skip at each level."""
+
+    def __init__(self, depth: int, ch: int, groups: int):
+        super().__init__()
+        self.up1 = ConvBlock(ch, ch, groups)
+        self.low1 = ConvBlock(ch, ch, groups)
+        self.low2 = HourGlass(depth - 1, ch, groups) if depth > 1 else ConvBlock(ch, ch, groups)
+        self.low3 = ConvBlock(ch, ch, groups)
+
+    def forward(self, x):
+        up1 = self.up1(x)
+        low = self.low3(self.low2(self.low1(F.avg_pool2d(x, 2, stride=2))))
+        return up1 + F.interpolate(low, size=up1.shape[-2:], mode="bicubic", align_corners=True)
+
+
+class HGFilter(nn.Module):
+    """Stacked-hourglass filter: 7x7 stride-2 stem, pool to 1/4 resolution, `stacks` hourglasses.
+
+    Returns the list of every stack's feature map (B, hg_channels, H/4, W/4).
+    """
+
+    def __init__(self, cfg: PIFuConfig):
+        super().__init__()
+        g, s, c = cfg.norm_groups, cfg.stem_channels, cfg.hg_channels
+        self.stem = nn.Sequential(nn.Conv2d(cfg.in_channels, s, 7, 2, 3), _norm(s, g), nn.ReLU(True))
+        self.pre = nn.Sequential(ConvBlock(s, 2 * s, g), nn.AvgPool2d(2, 2), ConvBlock(2 * s, 2 * s, g),
+                                 ConvBlock(2 * s, c, g))
+        self.hgs = nn.ModuleList()
+        self.tails = nn.ModuleList()
+        self.merges = nn.ModuleList()
+        for i in range(cfg.stacks):
+            self.hgs.append(nn.Sequential(HourGlass(cfg.hg_depth, c, g), ConvBlock(c, c, g),
+                                          nn.Conv2d(c, c, 1), _norm(c, g), nn.ReLU(True)))
+            self.tails.append(nn.Conv2d(c, c, 1))
+            self.merges.append(nn.Conv2d(c, c, 1) if i < cfg.stacks - 1 else nn.Identity())
+
+    def forward(self, img):
+        x = self.pre(self.stem(img))
+        feats = []
+        for i, (hg, tail, merge) in enumerate(zip(self.hgs, self.tails, self.merges)):
+            y = hg(x)
+            f = tail(y)
+            feats.append(f)
+            if i < len(self.hgs) - 1:
+                x = x + merge(y) + f
+        return feats
+
+
+class SurfaceMLP(nn.Module):
+    """PIFu's implicit function: 1x1 convs over points, the input re-concatenated at each hidden layer."""
+
+    def __init__(self, widths: list[int]):
+        super().__init__()
+        self.layers = nn.ModuleList()
+        w0 = widths[0]
+        for i in range(len(widths) - 1):
+            cin = widths[i] + (w0 if i > 0 else 0)
+            self.layers.append(nn.Conv1d(cin, widths[i + 1], 1))
+
+    def forward(self, feat):  # (B, C+1, P) -> (B, 1, P)
+        y = feat
+        for i, layer in enumerate(self.layers):
+            y = layer(y if i == 0 else torch.cat([y, feat], 1))
+            if i < len(self.layers) - 1:
+                y = F.leaky_relu(y)
+        return torch.sigmoid(y)
+
+
+class PIFu(nn.Module):
+    """Image -> occupancy at query points. See the module docstring for the coordinate convention."""
+
+    def __init__(self, cfg: PIFuConfig):
+        super().__init__()
+        if cfg.mlp[0] != cfg.hg_channels + 1:
+            raise ValueError(f"MLP input {cfg.mlp[0]} must be hg_channels + 1 = {cfg.hg_channels + 1}")
+        self.cfg = cfg
+        self.filter = HGFilter(cfg)
+        self.mlp = SurfaceMLP(cfg.mlp)
+
+    def features(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """Run the image filter once: (B, C, H, W) -> per-stack feature maps."""
+        return self.filter(images)
+
+    def query(self, feats: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """Occupancy in [0, 1] of (B, P, 3) normalised points from one stack's features -> (B, P)."""
+        grid = torch.stack([points[..., 0], -points[..., 2]], -1).unsqueeze(2)  # (B, P, 1, 2)
+        sampled = F.grid_sample(feats, grid, mode="bilinear", align_corners=True).squeeze(-1)  # (B, C, P)
+        z = points[..., 1].unsqueeze(1)  # depth channel, scaled like xy
+        return self.mlp(torch.cat([sampled, z], 1)).squeeze(1)
+
+    def forward(self, images: torch.Tensor, points: torch.Tensor, all_stacks: bool = True) -> list[torch.Tensor]:
+        """Occupancy predictions of every stack (training) or of the last one only."""
+        feats = self.features(images)
+        use = feats if all_stacks else feats[-1:]
+        return [self.query(f, points) for f in use]
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

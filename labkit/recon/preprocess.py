@@ -1,0 +1,83 @@
+"""Turn camera frames into network input: unmix, mask, crop, resize.
+
+The same functions prepare synthetic training images and real frames, so the network sees the
+same kind of input in training and in use.
+
+Network input channels (float32, (C, S, S)):
+- variant "C" (glare points): unmixed red, green, blue, each multiplied by the mask, then the mask;
+- variant "E" (shadowgraph only): masked blue, then the mask.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import CalibrationError
+
+VARIANT_CHANNELS = {"C": 4, "E": 2}
+
+
+def unmix(image: np.ndarray, crosstalk: np.ndarray, dark: float | np.ndarray = 0.0,
+          saturation: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Undo channel crosstalk with a fixed gain.
+
+    Parameters
+    ----------
+    image : (H, W, 3) float or uint
+        Camera RGB in counts.
+    crosstalk : (3, 3)
+        Column k = the camera's RGB response to light k (red LED, green LED, blue backlight).
+    dark : float or (3,)
+        Dark level in counts, subtracted first.
+    saturation : float, optional
+        Count at which a channel clips; pixels with any clipped channel are flagged.
+
+    Returns
+    -------
+    lights : (H, W, 3) float32
+        Per-light signal, in the units of T's columns (counts per unit light).
+    saturated : (H, W) bool
+        Pixels whose unmixed values are invalid because a channel clipped.
+    """
+    img = np.asarray(image, np.float64) - dark
+    Tinv = np.linalg.inv(np.asarray(crosstalk, np.float64))
+    lights = img @ Tinv.T
+    sat = np.zeros(img.shape[:2], bool) if saturation is None else (np.asarray(image) >= saturation).any(-1)
+    return lights.astype(np.float32), sat
+
+
+def shadow_mask(blue: np.ndarray, background: float, substrate_row: float | None = None,
+                level: float = 0.5, min_area_px: int = 20) -> np.ndarray:
+    """Binary mask of the drop from the backlight channel.
+
+    Pixels darker than `level` x `background` are liquid; glare points inside are filled (holes
+    closed, also against the substrate); rows at and below `substrate_row` (image rows grow
+    downwards) are removed; specks smaller than `min_area_px` are dropped; several bodies are kept.
+    """
+    dark = np.asarray(blue, np.float32) < level * background
+    filled = ndimage.binary_fill_holes(dark)
+    if substrate_row is not None:
+        filled[int(np.ceil(substrate_row)):] = False
+    lab, n = ndimage.label(filled)
+    if n:
+        sizes = ndimage.sum(filled, lab, index=np.arange(1, n + 1))
+        keep = np.flatnonzero(sizes >= min_area_px) + 1
+        filled = np.isin(lab, keep)
+    return filled
+
+
+def network_input(lights: np.ndarray, mask: np.ndarray, variant: str, gain: float) -> np.ndarray:
+    """Stack the network input (C, H, W) float32 from unmixed light signals and the mask.
+
+    `gain` scales light signals to about [0, 1] (fixed per rig, never per frame).
+    """
+    if variant not in VARIANT_CHANNELS:
+        raise CalibrationError(f"variant {variant!r} is not 'C' or 'E'")
+    m = mask.astype(np.float32)
+    norm = np.clip(lights / gain, 0.0, 1.5) * m[..., None]
+    if variant == "C":
+        chans = [norm[..., 0], norm[..., 1], norm[..., 2], m]
+    else:
+        chans = [norm[..., 2], m]
+    return np.stack(chans, 0).astype(np.float32)

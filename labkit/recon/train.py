@@ -1,0 +1,256 @@
+"""Train PIFu on a synthetic dataset: the paper's schedule, checkpoints, resume, logs, plots.
+
+Defaults follow the paper: RMSprop, lr 1e-3, x0.1 after epochs 4 and 6, 8 epochs, batch 12.
+Every `checkpoint_minutes` (and at each epoch end) the whole state (model, optimiser, epoch,
+position in the epoch's permutation, RNG, log) is saved atomically to OUT/checkpoint.pt, so an
+interrupted run resumes where it stopped. Each epoch's loss and 3D-IoU (train and val) go to
+OUT/train_log.h5 and OUT/training.png. The result is OUT/model.pt (see `save_model`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from .. import __version__
+from ..errors import ModelError
+from ..synth.optics import Sensor
+from .data import SplitData, View, load_split
+from .model import PIFu, PIFuConfig, count_parameters
+
+
+@dataclass
+class TrainConfig:
+    variant: str = "C"
+    size: str = "small"  # "small" (bundled) or "full" (the paper's network)
+    epochs: int = 8
+    milestones: list = field(default_factory=lambda: [4, 6])
+    lr: float = 1e-3
+    batch: int = 12
+    points_per_sample: int = 2048
+    seed: int = 0
+    eval_samples: int = 48
+    eval_grid_stride: int = 2  # IoU on every 2nd cell of the stored 64^3 grid (32^3)
+    checkpoint_minutes: float = 5.0
+    max_minutes: float | None = None  # stop (resumable) after this long
+    threads: int | None = None
+
+
+def pick_device() -> torch.device:
+    """CUDA when present, else CPU."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def _grid_subset(cfg_dataset: dict, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices into the packed G^3 grid at the given stride, and their normalised points."""
+    from ..synth.dataset import DatasetConfig, grid_points
+
+    dc = DatasetConfig(**cfg_dataset)
+    g = dc.grid
+    ii = np.arange(0, g, stride)
+    I, J, K = np.meshgrid(ii, ii, ii, indexing="ij")
+    flat = (I * g * g + J * g + K).ravel()
+    return flat, grid_points(dc)[flat]
+
+
+@torch.no_grad()
+def evaluate_iou(model: PIFu, data: SplitData, view: View, grid_idx: np.ndarray, grid_pts_mm: np.ndarray,
+                 device: torch.device, samples: int, seed: int = 0, batch: int = 4) -> float:
+    """Mean 3D-IoU (occupancy > 0.5) over `samples` samples of a split, on the sub-grid."""
+    model.eval()
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(data), min(samples, len(data)), replace=False)
+    pts = torch.from_numpy(view.normalise(grid_pts_mm)).to(device)
+    ious = []
+    for k in range(0, len(pick), batch):
+        idx = pick[k:k + batch]
+        img = torch.from_numpy(data.inputs[idx].astype(np.float32)).to(device)
+        feats = model.features(img)[-1]
+        occ = []
+        for s in range(0, len(pts), 65536):
+            occ.append(model.query(feats, pts[s:s + 65536].expand(len(idx), -1, -1)))
+        pred = (torch.cat(occ, 1) > 0.5).cpu().numpy()
+        for j, i in enumerate(idx):
+            gt = np.unpackbits(data.grid[i])[grid_idx].astype(bool)
+            union = (pred[j] | gt).sum()
+            ious.append((pred[j] & gt).sum() / union if union else 1.0)
+    model.train()
+    return float(np.mean(ious))
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".part")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def save_model(model: PIFu, path: Path, view: View, train_cfg: TrainConfig, manifest: dict,
+               history: list, extra: dict | None = None) -> str:
+    """Write a self-contained model file; returns its SHA-256.
+
+    It holds the network config and weights (float32), the view (crop) the model expects, the
+    preprocessing it was trained with (sensor crosstalk, dark level, gain), and provenance.
+    """
+    sensor = Sensor()
+    obj = {
+        "format": "labkit-pifu", "format_version": 1, "labkit_version": __version__,
+        "config": model.cfg.to_dict(), "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "view": view.to_dict(), "variant": model.cfg.variant,
+        "preprocess": {"crosstalk": np.asarray(sensor.crosstalk).tolist(), "dark_counts": sensor.dark_counts,
+                       "gain": sensor.full_scale, "bits": sensor.bits},
+        "train_config": asdict(train_cfg), "dataset_config": manifest["config"], "history": history,
+        **(extra or {}),
+    }
+    _atomic_torch_save(obj, path)
+    return file_sha256(path)
+
+
+def _plot(history: list, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+    ax[0].plot(ep, [h["loss"] for h in history], "o-")
+    ax[0].set_xlabel("epoch")
+    ax[0].set_ylabel("MSE loss")
+    ax[0].set_yscale("log")
+    ax[1].plot(ep, [h["iou_train"] for h in history], "o-", label="train")
+    ax[1].plot(ep, [h["iou_val"] for h in history], "s-", label="val")
+    ax[1].set_xlabel("epoch")
+    ax[1].set_ylabel("3D-IoU")
+    ax[1].legend()
+    fig.tight_layout()
+    tmp = path.with_name("tmp_" + path.name)
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _write_log(history: list, path: Path) -> None:
+    tmp = path.with_name(path.name + ".part")
+    with h5py.File(tmp, "w") as f:
+        for key in history[0]:
+            f.create_dataset(key, data=np.array([h[key] for h in history]))
+    os.replace(tmp, path)
+
+
+def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool = False, log=print) -> Path:
+    """Train a model on `dataset`, writing checkpoints and logs to `out`; returns OUT/model.pt."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    if ckpt_path.exists() and not resume:
+        raise ModelError(f"{ckpt_path} exists: pass --resume to continue that run, or choose a new --out")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = pick_device()
+    torch.manual_seed(cfg.seed)
+    log(f"loading {dataset} (variant {cfg.variant}) ...")
+    t_load = time.time()
+    train_data, view, manifest = load_split(dataset, "train", cfg.variant)
+    val_data, _, _ = load_split(dataset, "val", cfg.variant)
+    log(f"  {len(train_data)} train / {len(val_data)} val samples in {time.time() - t_load:.0f} s")
+    net_cfg = PIFuConfig.small(cfg.variant) if cfg.size == "small" else PIFuConfig(
+        in_channels=train_data.inputs.shape[1], variant=cfg.variant)
+    model = PIFu(net_cfg).to(device)
+    opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=cfg.milestones, gamma=0.1)
+    state = {"epoch": 0, "pos": 0, "perm": None, "history": [], "elapsed_s": 0.0}
+    if resume and ckpt_path.exists():
+        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        sched.load_state_dict(ck["sched"])
+        state = ck["state"]
+        torch.set_rng_state(ck["torch_rng"])
+        log(f"resumed at epoch {state['epoch'] + 1}, sample {state['pos']} of {len(train_data)}")
+    log(f"model: {cfg.size} ({count_parameters(model) / 1e6:.2f} M parameters) on {device}")
+    grid_idx, grid_pts = _grid_subset(manifest["config"], cfg.eval_grid_stride)
+    rng = np.random.default_rng(cfg.seed + 1000 * state["epoch"] + state["pos"])
+    t_start = time.time()
+    last_ckpt = time.time()
+
+    def checkpoint():
+        state["elapsed_s"] += time.time() - checkpoint.t0
+        checkpoint.t0 = time.time()
+        _atomic_torch_save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                            "state": state, "torch_rng": torch.get_rng_state(), "train_config": asdict(cfg)},
+                           ckpt_path)
+    checkpoint.t0 = time.time()
+
+    P = cfg.points_per_sample
+    n_avail = train_data.points.shape[1]
+    while state["epoch"] < cfg.epochs:
+        if state["perm"] is None:
+            state["perm"] = np.random.default_rng(cfg.seed + state["epoch"]).permutation(len(train_data)).tolist()
+            state["pos"] = 0
+            state["loss_sum"], state["loss_n"] = 0.0, 0
+        perm = state["perm"]
+        t_epoch = time.time()
+        while state["pos"] < len(perm):
+            idx = np.array(perm[state["pos"]:state["pos"] + cfg.batch])
+            sub = rng.choice(n_avail, P, replace=False)
+            img = torch.from_numpy(train_data.inputs[idx].astype(np.float32)).to(device)
+            pts = torch.from_numpy(train_data.points[idx][:, sub]).to(device)
+            lab = torch.from_numpy(train_data.labels[idx][:, sub].astype(np.float32)).to(device)
+            preds = model(img, pts, all_stacks=True)
+            loss = torch.stack([((p - lab) ** 2).mean() for p in preds]).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            state["pos"] += len(idx)
+            state["loss_sum"] += loss.item() * len(idx)
+            state["loss_n"] += len(idx)
+            done = state["pos"] / len(perm)
+            rate = (time.time() - t_epoch) / max(done, 1e-9)
+            if state["pos"] // cfg.batch % 20 == 0:
+                log(f"epoch {state['epoch'] + 1}/{cfg.epochs} {100 * done:5.1f}% loss {state['loss_sum'] / state['loss_n']:.4f}"
+                    f" lr {opt.param_groups[0]['lr']:.0e} epoch ETA {rate * (1 - done) / 60:.1f} min")
+            if time.time() - last_ckpt > 60 * cfg.checkpoint_minutes:
+                checkpoint()
+                last_ckpt = time.time()
+            if cfg.max_minutes and time.time() - t_start > 60 * cfg.max_minutes:
+                checkpoint()
+                log(f"stopped after {cfg.max_minutes} min; resume with --resume")
+                return ckpt_path
+        iou_t = evaluate_iou(model, train_data, view, grid_idx, grid_pts, device, cfg.eval_samples, cfg.seed)
+        iou_v = evaluate_iou(model, val_data, view, grid_idx, grid_pts, device, cfg.eval_samples, cfg.seed)
+        entry = {"epoch": state["epoch"] + 1, "loss": state["loss_sum"] / max(state["loss_n"], 1),
+                 "iou_train": iou_t, "iou_val": iou_v, "lr": opt.param_groups[0]["lr"],
+                 "epoch_s": time.time() - t_epoch}
+        state["history"].append(entry)
+        log(f"epoch {entry['epoch']}: loss {entry['loss']:.4f}  3D-IoU train {iou_t:.4f}  val {iou_v:.4f}")
+        sched.step()
+        state["epoch"] += 1
+        state["perm"] = None
+        checkpoint()
+        last_ckpt = time.time()
+        _write_log(state["history"], out / "train_log.h5")
+        _plot(state["history"], out / "training.png")
+    state["elapsed_s"] += time.time() - checkpoint.t0
+    sha = save_model(model, out / "model.pt", view, cfg, manifest, state["history"],
+                     {"training_time_s": state["elapsed_s"], "device": str(device)})
+    (out / "model.json").write_text(json.dumps({"sha256": sha, "history": state["history"],
+                                                "training_time_s": state["elapsed_s"], "device": str(device),
+                                                "train_config": asdict(cfg)}, indent=1))
+    log(f"wrote {out / 'model.pt'} (sha256 {sha[:12]}), {state['elapsed_s'] / 60:.1f} min of training")
+    return out / "model.pt"

@@ -1,0 +1,244 @@
+"""Labelled training datasets: rendered impact sequences + occupancy samples, in HDF5 shards.
+
+A dataset is a folder:
+
+    DATASET/manifest.json        config, seed, provenance, list of shards with their split
+    DATASET/shard_00042.h5       one time step of one sequence, all its rotations
+
+Each shard holds, for R rotations of one shape at S x S pixels:
+
+    counts_C (R, S, S, 3) uint16   camera counts with the lateral glare-point LEDs (variant C)
+    counts_E (R, S, S, 3) uint16   the same frame with the backlight only (variant E)
+    mask     (R, S, S)   bool      silhouette from the renderer (the network's mask is recomputed
+                                   from the image by labkit.recon.preprocess, as for real frames)
+    points   (R, P, 3)   float32   occupancy sample points, world mm (of that rotation)
+    labels   (R, P)      uint8     1 inside, from the shape's exact inside test
+    grid     (R, G^3/8)  uint8     packed exact occupancy on a G^3 grid over the view (for 3D-IoU)
+    attrs: case, U0_m_s, alpha_deg, t_s, time_index, rotations_deg, volume_mm3, split, camera JSON
+
+Sampling follows PIFu: surface points plus isotropic Gaussian noise (sigma = 0.05 of the view's
+half-width), and 1/16 as many uniform points, balanced between inside and outside. The split is
+by time step (every rotation of one time step in one split). Shards are written atomically, so
+an interrupted build resumes by skipping the shards that exist.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .. import __version__
+from ..errors import ModelError
+from .impact import ImpactSequence, sequence_for
+from .optics import Camera, RigOptics
+from .render import render, sensor_counts
+
+SPLITS = ("train", "val", "test")
+
+
+@dataclass
+class DatasetConfig:
+    """What a dataset holds. Times in s, speeds in m/s, angles in deg, sizes in px and mm."""
+
+    cases: list = field(default_factory=lambda: [
+        {"case": "flat", "U0_m_s": 0.7, "alpha_deg": 0.0},
+        {"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 0.0},
+        {"case": "PDMS", "U0_m_s": 0.7, "alpha_deg": 0.0},
+        {"case": "flat", "U0_m_s": 0.5, "alpha_deg": 0.0},
+        {"case": "PLA", "U0_m_s": 0.55, "alpha_deg": 0.0},
+        {"case": "PDMS", "U0_m_s": 0.85, "alpha_deg": 0.0},
+    ])
+    t_min_s: float = -1.0e-3
+    t_max_s: float = 12.0e-3
+    time_steps: int = 40
+    rotations: int = 36
+    rotations_axisymmetric: int = 4
+    size_px: int = 128
+    fov_mm: float = 4.8
+    z_bottom_mm: float = -0.3
+    points: int = 4096
+    grid: int = 64
+    seed: int = 0
+    blur_mm_per_mm: float = 0.044  # defocus blur radius per mm off focus: 10.6 mm pentagon at ~120 mm
+    val_every: int = 10  # time step k is val if k % val_every == 7 and test if == 3
+
+    def split_of(self, k: int) -> str:
+        r = k % self.val_every
+        return "test" if r == 3 else "val" if r == 7 else "train"
+
+    def camera(self) -> Camera:
+        px = self.fov_mm / self.size_px
+        return Camera.square(self.size_px, self.fov_mm, self.z_bottom_mm, blur_px_per_mm=self.blur_mm_per_mm / px)
+
+    def jobs(self) -> list[dict]:
+        out = []
+        times = np.linspace(self.t_min_s, self.t_max_s, self.time_steps)
+        for ci, case in enumerate(self.cases):
+            for k, t in enumerate(times):
+                out.append({"shard": len(out), "case_index": ci, **case, "t_s": float(t), "time_index": k,
+                            "split": self.split_of(k)})
+        return out
+
+
+def sequence_of(job: dict) -> ImpactSequence:
+    return sequence_for(job["case"], U0_m_s=job["U0_m_s"], alpha_deg=job["alpha_deg"])
+
+
+def optics_for(seq: ImpactSequence, camera: Camera, lateral: bool = True) -> RigOptics:
+    s = seq.substrate
+    return RigOptics.paper(camera=camera, lateral=lateral, groove_pitch_mm=s.groove_pitch_mm,
+                           groove_depth_mm=s.groove_depth_mm, alpha_deg=seq.alpha_deg)
+
+
+def grid_points(cfg: DatasetConfig) -> np.ndarray:
+    """(G^3, 3) world mm cell centres of the IoU grid: x, y in +-fov/2, z over the view."""
+    g = cfg.grid
+    h = cfg.fov_mm / 2
+    c = (np.arange(g) + 0.5) / g
+    xs = -h + c * cfg.fov_mm
+    zs = cfg.z_bottom_mm + c * cfg.fov_mm
+    X, Y, Z = np.meshgrid(xs, xs, zs, indexing="ij")
+    return np.stack([X.ravel(), Y.ravel(), Z.ravel()], 1)
+
+
+def sample_points(shape, rng: np.random.Generator, n: int, sigma_mm: float, lo: np.ndarray,
+                  hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PIFu's sampling: surface + Gaussian noise, 1/16 uniform, balanced inside/outside."""
+    mesh = shape.mesh()
+    surf = np.asarray(mesh.sample(4 * n))
+    near = surf + rng.normal(0.0, sigma_mm, surf.shape)
+    uni = rng.uniform(lo, hi, size=(n // 4, 3))
+    cand = np.concatenate([near, uni])
+    inside = shape.contains(cand)
+    ins, outs = cand[inside], cand[~inside]
+    half = n // 2
+    n_in = min(half, len(ins))
+    n_out = n - n_in
+    pick_in = rng.choice(len(ins), n_in, replace=False) if n_in else np.zeros(0, int)
+    # keep the 1/16 uniform share among the outside points (most uniform points are outside)
+    pick_out = rng.choice(len(outs), n_out, replace=len(outs) < n_out)
+    pts = np.concatenate([ins[pick_in], outs[pick_out]]).astype(np.float32)
+    lab = np.concatenate([np.ones(n_in, np.uint8), np.zeros(n_out, np.uint8)])
+    perm = rng.permutation(len(pts))
+    return pts[perm], lab[perm]
+
+
+def build_shard(job: dict, cfg: DatasetConfig, out: Path) -> str:
+    """Render and sample one shard; returns its file name. Written atomically."""
+    name = f"shard_{job['shard']:05d}.h5"
+    target = out / name
+    if target.exists():
+        return name
+    seq = sequence_of(job)
+    base = seq.shape_at(job["t_s"])
+    cam = cfg.camera()
+    nrot = cfg.rotations if seq.substrate.grooved else cfg.rotations_axisymmetric
+    angles = np.arange(nrot) * (360.0 / nrot)
+    seed = int(hashlib.sha256(f"{cfg.seed}:{job['shard']}".encode()).hexdigest()[:8], 16)
+    rng = np.random.default_rng(seed)
+    S, P = cfg.size_px, cfg.points
+    gpts = grid_points(cfg)
+    h = cfg.fov_mm / 2
+    lo = np.array([-h, -h, cfg.z_bottom_mm])
+    hi = np.array([h, h, cfg.z_bottom_mm + cfg.fov_mm])
+    arr = {
+        "counts_C": np.zeros((nrot, S, S, 3), np.uint16), "counts_E": np.zeros((nrot, S, S, 3), np.uint16),
+        "mask": np.zeros((nrot, S, S), bool), "points": np.zeros((nrot, P, 3), np.float32),
+        "labels": np.zeros((nrot, P), np.uint8), "grid": np.zeros((nrot, cfg.grid ** 3 // 8), np.uint8),
+    }
+    for r, a in enumerate(angles):
+        shape = base.rotated(float(a)) if a else base
+        # rotating the grooves with the drop: the substrate's alpha turns too
+        opt = optics_for(seq, cam, lateral=True)
+        opt.alpha_deg = (seq.alpha_deg + a) % 180.0
+        ren = render(shape, opt, spp=1, noise=True, seed=seed + r)
+        arr["counts_C"][r] = ren.counts
+        rad_e = ren.radiance.copy()
+        rad_e[..., :2] = 0.0
+        arr["counts_E"][r] = sensor_counts(rad_e, opt, noise=True, seed=seed + r + 1000)
+        arr["mask"][r] = ren.mask
+        pts, lab = sample_points(shape, rng, P, 0.05 * h, lo, hi)
+        arr["points"][r], arr["labels"][r] = pts, lab
+        arr["grid"][r] = np.packbits(shape.contains(gpts))
+    tmp = target.with_name(name + ".part")
+    with h5py.File(tmp, "w") as f:
+        for k, v in arr.items():
+            f.create_dataset(k, data=v, compression="lzf" if v.dtype != np.float32 else None)
+        meta = {**job, "rotations_deg": angles.tolist(), "volume_mm3": base.volume_mm3,
+                "camera": asdict(cam), "We": seq.We, "Re": seq.Re, "seed": seed}
+        for k, v in meta.items():
+            f.attrs[k] = json.dumps(v) if isinstance(v, (dict, list)) else v
+    os.replace(tmp, target)
+    return name
+
+
+def _worker(args):
+    job, cfg_dict, out = args
+    return job["shard"], build_shard(job, DatasetConfig(**cfg_dict), Path(out))
+
+
+def build_dataset(out: str | Path, cfg: DatasetConfig, workers: int | None = None, progress=None) -> Path:
+    """Build (or resume) a dataset in folder `out`. `progress(done, total)` is called per shard."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = out / "manifest.json"
+    cfg_dict = asdict(cfg)
+    if manifest.exists():
+        old = json.loads(manifest.read_text())
+        if old["config"] != cfg_dict:
+            raise ModelError(f"{manifest}: the folder holds a dataset with another configuration; "
+                             "use a new folder or the same options to resume")
+    jobs = cfg.jobs()
+    _write_manifest(manifest, cfg_dict, jobs, out, started=time.time())
+    todo = [j for j in jobs if not (out / f"shard_{j['shard']:05d}.h5").exists()]
+    done = len(jobs) - len(todo)
+    if progress:
+        progress(done, len(jobs))
+    workers = workers or min(os.cpu_count() or 1, 8)
+    args = [(j, cfg_dict, str(out)) for j in todo]
+    if workers > 1 and len(args) > 1:
+        ctx = mp.get_context("fork")
+        with ctx.Pool(workers) as pool:
+            for _ in pool.imap_unordered(_worker, args):
+                done += 1
+                if progress:
+                    progress(done, len(jobs))
+    else:
+        for a in args:
+            _worker(a)
+            done += 1
+            if progress:
+                progress(done, len(jobs))
+    _write_manifest(manifest, cfg_dict, jobs, out, finished=time.time())
+    return out
+
+
+def _write_manifest(path: Path, cfg_dict, jobs, out: Path, **times) -> None:
+    old = json.loads(path.read_text()) if path.exists() else {}
+    data = {"format": "labkit-synth-dataset", "format_version": 1, "labkit_version": __version__,
+            "config": cfg_dict, "shards": [{"file": f"shard_{j['shard']:05d}.h5", "split": j["split"],
+                                            "case": j["case"], "t_s": j["t_s"]} for j in jobs],
+            **{k: v for k, v in old.items() if k in ("started", "finished")}, **times}
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def load_manifest(folder: str | Path) -> dict:
+    p = Path(folder) / "manifest.json"
+    if not p.exists():
+        raise ModelError(f"{folder}: no manifest.json; not a labkit synthetic dataset")
+    return json.loads(p.read_text())
+
+
+def crop_geometry(cfg_dict: dict) -> dict:
+    """The view a dataset (and the model trained on it) uses: fov, bottom, size."""
+    return {"fov_mm": cfg_dict["fov_mm"], "z_bottom_mm": cfg_dict["z_bottom_mm"], "size_px": cfg_dict["size_px"]}
