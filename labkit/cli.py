@@ -154,6 +154,116 @@ def session_list(session_path, as_json):
     console.print(t)
 
 
+# ------------------------------------------------------------------ synth
+@cli.group()
+def synth():
+    """Synthetic droplets: render images with the rig's optics, build training datasets."""
+
+
+def _shape_from_spec(spec: str):
+    """sphere[:R] | spheroid[:a,b] | cap[:theta] | CASE@T_MS (flat|PLA|PDMS) | a mesh file."""
+    from .synth import impact, shapes
+
+    name, _, arg = spec.partition(":")
+    if name == "sphere":
+        r = float(arg or 1.05)
+        return shapes.Sphere(r, (0.0, 0.0, r + 0.4))
+    if name == "spheroid":
+        a, b = (float(v) for v in (arg or "1.1,0.95").split(","))
+        return shapes.Spheroid(a, b, (0.0, 0.0, b + 0.4))
+    if name == "cap":
+        return shapes.truncated_sphere(4.85, float(arg or 60.0))
+    if "@" in spec:
+        case, _, t = spec.partition("@")
+        return impact.sequence_for(case).shape_at(float(t) * 1e-3)
+    if Path(spec).suffix.lower() in (".stl", ".ply", ".obj", ".off", ".glb"):
+        return shapes.load_mesh(spec)
+    raise LabkitError(f"shape {spec!r}: expected sphere[:R], spheroid[:a,b], cap[:theta_deg], "
+                      "CASE@T_MS (flat|PLA|PDMS, time in ms after contact) or a mesh file")
+
+
+@synth.command("render")
+@click.argument("shape")
+@click.option("--size", default=512, show_default=True, help="Image size in pixels (square).")
+@click.option("--fov", default=4.8, show_default=True, help="Field of view in mm.")
+@click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Output PNG.")
+@click.option("--no-lateral", is_flag=True, help="Shadowgraph only (no red/green glare-point LEDs).")
+@click.option("--spp", type=click.Choice(["1", "4"]), default="4", show_default=True, help="Samples per pixel.")
+@click.option("--scattering", default=95.6, show_default=True, help="Scattering angle of the LEDs, deg.")
+@click.option("--elevation", default=45.0, show_default=True, help="Elevation of the LEDs, deg.")
+@click.option("--json", "as_json", is_flag=True, help="Write a sidecar OUT.json with the camera and lights.")
+def synth_render(shape, size, fov, out, no_lateral, spp, scattering, elevation, as_json):
+    """Render one image of SHAPE (sphere, spheroid, cap, CASE@T_MS or a mesh file)."""
+    import cv2
+    import numpy as np
+
+    from .synth.optics import Camera, RigOptics
+    from .synth.render import render
+
+    sh = _shape_from_spec(shape)
+    optics = RigOptics.paper(camera=Camera.square(size, fov), lateral=not no_lateral,
+                             scattering_deg=scattering, elevation_deg=elevation)
+    r = render(sh, optics, spp=int(spp))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    img = (r.counts.astype(np.float32) / (2 ** optics.sensor.bits - 1) * 255).clip(0, 255).astype(np.uint8)
+    if not cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+        raise LabkitError(f"{out}: cannot write the image (extension?)")
+    if as_json:
+        side = out.with_suffix(".json")
+        side.write_text(json.dumps({"shape": shape, "volume_mm3": sh.volume_mm3, **optics.describe()}, indent=1))
+    console.print(f"wrote {out} ({size}x{size}, volume {sh.volume_mm3:.4f} uL)")
+
+
+@synth.command("dataset")
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--size", default=128, show_default=True, help="Image size (px).")
+@click.option("--time-steps", default=40, show_default=True, help="Time steps per sequence.")
+@click.option("--rotations", default=36, show_default=True, help="Views per time step on grooved substrates.")
+@click.option("--points", default=4096, show_default=True, help="Occupancy samples per image.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--workers", type=int, help="Processes (default: all cores).")
+@click.option("--quick", is_flag=True, help="A tiny dataset for trying things out (2 cases, 10 steps, 64 px).")
+def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick):
+    """Render a labelled training dataset into folder OUT (resumable: run again to continue)."""
+    from .synth.dataset import DatasetConfig, build_dataset
+
+    cfg = DatasetConfig(size_px=size, time_steps=time_steps, rotations=rotations, points=points, seed=seed)
+    if quick:
+        cfg = DatasetConfig(cases=cfg.cases[:2], time_steps=10, rotations=4, size_px=64, points=1024, grid=32,
+                            seed=seed)
+    with progress_bar() as bar:
+        task = bar.add_task("render", total=None)
+        build_dataset(out, cfg, workers, progress=lambda d, n: bar.update(task, completed=d, total=n))
+    console.print(f"dataset ready in {out}")
+
+
+# ------------------------------------------------------------------ train
+@cli.command()
+@click.argument("dataset", type=click.Path(exists=True, path_type=Path))
+@click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True,
+              help="C: glare points (RGB); E: shadowgraph only.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder (checkpoints, logs, model).")
+@click.option("--size", type=click.Choice(["small", "full"]), default="small", show_default=True)
+@click.option("--epochs", default=8, show_default=True)
+@click.option("--milestones", default="4,6", show_default=True, help="Epochs after which lr drops x0.1.")
+@click.option("--lr", default=1e-3, show_default=True)
+@click.option("--batch", default=12, show_default=True)
+@click.option("--points", default=2048, show_default=True, help="Query points per image and step.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt.")
+@click.option("--max-minutes", type=float, help="Stop (resumably) after this long.")
+@click.option("--threads", type=int, help="CPU threads for torch.")
+def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, seed, resume, max_minutes, threads):
+    """Train a PIFu model on a synthetic DATASET (the paper's schedule by default)."""
+    from .recon.train import TrainConfig
+    from .recon.train import train as run_training
+
+    cfg = TrainConfig(variant=variant, size=size, epochs=epochs,
+                      milestones=[int(m) for m in milestones.split(",") if m], lr=lr, batch=batch,
+                      points_per_sample=points, seed=seed, max_minutes=max_minutes, threads=threads)
+    run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(m, highlight=False))
+
+
 def main(argv=None):
     """Console entry point: run the CLI, turning LabkitErrors into one-line messages."""
     try:

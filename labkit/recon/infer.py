@@ -173,7 +173,8 @@ def mesh_from_field(res: FieldResult, view: View, level: float = 0.5) -> trimesh
     verts = verts - 1.0
     norm = verts / res.resolution * 2.0 - 1.0
     mm = view.denormalise(norm)
-    m = trimesh.Trimesh(mm, faces[:, ::-1], process=True)
+    # process=False: merging near-duplicate vertices (mm-scale tolerance) breaks the closed surface
+    m = trimesh.Trimesh(mm, faces[:, ::-1], process=False)
     if m.volume < 0:
         m.invert()
     return m

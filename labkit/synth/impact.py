@@ -147,8 +147,10 @@ class ImpactSequence:
             eps = float(np.clip(self.oscillation * decay * math.cos(omega * t_s + self.phase), -0.2, 0.2))
             b = R * (1 + eps) ** (2 / 3)
             a = math.sqrt(R ** 3 / b)
+            # the centre of mass falls ballistically (U0 at contact, gravity); the oscillating
+            # surface may not cross the substrate before t = 0
             gap_mm = (-self.U0_m_s * t_s - 0.5 * G * t_s ** 2) * 1e3
-            return Spheroid(a, b, (0.0, 0.0, b + max(gap_mm, 0.0)))
+            return Spheroid(a, b, (0.0, 0.0, max(R + gap_mm, b)))
         ts = self.t_spread_s
         tc = self.capillary_time_s
         theta_eq = self.substrate.theta_eq_deg

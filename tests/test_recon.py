@@ -1,0 +1,124 @@
+"""PIFu model, narrow-band inference, training (tiny), and the reconstruction pipeline."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from labkit.errors import ModelError
+from labkit.recon import infer
+from labkit.recon.data import View, load_split
+from labkit.recon.model import PIFu, PIFuConfig, count_parameters
+from labkit.recon.train import TrainConfig, train
+from labkit.synth.dataset import DatasetConfig, build_dataset
+
+
+def test_full_size_network_shape():
+    cfg = PIFuConfig()
+    m = PIFu(cfg)
+    assert cfg.mlp == [257, 1024, 512, 256, 128, 1] and cfg.stacks == 4
+    n = count_parameters(m)
+    assert 14e6 < n < 16e6  # the paper's 14.4 M, with our merge/tail layers
+    x = torch.rand(1, 4, 64, 64)
+    feats = m.features(x)
+    assert len(feats) == 4 and feats[0].shape == (1, 256, 16, 16)  # features at 1/4 resolution
+
+
+def test_query_is_pixel_aligned():
+    """A point's prediction depends on the features at its own pixel (align_corners=True grid)."""
+    m = PIFu(PIFuConfig.small("E"))
+    feats = torch.zeros(1, 64, 9, 9)
+    feats[0, :, 0, 8] = 1.0  # top-right feature pixel
+    # top-right corner in normalised coordinates: x = +1, z = +1 (image row 0)
+    p_corner = torch.tensor([[[1.0, 0.0, 1.0]]])
+    p_other = torch.tensor([[[-1.0, 0.0, -1.0]]])
+    with torch.no_grad():
+        a, b = m.query(feats, p_corner), m.query(feats, p_other)
+        ref = m.query(torch.zeros_like(feats), p_corner)
+    assert not torch.allclose(a, ref) and torch.allclose(b, ref)
+
+
+def _sphere_field(r=0.45, c=(0.1, -0.05, -0.2)):
+    c = np.asarray(c)
+    return lambda p: (1 / (1 + np.exp((np.linalg.norm(p - c, axis=1) - r) * 60))).astype(np.float32)
+
+
+def test_narrow_band_matches_dense():
+    f = _sphere_field()
+    dense = infer.extract_dense(f, 64)
+    nb = infer.extract_narrow_band(f, 64, coarse=16)
+    assert np.array_equal(dense.values > 0.5, nb.values > 0.5)
+    assert nb.queries * 3 < dense.queries
+    view = View(4.8, -0.3, 128)
+    m = infer.mesh_from_field(nb, view)
+    assert m.is_watertight
+    assert m.volume == pytest.approx(4 / 3 * np.pi * (0.45 * 2.4) ** 3, rel=0.03)
+    with pytest.raises(ValueError, match="power of two"):
+        infer.extract_narrow_band(f, 48, coarse=32)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    cfg = DatasetConfig(cases=[{"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 0.0}], time_steps=10, rotations=2,
+                        size_px=64, points=512, grid=32)
+    build_dataset(out, cfg, workers=1)
+    return out
+
+
+def test_dataset_layout_and_split(tiny_dataset):
+    man = json.loads((tiny_dataset / "manifest.json").read_text())
+    assert len(man["shards"]) == 10
+    splits = {s["split"] for s in man["shards"]}
+    assert splits == {"train", "val", "test"}
+    data, view, _ = load_split(tiny_dataset, "train", "C")
+    assert data.inputs.shape[1:] == (4, 64, 64) and data.points.shape[2] == 3
+    # balanced labels; every time step keeps all its rotations in one split
+    assert 0.4 < data.labels.mean() < 0.6
+    times = {(m["t_s"], m["rotation_deg"]) for m in data.meta}
+    assert len(times) == len(data)
+    val, _, _ = load_split(tiny_dataset, "val", "E")
+    assert not {m["t_s"] for m in val.meta} & {m["t_s"] for m in data.meta}
+
+
+def test_dataset_resume_skips_existing(tiny_dataset):
+    before = {p.name: p.stat().st_mtime for p in tiny_dataset.glob("shard_*.h5")}
+    (tiny_dataset / "shard_00003.h5").unlink()
+    cfg = DatasetConfig(cases=[{"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 0.0}], time_steps=10, rotations=2,
+                        size_px=64, points=512, grid=32)
+    build_dataset(tiny_dataset, cfg, workers=1)
+    after = {p.name: p.stat().st_mtime for p in tiny_dataset.glob("shard_*.h5")}
+    assert set(after) == set(before)
+    assert all(after[k] == before[k] for k in before if k != "shard_00003.h5")
+    with pytest.raises(ModelError, match="another configuration"):
+        build_dataset(tiny_dataset, DatasetConfig(time_steps=3), workers=1)
+
+
+def test_training_learns_and_resumes(tiny_dataset, tmp_path):
+    cfg = TrainConfig(variant="C", epochs=3, milestones=[2], batch=4, points_per_sample=256, eval_samples=4,
+                      threads=1, seed=1)
+    model_path = train(tiny_dataset, tmp_path / "run", cfg, log=lambda m: None)
+    card = json.loads((tmp_path / "run" / "model.json").read_text())
+    hist = card["history"]
+    assert len(hist) == 3 and hist[-1]["loss"] < hist[0]["loss"]
+    assert (tmp_path / "run" / "training.png").exists()
+    with pytest.raises(ModelError, match="--resume"):
+        train(tiny_dataset, tmp_path / "run", cfg, log=lambda m: None)
+    m = infer.load_model(model_path)
+    assert m.variant == "C" and m.view.size_px == 64
+    # resume: stop mid-run, then continue to the same number of epochs
+    cfg2 = TrainConfig(**{**cfg.__dict__, "max_minutes": 1e-4})
+    train(tiny_dataset, tmp_path / "run2", cfg2, log=lambda m: None)
+    assert (tmp_path / "run2" / "checkpoint.pt").exists() and not (tmp_path / "run2" / "model.pt").exists()
+    train(tiny_dataset, tmp_path / "run2", cfg, resume=True, log=lambda m: None)
+    assert len(json.loads((tmp_path / "run2" / "model.json").read_text())["history"]) == 3
+
+
+def test_bad_model_file(tmp_path):
+    p = tmp_path / "x.pt"
+    p.write_bytes(b"not a model")
+    with pytest.raises(ModelError, match="cannot be read"):
+        infer.load_model(p)
+    with pytest.raises(ModelError, match="not found"):
+        infer.load_model(tmp_path / "none.pt")

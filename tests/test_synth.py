@@ -1,0 +1,180 @@
+"""Shapes, impact sequences and the renderer against geometric optics."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from labkit.errors import LabkitError
+from labkit.synth import impact, shapes
+from labkit.synth.optics import Camera, RigOptics, light_direction
+from labkit.synth.render import pentagon_kernel, render
+
+
+def _glare_centroid(channel, cam):
+    w = channel * (channel > 0.5 * channel.max())
+    yy, xx = np.mgrid[0:channel.shape[0], 0:channel.shape[1]]
+    return cam.world_of((w * xx).sum() / w.sum(), (w * yy).sum() / w.sum())
+
+
+@pytest.fixture(scope="module")
+def sphere_render():
+    cam = Camera.square(512, fov_mm=4.8, z_bottom_mm=-0.3)
+    opt = RigOptics.paper(camera=cam, substrate=False)
+    return render(shapes.Sphere(1.0, (0.0, 0.0, 1.5)), opt, spp=1, noise=False), cam, opt
+
+
+def test_p0_glare_points_of_a_sphere(sphere_render):
+    r, cam, opt = sphere_render
+    expected = math.cos(math.radians(95.6) / 2)  # 0.672 R
+    for k, side in ((0, +1), (1, -1)):  # red on the right, green on the left
+        x, z = _glare_centroid(r.radiance[..., k], cam)
+        dist = math.hypot(x, z - 1.5)
+        assert abs(dist - expected) / cam.mm_per_px < 1.0  # within 1 px at 512^2
+        assert np.sign(x) == side and z > 1.5  # towards its light (which is above, on that side)
+        L = np.array(opt.lights[k].direction)
+        src = -L
+        # in the plane of scattering: the image direction of the point matches the source's (x, z)
+        ang = math.degrees(math.atan2(z - 1.5, x) - math.atan2(src[2], src[0]))
+        assert abs(ang) < 2.0
+
+
+def test_p1_point_and_silhouette(sphere_render):
+    r, cam, _ = sphere_render
+    blue = r.radiance[..., 2] * r.mask
+    x, z = _glare_centroid(blue, cam)
+    assert math.hypot(x, z - 1.5) / cam.mm_per_px < 1.0
+    radius_px = math.sqrt(r.mask.sum() / math.pi)
+    assert abs(radius_px - 1.0 / cam.mm_per_px) < 0.5
+
+
+def test_spheroid_glare_point_moves_with_its_axis():
+    cam = Camera.square(512, fov_mm=4.8, z_bottom_mm=-0.3)
+    opt = RigOptics.paper(camera=cam, substrate=False)
+    L = np.array(opt.lights[0].direction)
+    out = {}
+    for a in (0.8, 1.2):
+        sh = shapes.Spheroid(a, 1.0, (0.0, 0.0, 1.5))
+        r = render(sh, opt, spp=1, noise=False)
+        x, z = _glare_centroid(r.radiance[..., 0], cam)
+        # analytic: the point where the surface normal bisects -L and the camera direction
+        nvec = -L + np.array([0.0, -1.0, 0.0])
+        nvec /= np.linalg.norm(nvec)
+        # on x^2/a^2 + y^2/a^2 + z^2/b^2 = 1 the normal is (x/a^2, y/a^2, z/b^2): p = (n_x a^2, ., n_z b^2)/k
+        p = np.array([nvec[0] * a * a, nvec[1] * a * a, nvec[2] * 1.0])
+        p /= math.sqrt((p[0] ** 2 + p[1] ** 2) / a ** 2 + p[2] ** 2)
+        assert abs(x - p[0]) / cam.mm_per_px < 1.0 and abs(z - 1.5 - p[2]) / cam.mm_per_px < 1.0
+        out[a] = x
+    assert out[1.2] > out[0.8]
+
+
+def test_shadowgraph_only_has_no_glare():
+    cam = Camera.square(64)
+    r = render(shapes.Sphere(1.0, (0, 0, 1.5)), RigOptics.paper(camera=cam, lateral=False), noise=False)
+    assert r.radiance[..., :2].max() == 0.0
+
+
+def test_light_direction_angles():
+    L = light_direction(95.6, 45.0, +1)
+    assert math.degrees(math.acos(L @ np.array([0.0, -1.0, 0.0]))) == pytest.approx(95.6)
+    assert math.degrees(math.asin(-L[2])) == pytest.approx(45.0)
+
+
+def test_pentagon_kernel():
+    k = pentagon_kernel(4.0)
+    assert k.sum() == pytest.approx(1.0) and k.shape == (9, 9)
+    assert not np.allclose(k, k.T)  # a pentagon, not a disc
+
+
+@pytest.mark.parametrize("theta", [40.0, 90.0, 110.0])
+def test_truncated_sphere_volume_and_inside(theta):
+    body = shapes.truncated_sphere(4.85, theta)
+    assert body.volume_mm3 == pytest.approx(4.85, rel=2e-3)  # piecewise-linear profile of a sphere
+    m = body.mesh()
+    assert m.is_watertight
+    assert m.volume == pytest.approx(body.volume_mm3, rel=2e-3)
+    pts = np.random.default_rng(0).uniform(m.bounds[0], m.bounds[1], (20000, 3))
+    inside = body.contains(pts)
+    box = np.prod(m.bounds[1] - m.bounds[0])
+    assert inside.mean() * box == pytest.approx(body.volume_mm3, rel=0.05)
+
+
+def test_revolved_body_volume_is_exact():
+    # a cylinder of radius 1 and height 2 with a closing rim segment: closed form
+    body = shapes.RevolvedBody(np.array([0.0, 1.0, 1.0 + 1e-9]), np.zeros(3), np.array([2.0, 2.0, 0.0]))
+    assert body.volume_mm3 == pytest.approx(2 * math.pi, rel=1e-6)
+    stretched = shapes.RevolvedBody(body.rho, body.zlo, body.zhi, sx=1.5, sy=0.5)
+    assert stretched.volume_mm3 == pytest.approx(0.75 * 2 * math.pi, rel=1e-6)
+
+
+@pytest.mark.parametrize("case", ["flat", "PLA", "PDMS"])
+def test_impact_sequences_conserve_volume(case):
+    seq = impact.sequence_for(case, U0_m_s=0.7, alpha_deg=45.0)
+    for t in (-1e-3, 0.0, 0.5e-3, 2e-3, 5e-3, 11e-3):
+        sh = seq.shape_at(t)
+        assert sh.volume_mm3 == pytest.approx(seq.volume_mm3, rel=1e-9)
+        m = sh.mesh()
+        assert m.is_watertight
+        assert m.volume == pytest.approx(seq.volume_mm3, rel=5e-3)
+        if t >= 0:
+            assert m.bounds[0, 2] >= -1e-9  # nothing below the substrate
+
+
+def test_grooved_spreading_is_anisotropic():
+    seq = impact.sequence_for("PLA", alpha_deg=90.0)  # grooves along x: wider in the image
+    b = seq.shape_at(2e-3).mesh().bounds
+    assert (b[1, 0] - b[0, 0]) > 1.05 * (b[1, 1] - b[0, 1])
+    seq0 = impact.sequence_for("PLA", alpha_deg=0.0)
+    b0 = seq0.shape_at(2e-3).mesh().bounds
+    assert (b0[1, 1] - b0[0, 1]) > 1.05 * (b0[1, 0] - b0[0, 0])
+
+
+def test_pdms_jet_pinches_off():
+    seq = impact.sequence_for("PDMS")
+    sh = seq.shape_at(11.5e-3)
+    assert isinstance(sh, shapes.Union) and len(sh.bodies) == 2
+    assert sh.volume_mm3 == pytest.approx(seq.volume_mm3)
+
+
+def test_dimensionless_numbers():
+    seq = impact.ImpactSequence(D0_mm=2.1, U0_m_s=0.7)
+    assert seq.We == pytest.approx(998 * 0.49 * 2.1e-3 / 0.0728)
+    assert seq.Re == pytest.approx(998 * 0.7 * 2.1e-3 / 1e-3)
+    assert 1.5 < seq.beta_max < 2.2
+
+
+def test_mesh_import_repair_and_refusal(tmp_path):
+    sphere = trimesh.creation.icosphere(3, radius=1.0)
+    sphere.export(tmp_path / "s.stl")
+    shape = shapes.load_mesh(tmp_path / "s.stl")
+    assert shape.volume_mm3 == pytest.approx(sphere.volume, rel=1e-6)
+    assert shape.contains(np.array([[0, 0, 0], [2, 0, 0]])).tolist() == [True, False]
+    opened = trimesh.Trimesh(sphere.vertices, sphere.faces[:-40])
+    opened.export(tmp_path / "open.stl")
+    with pytest.raises(LabkitError, match="not watertight"):
+        shapes.load_mesh(tmp_path / "open.stl", repair=False)
+    with pytest.raises(LabkitError, match="not found"):
+        shapes.load_mesh(tmp_path / "missing.stl")
+
+
+def test_rotation_and_scaling_keep_volume():
+    base = impact.sequence_for("PLA").shape_at(3e-3)
+    assert base.rotated(30.0).volume_mm3 == pytest.approx(base.volume_mm3)
+    assert base.scaled(1.1).volume_mm3 == pytest.approx(base.volume_mm3 * 1.331, rel=1e-9)
+    p = np.array([[0.5, 0.2, 0.3]])
+    assert base.rotated(90.0).contains(p @ np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1]]).T) == base.contains(p)
+
+
+def test_render_sidecar_cli(tmp_path):
+    from click.testing import CliRunner
+
+    from labkit.cli import cli
+
+    res = CliRunner().invoke(cli, ["synth", "render", "sphere", "--size", "64", "--out", str(tmp_path / "s.png"),
+                                   "--json", "--spp", "1"])
+    assert res.exit_code == 0, res.output
+    side = json.loads((tmp_path / "s.json").read_text())
+    assert side["camera"]["mm_per_px"] == pytest.approx(4.8 / 64)
+    assert len(side["lights"]) == 2 and side["volume_mm3"] > 4.0
