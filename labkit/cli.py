@@ -264,6 +264,162 @@ def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, se
     run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(m, highlight=False))
 
 
+# ------------------------------------------------------------------ calibrate / measure / reconstruct
+@cli.group()
+def calibrate():
+    """Store calibrations (pixel scale, crosstalk) in a session file."""
+
+
+@calibrate.command("scale")
+@click.argument("session_path", type=click.Path(exists=True, path_type=Path))
+@click.option("--mm-per-px", type=float, required=True, help="Object-side pixel size in mm.")
+@click.option("--source", default="user", show_default=True, help="Where the scale comes from.")
+def calibrate_scale(session_path, mm_per_px, source):
+    """Store the pixel scale (mm per pixel) of a session."""
+    from .io.session import Session
+
+    if mm_per_px <= 0:
+        raise LabkitError(f"--mm-per-px must be positive, got {mm_per_px}")
+    Session(session_path).write_group("calibration/scale", {}, {"mm_per_px": mm_per_px, "source": source})
+    console.print(f"scale {mm_per_px} mm/px stored in {session_path}")
+
+
+@calibrate.command("crosstalk")
+@click.argument("session_path", type=click.Path(exists=True, path_type=Path))
+@click.option("--red", "red", required=True, help="Recording id with the red LED alone.")
+@click.option("--green", "green", required=True, help="Recording id with the green LED alone.")
+@click.option("--blue", "blue", required=True, help="Recording id with the blue backlight alone.")
+@click.option("--dark", help="Recording id of a dark frame (default: 0 counts).")
+def calibrate_crosstalk(session_path, red, green, blue, dark):
+    """Estimate the 3x3 crosstalk matrix from single-light recordings of a session."""
+    import numpy as np
+
+    from .calib.crosstalk import estimate_crosstalk
+    from .io import photron
+    from .io.session import Session
+
+    s = Session(session_path)
+
+    def frames(rid):
+        return photron.open(s.export_path(s.recording(rid)))[:].astype(np.float64)
+
+    dk = frames(dark).mean(0) if dark else 0.0
+    ct = estimate_crosstalk({"red": frames(red), "green": frames(green), "blue": frames(blue)}, dark=dk)
+    s.write_group("calibration/crosstalk", {"matrix": ct.matrix, "gains": ct.gains},
+                  {"condition": ct.condition, "sources": {"red": red, "green": green, "blue": blue, "dark": dark}})
+    t = Table(title="crosstalk T (column = light, row = camera channel)")
+    t.add_column("")
+    for name in ("red LED", "green LED", "blue backlight"):
+        t.add_column(name)
+    for i, ch in enumerate("RGB"):
+        t.add_row(ch, *[f"{v:.4f}" for v in ct.matrix[i]])
+    console.print(t)
+    console.print(f"condition number {ct.condition:.3f}")
+
+
+def _measure_table(rid, d):
+    t = Table(title=f"{rid}")
+    t.add_column("quantity")
+    t.add_column("value")
+    line = d["substrate_line"]
+    rows = [("V_GT", f"{d['V_GT_mm3']:.4f} uL (std {d['V_GT_std_mm3']:.4f})"), ("D0", f"{d['D0_mm']:.4f} mm"),
+            ("U0", f"{d['U0_m_s']:.4f} m/s"), ("contact frame", str(d["contact_frame"])),
+            ("We / Re / Oh / Bo", f"{d['We']:.2f} / {d['Re']:.0f} / {d['Oh']:.5f} / {d['Bo']:.3f}"),
+            ("substrate line", f"row {line['intercept']:.2f} + {line['slope']:.5f} col, residual "
+                               f"{line['residual_px']:.3f} px, confidence {line['confidence']:.2f}")]
+    for k, v in rows:
+        t.add_row(k, v)
+    return t
+
+
+@cli.command("measure")
+@click.argument("target", type=click.Path(exists=True, path_type=Path))
+@click.option("--mm-per-px", type=float, help="Pixel scale (default: from the session).")
+@click.option("--out", type=click.Path(path_type=Path), help="For a bare export: folder of its session.")
+@click.option("--json", "as_json", is_flag=True)
+def measure_cmd(target, mm_per_px, out, as_json):
+    """Measure drops (V_GT, D0, U0, contact, We/Re/Oh, substrate line) of a SESSION or EXPORT."""
+    from . import workflows
+
+    s, ids = workflows.session_for(target, out)
+    res = workflows.measure(s, ids, mm_per_px)
+    if as_json:
+        _print_json(res)
+        return
+    for rid, d in res.items():
+        console.print(_measure_table(rid, d))
+
+
+@cli.command("reconstruct")
+@click.argument("target", type=click.Path(exists=True, path_type=Path))
+@click.option("--model", "model", help="Model file, or bundled-C / bundled-E (default: bundled of --variant).")
+@click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)
+@click.option("--resolution", default=128, show_default=True, help="Grid resolution (32 x a power of two).")
+@click.option("--frames", help="A:B, frames A to B-1 (default: all).")
+@click.option("--out", type=click.Path(path_type=Path), help="Folder for the meshes (PLY).")
+@click.option("--mm-per-px", type=float, help="Pixel scale (default: from the session).")
+@click.option("--recording", "recording", help="Only this recording id of a session.")
+@click.option("--json", "as_json", is_flag=True)
+def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, recording, as_json):
+    """Reconstruct every frame of a SESSION or EXPORT in 3D; metrics go to the session file."""
+    from . import workflows
+
+    s, ids = workflows.session_for(target, out)
+    if recording:
+        ids = [s.recording(recording)["id"]]
+    with progress_bar() as bar:
+        task = bar.add_task("reconstruct", total=None)
+        res = workflows.reconstruct(s, ids, model, variant, resolution, workflows.parse_frames(frames), out,
+                                    mm_per_px, on_frame=lambda rid, fr: bar.advance(task))
+    if as_json:
+        _print_json(res)
+        return
+    for rid, d in res.items():
+        console.print(_recon_table(rid, d))
+
+
+def _recon_table(rid, d):
+    t = Table(title=f"{rid}: reconstruction ({d['run']})")
+    t.add_column("metric")
+    t.add_column("value")
+    rows = [("frames reconstructed", f"{d['reconstructed']} of {d['frames']} ({d['flagged']} flagged)"),
+            ("V_GT", f"{d['V_GT_mm3']:.4f} uL"), ("bias delta_V", f"{100 * d['delta_V']:.2f} %"),
+            ("uncertainty sigma_V", f"{100 * d['sigma_V']:.2f} %"),
+            ("3D-IoU vs ground truth", f"{d['mean_iou']:.4f}" if d['mean_iou'] == d['mean_iou'] else "n/a"),
+            ("time per frame", f"{d['seconds_per_frame']:.2f} s"),
+            ("network queries per frame", f"{d['queries_per_frame']:.0f}")]
+    for k, v in rows:
+        t.add_row(k, v)
+    return t
+
+
+@cli.command("demo")
+@click.option("--out", type=click.Path(path_type=Path), default=Path("labkit_demo"), show_default=True)
+@click.option("--case", type=click.Choice(["flat", "PLA", "PDMS"]), default="flat", show_default=True)
+@click.option("--u0", "U0", default=0.7, show_default=True, help="Impact velocity, m/s.")
+@click.option("--alpha", default=0.0, show_default=True, help="Orientation angle alpha, deg.")
+@click.option("--frames", default=110, show_default=True, help="Frames to record (50 before contact).")
+@click.option("--resolution", default=128, show_default=True)
+@click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)
+def demo_cmd(out, case, U0, alpha, frames, resolution, variant):
+    """The main job on the embedded default: simulated rig, bundled model, no hardware."""
+    from .demo import run_demo
+
+    with progress_bar() as bar:
+        tasks = {}
+
+        def progress(name, k, n):
+            if name not in tasks:
+                tasks[name] = bar.add_task(name, total=n)
+            bar.update(tasks[name], completed=k)
+
+        summ = run_demo(out, case, U0, alpha, frames, resolution, variant,
+                        log=lambda m: bar.console.print(m, highlight=False), progress=progress)
+    console.print(_measure_table("measurement", summ["measurement"]))
+    console.print(_recon_table("rec_00001", summ))
+    console.print(f"session: {summ['session']}\nplot:    {summ['plot']}\nmeshes:  {Path(out) / 'meshes'}")
+
+
 def main(argv=None):
     """Console entry point: run the CLI, turning LabkitErrors into one-line messages."""
     try:
