@@ -249,18 +249,21 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
 @click.option("--lr", default=1e-3, show_default=True)
 @click.option("--batch", default=12, show_default=True)
 @click.option("--points", default=2048, show_default=True, help="Query points per image and step.")
+@click.option("--rotation-stride", default=1, show_default=True, help="Train on every n-th view of a time step.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt.")
 @click.option("--max-minutes", type=float, help="Stop (resumably) after this long.")
 @click.option("--threads", type=int, help="CPU threads for torch.")
-def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, seed, resume, max_minutes, threads):
+def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, rotation_stride, seed, resume,
+          max_minutes, threads):
     """Train a PIFu model on a synthetic DATASET (the paper's schedule by default)."""
     from .recon.train import TrainConfig
     from .recon.train import train as run_training
 
     cfg = TrainConfig(variant=variant, size=size, epochs=epochs,
                       milestones=[int(m) for m in milestones.split(",") if m], lr=lr, batch=batch,
-                      points_per_sample=points, seed=seed, max_minutes=max_minutes, threads=threads)
+                      points_per_sample=points, rotation_stride=rotation_stride, seed=seed,
+                      max_minutes=max_minutes, threads=threads)
     run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(m, highlight=False))
 
 

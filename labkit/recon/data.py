@@ -84,8 +84,11 @@ class SplitData:
 
 
 def load_split(folder: str | Path, split: str, variant: str, limit: int | None = None,
-               progress=None) -> tuple[SplitData, View, dict]:
-    """Read one split ('train', 'val' or 'test') of a dataset folder."""
+               progress=None, rotation_stride: int = 1) -> tuple[SplitData, View, dict]:
+    """Read one split ('train', 'val' or 'test') of a dataset folder.
+
+    `rotation_stride` keeps every n-th view of each time step (n = 2: 20 deg steps of 36 views).
+    """
     folder = Path(folder)
     man = load_manifest(folder)
     cfg = man["config"]
@@ -98,15 +101,16 @@ def load_split(folder: str | Path, split: str, variant: str, limit: int | None =
         with h5py.File(folder / s["file"], "r") as f:
             counts = f[f"counts_{variant}"][:]
             rots = json.loads(f.attrs["rotations_deg"])
-            for r in range(len(counts)):
+            keep = list(range(0, len(counts), rotation_stride))
+            for r in keep:
                 inputs.append(prepare_counts(counts[r], variant, view).astype(np.float16))
                 meta.append({"case": f.attrs["case"], "t_s": float(f.attrs["t_s"]), "rotation_deg": rots[r],
                              "volume_mm3": float(f.attrs["volume_mm3"]), "shard": s["file"],
                              "U0_m_s": float(f.attrs["U0_m_s"]), "alpha_deg": float(f.attrs["alpha_deg"]),
                              "time_index": int(f.attrs["time_index"])})
-            points.append(view.normalise(f["points"][:]))
-            labels.append(f["labels"][:])
-            grids.append(f["grid"][:])
+            points.append(view.normalise(f["points"][keep]))
+            labels.append(f["labels"][keep])
+            grids.append(f["grid"][keep])
         if progress:
             progress(k + 1, len(shards))
         if limit and len(inputs) >= limit:
