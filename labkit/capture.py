@@ -83,16 +83,17 @@ def watch(session: Session, folder: str | Path, defaults: dict[str, Any] | None 
     """
     t0 = time.monotonic()
     added: list[str] = []
-    seen_stable: dict[Path, float] = {}
+    known = {str(session.export_path(r).resolve()) for r in session.recordings()}
     while True:
         for h in find_headers(folder):
-            if h in seen_stable and seen_stable[h] < 0:
-                continue  # already registered in this watch
+            key = str(h.resolve())
+            if key in known:
+                continue  # registered earlier: no need to hash it again
             ok, _, mtime = export_state(h)
             if not ok or time.time() - mtime < settle_s:
                 continue
             rec_id, new = register(session, h, defaults)
-            seen_stable[h] = -1.0
+            known.add(key)
             if new:
                 added.append(rec_id)
                 if on_added:

@@ -345,6 +345,8 @@ class GrblSim(DeviceSim):
             return self.reply(err)
         if not self._soft_limit_ok(target):
             return self.reply("error:15")
+        if self._hard_limit():
+            return
         feed = min(feed, float(self.settings[112]))
         self._enqueue(Move(self._last_end(), target, feed, jog=True))
         self.state = "Jog" if not self.hold else self.state
@@ -414,13 +416,8 @@ class GrblSim(DeviceSim):
             self.locked = True
             self.alarm_silent = True
             return self.reply("ALARM:2\r\n[MSG:Reset to continue]")
-        if "alarm" in self.faults:
-            self.faults.discard("alarm")
-            self.queue.clear()
-            self.state = "Alarm"
-            self.locked = True
-            self.alarm_silent = True
-            return self.reply("ALARM:1\r\n[MSG:Reset to continue]")
+        if self._hard_limit():
+            return
         rate = float(self.settings[112])
         feed = rate if motion in (0, None) and not self.feed_rate else (rate if motion == 0 else min(self.feed_rate, rate))
         self._enqueue(Move(self._last_end(), target, feed))
@@ -428,9 +425,22 @@ class GrblSim(DeviceSim):
             self.state = "Run"
         self.reply("ok")
 
+    def _hard_limit(self) -> bool:
+        """The 'alarm' fault: a limit switch trips as the next move starts (ALARM:1, then silence)."""
+        if "alarm" not in self.faults:
+            return False
+        self.faults.discard("alarm")
+        self.queue.clear()
+        self.state = "Alarm"
+        self.locked = True
+        self.alarm_silent = True
+        self.reply("ALARM:1\r\n[MSG:Reset to continue]")
+        return True
+
     def _enqueue(self, move: Move) -> None:
         self.queue.append(move)
         if len(self.queue) == 1 and not self.hold:
             move.t0 = time.monotonic()
         if "disconnect" in self.faults and move.end[2] != move.start[2]:
+            self.faults.discard("disconnect")  # one unplugging
             self.broken = True

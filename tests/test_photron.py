@@ -202,6 +202,15 @@ def test_cih_shift_jis(tmp_path):
     np.testing.assert_array_equal(rec[:], frames)
 
 
+def test_writer_refuses_to_overwrite(tmp_path):
+    frames = np.zeros((2, 4, 8), np.uint16)
+    photron.write(tmp_path / "a", frames, fps=100)
+    before = (tmp_path / "a.mraw").read_bytes()
+    with pytest.raises(PhotronFormatError, match="refusing to overwrite"):
+        photron.write(tmp_path / "a", frames + 1, fps=100)
+    assert (tmp_path / "a.mraw").read_bytes() == before
+
+
 def test_writer_abort_leaves_nothing(tmp_path):
     with pytest.raises(RuntimeError):
         with photron.MrawWriter(tmp_path / "a", 8, 4, bit_depth=12) as w:

@@ -67,7 +67,7 @@ def test_changed_export_is_refused(tmp_path):
     hp = _export(tmp_path, "a")
     s = Session.create(tmp_path / "s.h5")
     s.add_recording(hp)
-    photron.write(tmp_path / "a", np.ones((3, 8, 16), np.uint16), fps=7500, bit_depth=12)
+    photron.write(tmp_path / "a", np.ones((3, 8, 16), np.uint16), fps=7500, bit_depth=12, overwrite=True)
     with pytest.raises(SessionError, match="files changed"):
         s.add_recording(hp)
     assert len(s.recordings()) == 1

@@ -231,25 +231,35 @@ class GrblDispenser:
             if last_z is None or abs(st.z_mm - last_z) > 1e-4 or st.state.startswith("Hold"):
                 last_z, last_change = st.z_mm, time.monotonic()
             elif time.monotonic() - last_change > self.stall_s:
-                self.abort()
+                self._abort_quietly()
                 raise DeviceError(f"{self.link.name}: plunger stalled at Z={st.z_mm:.3f} mm "
                                   f"(no progress for {self.stall_s} s); motion stopped")
             if time.monotonic() - t0 > self.move_timeout_s:
-                self.abort()
+                self._abort_quietly()
                 raise DeviceError(f"{self.link.name}: move did not finish within {self.move_timeout_s} s; stopped")
             time.sleep(self.poll_s)
 
     def abort(self) -> None:
-        """Stop now: feed hold, jog cancel, soft reset (flushes the planner), preamble again."""
+        """Stop now: feed hold, jog cancel, soft reset (flushes the planner), preamble again.
+
+        Raises DeviceError if the stop bytes cannot be sent (the link is gone).
+        """
+        self.link.write(b"!")
+        self.link.write(b"\x85")
+        time.sleep(0.01)
+        self.link.write(b"\x18")  # the reset alone stops motion; the banner check below may fail
         try:
-            self.link.write(b"!")
-            self.link.write(b"\x85")
-            time.sleep(0.01)
             self.reset()
         except DeviceError:
-            pass  # the link may be gone; nothing more can be sent
+            pass
 
     stop = abort
+
+    def _abort_quietly(self) -> None:
+        try:
+            self.abort()
+        except DeviceError:
+            pass
 
     # ------------------------------------------------------------ dispensing
     def _check(self, volume_ul: float, rate_ul_s: float) -> float:
@@ -314,6 +324,6 @@ class GrblDispenser:
             pushed += step_ul
             if (detached() if detached else "P" in st.pins):
                 return pushed
-        self.abort()
+        self._abort_quietly()
         raise DeviceError(f"{self.link.name}: no drop detached after {max_ul} uL; check the cannula and the "
                           "light barrier")

@@ -59,6 +59,8 @@ class MrawWriter:
         Camera model written into the header.
     effective_bit_depth : int, optional
         Significant bits per channel (default: the stored bits per channel).
+    overwrite : bool
+        Replace an existing export of the same name (refused by default).
 
     Use as a context manager; an exception inside the block removes the partial file.
     """
@@ -66,7 +68,7 @@ class MrawWriter:
     def __init__(self, path, width: int, height: int, *, bit_depth: int = 12, color: str = "Mono",
                  fps: float = 7500.0, shutter_s: float | None = None, start_frame: int = 0,
                  trigger_frame: int = 0, header: str = "cihx", camera: str = "labkit simulated camera",
-                 effective_bit_depth: int | None = None):
+                 effective_bit_depth: int | None = None, overwrite: bool = False):
         if header not in ("cihx", "cih"):
             raise PhotronFormatError(f"header format {header!r} is not 'cihx' or 'cih'")
         self.stem = _stem(path)
@@ -83,6 +85,11 @@ class MrawWriter:
         self._template.frame_bytes  # noqa: B018 - raises if a frame is not a whole number of bytes
         self.frames = 0
         self.mraw_path = self.stem.with_suffix(".mraw")
+        if not overwrite:
+            for existing in (self.mraw_path, self.stem.with_suffix(".cihx"), self.stem.with_suffix(".cih")):
+                if existing.exists():
+                    raise PhotronFormatError(f"{existing}: an export of that name exists; refusing to overwrite "
+                                             "recorded data (pass overwrite=True to replace it)")
         self._part = self.mraw_path.with_name(self.mraw_path.name + ".part")
         self.stem.parent.mkdir(parents=True, exist_ok=True)
         self._fh = self._part.open("wb")

@@ -29,6 +29,8 @@ class Serial(SerialBase):
             self.sim = simulators.instance(u.netloc, name, faults, **kw)
         except ValueError as exc:
             raise SerialException(str(exc)) from None
+        if self.sim.broken:  # reopening a broken link = plugging the cable back in
+            self.sim.broken = False
         self.is_open = True
 
     def close(self):

@@ -1,0 +1,137 @@
+"""The rig file: ports, syringe, LEDs and their limits, camera export folder, pixel scale.
+
+Validated with pydantic before anything connects; an error names the path in the file
+(e.g. `leds.channels.red.max_width_us`) and the reason. See protocols/rig_simulated.yaml.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from .errors import ConfigError
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SyringeSpec(Strict):
+    inner_diameter_mm: float = Field(4.61, gt=0, le=50)
+    travel_mm: float = Field(60.0, gt=0)
+    max_flow_ul_s: float = Field(20.0, gt=0)
+    steps_per_mm: float = Field(250.0, gt=0)
+
+
+class DropSpec(Strict):
+    step_ul: float = Field(0.1, gt=0, description="volume per jog while forming a drop")
+    rate_ul_s: float = Field(2.0, gt=0)
+    max_ul: float = Field(15.0, gt=0, description="give up if no drop detached after this volume")
+
+
+class DispenserSpec(Strict):
+    backend: Literal["grbl", "ne1000"] = "grbl"
+    port: str = "sim://grbl/dispenser"
+    baudrate: int = 115200
+    timeout_s: float = Field(2.0, gt=0)
+    syringe: SyringeSpec = SyringeSpec()
+    drop: DropSpec = DropSpec()
+
+
+class LedSpec(Strict):
+    channel: int = Field(ge=1, le=8)
+    width_us: float = Field(20.0, gt=0)
+    delay_us: float = 0.0
+    max_width_us: float = Field(50.0, gt=0)
+    max_duty: float = Field(0.5, gt=0, le=1.0)
+
+
+class LedsSpec(Strict):
+    port: str = "sim://pulsegen/leds"
+    baudrate: int = 115200
+    timeout_s: float = Field(2.0, gt=0)
+    fps: float = Field(7500.0, gt=0)
+    master: bool = False
+    channels: dict[str, LedSpec] = {
+        "red": LedSpec(channel=1), "green": LedSpec(channel=2), "blue": LedSpec(channel=3, width_us=30.0)}
+
+    @model_validator(mode="after")
+    def _limits(self):
+        for name, led in self.channels.items():
+            if led.width_us > led.max_width_us:
+                raise ValueError(f"channels.{name}: width_us {led.width_us} exceeds max_width_us {led.max_width_us}")
+            duty = led.width_us * 1e-6 * self.fps
+            if duty > led.max_duty:
+                raise ValueError(f"channels.{name}: duty {duty:.3f} (width x fps) exceeds max_duty {led.max_duty}")
+        return self
+
+
+class CameraSpec(Strict):
+    export_folder: str = "exports"
+    mm_per_px: float = Field(0.02, gt=0)
+    fps: float = Field(7500.0, gt=0)
+    width: int = Field(320, gt=0)
+    height: int = Field(256, gt=0)
+    color: bool = True
+    cfa: str | None = None
+    settle_s: float = Field(0.3, ge=0)
+    export_timeout_s: float = Field(120.0, gt=0)
+
+
+class SimulationSpec(Strict):
+    """How the simulated rig behaves (only read when simulated: true)."""
+
+    camera_mode: Literal["render", "fast"] = "render"
+    frames: int = Field(110, gt=1)
+    pre_trigger_frames: int = Field(50, ge=1)
+    fall_height_mm: float = Field(25.0, gt=0)
+    faults: dict[str, list[str]] = {}
+
+
+class RigConfig(Strict):
+    name: str = "rig"
+    simulated: bool = False
+    dispenser: DispenserSpec = DispenserSpec()
+    leds: LedsSpec = LedsSpec()
+    camera: CameraSpec = CameraSpec()
+    simulation: SimulationSpec = SimulationSpec()
+    base_dir: str = Field(".", description="folder relative paths are taken from (the rig file's folder)")
+
+
+def format_validation_error(exc: ValidationError, source: str) -> str:
+    """'file: path.in.file: reason' lines, one per problem."""
+    lines = []
+    for err in exc.errors():
+        path = ""
+        for part in err["loc"]:
+            path += f"[{part}]" if isinstance(part, int) else (f".{part}" if path else str(part))
+        lines.append(f"{source}: {path or '(top level)'}: {err['msg']}")
+    return "\n".join(lines)
+
+
+def load_yaml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"{path}: file not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def load_rig(path: str | Path, simulate: bool = False) -> RigConfig:
+    """Read and validate a rig file; `simulate` forces `simulated: true`."""
+    data = load_yaml(path)
+    data.setdefault("base_dir", str(Path(path).resolve().parent))
+    if simulate:
+        data["simulated"] = True
+    try:
+        return RigConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, str(path))) from None

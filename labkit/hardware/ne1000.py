@@ -1,0 +1,94 @@
+"""New Era NE-1000 syringe pump (second dispenser backend), basic RS-232 mode.
+
+Commands `[addr]<CMD>[args]\r`, replies `STX <addr:2><status>[data] ETX` (9600 8N1). Status
+letters, alarms (A?R reset, A?S stall, A?T safe-mode timeout, A?E, A?O) and errors (?, ?NA, ?OOR,
+?COM, ?IGN) are mapped to clear messages. Safe mode (binary framing with CRC and the SAF
+watchdog) is not implemented yet.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+from ..errors import DeviceError, SafetyLimitError
+from .serial_link import SerialLink
+
+STATUS = {"I": "infusing", "W": "withdrawing", "S": "stopped", "P": "paused", "T": "timed pause",
+          "U": "waiting for user", "X": "purging"}
+ALARMS = {"R": "pump was reset (power interrupted)", "S": "motor stalled", "T": "safe-mode communication timeout",
+          "E": "pumping program error", "O": "pumping program out of range"}
+ERRORS = {"?": "command not recognised", "?NA": "command not applicable now", "?OOR": "value out of range",
+          "?COM": "invalid communications packet", "?IGN": "command ignored (a phase is running)"}
+
+
+@dataclass
+class Reply:
+    address: int
+    status: str
+    data: str
+
+
+@dataclass
+class NE1000Pump:
+    link: SerialLink
+    address: int = 0
+    diameter_mm: float = 4.61
+    max_flow_ul_s: float = 20.0
+    version: str = ""
+
+    def connect(self) -> "NE1000Pump":
+        if not self.link.is_open:
+            self.link.open()
+        self.version = self.send("VER").data
+        if not self.version.startswith("NE"):
+            raise DeviceError(f"{self.link.name}: not a New Era pump (VER answered {self.version!r})")
+        self.send(f"DIA {self.diameter_mm:.4g}")
+        return self
+
+    def send(self, cmd: str) -> Reply:
+        raw = self.link.request(f"{self.address}{cmd}\r".encode(), b"\x03")
+        if not raw.startswith(b"\x02") or len(raw) < 4:
+            raise DeviceError(f"{self.link.name}: malformed reply {raw!r} to {cmd!r}")
+        body = raw[1:].decode(errors="replace")
+        addr, rest = int(body[:2]), body[2:]
+        if rest.startswith("A?"):
+            code = rest[2:3]
+            raise DeviceError(f"{self.link.name}: alarm A?{code} ({ALARMS.get(code, 'unknown alarm')}) after {cmd!r}")
+        status, data = rest[:1], rest[1:]
+        if data in ERRORS:
+            raise DeviceError(f"{self.link.name}: {cmd!r} refused: {data} ({ERRORS[data]})")
+        return Reply(addr, status, data)
+
+    def dispense(self, volume_ul: float, rate_ul_s: float, timeout_s: float = 120.0) -> float:
+        """Infuse `volume_ul` at `rate_ul_s` and wait; returns the infused volume reported (uL)."""
+        if not (math.isfinite(volume_ul) and volume_ul > 0):
+            raise SafetyLimitError(f"dispense volume must be positive, got {volume_ul} uL")
+        if not 0 < rate_ul_s <= self.max_flow_ul_s:
+            raise SafetyLimitError(f"flow {rate_ul_s} uL/s is outside (0, {self.max_flow_ul_s}] uL/s")
+        self.send("CLD INF")
+        self.send("DIR INF")
+        self.send(f"RAT {rate_ul_s * 60:.4g}UM")
+        self.send(f"VOL {volume_ul:.4g}")
+        self.send("RUN")
+        t0 = time.monotonic()
+        while True:
+            r = self.send("DIS")
+            if r.status == "S":
+                return float(r.data.split("W")[0].lstrip("I"))
+            if time.monotonic() - t0 > timeout_s:
+                self.stop()
+                raise DeviceError(f"{self.link.name}: dispense did not finish in {timeout_s} s; stopped")
+            time.sleep(0.02)
+
+    def stop(self) -> None:
+        try:
+            self.send("STP")
+        except DeviceError:
+            pass
+
+    abort = stop
+
+    def close(self) -> None:
+        self.link.close()

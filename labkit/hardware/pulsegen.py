@@ -1,0 +1,125 @@
+"""LED trigger on a BNC 575 / Quantum Composers 9520 pulse/delay generator (SCPI subset).
+
+One output channel per LED (red, green, blue backlight), each with a pulse width and a delay
+after T0. T0 is either triggered by the camera's frame sync (`:PULSE0:TRIG:MOD TRIG`) or runs as
+the master at the frame rate. Each LED's pulse-width and duty limits (rig settings; there is no
+public datasheet for them) are checked before anything is sent: duty = width x frame rate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..errors import DeviceError, SafetyLimitError
+from .serial_link import SerialLink
+
+SCPI_ERRORS = {1: "incorrect prefix", 2: "missing command keyword", 3: "invalid command keyword",
+               4: "missing parameter", 5: "invalid parameter", 6: "query only", 7: "no query form",
+               8: "unavailable in this state (configure while stopped)", 9: "value out of bounds"}
+
+
+@dataclass
+class LedChannel:
+    """One LED on a generator channel; limits in s and as a duty fraction."""
+
+    channel: int
+    width_s: float = 20e-6
+    delay_s: float = 0.0
+    max_width_s: float = 50e-6
+    max_duty: float = 0.5
+    enabled: bool = True
+
+
+@dataclass
+class PulseGenerator:
+    link: SerialLink
+    idn: str = ""
+
+    def connect(self) -> "PulseGenerator":
+        if not self.link.is_open:
+            self.link.open()
+        self.idn = self.link.request(b"*IDN?\r\n", b"\r\n").decode(errors="replace")
+        if "," not in self.idn:
+            raise DeviceError(f"{self.link.name}: unexpected identification {self.idn!r}")
+        return self
+
+    def set(self, key: str, value) -> None:
+        cmd = f"{key} {value}"
+        reply = self.link.request(cmd.encode() + b"\r\n", b"\r\n").decode(errors="replace").strip()
+        if reply != "ok":
+            code = int(reply[1:]) if reply.startswith("?") and reply[1:].isdigit() else -1
+            raise DeviceError(f"{self.link.name}: {cmd!r} refused: {reply} ({SCPI_ERRORS.get(code, 'unknown reply')})")
+
+    def query(self, key: str) -> str:
+        reply = self.link.request(f"{key}?".encode() + b"\r\n", b"\r\n").decode(errors="replace").strip()
+        if reply.startswith("?"):
+            code = int(reply[1:]) if reply[1:].isdigit() else -1
+            raise DeviceError(f"{self.link.name}: query {key}? refused: {reply} ({SCPI_ERRORS.get(code, '')})")
+        return reply
+
+    def close(self) -> None:
+        self.link.close()
+
+
+@dataclass
+class LedTrigger:
+    """The rig's LEDs on a pulse generator."""
+
+    gen: PulseGenerator
+    leds: dict = field(default_factory=dict)  # name -> LedChannel
+    fps: float = 7500.0
+    master: bool = False  # True: T0 runs at fps; False: T0 triggered by the camera's sync
+
+    def check(self, settings: dict | None = None) -> None:
+        """Refuse widths or duties beyond each LED's limits (nothing is sent)."""
+        for name, led in self.leds.items():
+            w = (settings or {}).get(name, {}).get("width_s", led.width_s)
+            if not 0 < w <= led.max_width_s:
+                raise SafetyLimitError(f"LED {name}: pulse width {w * 1e6:.2f} us exceeds its limit "
+                                       f"{led.max_width_s * 1e6:.2f} us (rig file leds.{name}.max_width_us)")
+            duty = w * self.fps
+            if duty > led.max_duty:
+                raise SafetyLimitError(f"LED {name}: duty {100 * duty:.1f} % (width x {self.fps:g} fps) exceeds its "
+                                       f"limit {100 * led.max_duty:.1f} % (rig file leds.{name}.max_duty)")
+            if duty >= 1.0:
+                raise SafetyLimitError(f"LED {name}: a {w * 1e6:.1f} us pulse does not fit in a frame period")
+
+    def configure(self, settings: dict | None = None) -> dict:
+        """Disarm, apply widths/delays (after `check`), read them back; returns the read-back values."""
+        self.check(settings)
+        self.disarm()
+        g = self.gen
+        g.set(":PULSE0:MOD", "NORM")
+        if self.master:
+            g.set(":PULSE0:TRIG:MOD", "DIS")
+            g.set(":PULSE0:PER", f"{1.0 / self.fps:.9g}")
+        else:
+            g.set(":PULSE0:TRIG:MOD", "TRIG")
+            g.set(":PULSE0:TRIG:EDG", "RIS")
+        readback = {}
+        for name, led in self.leds.items():
+            s = (settings or {}).get(name, {})
+            w, d, on = s.get("width_s", led.width_s), s.get("delay_s", led.delay_s), s.get("enabled", led.enabled)
+            n = led.channel
+            g.set(f":PULSE{n}:WIDT", f"{w:.9g}")
+            g.set(f":PULSE{n}:DEL", f"{d:.9g}")
+            g.set(f":PULSE{n}:SYNC", "T0")
+            g.set(f":PULSE{n}:STAT", "1" if on else "0")
+            readback[name] = {"width_s": float(g.query(f":PULSE{n}:WIDT")),
+                              "delay_s": float(g.query(f":PULSE{n}:DEL")),
+                              "enabled": g.query(f":PULSE{n}:STAT") in ("1", "ON")}
+            if abs(readback[name]["width_s"] - w) > 1e-9:
+                raise DeviceError(f"LED {name}: width read back as {readback[name]['width_s']} s, set {w} s")
+        return readback
+
+    def arm(self) -> None:
+        self.gen.set(":PULSE0:STAT", "1")
+
+    def disarm(self) -> None:
+        self.gen.set(":PULSE0:STAT", "0")
+
+    def all_off(self) -> None:
+        """Stop T0 and disable every LED channel; used on every fault and on exit."""
+        self.disarm()
+        for led in self.leds.values():
+            self.gen.set(f":PULSE{led.channel}:STAT", "0")

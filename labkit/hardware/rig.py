@@ -1,0 +1,138 @@
+"""The rig as one object: dispenser, LED trigger and camera export folder, from a rig file.
+
+    rig = open_rig(load_rig("protocols/rig_simulated.yaml"))
+    rig.connect(); ...; rig.safe_stop(); rig.close()
+
+`open_rig` is the one place labkit builds simulated devices: with `simulated: true` it starts
+the simulators package's rig and points every driver at its `sim://` ports, so the same driver
+code runs against simulation and hardware.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..config import RigConfig
+from ..errors import LabkitError
+from .grbl import GrblDispenser, SyringeConfig
+from .ne1000 import NE1000Pump
+from .pulsegen import LedChannel, LedTrigger, PulseGenerator
+from .serial_link import SerialLink
+
+
+@dataclass
+class Rig:
+    config: RigConfig
+    dispenser: object
+    leds: LedTrigger
+    export_folder: Path
+    simulation: object | None = None
+    connected: bool = False
+    notes: list = field(default_factory=list)
+
+    def connect(self) -> "Rig":
+        self.dispenser.connect()
+        self.leds.gen.connect()
+        self.leds.all_off()
+        self.connected = True
+        return self
+
+    def safe_stop(self) -> list[str]:
+        """Stop motion and switch the LEDs off, whatever state the devices are in; returns problems."""
+        problems = []
+        try:
+            self.dispenser.abort()
+        except Exception:
+            try:  # the link died (unplugged?): reopen it and stop again
+                self.dispenser.link.reconnect(attempts=2, wait_s=0.1)
+                self.dispenser.abort()
+                problems.append("dispenser link was lost; reconnected and stopped")
+            except Exception as exc:  # keep going: the LEDs must still go off
+                problems.append(f"dispenser stop failed: {exc}")
+        try:
+            self.leds.all_off()
+        except Exception as exc:
+            problems.append(f"LEDs off failed: {exc}")
+            try:  # a second try on a fresh link
+                self.leds.gen.link.reconnect(attempts=2, wait_s=0.1)
+                self.leds.all_off()
+                problems[-1] += " (switched off after reconnecting)"
+            except Exception:
+                pass
+        return problems
+
+    def check(self) -> dict:
+        """Connect to every device and report what was found."""
+        out = {}
+        d = self.dispenser
+        if isinstance(d, GrblDispenser):
+            st = d.status()
+            out["dispenser"] = {"backend": "grbl", "port": d.link.url, "firmware": d.firmware, "state": st.state,
+                                "z_mm": st.z_mm, "max_rate_mm_min": d.settings.get(112),
+                                "max_travel_mm": d.settings.get(132), "steps_per_mm": d.settings.get(102),
+                                "syringe_ul_per_mm": round(d.syringe.ul_per_mm, 4),
+                                "max_flow_ul_s": round(d.syringe.max_flow_ul_s, 4)}
+        else:
+            out["dispenser"] = {"backend": "ne1000", "port": d.link.url, "firmware": d.version}
+        g = self.leds.gen
+        out["leds"] = {"port": g.link.url, "idn": g.idn, "running": g.query(":PULSE0:STAT") in ("1", "ON"),
+                       "channels": {n: {"channel": c.channel, "width_us": float(g.query(f":PULSE{c.channel}:WIDT")) * 1e6,
+                                        "limit_us": c.max_width_s * 1e6, "max_duty": c.max_duty}
+                                    for n, c in self.leds.leds.items()}}
+        out["camera"] = {"export_folder": str(self.export_folder), "exists": self.export_folder.is_dir(),
+                         "mm_per_px": self.config.camera.mm_per_px}
+        return out
+
+    def close(self) -> None:
+        for closer in (self.dispenser.close, self.leds.gen.close):
+            try:
+                closer()
+            except Exception:
+                pass
+        if self.simulation is not None:
+            self.simulation.close()
+
+
+def open_rig(config: RigConfig, log_dir: Path | None = None) -> Rig:
+    """Build the drivers of a rig file (not yet connected)."""
+    base = Path(config.base_dir)
+    folder = Path(config.camera.export_folder)
+    folder = folder if folder.is_absolute() else base / folder
+    sim = None
+    d_url, l_url = config.dispenser.port, config.leds.port
+    if config.simulated:
+        try:
+            import simulators
+            from simulators.rig import SimulatedRig
+        except ImportError as exc:  # pragma: no cover - the package ships with labkit
+            raise LabkitError(f"simulated rig requested but the simulators package is missing ({exc})") from None
+        from ..synth.camera import CameraSettings
+
+        simulators.register()
+        s = config.simulation
+        cam = config.camera
+        st = CameraSettings(width=cam.width, height=cam.height, mm_per_px=cam.mm_per_px,
+                            substrate_row=round(cam.height * 0.875), fps=cam.fps, frames=s.frames,
+                            pre_trigger_frames=s.pre_trigger_frames, color=cam.color)
+        sim = SimulatedRig(folder, s.camera_mode, st, s.fall_height_mm, s.faults)
+        sim.channels = {n: c.channel for n, c in config.leds.channels.items()}
+        d_url, l_url = sim.dispenser_url, sim.leds_url
+        if config.dispenser.backend != "grbl":
+            raise LabkitError("the simulated rig drives a GRBL dispenser; set dispenser.backend: grbl")
+    log = (lambda n: (log_dir / f"{n}.log")) if log_dir else (lambda n: None)
+    ds = config.dispenser
+    if ds.backend == "grbl":
+        sy = ds.syringe
+        dispenser = GrblDispenser(SerialLink(d_url, "dispenser", ds.baudrate, ds.timeout_s, log_path=log("dispenser")),
+                                  SyringeConfig(sy.inner_diameter_mm, sy.travel_mm, sy.max_flow_ul_s, sy.steps_per_mm))
+    else:
+        dispenser = NE1000Pump(SerialLink(d_url, "pump", 9600, ds.timeout_s, log_path=log("pump")),
+                               diameter_mm=ds.syringe.inner_diameter_mm, max_flow_ul_s=ds.syringe.max_flow_ul_s)
+    ls = config.leds
+    leds = LedTrigger(PulseGenerator(SerialLink(l_url, "pulse generator", ls.baudrate, ls.timeout_s,
+                                                log_path=log("leds"))),
+                      {n: LedChannel(c.channel, c.width_us * 1e-6, c.delay_us * 1e-6, c.max_width_us * 1e-6, c.max_duty)
+                       for n, c in ls.channels.items()}, fps=ls.fps, master=ls.master)
+    return Rig(config, dispenser, leds, folder, sim)
+

@@ -1,0 +1,275 @@
+"""Drivers over the real serial layer against the byte-level simulators.
+
+Byte-exchange tests list exact bytes (PyMeasure style); behaviour tests check physics and limits;
+fault tests inject each fault kind.
+"""
+
+import re
+import time
+from pathlib import Path
+
+import pytest
+import serial
+
+import simulators
+from labkit.errors import DeviceError, SafetyLimitError
+from labkit.hardware.grbl import GrblDispenser, GrblError, SyringeConfig
+from labkit.hardware.ne1000 import NE1000Pump
+from labkit.hardware.pulsegen import LedChannel, LedTrigger, PulseGenerator
+from labkit.hardware.serial_link import SerialLink
+
+TRANSCRIPTS = Path(__file__).parent / "data" / "grbl-1.1h-transcripts.txt"
+_n = iter(range(10 ** 6))
+
+
+def _grbl(faults=(), **kw):
+    name = f"g{next(_n)}"
+    sim = simulators.instance("grbl", name, set(faults), **kw)
+    return sim, GrblDispenser(SerialLink(f"sim://grbl/{name}", "dispenser", timeout_s=0.5), SyringeConfig())
+
+
+def _tx(link):
+    return [e.data for e in link.log if e.direction == "TX"]
+
+
+# ------------------------------------------------------------------ GRBL simulator fidelity
+def _transcript_pairs():
+    """(sent, answered) pairs from the real-firmware transcripts whose answer is deterministic."""
+    pairs = []
+    for m in re.finditer(r">> (b'.*?') \n<< (b'.*?')\n", TRANSCRIPTS.read_text()):
+        sent, got = eval(m.group(1)), eval(m.group(2))  # noqa: S307 - our own test data: bytes reprs
+        if got.startswith(b"error:") or sent in (b"$I\n", b"$\n", b"$G\n"):
+            pairs.append((sent, got))
+    return pairs
+
+
+@pytest.mark.parametrize("sent,expected", [(s, g) for s, g in _transcript_pairs()
+                                           if s in (b"$I\n", b"$\n", b"$G\n", b"G99\n", b"X1 X2\n",
+                                                    b"$999=1\n", b"$100=-5\n", b"G1 X1 F0\n", b"$100\n")])
+def test_simulator_answers_like_real_firmware(sent, expected):
+    sim = simulators.make("grbl")
+    port = serial.serial_for_url("sim://grbl", timeout=0.1)
+    port.sim = sim
+    sim.clear_output()
+    sim.feed(sent)
+    assert sim.read(10000) == expected
+
+
+def test_simulator_status_and_hold_format():
+    sim = simulators.make("grbl")
+    sim.clear_output()
+    sim.feed(b"G21 G91\nG1 Z5 F60\n")
+    time.sleep(0.2)
+    sim.feed(b"?")
+    out = sim.read(1000)
+    assert out.startswith(b"ok\r\nok\r\n<Run|MPos:0.000,0.000,0.")
+    sim.feed(b"!")
+    time.sleep(0.05)
+    sim.feed(b"?")
+    assert re.fullmatch(rb"<Hold:0\|MPos:0\.000,0\.000,0\.\d{3}\|FS:0,0>\r\n", sim.read(1000))
+    sim.feed(b"\x18")
+    assert sim.read(1000) == b"ALARM:3\r\n\r\nGrbl 1.1h ['$' for help]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
+    sim.feed(b"G1 Z1\n")
+    assert sim.read(100) == b"error:9\r\n"  # locked until $X
+
+
+def test_soft_limits_jog_vs_gcode():
+    sim = simulators.make("grbl")
+    sim.clear_output()
+    sim.feed(b"$20=1\n$130=10\n$J=G90 X5 F100\n")
+    assert sim.read(100) == b"ok\r\nok\r\nerror:15\r\n"
+    sim.feed(b"G90 G0 X5\n")
+    assert sim.read(100) == b"ALARM:2\r\n[MSG:Reset to continue]\r\n"
+    sim.feed(b"?$X\n")
+    assert sim.read(100) == b""  # silent until a soft reset
+    sim.feed(b"\x18")
+    assert b"Grbl 1.1h" in sim.read(200)
+
+
+# ------------------------------------------------------------------ GRBL driver, byte exchanges
+def test_connect_byte_exchange():
+    sim, d = _grbl()
+    d.connect()
+    tx = _tx(d.link)
+    assert tx[:4] == [b"\x18", b"G21 G91\n", b"$I\n", b"$$\n"]  # preamble right after the reset
+    assert d.firmware == "[VER:1.1h.20190830:]"
+    assert d.settings[110] == 500.0 and d.settings[132] == 200.0
+
+
+def test_dispense_byte_exchange_and_volume():
+    sim, d = _grbl()
+    d.connect()
+    n = len(d.link.log)
+    ul_per_mm = d.syringe.ul_per_mm
+    d.dispense(ul_per_mm * 0.1, 5.0)  # exactly 0.1 mm of plunger
+    tx = _tx(type("L", (), {"log": d.link.log[n:]})())
+    assert tx[0] == f"G1 Z0.1000 F{5.0 / ul_per_mm * 60:.3f}\n".encode()
+    assert set(tx[1:]) == {b"?"}  # then only status polls until Idle
+    assert sim.pos[2] == pytest.approx(0.1)
+    assert d.position_mm == pytest.approx(0.1)
+
+
+def test_refusals_send_nothing():
+    sim, d = _grbl()
+    d.connect()
+    n = len(d.link.log)
+    for vol, rate in ((-1.0, 1.0), (1.0, 0.0), (1.0, 1e4), (1e5, 1.0), (float("nan"), 1.0)):
+        with pytest.raises(SafetyLimitError):
+            d.dispense(vol, rate)
+    with pytest.raises(SafetyLimitError, match="past its start"):
+        d.retract(1.0)
+    assert len(d.link.log) == n
+
+
+def test_max_flow_capped_by_firmware_rate():
+    sim, d = _grbl()
+    sim.settings[112] = "30.000"  # 30 mm/min
+    d.connect()
+    assert d.syringe.max_flow_ul_s == pytest.approx(30 / 60 * d.syringe.ul_per_mm)
+
+
+def test_dispense_drop_detaches_at_tates_law():
+    sim, d = _grbl()
+    d.connect()
+    pushed = d.dispense_drop(step_ul=0.25, rate_ul_s=10.0)
+    assert sim.syringe.drops == 1
+    assert pushed == pytest.approx(sim.syringe.detach_ul, abs=0.25)
+    assert 4.0 < sim.syringe.detach_ul < 5.5  # D0 ~ 2.1 mm for water on a 0.31 mm cannula
+
+
+def test_error_codes_are_explained():
+    sim, d = _grbl()
+    d.connect()
+    with pytest.raises(GrblError, match=r"error:20 \(unsupported or invalid G-code"):
+        d.command("G99")
+
+
+# ------------------------------------------------------------------ GRBL faults, driver level
+def test_fault_no_reply():
+    sim, d = _grbl(["no_reply"])
+    with pytest.raises(DeviceError, match="no GRBL banner"):
+        d.connect()
+
+
+def test_fault_garbage():
+    sim, d = _grbl()
+    d.connect()
+    sim.faults.add("garbage")
+    with pytest.raises(DeviceError):
+        d.command("$I")
+
+
+def test_fault_lost_terminator():
+    sim, d = _grbl()
+    d.connect()
+    sim.faults.add("lost_terminator")
+    with pytest.raises(DeviceError, match="incomplete reply b'ok'"):
+        d.command("G21")
+
+
+def test_fault_disconnect_mid_move():
+    sim, d = _grbl(["disconnect"])
+    d.connect()
+    with pytest.raises(DeviceError, match="connection lost|write .* failed"):
+        d.dispense(2.0, 2.0)
+    d.link.reconnect(attempts=1)
+    d.abort()
+    time.sleep(0.05)
+    assert not sim.queue and sim.state in ("Idle", "Alarm")
+
+
+def test_fault_alarm_resets_controller():
+    sim, d = _grbl(["alarm"])
+    d.connect()
+    with pytest.raises(GrblError, match="ALARM:1 .*hard limit"):
+        d.dispense(1.0, 5.0)
+    assert not sim.alarm_silent and not sim.queue  # 0x18 was sent, firmware talks again
+    assert d.command("$I")
+
+
+def test_fault_stall_stops_motion():
+    sim, d = _grbl(["stall"])
+    d.stall_s = 0.2
+    d.connect()
+    with pytest.raises(DeviceError, match="stalled"):
+        d.dispense(2.0, 5.0)
+    assert not sim.queue
+
+
+def test_fault_slow_replies():
+    sim, d = _grbl(["slow"], slow_s=0.2)
+    d.connect()  # 0.5 s timeout: slow but in time
+    sim.slow_s = 1.0
+    with pytest.raises(DeviceError, match="no reply within 0.5 s"):
+        d.command("$I")
+
+
+def test_serial_link_open_error_and_dtr():
+    link = SerialLink("sim://nonesuch", "x")
+    with pytest.raises(DeviceError, match="cannot open sim://nonesuch"):
+        link.open()
+    with pytest.raises(DeviceError, match="not open"):
+        SerialLink("sim://grbl", "x").write(b"?")
+
+
+# ------------------------------------------------------------------ pulse generator
+def _pg(faults=()):
+    name = f"p{next(_n)}"
+    sim = simulators.instance("pulsegen", name, set(faults))
+    return sim, PulseGenerator(SerialLink(f"sim://pulsegen/{name}", "pulse generator", timeout_s=0.5))
+
+
+def test_led_trigger_byte_exchange():
+    sim, g = _pg()
+    g.connect()
+    t = LedTrigger(g, {"red": LedChannel(1, 20e-6)}, fps=7500)
+    n = len(g.link.log)
+    t.configure()
+    tx = [e.data for e in g.link.log[n:] if e.direction == "TX"]
+    assert tx == [b":PULSE0:STAT 0\r\n", b":PULSE0:MOD NORM\r\n", b":PULSE0:TRIG:MOD TRIG\r\n",
+                  b":PULSE0:TRIG:EDG RIS\r\n", b":PULSE1:WIDT 2e-05\r\n", b":PULSE1:DEL 0\r\n",
+                  b":PULSE1:SYNC T0\r\n", b":PULSE1:STAT 1\r\n", b":PULSE1:WIDT?\r\n", b":PULSE1:DEL?\r\n",
+                  b":PULSE1:STAT?\r\n"]
+    t.arm()
+    assert sim.led_on(1)
+    t.all_off()
+    assert not sim.running and sim.ch[1]["STAT"] == "0"
+
+
+def test_led_limits_refused_before_sending():
+    sim, g = _pg()
+    g.connect()
+    t = LedTrigger(g, {"red": LedChannel(1, 20e-6, max_width_s=50e-6, max_duty=0.2)}, fps=7500)
+    n = len(g.link.log)
+    with pytest.raises(SafetyLimitError, match="exceeds its limit 50.00 us"):
+        t.configure({"red": {"width_s": 60e-6}})
+    with pytest.raises(SafetyLimitError, match=r"duty 30\.0 %"):
+        t.configure({"red": {"width_s": 40e-6}})
+    assert len(g.link.log) == n
+
+
+def test_scpi_errors_and_running_state():
+    sim, g = _pg()
+    g.connect()
+    with pytest.raises(DeviceError, match=r"\?9 \(value out of bounds\)"):
+        g.set(":PULSE1:WIDT", "1e-12")
+    with pytest.raises(DeviceError, match=r"\?3"):
+        g.set(":PULSE1:FOO", "1")
+    g.set(":PULSE0:STAT", "1")
+    with pytest.raises(DeviceError, match=r"\?8"):
+        g.set(":PULSE1:WIDT", "1e-5")
+
+
+# ------------------------------------------------------------------ NE-1000
+def test_ne1000_dispense_and_errors():
+    name = f"n{next(_n)}"
+    sim = simulators.instance("ne1000", name)
+    p = NE1000Pump(SerialLink(f"sim://ne1000/{name}", "pump", 9600, 0.5)).connect()
+    assert p.version.startswith("NE1000")
+    assert p.dispense(1.5, 15.0) == pytest.approx(1.5)
+    assert sim.infused_ul == pytest.approx(1.5)
+    with pytest.raises(DeviceError, match=r"\?OOR"):
+        p.send("DIA 999")
+    sim.faults.add("stall")
+    with pytest.raises(DeviceError, match="A\\?S \\(motor stalled\\)"):
+        p.dispense(1.0, 10.0)
