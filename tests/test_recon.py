@@ -58,15 +58,6 @@ def test_narrow_band_matches_dense():
         infer.extract_narrow_band(f, 48, coarse=32)
 
 
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ds")
-    cfg = DatasetConfig(cases=[{"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 0.0}], time_steps=10, rotations=2,
-                        size_px=64, points=512, grid=32)
-    build_dataset(out, cfg, workers=1)
-    return out
-
-
 def test_dataset_layout_and_split(tiny_dataset):
     man = json.loads((tiny_dataset / "manifest.json").read_text())
     assert len(man["shards"]) == 10

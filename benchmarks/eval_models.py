@@ -1,0 +1,104 @@
+"""Accuracy of the bundled C and E models, the way the paper reports it.
+
+1. Held-out synthetic test split (time steps never seen in training, every rotation): 3D-IoU of
+   each model against the exact shape, per case, at a grid resolution R.
+2. Simulated impact sequences (simulated camera -> Photron export -> calibration -> crop ->
+   reconstruction) per orientation alpha = 0/45/90 on the grooved substrates and on flat SiOx:
+   bias delta_V and uncertainty sigma_V against V_GT measured from the falling drop, and mean
+   3D-IoU against the true shape. Laid out per orientation like the paper's appendix tables.
+
+    python benchmarks/eval_models.py --dataset DATASET [--resolution 128] [--out benchmarks/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from labkit.recon.data import load_split
+from labkit.recon.infer import extract_narrow_band, load_model, network_field, occupancy_iou
+from labkit.synth.dataset import sequence_of
+
+HERE = Path(__file__).parent
+
+
+def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: int | None) -> dict:
+    data, view, _ = load_split(dataset, "test", variant)
+    per_case: dict[str, list[float]] = {}
+    idx = range(len(data)) if not limit else np.linspace(0, len(data) - 1, limit).astype(int)
+    cache = {}
+    for i in idx:
+        m = data.meta[i]
+        key = (m["case"], m["U0_m_s"], m["alpha_deg"], m["t_s"])
+        if key not in cache:
+            cache[key] = sequence_of({"case": m["case"], "U0_m_s": m["U0_m_s"], "alpha_deg": m["alpha_deg"]}).shape_at(m["t_s"])
+        shape = cache[key]
+        shape = shape.rotated(m["rotation_deg"]) if m["rotation_deg"] else shape
+        f = network_field(model, data.inputs[i].astype(np.float32))
+        res = extract_narrow_band(f, resolution, coarse=32)
+        per_case.setdefault(f"{m['case']} U0={m['U0_m_s']}", []).append(occupancy_iou(res, view, shape.contains))
+    allv = [v for vs in per_case.values() for v in vs]
+    return {"mean": float(np.mean(allv)), "n": len(allv),
+            "per_case": {k: {"mean": float(np.mean(v)), "n": len(v)} for k, v in per_case.items()}}
+
+
+def sequences(out: Path, models: dict, resolution: int, frames: int) -> list[dict]:
+    from labkit import workflows
+    from labkit.io.session import Session
+    from labkit.synth.camera import CameraSettings, record_impact
+    from labkit.synth.impact import sequence_for
+
+    rows = []
+    cases = [("flat", 0.0)] + [(c, a) for c in ("PLA", "PDMS") for a in (0.0, 45.0, 90.0)]
+    for case, alpha in cases:
+        folder = out / "sequences" / f"{case}_a{alpha:g}"
+        folder.mkdir(parents=True, exist_ok=True)
+        header = folder / "drop.cihx"
+        if not header.exists():
+            record_impact(header, sequence_for(case, U0_m_s=0.7, alpha_deg=alpha), CameraSettings(frames=frames))
+        s = Session.create(folder / "session.h5", exist_ok=True)
+        s.write_group("calibration/scale", {}, {"mm_per_px": 0.02, "source": "simulated camera"})
+        rid, _ = s.add_recording(header, {"substrate": case, "alpha_deg": alpha})
+        for variant, model in models.items():
+            summ = workflows.reconstruct(s, [rid], model, variant, resolution)[rid]
+            rows.append({"case": case, "alpha_deg": alpha, "variant": variant, "delta_V": summ["delta_V"],
+                         "sigma_V": summ["sigma_V"], "mean_iou": summ["mean_iou"],
+                         "frames": summ["reconstructed"], "seconds_per_frame": summ["seconds_per_frame"]})
+            print(f"  {case:5} alpha {alpha:4.0f}  {variant}: delta_V {100 * summ['delta_V']:5.2f} %  "
+                  f"sigma_V {100 * summ['sigma_V']:5.2f} %  IoU {summ['mean_iou']:.4f}", flush=True)
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dataset", type=Path, required=True)
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--limit", type=int, default=None, help="test samples per model (default: all)")
+    ap.add_argument("--frames", type=int, default=110)
+    ap.add_argument("--out", type=Path, default=HERE / "results")
+    ap.add_argument("--skip-sequences", action="store_true")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    models = {v: load_model(None, v) for v in ("C", "E")}
+    result = {"resolution": args.resolution, "models": {v: {"sha256": m.sha256, "path": str(m.path)} for v, m in models.items()}}
+    for v, m in models.items():
+        print(f"test split, model {v} ...", flush=True)
+        result[f"test_{v}"] = test_split_iou(args.dataset, v, m, args.resolution, args.limit)
+        print(f"  mean 3D-IoU {result[f'test_{v}']['mean']:.4f} over {result[f'test_{v}']['n']} images", flush=True)
+    c, e = result["test_C"]["mean"], result["test_E"]["mean"]
+    result["one_minus_iou_reduction_C_vs_E"] = 1 - (1 - c) / (1 - e)
+    if not args.skip_sequences:
+        print("simulated sequences ...", flush=True)
+        result["sequences"] = sequences(args.out, models, args.resolution, args.frames)
+    result["seconds"] = time.time() - t0
+    (args.out / "eval_models.json").write_text(json.dumps(result, indent=1))
+    print(json.dumps({k: v for k, v in result.items() if k != "sequences"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

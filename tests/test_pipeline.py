@@ -1,0 +1,82 @@
+"""Reconstruction pipeline on a simulated export: crop geometry, flags, HDF5 rows, resume."""
+
+import numpy as np
+import pytest
+
+from labkit import workflows
+from labkit.calib.substrate import fit_substrate_line
+from labkit.io import photron
+from labkit.io.session import Session
+from labkit.recon.data import View
+from labkit.recon.pipeline import make_crop
+from labkit.recon.preprocess import shadow_mask, unmix
+from labkit.synth.camera import CameraSettings, record_impact
+from labkit.synth.impact import sequence_for
+from labkit.synth.optics import Camera, RigOptics, Sensor
+from labkit.synth.render import render
+
+
+@pytest.fixture(scope="module")
+def export(tmp_path_factory):
+    d = tmp_path_factory.mktemp("exp")
+    st = CameraSettings(width=160, height=128, mm_per_px=0.04, substrate_row=112.0, frames=58, pre_trigger_frames=50)
+    return record_impact(d / "drop", sequence_for("flat"), st, seed=1), st
+
+
+def _empty(st):
+    """A camera frame before the drop enters (the drop far above the view)."""
+    from labkit.synth.shapes import Sphere
+
+    return render(Sphere(0.1, (0.0, 0.0, 100.0)), RigOptics.paper(camera=st.camera()), noise=False).counts
+
+
+def test_crop_matches_a_render_of_the_view(export):
+    """Cropping the camera frame into the model's view equals rendering the view directly."""
+    _, st = export
+    T, dark = Sensor().crosstalk, Sensor().dark_counts
+    view = View(4.8, -0.3, 64)
+    shape = sequence_for("flat").shape_at(0.5e-3)
+    line = fit_substrate_line(unmix(_empty(st), T, dark)[0][..., 2])
+    crop = make_crop(view, st.mm_per_px, st.width / 2 - 0.5, line)  # world x = 0 at the centre column
+    big = render(shape, RigOptics.paper(camera=st.camera()), noise=False)
+    lights, _ = unmix(crop.apply(big.counts.astype(np.float32), 64), T, dark)
+    got = shadow_mask(lights[..., 2], np.percentile(lights[..., 2], 95), view.substrate_row)
+    want = render(shape, RigOptics.paper(camera=Camera.square(64, 4.8, -0.3)), noise=False).mask.copy()
+    want[int(np.ceil(view.substrate_row)):] = False
+    iou = (got & want).sum() / (got | want).sum()
+    assert iou > 0.95
+
+
+def test_reconstruct_flags_rows_and_resume(export, tiny_model, tmp_path):
+    hp, st = export
+    s = Session.create(tmp_path / "s.h5")
+    s.write_group("calibration/scale", {}, {"mm_per_px": st.mm_per_px})
+    rid, _ = s.add_recording(hp)
+    summ = workflows.reconstruct(s, [rid], tiny_model, "C", 32, frames=(0, 58), out_dir=tmp_path / "m")[rid]
+    arrays, attrs = s.read_group(f"reconstruction/{rid}/{summ['run']}")
+    assert len(arrays["frame"]) == 58 and sorted(arrays["frame"]) == list(range(58))
+    # the drop is above the view in the first frames and enters through its top border
+    assert summ["flag_reasons"][0] == "no drop in the view"
+    assert any("touches the border" in r for r in summ["flag_reasons"].values())
+    assert attrs["model_sha256"] and attrs["labkit_version"] and attrs["resolution"] == 32
+    assert np.isfinite(arrays["true_volume_mm3"][arrays["ok"] == 1]).all()  # evaluation read the sidecar
+    assert summ["V_GT_mm3"] == pytest.approx(sequence_for("flat").volume_mm3, rel=0.01)
+    again = workflows.reconstruct(s, [rid], tiny_model, "C", 32, frames=(0, 58))[rid]
+    arrays2, _ = s.read_group(f"reconstruction/{rid}/{summ['run']}")
+    assert len(arrays2["frame"]) == 58  # resumed: nothing redone
+    assert again["delta_V"] == pytest.approx(summ["delta_V"], nan_ok=True)
+
+
+def test_measure_cli_on_bare_export(export, tmp_path):
+    from click.testing import CliRunner
+
+    from labkit.cli import cli
+
+    hp, st = export
+    r = CliRunner().invoke(cli, ["measure", str(hp), "--mm-per-px", str(st.mm_per_px), "--out", str(tmp_path), "--json"])
+    assert r.exit_code == 0, r.output
+    import json
+
+    d = json.loads(r.output)["rec_00001"]
+    assert d["U0_m_s"] == pytest.approx(0.7, rel=0.03) and d["substrate_line"]["confidence"] > 0.9
+    assert Session(tmp_path / "session.h5").read_group("measurements/rec_00001")[1]["contact_frame"] == 50
