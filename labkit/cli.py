@@ -398,13 +398,14 @@ def _recon_table(rid, d):
 
 @cli.command("demo")
 @click.option("--out", type=click.Path(path_type=Path), default=Path("labkit_demo"), show_default=True)
-@click.option("--case", type=click.Choice(["flat", "PLA", "PDMS"]), default="flat", show_default=True)
-@click.option("--u0", "U0", default=0.7, show_default=True, help="Impact velocity, m/s.")
-@click.option("--alpha", default=0.0, show_default=True, help="Orientation angle alpha, deg.")
+@click.option("--case", type=click.Choice(["flat", "PLA", "PDMS"]), default="flat", show_default=True,
+              help="Substrate: flat SiOx, grooved PLA or grooved PDMS.")
+@click.option("--alpha", default=0.0, show_default=True, help="Orientation angle alpha of the grooves, deg.")
 @click.option("--frames", default=110, show_default=True, help="Frames to record (50 before contact).")
-@click.option("--resolution", default=128, show_default=True)
+@click.option("--resolution", default=128, show_default=True, help="Reconstruction grid (32 x a power of 2).")
 @click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)
-def demo_cmd(out, case, U0, alpha, frames, resolution, variant):
+@click.option("--model", help="Model file instead of the bundled one.")
+def demo_cmd(out, case, alpha, frames, resolution, variant, model):
     """The main job on the embedded default: simulated rig, bundled model, no hardware."""
     from .demo import run_demo
 
@@ -414,9 +415,9 @@ def demo_cmd(out, case, U0, alpha, frames, resolution, variant):
         def progress(name, k, n):
             if name not in tasks:
                 tasks[name] = bar.add_task(name, total=n)
-            bar.update(tasks[name], completed=k)
+            bar.update(tasks[name], completed=k, total=n)
 
-        summ = run_demo(out, case, U0, alpha, frames, resolution, variant,
+        summ = run_demo(out, case, alpha, frames, resolution, variant, model,
                         log=lambda m: bar.console.print(m, highlight=False), progress=progress)
     console.print(_measure_table("measurement", summ["measurement"]))
     console.print(_recon_table("rec_00001", summ))

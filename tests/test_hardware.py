@@ -273,3 +273,43 @@ def test_ne1000_dispense_and_errors():
     sim.faults.add("stall")
     with pytest.raises(DeviceError, match="A\\?S \\(motor stalled\\)"):
         p.dispense(1.0, 10.0)
+
+
+# ------------------------------------------------------------------ simulators as processes
+def test_simulator_on_a_pty_with_the_production_driver():
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "simulators", "grbl", "--pty", "--max-seconds", "20"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        path = proc.stdout.readline().strip()
+        assert path.startswith("/dev/")
+        d = GrblDispenser(SerialLink(path, "dispenser", timeout_s=1.0)).connect()
+        assert d.firmware.startswith("[VER:1.1h")
+        d.dispense(1.0, 10.0)
+        assert d.status().state == "Idle"
+        d.close()
+    finally:
+        proc.kill()
+
+
+def test_simulator_on_tcp():
+    import socket as s
+    import subprocess
+    import sys
+
+    with s.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "simulators", "pulsegen", "--tcp", str(port), "--max-seconds", "20"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        url = proc.stdout.readline().strip()
+        g = PulseGenerator(SerialLink(url, "pulse generator", timeout_s=1.0)).connect()
+        assert g.idn.startswith("BNC,575")
+        g.set(":PULSE1:WIDT", "2e-05")
+        assert float(g.query(":PULSE1:WIDT")) == pytest.approx(2e-5)
+        g.close()
+    finally:
+        proc.kill()
