@@ -359,11 +359,13 @@ def measure_cmd(target, mm_per_px, out, as_json):
 @click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)
 @click.option("--resolution", default=128, show_default=True, help="Grid resolution (32 x a power of two).")
 @click.option("--frames", help="A:B, frames A to B-1 (default: all).")
-@click.option("--out", type=click.Path(path_type=Path), help="Folder for the meshes (PLY).")
+@click.option("--out", type=click.Path(path_type=Path), help="Folder for the meshes.")
 @click.option("--mm-per-px", type=float, help="Pixel scale (default: from the session).")
 @click.option("--recording", "recording", help="Only this recording id of a session.")
+@click.option("--format", "mesh_format", type=click.Choice(["ply", "stl", "obj", "glb"]), default="ply",
+              show_default=True, help="Mesh file format.")
 @click.option("--json", "as_json", is_flag=True)
-def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, recording, as_json):
+def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, recording, mesh_format, as_json):
     """Reconstruct every frame of a SESSION or EXPORT in 3D; metrics go to the session file."""
     from . import workflows
 
@@ -373,7 +375,7 @@ def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, 
     with progress_bar() as bar:
         task = bar.add_task("reconstruct", total=None)
         res = workflows.reconstruct(s, ids, model, variant, resolution, workflows.parse_frames(frames), out,
-                                    mm_per_px, on_frame=lambda rid, fr: bar.advance(task))
+                                    mm_per_px, on_frame=lambda rid, fr: bar.advance(task), mesh_format=mesh_format)
     if as_json:
         _print_json(res)
         return
@@ -422,6 +424,28 @@ def demo_cmd(out, case, alpha, frames, resolution, variant, model):
     console.print(_measure_table("measurement", summ["measurement"]))
     console.print(_recon_table("rec_00001", summ))
     console.print(f"session: {summ['session']}\nplot:    {summ['plot']}\nmeshes:  {Path(out) / 'meshes'}")
+
+
+@cli.command("report")
+@click.argument("session_path", type=click.Path(exists=True, path_type=Path))
+@click.option("--out", type=click.Path(path_type=Path), help="Folder for report.csv and report.png "
+              "(default: beside the session).")
+@click.option("--run", help="Only this reconstruction run (default: all).")
+def report_cmd(session_path, out, run):
+    """Tabulate delta_V, sigma_V and 3D-IoU per substrate and orientation (campaign report)."""
+    from .io.session import Session
+    from .report import write_report
+
+    groups, csv_path, png = write_report(Session(session_path), out or session_path.parent / "report", run)
+    t = Table(title=f"reconstruction per substrate and orientation ({session_path.name})")
+    for col in ("model", "substrate", "alpha", "recordings", "delta_V %", "sigma_V %", "3D-IoU"):
+        t.add_column(col)
+    for g in groups:
+        t.add_row(g["variant"], g["substrate"], f"{g['alpha_deg']:g}", str(g["recordings"]),
+                  f"{100 * g['delta_V']:.2f}", f"{100 * g['sigma_V']:.2f}",
+                  f"{g['mean_iou']:.4f}" if g["mean_iou"] == g["mean_iou"] else "n/a")
+    console.print(t)
+    console.print(f"{csv_path}\n{png}")
 
 
 # ------------------------------------------------------------------ rig / run

@@ -93,7 +93,7 @@ def _crosstalk(session: Session) -> np.ndarray:
 def reconstruct(session: Session, rec_ids: list[str], model_name=None, variant: str = "C", resolution: int = 128,
                 frames: tuple[int, int] | None = None, out_dir: str | Path | None = None,
                 mm_per_px: float | None = None, evaluate: bool = True,
-                on_frame: Callable | None = None) -> dict[str, dict]:
+                on_frame: Callable | None = None, mesh_format: str = "ply") -> dict[str, dict]:
     """Reconstruct recordings frame by frame; resumable (frames already in the run are skipped)."""
     from .recon.infer import load_model
     from .recon.pipeline import finish_metrics, provenance, reconstruct_recording
@@ -127,7 +127,7 @@ def reconstruct(session: Session, rec_ids: list[str], model_name=None, variant: 
                 on_frame(rid, fr)
 
         res = reconstruct_recording(header, model, scale, resolution, frames, mesh_dir, _crosstalk(session),
-                                    truth=truth, done=done, on_frame=store)
+                                    truth=truth, done=done, on_frame=store, mesh_format=mesh_format)
         # metrics over every frame of the run, including those from an earlier, interrupted call
         arrays, _ = session.read_group(where)
         from .recon.pipeline import FrameResult

@@ -80,3 +80,16 @@ def test_measure_cli_on_bare_export(export, tmp_path):
     d = json.loads(r.output)["rec_00001"]
     assert d["U0_m_s"] == pytest.approx(0.7, rel=0.03) and d["substrate_line"]["confidence"] > 0.9
     assert Session(tmp_path / "session.h5").read_group("measurements/rec_00001")[1]["contact_frame"] == 50
+
+
+def test_report_groups_by_substrate_and_alpha(export, tiny_model, tmp_path):
+    from labkit.report import write_report
+
+    hp, st = export
+    s = Session.create(tmp_path / "s.h5")
+    s.write_group("calibration/scale", {}, {"mm_per_px": st.mm_per_px})
+    rid, _ = s.add_recording(hp, {"substrate": "SiOx", "alpha_deg": 0.0})
+    workflows.reconstruct(s, [rid], tiny_model, "C", 32, frames=(40, 58))
+    groups, csv_path, png = write_report(s, tmp_path / "rep")
+    assert len(groups) == 1 and groups[0]["substrate"] == "SiOx" and groups[0]["recordings"] == 1
+    assert csv_path.read_text().startswith("variant,substrate,alpha_deg") and png.exists()
