@@ -5,11 +5,16 @@ Commands `[addr]<CMD>[args]\r`; replies `STX <addr:2><status>[data] ETX` with st
 Alarms replace the status with `A?R` (reset), `A?S` (stall), `A?T` (safe-mode timeout),
 `A?E` (program error), `A?O` (pumping program out of range); errors in the data: `?` (unknown
 command), `?NA` (not applicable now), `?OOR` (out of range), `?COM` (invalid packet), `?IGN`
-(ignored: a command arrived while a phase ran). Safe-mode framing is not simulated.
+(ignored: a command arrived while a phase ran).
+
+Safe mode: packets `STX <length> <data> <CRC-16> ETX` (CRC-16/XMODEM over the data); `SAF<n>`
+enters it with an n-second watchdog (no valid packet for n s: the pump stops with A?T and sends
+the alarm unasked), `SAF0` returns to basic mode; a packet with a bad CRC is answered ?COM.
 """
 
 from __future__ import annotations
 
+import binascii
 import re
 import time
 
@@ -35,12 +40,19 @@ class NE1000Sim(DeviceSim):
         self.phase_ul = 0.0
         self.alarm: str | None = None
         self.buf = b""
+        self.safe = False
+        self.watchdog_s = 0.0
+        self.last_packet = time.monotonic()
 
     @property
     def rate_ul_s(self) -> float:
         return self.rate_value * UNITS[self.rate_units]
 
     def advance(self) -> None:
+        if self.safe and self.watchdog_s and time.monotonic() - self.last_packet > self.watchdog_s and not self.alarm:
+            self._stop_pumping()
+            self.alarm = "T"
+            self._send()  # auto-alarm: the pump reports it unasked
         if self.running_since is None:
             return
         now = time.monotonic()
@@ -67,15 +79,42 @@ class NE1000Sim(DeviceSim):
             return "I" if self.direction == "INF" else "W"
         return "S"
 
+    def _stop_pumping(self) -> None:
+        if self.running_since is not None:
+            now = time.monotonic()
+            moved = self.rate_ul_s * (now - self.running_since)
+            self.infused_ul += moved if self.direction == "INF" else 0.0
+            self.running_since = None
+
     def _send(self, data: str = "") -> None:
-        status = self._status()
-        self.reply(STX + f"{self.address:02d}{status}{data}".encode() + ETX, terminate=False)
+        body = f"{self.address:02d}{self._status()}{data}".encode()
+        if self.safe:
+            pkt = STX + bytes([len(body) + 4]) + body + binascii.crc_hqx(body, 0).to_bytes(2, "big") + ETX
+        else:
+            pkt = STX + body + ETX
+        self.reply(pkt, terminate=False)
 
     def handle(self, data: bytes) -> None:
         self.buf += data
-        while b"\r" in self.buf:
-            line, self.buf = self.buf.split(b"\r", 1)
-            self._command(line.decode(errors="replace").strip().upper())
+        while self.buf:
+            if self.buf[:1] == STX:  # a safe-mode packet
+                if len(self.buf) < 2 or len(self.buf) < 1 + self.buf[1]:
+                    return  # wait for the rest
+                n = self.buf[1]
+                pkt, self.buf = self.buf[: 1 + n], self.buf[1 + n:]
+                body, crc, etx = pkt[2:-3], pkt[-3:-1], pkt[-1:]
+                if etx != ETX or int.from_bytes(crc, "big") != binascii.crc_hqx(body, 0):
+                    self._send("?COM")
+                    continue
+                self.last_packet = time.monotonic()
+                self._command(body.decode(errors="replace").strip().upper())
+            elif b"\r" in self.buf:
+                line, self.buf = self.buf.split(b"\r", 1)
+                if self.safe:
+                    continue  # plain text is ignored in safe mode
+                self._command(line.decode(errors="replace").strip().upper())
+            else:
+                return
 
     def _command(self, text: str) -> None:
         m = re.fullmatch(r"(\d{0,2})\s*([A-Z]{3})\s*(.*)", text)
@@ -90,6 +129,15 @@ class NE1000Sim(DeviceSim):
         running = self.running_since is not None
         if cmd == "VER":
             return self._send("NE1000V3.934")
+        if cmd == "SAF":
+            v = _num(arg or "0")
+            if v is None or not 0 <= v <= 255:
+                return self._send("?OOR")
+            self._send()  # answered in the framing the command came in
+            self.safe = v > 0
+            self.watchdog_s = v
+            self.last_packet = time.monotonic()
+            return None
         if cmd == "DIA":
             if not arg:
                 return self._send(f"{self.diameter_mm:.4g}")
@@ -142,6 +190,8 @@ class NE1000Sim(DeviceSim):
             self.running_since = None
             self.alarm = None
             return self._send()
+        if self.alarm == "T":
+            return self._send("?NA")
         if cmd == "DIS":
             return self._send(f"I{self.infused_ul:.4g}W{self.withdrawn_ul:.4g}UL")
         if cmd == "CLD":

@@ -313,3 +313,31 @@ def test_simulator_on_tcp():
         g.close()
     finally:
         proc.kill()
+
+
+def test_ne1000_safe_mode_crc_and_watchdog():
+    from labkit.hardware.ne1000 import crc16, safe_packet
+
+    assert safe_packet(b"SAF0") == b"\x02\x08SAF0\x55\x43\x03"  # the manual's example packet
+    assert crc16(b"SAF0") == 0x5543
+    name = f"n{next(_n)}"
+    sim = simulators.instance("ne1000", name)
+    p = NE1000Pump(SerialLink(f"sim://ne1000/{name}", "pump", 9600, 0.5)).connect()
+    p.enable_safe_mode(1)
+    assert sim.safe and p.safe_mode
+    assert p.send("VER").data.startswith("NE1000")  # framed and CRC-checked both ways
+    tx = [e.data for e in p.link.log if e.direction == "TX"][-1]
+    assert tx == safe_packet(b"0VER")
+    sim.feed(b"\x02\x07VER\x00\x00\x03")  # corrupted CRC from a noisy line
+    assert b"?COM" in sim.read(100)
+    p.send("RAT 60UM")
+    p.send("VOL 100")
+    p.send("RUN")
+    time.sleep(1.3)  # the host falls silent: the watchdog stops the pump
+    sim.advance()
+    assert sim.alarm == "T" and sim.running_since is None
+    with pytest.raises(DeviceError, match=r"A\?T \(safe-mode communication timeout\)"):
+        p.send("DIS")
+    p.send("STP")
+    p.disable_safe_mode()
+    assert not sim.safe and p.send("VER").data.startswith("NE1000")

@@ -2,12 +2,17 @@
 
 Commands `[addr]<CMD>[args]\r`, replies `STX <addr:2><status>[data] ETX` (9600 8N1). Status
 letters, alarms (A?R reset, A?S stall, A?T safe-mode timeout, A?E, A?O) and errors (?, ?NA, ?OOR,
-?COM, ?IGN) are mapped to clear messages. Safe mode (binary framing with CRC and the SAF
-watchdog) is not implemented yet.
+?COM, ?IGN) are mapped to clear messages.
+
+Safe mode (`safe_mode=True`): packets `STX <length> <data> <CRC-16 hi> <CRC-16 lo> ETX`, length
+counting the bytes after STX (itself, data, CRC, ETX), CRC-16/CCITT (XMODEM: polynomial 0x1021,
+initial value 0) over the data; the manual's example `SAF0` -> CRC 0x5543 pins the variant.
+`SAF<n>` arms the pump's watchdog: without a valid packet for n seconds it stops with A?T.
 """
 
 from __future__ import annotations
 
+import binascii
 import math
 import time
 from dataclasses import dataclass
@@ -30,6 +35,16 @@ class Reply:
     data: str
 
 
+def crc16(data: bytes) -> int:
+    """CRC-16/CCITT as the NE-1000 uses it (XMODEM variant: poly 0x1021, init 0)."""
+    return binascii.crc_hqx(data, 0)
+
+
+def safe_packet(data: bytes) -> bytes:
+    """Frame `data` for safe mode."""
+    return b"\x02" + bytes([len(data) + 4]) + data + crc16(data).to_bytes(2, "big") + b"\x03"
+
+
 @dataclass
 class NE1000Pump:
     link: SerialLink
@@ -37,6 +52,7 @@ class NE1000Pump:
     diameter_mm: float = 4.61
     max_flow_ul_s: float = 20.0
     version: str = ""
+    safe_mode: bool = False
 
     def connect(self) -> "NE1000Pump":
         if not self.link.is_open:
@@ -47,11 +63,45 @@ class NE1000Pump:
         self.send(f"DIA {self.diameter_mm:.4g}")
         return self
 
+    def _exchange(self, cmd: str) -> bytes:
+        data = f"{self.address}{cmd}".encode()
+        if not self.safe_mode:
+            raw = self.link.request(data + b"\r", b"\x03")
+            if not raw.startswith(b"\x02") or len(raw) < 4:
+                raise DeviceError(f"{self.link.name}: malformed reply {raw!r} to {cmd!r}")
+            return raw[1:]
+        with self.link._lock:
+            unsolicited = self.link.read_available()  # safe mode's auto-alarm packets arrive unasked
+            if b"A?" in unsolicited:
+                code = unsolicited[unsolicited.index(b"A?") + 2:][:1].decode(errors="replace")
+                raise DeviceError(f"{self.link.name}: alarm A?{code} ({ALARMS.get(code, 'unknown alarm')}) "
+                                  f"reported by the pump before {cmd!r} was sent")
+            self.link.write(safe_packet(data))
+            head = self.link.read_exact(2)
+            if head[0:1] != b"\x02" or head[1] < 5:
+                raise DeviceError(f"{self.link.name}: malformed safe-mode header {head!r} to {cmd!r}")
+            rest = self.link.read_exact(head[1] - 1)
+            body, crc, etx = rest[:-3], rest[-3:-1], rest[-1:]
+            if etx != b"\x03":
+                raise DeviceError(f"{self.link.name}: safe-mode packet without ETX: {head + rest!r}")
+            if int.from_bytes(crc, "big") != crc16(body):
+                raise DeviceError(f"{self.link.name}: CRC mismatch in the reply to {cmd!r} ({head + rest!r}); "
+                                  "the line is corrupted")
+            return body
+
+    def enable_safe_mode(self, watchdog_s: int) -> None:
+        """Switch the pump to safe mode with a communication watchdog of `watchdog_s` s (1-255)."""
+        if not 1 <= watchdog_s <= 255:
+            raise SafetyLimitError(f"watchdog {watchdog_s} s is outside 1..255 s")
+        self.send(f"SAF{watchdog_s}")
+        self.safe_mode = True
+
+    def disable_safe_mode(self) -> None:
+        self.send("SAF0")
+        self.safe_mode = False
+
     def send(self, cmd: str) -> Reply:
-        raw = self.link.request(f"{self.address}{cmd}\r".encode(), b"\x03")
-        if not raw.startswith(b"\x02") or len(raw) < 4:
-            raise DeviceError(f"{self.link.name}: malformed reply {raw!r} to {cmd!r}")
-        body = raw[1:].decode(errors="replace")
+        body = self._exchange(cmd).decode(errors="replace")
         addr, rest = int(body[:2]), body[2:]
         if rest.startswith("A?"):
             code = rest[2:3]

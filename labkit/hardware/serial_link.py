@@ -146,6 +146,25 @@ class SerialLink:
                                           f"within {timeout_s or self.timeout_s} s)")
                     raise DeviceError(f"{self.name}: no reply within {timeout_s or self.timeout_s} s")
 
+    def read_exact(self, n: int, timeout_s: float | None = None) -> bytes:
+        """Read exactly `n` bytes (length-framed protocols); fewer within the timeout is an error."""
+        with self._lock:
+            port = self._need_port()
+            deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+            buf = bytearray()
+            while len(buf) < n:
+                try:
+                    buf += port.read(n - len(buf))
+                except (serial.SerialException, OSError) as exc:
+                    raise DeviceError(f"{self.name}: connection lost on {self.url} ({exc})") from None
+                if len(buf) < n and time.monotonic() > deadline:
+                    if buf:
+                        self._record("RX", bytes(buf))
+                    raise DeviceError(f"{self.name}: {len(buf)} of {n} bytes within "
+                                      f"{timeout_s or self.timeout_s} s ({bytes(buf)!r})")
+            self._record("RX", bytes(buf))
+            return bytes(buf)
+
     def read_available(self, wait_s: float = 0.0) -> bytes:
         """Whatever the device has sent (after waiting `wait_s`)."""
         with self._lock:

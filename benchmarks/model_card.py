@@ -1,0 +1,86 @@
+"""Write labkit/recon/models/MODEL_CARD.md from the training records and the evaluation results.
+
+    python benchmarks/model_card.py --runs runs/train_C runs/train_E --eval benchmarks/results/eval_models.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).parent.parent
+MODELS = ROOT / "labkit" / "recon" / "models"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", nargs="+", type=Path, required=True)
+    ap.add_argument("--eval", type=Path, required=True)
+    ap.add_argument("--dataset-cmd", default="labkit synth dataset data/ds_main   # defaults: 128 px, 40 steps, 36 views, seed 0")
+    ap.add_argument("--dataset-commit", default="")
+    args = ap.parse_args()
+    ev = json.loads(args.eval.read_text())
+    lines = ["# Bundled models: small PIFu, variants C (glare points) and E (shadowgraph only)", "",
+             "Files: `pifu_small_C.pt`, `pifu_small_E.pt` (float32 state dicts with their config, view, "
+             "preprocessing and training history; load with `labkit.recon.infer.load_model`).", ""]
+    for run in args.runs:
+        card = json.loads((run / "model.json").read_text())
+        obj = torch.load(run / "model.pt", map_location="cpu", weights_only=False)
+        cfg, tc = obj["config"], card["train_config"]
+        v = tc["variant"]
+        h = card["history"][-1]
+        lines += [f"## Variant {v}", "",
+                  f"- network: {cfg['stacks']} hourglass stacks x {cfg['hg_channels']} channels (stem {cfg['stem_channels']}), "
+                  f"MLP {cfg['mlp']}, {cfg['in_channels']} input channels, "
+                  f"{sum(t.numel() for t in obj['state_dict'].values()) / 1e6:.2f} M parameters",
+                  f"- view: {obj['view']['fov_mm']} mm square, bottom {obj['view']['z_bottom_mm']} mm below the substrate, "
+                  f"{obj['view']['size_px']} px",
+                  f"- training: {tc['epochs']} epochs, RMSprop lr {tc['lr']} x0.1 after epochs {tc['milestones']}, batch "
+                  f"{tc['batch']}, {tc['points_per_sample']} points per image, every {tc['rotation_stride']}. view "
+                  f"(rotation stride), seed {tc['seed']}",
+                  f"- training time: {card['training_time_s'] / 60:.1f} min on {card['device']} "
+                  "(2 shared cores, 1 torch thread, the other variant training alongside)",
+                  f"- last epoch: loss {h['loss']:.4f}, 3D-IoU train {h['iou_train']:.4f}, val {h['iou_val']:.4f} "
+                  "(32^3 grid, 48 samples)",
+                  f"- sha256: `{card['sha256']}`",
+                  f"- command: `labkit train data/ds_main --variant {v} --out runs/train_{v} --threads 1 "
+                  f"--points {tc['points_per_sample']} --rotation-stride {tc['rotation_stride']} --max-minutes 85`", ""]
+    lines += ["## Data", "", f"    {args.dataset_cmd}", "",
+              "6 sequences (flat SiOx at 0.5 and 0.7 m/s, PLA at 0.55 and 0.7 m/s, PDMS at 0.7 and 0.85 m/s), 40 time "
+              "steps from -1 to 12 ms, 36 views at 10 deg on the grooved substrates (4 on flat), 128 px; split by time "
+              "step (k % 10 == 3: test, == 7: val)." + (f" Rendered at commit {args.dataset_commit}." if args.dataset_commit else ""),
+              "", "## Accuracy (benchmarks/eval_models.py)", ""]
+    c, e = ev["test_C"], ev["test_E"]
+    lines += [f"Held-out test split (time steps never seen in training, every view), 3D-IoU at {ev['resolution']}^3 "
+              "against the exact shape:", "", "| case | C | E |", "|---|---|---|"]
+    for k in c["per_case"]:
+        lines.append(f"| {k} | {c['per_case'][k]['mean']:.4f} | {e['per_case'].get(k, {}).get('mean', float('nan')):.4f} |")
+    lines += [f"| **all ({c['n']} images)** | **{c['mean']:.4f}** | **{e['mean']:.4f}** |", "",
+              f"(1 - IoU) of C is {100 * ev['one_minus_iou_reduction_C_vs_E']:.1f} % below E's (the paper: 18.6 %).", ""]
+    if "sequences" in ev:
+        lines += ["Simulated impact sequences (simulated camera -> export -> calibration -> crop -> reconstruction), "
+                  "110 frames at 7500 fps, U0 0.7 m/s; delta_V and sigma_V against V_GT from the falling drop:", "",
+                  "| substrate | alpha | C: delta_V | C: sigma_V | C: 3D-IoU | E: delta_V | E: sigma_V | E: 3D-IoU |",
+                  "|---|---|---|---|---|---|---|---|"]
+        seq = ev["sequences"]
+        for case, alpha in sorted({(r["case"], r["alpha_deg"]) for r in seq}):
+            r = {x["variant"]: x for x in seq if x["case"] == case and x["alpha_deg"] == alpha}
+            cells = []
+            for v in ("C", "E"):
+                x = r.get(v)
+                cells += [f"{100 * x['delta_V']:.2f} %", f"{100 * x['sigma_V']:.2f} %", f"{x['mean_iou']:.4f}"] if x else ["", "", ""]
+            lines.append(f"| {case} | {alpha:g} | " + " | ".join(cells) + " |")
+        lines.append("")
+    lines += ["## Limits", "",
+              "Trained on labkit's parametric impact shapes and its geometric-optics renderer only: no DNS shapes, no "
+              "real photographs. Expect a domain gap on real frames (the paper's synthetic-to-real caveats apply), and "
+              "do not use it outside the 4.8 mm view (drops of about 1.5-2.5 mm diameter at 0.02 mm/px)."]
+    (MODELS / "MODEL_CARD.md").write_text("\n".join(lines) + "\n")
+    print((MODELS / "MODEL_CARD.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
