@@ -8,7 +8,7 @@ command), `?NA` (not applicable now), `?OOR` (out of range), `?COM` (invalid pac
 (ignored: a command arrived while a phase ran).
 
 Safe mode: packets `STX <length> <data> <CRC-16> ETX` (CRC-16/XMODEM over the data); `SAF<n>`
-enters it with an n-second watchdog (no valid packet for n s: the pump stops with A?T and sends
+(sent safe-framed, answered in the new mode's framing) enters it with an n-second watchdog (no valid packet for n s: the pump stops with A?T and sends
 the alarm unasked), `SAF0` returns to basic mode; a packet with a bad CRC is answered ?COM.
 """
 
@@ -33,6 +33,7 @@ class NE1000Sim(DeviceSim):
         self.diameter_mm = 4.61
         self.rate_value, self.rate_units = 10.0, "UM"
         self.volume_ul = 0.0
+        self.volume_units = "UL"
         self.direction = "INF"
         self.running_since: float | None = None
         self.infused_ul = 0.0
@@ -117,6 +118,10 @@ class NE1000Sim(DeviceSim):
                 return
 
     def _command(self, text: str) -> None:
+        if re.fullmatch(r"\d{0,2}", text):  # an address alone asks for the status
+            if int(text or 0) == self.address:
+                self._send()
+            return
         m = re.fullmatch(r"(\d{0,2})\s*([A-Z]{3})\s*(.*)", text)
         if not m:
             return self._send("?")
@@ -130,17 +135,18 @@ class NE1000Sim(DeviceSim):
         if cmd == "VER":
             return self._send("NE1000V3.934")
         if cmd == "SAF":
-            v = _num(arg or "0")
+            if not arg:
+                return self._send(f"{int(self.watchdog_s)}")
+            v = _num(arg)
             if v is None or not 0 <= v <= 255:
                 return self._send("?OOR")
-            self._send()  # answered in the framing the command came in
-            self.safe = v > 0
+            self.safe = v > 0  # the reply already uses the new mode's framing (as nesp-lib expects)
             self.watchdog_s = v
             self.last_packet = time.monotonic()
-            return None
+            return self._send()
         if cmd == "DIA":
             if not arg:
-                return self._send(f"{self.diameter_mm:.4g}")
+                return self._send(_fmt(self.diameter_mm))
             if running:
                 return self._send("?NA")
             v = _num(arg)
@@ -150,7 +156,7 @@ class NE1000Sim(DeviceSim):
             return self._send()
         if cmd == "RAT":
             if not arg:
-                return self._send(f"{self.rate_value:.4g}{self.rate_units}")
+                return self._send(f"{_fmt(self.rate_value)}{self.rate_units}")
             mm = re.fullmatch(r"([\d.]+)\s*(UM|MM|UH|MH)?", arg)
             if not mm:
                 return self._send("?")
@@ -161,14 +167,18 @@ class NE1000Sim(DeviceSim):
             self.rate_value, self.rate_units = v, units
             return self._send()
         if cmd == "VOL":
+            scale = 1000.0 if self.volume_units == "ML" else 1.0
             if not arg:
-                return self._send(f"{self.volume_ul:.4g}UL")
+                return self._send(f"{_fmt(self.volume_ul / scale)}{self.volume_units}")
             if running:
                 return self._send("?NA")
+            if arg in ("UL", "ML"):  # VOL <volume units> selects the units of later VOL values
+                self.volume_units = arg
+                return self._send()
             v = _num(arg)
             if v is None or v < 0 or v > 9999:
                 return self._send("?OOR")
-            self.volume_ul = v
+            self.volume_ul = v * scale
             return self._send()
         if cmd == "DIR":
             if not arg:
@@ -193,7 +203,8 @@ class NE1000Sim(DeviceSim):
         if self.alarm == "T":
             return self._send("?NA")
         if cmd == "DIS":
-            return self._send(f"I{self.infused_ul:.4g}W{self.withdrawn_ul:.4g}UL")
+            scale = 1000.0 if self.volume_units == "ML" else 1.0
+            return self._send(f"I{_fmt(self.infused_ul / scale)}W{_fmt(self.withdrawn_ul / scale)}{self.volume_units}")
         if cmd == "CLD":
             if arg == "INF":
                 self.infused_ul = 0.0
@@ -203,6 +214,13 @@ class NE1000Sim(DeviceSim):
                 return self._send("?")
             return self._send()
         return self._send("?")
+
+
+def _fmt(v: float) -> str:
+    """The pump's number format: at most 4 digits, always a decimal point (4.610, 60.00, 1500.)."""
+    int_digits = len(str(int(abs(v))))
+    out = f"{v:.{max(0, min(3, 4 - int_digits))}f}"
+    return out if "." in out else out + "."
 
 
 def _num(text: str):

@@ -341,3 +341,28 @@ def test_ne1000_safe_mode_crc_and_watchdog():
     p.send("STP")
     p.disable_safe_mode()
     assert not sim.safe and p.send("VER").data.startswith("NE1000")
+
+
+def test_third_party_nesp_lib_drives_the_ne1000_simulator_on_a_pty():
+    """Fidelity check: nesp-lib (PyPI), written against real pumps, works unchanged."""
+    import subprocess
+    import sys
+
+    nesp_lib = pytest.importorskip("nesp_lib")
+    proc = subprocess.Popen([sys.executable, "-m", "simulators", "ne1000", "--pty", "--max-seconds", "30"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        pump = nesp_lib.Pump(nesp_lib.Port(proc.stdout.readline().strip()))
+        assert pump.model_number == 1000 and pump.firmware_version == (3, 934)
+        pump.syringe_diameter_mm = 4.61
+        assert pump.syringe_diameter_mm == pytest.approx(4.61)
+        pump.pumping_direction = nesp_lib.PumpingDirection.INFUSE
+        pump.pumping_volume_ml = 0.002
+        pump.pumping_rate_ml_per_min = 0.6
+        pump.run()  # waits while the pump runs
+        assert pump.volume_infused_ml == pytest.approx(0.002)
+        pump.safe_mode_timeout_s = 5  # safe mode: CRC framing both ways
+        assert pump.safe_mode_timeout_s == 5 and pump.status == nesp_lib.Status.STOPPED
+        pump.safe_mode_timeout_s = 0
+    finally:
+        proc.kill()

@@ -63,9 +63,17 @@ class NE1000Pump:
         self.send(f"DIA {self.diameter_mm:.4g}")
         return self
 
-    def _exchange(self, cmd: str) -> bytes:
+    def _exchange(self, cmd: str, tx_safe: bool | None = None, rx_safe: bool | None = None) -> bytes:
         data = f"{self.address}{cmd}".encode()
-        if not self.safe_mode:
+        tx_safe = self.safe_mode if tx_safe is None else tx_safe
+        rx_safe = tx_safe if rx_safe is None else rx_safe
+        if not rx_safe:
+            if tx_safe:
+                self.link.write(safe_packet(data))
+                raw = self.link.read_until(b"\x03")
+                if not raw.startswith(b"\x02") or len(raw) < 4:
+                    raise DeviceError(f"{self.link.name}: malformed reply {raw!r} to {cmd!r}")
+                return raw[1:]
             raw = self.link.request(data + b"\r", b"\x03")
             if not raw.startswith(b"\x02") or len(raw) < 4:
                 raise DeviceError(f"{self.link.name}: malformed reply {raw!r} to {cmd!r}")
@@ -90,18 +98,21 @@ class NE1000Pump:
             return body
 
     def enable_safe_mode(self, watchdog_s: int) -> None:
-        """Switch the pump to safe mode with a communication watchdog of `watchdog_s` s (1-255)."""
+        """Switch the pump to safe mode with a communication watchdog of `watchdog_s` s (1-255).
+
+        SAF is always sent safe-framed; the pump answers in the framing of the mode it enters.
+        """
         if not 1 <= watchdog_s <= 255:
             raise SafetyLimitError(f"watchdog {watchdog_s} s is outside 1..255 s")
-        self.send(f"SAF{watchdog_s}")
+        self.send(f"SAF{watchdog_s}", tx_safe=True, rx_safe=True)
         self.safe_mode = True
 
     def disable_safe_mode(self) -> None:
-        self.send("SAF0")
+        self.send("SAF0", tx_safe=True, rx_safe=False)
         self.safe_mode = False
 
-    def send(self, cmd: str) -> Reply:
-        body = self._exchange(cmd).decode(errors="replace")
+    def send(self, cmd: str, tx_safe: bool | None = None, rx_safe: bool | None = None) -> Reply:
+        body = self._exchange(cmd, tx_safe, rx_safe).decode(errors="replace")
         addr, rest = int(body[:2]), body[2:]
         if rest.startswith("A?"):
             code = rest[2:3]
