@@ -275,16 +275,37 @@ def calibrate():
 
 @calibrate.command("scale")
 @click.argument("session_path", type=click.Path(exists=True, path_type=Path))
-@click.option("--mm-per-px", type=float, required=True, help="Object-side pixel size in mm.")
-@click.option("--source", default="user", show_default=True, help="Where the scale comes from.")
-def calibrate_scale(session_path, mm_per_px, source):
-    """Store the pixel scale (mm per pixel) of a session."""
+@click.option("--mm-per-px", type=float, help="Object-side pixel size in mm (e.g. from a calibration target).")
+@click.option("--cannula-od-mm", type=float, help="Measure the scale from the cannula of this outer diameter.")
+@click.option("--recording", help="Recording whose frame shows the cannula (with --cannula-od-mm).")
+@click.option("--frame", default=0, show_default=True, help="Frame index to measure the cannula in.")
+@click.option("--rows", default="0:20", show_default=True, help="Image rows A:B crossing the cannula.")
+@click.option("--source", default="user", show_default=True, help="Where a given --mm-per-px comes from.")
+def calibrate_scale(session_path, mm_per_px, cannula_od_mm, recording, frame, rows, source):
+    """Store the pixel scale (mm per pixel) of a session: given, or measured from the cannula."""
+    import numpy as np
+
+    from .calib.scale import scale_from_cannula
+    from .io import photron
     from .io.session import Session
 
-    if mm_per_px <= 0:
-        raise LabkitError(f"--mm-per-px must be positive, got {mm_per_px}")
-    Session(session_path).write_group("calibration/scale", {}, {"mm_per_px": mm_per_px, "source": source})
-    console.print(f"scale {mm_per_px} mm/px stored in {session_path}")
+    s = Session(session_path)
+    if (mm_per_px is None) == (cannula_od_mm is None):
+        raise LabkitError("give exactly one of --mm-per-px or --cannula-od-mm")
+    if mm_per_px is not None:
+        if mm_per_px <= 0:
+            raise LabkitError(f"--mm-per-px must be positive, got {mm_per_px}")
+        attrs = {"mm_per_px": mm_per_px, "source": source}
+    else:
+        if not recording:
+            raise LabkitError("--cannula-od-mm needs --recording (the clip that shows the cannula)")
+        img = photron.open(s.export_path(s.recording(recording)))[frame].astype(np.float64)
+        gray = img.mean(-1) if img.ndim == 3 else img
+        a, _, b = rows.partition(":")
+        attrs = scale_from_cannula(gray, cannula_od_mm, slice(int(a or 0), int(b)))
+        attrs["recording"], attrs["frame"] = recording, frame
+    s.write_group("calibration/scale", {}, attrs)
+    console.print(f"scale {attrs['mm_per_px']:.6g} mm/px ({attrs['source']}) stored in {session_path}")
 
 
 @calibrate.command("crosstalk")
@@ -327,6 +348,8 @@ def _measure_table(rid, d):
     line = d["substrate_line"]
     rows = [("V_GT", f"{d['V_GT_mm3']:.4f} uL (std {d['V_GT_std_mm3']:.4f})"), ("D0", f"{d['D0_mm']:.4f} mm"),
             ("U0", f"{d['U0_m_s']:.4f} m/s"), ("contact frame", str(d["contact_frame"])),
+            ("contact time", f"{d['contact_time_s'] * 1e3:.3f} ms (lift-off at frame {d['liftoff_frame']})"
+             if d.get("liftoff_frame", -1) >= 0 else "no lift-off in the clip"),
             ("We / Re / Oh / Bo", f"{d['We']:.2f} / {d['Re']:.0f} / {d['Oh']:.5f} / {d['Bo']:.3f}"),
             ("substrate line", f"row {line['intercept']:.2f} + {line['slope']:.5f} col, residual "
                                f"{line['residual_px']:.3f} px, confidence {line['confidence']:.2f}")]

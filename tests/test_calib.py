@@ -136,3 +136,32 @@ def test_shadow_mask_fills_glare_and_removes_substrate():
     img[80:] = 0.0  # substrate band
     m = shadow_mask(img, 1000.0, substrate_row=80.0)
     assert m[50, 50] and not m[85].any() and m.sum() == pytest.approx(np.pi * 20 ** 2, rel=0.05)
+
+
+def test_scale_from_cannula():
+    from labkit.calib.scale import scale_from_cannula
+
+    ss = 8
+    W = 120
+    x = (np.arange(W * ss) + 0.5) / ss - 0.5
+    bar = ((x > 50.3) & (x < 50.3 + 15.5)).reshape(W, ss).mean(1)  # 15.5 px wide cannula
+    img = np.tile(1000.0 * (1 - bar), (40, 1))
+    s = scale_from_cannula(img, 0.31, rows=slice(0, 20))
+    assert s["width_px"] == pytest.approx(15.5, abs=0.05)
+    assert s["mm_per_px"] == pytest.approx(0.31 / 15.5, rel=0.005)
+    with pytest.raises(CalibrationError, match="no cannula"):
+        scale_from_cannula(np.full((40, 120), 1000.0), 0.31)
+
+
+def test_contact_time_of_a_rebounding_drop():
+    H, W, line = 120, 100, 100.0
+    frames = []
+    heights = [60, 50, 40, 30, 20, 12, 8, 0, 0, 0, 5, 12]  # gap (px) between drop bottom and the line
+    for gap in heights:
+        img = np.full((H, W), 1000.0)
+        img[100:] = 20.0
+        cv2.circle(img, (50, int(line - 1 - 12 - gap)), 12, 20.0, -1)
+        frames.append(img)
+    m = measure_sequence(frames, line - 0.5, 0.05, 1000.0, pre_frames=5)
+    assert m.contact_frame == 7 and m.liftoff_frame == 10
+    assert m.contact_time_s == pytest.approx(3 / 1000.0)

@@ -121,6 +121,8 @@ class DropMeasurement:
     Re: float
     Oh: float
     Bo: float
+    liftoff_frame: int = -1  # first frame after contact with no liquid on the substrate (-1: none)
+    contact_time_s: float = float("nan")  # (liftoff - contact) / fps for a rebounding drop
     beta: list = field(default_factory=list)  # (frame, beta) after contact
     contact_angles_deg: list = field(default_factory=list)  # (frame, left, right)
 
@@ -166,7 +168,7 @@ def measure_sequence(frames_gray, substrate_row: float, mm_per_px: float, fps: f
     pre_frames : int
         How many complete pre-impact frames to average for V_GT (the paper: about 11).
     """
-    ells, frames_ok, contact = [], [], None
+    ells, frames_ok, contact, liftoff = [], [], None, None
     cont_frames = []
     for i, g in enumerate(frames_gray):
         g = np.asarray(g, np.float64)
@@ -176,8 +178,11 @@ def measure_sequence(frames_gray, substrate_row: float, mm_per_px: float, fps: f
         if not above.any():
             continue
         # touching the substrate: dark pixels of the body reach the row just above the line
-        if contact is None and sil[int(math.floor(substrate_row)) - 1].any():
+        touching = sil[int(math.floor(substrate_row)) - 1].any()
+        if contact is None and touching:
             contact = i
+        elif contact is not None and liftoff is None and not touching:
+            liftoff = i
         if contact is None:
             try:
                 c = drop_contour(g, bg, substrate_row)
@@ -213,4 +218,6 @@ def measure_sequence(frames_gray, substrate_row: float, mm_per_px: float, fps: f
         angles.append((i, left, right))
     dims = dimensionless(D0, U0, liquid)
     return DropMeasurement(V, float(vols.std()), D0, U0, int(contact), [int(f) for f in frames_ok[-pre_frames:]],
-                           dims["We"], dims["Re"], dims["Oh"], dims["Bo"], beta, angles)
+                           dims["We"], dims["Re"], dims["Oh"], dims["Bo"],
+                           int(liftoff) if liftoff is not None else -1,
+                           (liftoff - contact) / fps if liftoff is not None else float("nan"), beta, angles)
