@@ -137,12 +137,13 @@ def test_killed_writer_leaves_readable_file(tmp_path):
             print(i, flush=True)
             i += 1
     """)
-    for proc_no, kill_after in enumerate((0.4, 0.7, 1.1)):
+    for proc_no, kill_after in enumerate((0.0, 0.13, 0.41)):
         proc = subprocess.Popen([sys.executable, "-c", script, str(proc_no)], stdout=subprocess.PIPE, text=True)
+        first = proc.stdout.readline()  # the writer is up and has completed one append (slow imports on busy CI)
         time.sleep(kill_after)
         proc.kill()
         out, _ = proc.communicate()
-        completed = len(out.split())
+        completed = len((first + out).split())
         got = [e["n"] for e in Session(path).journal() if e.get("proc") == proc_no]
         assert completed > 0
         # every completed append is there, in order; the one in flight may or may not have landed
