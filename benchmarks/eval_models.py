@@ -81,15 +81,21 @@ def main():
     ap.add_argument("--frames", type=int, default=110)
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--skip-sequences", action="store_true")
+    ap.add_argument("--skip-test", action="store_true", help="reuse the test-split results of the last run")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     models = {v: load_model(None, v) for v in ("C", "E")}
     result = {"resolution": args.resolution, "models": {v: {"sha256": m.sha256, "path": str(m.path)} for v, m in models.items()}}
+    previous = args.out / "eval_models.json"
     for v, m in models.items():
+        if args.skip_test and previous.exists():
+            result[f"test_{v}"] = json.loads(previous.read_text())[f"test_{v}"]
+            continue
         print(f"test split, model {v} ...", flush=True)
         result[f"test_{v}"] = test_split_iou(args.dataset, v, m, args.resolution, args.limit)
         print(f"  mean 3D-IoU {result[f'test_{v}']['mean']:.4f} over {result[f'test_{v}']['n']} images", flush=True)
+        previous.write_text(json.dumps(result, indent=1))
     c, e = result["test_C"]["mean"], result["test_E"]["mean"]
     result["one_minus_iou_reduction_C_vs_E"] = 1 - (1 - c) / (1 - e)
     if not args.skip_sequences:

@@ -165,3 +165,14 @@ def test_contact_time_of_a_rebounding_drop():
     m = measure_sequence(frames, line - 0.5, 0.05, 1000.0, pre_frames=5)
     assert m.contact_frame == 7 and m.liftoff_frame == 10
     assert m.contact_time_s == pytest.approx(3 / 1000.0)
+
+
+def test_grooved_substrate_line_is_the_ridge_tops(tmp_path):
+    """Seen along its grooves (alpha = 0), PLA's edge is a square wave: fit the ridges, report the depth."""
+    st = CameraSettings(width=192, height=160, mm_per_px=0.02, substrate_row=140.0, frames=2, pre_trigger_frames=2)
+    seq = sequence_for("PLA", alpha_deg=0.0)
+    hp = record_impact(tmp_path / "pla", seq, st)
+    line = fit_substrate_line(_blue(photron.open(hp))[0])
+    assert line.kind == "grooved"
+    assert abs(line.row_at(96) - (st.substrate_row - 0.5)) < 0.3
+    assert line.groove_depth_px == pytest.approx(seq.substrate.groove_depth_mm / st.mm_per_px, abs=0.5)

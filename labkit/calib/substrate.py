@@ -4,6 +4,8 @@ Two kinds of substrate are handled:
 - "dark": an opaque substrate seen as a dark band at the bottom of a backlit frame; the line is
   the top edge of that band (per column: the 50 % crossing between background and band, found
   with linear interpolation).
+- "grooved": a dark band whose edge shows the groove profile (seen along the grooves); the line
+  is the ridge tops, and the groove depth is reported;
 - "reflective": a mirror-like substrate that shows the drop's mirror image below it; the line is
   the symmetry line between drop and mirror image (estimated from a frame with the drop near it,
   by maximising the correlation of the profile with its own reflection).
@@ -31,8 +33,9 @@ class SubstrateLine:
     slope: float
     residual_px: float
     inlier_fraction: float
-    kind: str = "dark"
+    kind: str = "dark"  # dark | grooved | reflective
     profile: np.ndarray | None = None  # per-column edge rows (NaN where not found): grooves show here
+    groove_depth_px: float = 0.0  # grooved: depth of the groove profile below the ridge line
 
     def row_at(self, col) -> np.ndarray:
         return self.intercept + self.slope * np.asarray(col, float)
@@ -105,10 +108,43 @@ def fit_substrate_line(gray: np.ndarray, background: float | None = None, level:
     resid = float(np.sqrt(np.mean(res[inl] ** 2)))
     frac = float(inl.sum() / len(cols))
     line = SubstrateLine(float(a), float(b), resid, frac, "dark", rows)
+    if resid > max_residual_px:
+        grooved = _fit_ridges(cols, rows, ok, a, b, max_residual_px)
+        if grooved is not None:
+            return grooved
     if frac < min_inliers or resid > max_residual_px:
         raise CalibrationError(
             f"substrate line not trusted: {100 * frac:.0f} % of columns agree (need {100 * min_inliers:.0f} %), "
             f"residual {resid:.2f} px (limit {max_residual_px} px); use a frame before the drop enters")
+    return line
+
+
+def _fit_ridges(cols, rows, ok, a, b, max_residual_px):
+    """A grooved substrate seen along its grooves shows a two-level edge (ridges and grooves).
+
+    If the columns split into two levels that each fit a line, the line is the upper one (the
+    ridge tops the drop stands on) and the groove depth is the distance between them.
+    """
+    res = rows - (a + b * cols)
+    q1, q3 = np.nanpercentile(res[ok], [25, 75])
+    # the two plateaus, leaving out the columns on the groove walls
+    upper, lower = ok & (res <= q1), ok & (res >= q3)
+    n = ok.sum()
+    if q3 - q1 < max_residual_px or upper.sum() < 0.15 * n or lower.sum() < 0.15 * n:
+        return None
+    fits = []
+    for sel in (upper, lower):
+        bb, aa = np.polyfit(cols[sel], rows[sel], 1)
+        r = rows[sel] - (aa + bb * cols[sel])
+        keep = np.abs(r) < 3 * max(np.median(np.abs(r)) * 1.4826, 0.1)
+        bb, aa = np.polyfit(cols[sel][keep], rows[sel][keep], 1)
+        r = rows[sel][keep] - (aa + bb * cols[sel][keep])
+        fits.append((aa, bb, float(np.sqrt(np.mean(r ** 2))), keep.sum()))
+    (au, bu, ru, nu), (al, bl, rl, nl) = fits
+    if max(ru, rl) > max_residual_px or abs(bu - bl) > 0.01:
+        return None
+    line = SubstrateLine(float(au), float(bu), ru, float((nu + nl) / len(cols)), "grooved", rows)
+    line.groove_depth_px = float(np.mean((al + bl * cols) - (au + bu * cols)))
     return line
 
 

@@ -55,9 +55,11 @@ def resolve_model(name: str | Path | None, variant: str = "C") -> Path:
 
 
 def load_model(name: str | Path | None = None, variant: str = "C", device: torch.device | None = None) -> LoadedModel:
-    """Load a model file written by labkit.recon.train.save_model."""
+    """Load a model file written by labkit.recon.train.save_model (a LoadedModel is passed through)."""
     from .train import file_sha256, pick_device
 
+    if isinstance(name, LoadedModel):
+        return name
     path = resolve_model(name, variant)
     device = device or pick_device()
     try:
