@@ -1,7 +1,8 @@
 """Benchmark: reading a >= 1 GB 12-bit Photron export of 1280x512 frames, labkit vs pyMRAW.
 
 Each reader runs in its own subprocess (so peak RSS is its own): labkit streams the file with
-`iter_chunks` (bounded memory), pyMRAW's `load_video` decodes it whole. Also timed: one random
+`iter_chunks` (bounded memory), pyMRAW's `load_video` decodes it whole. Both have their numba
+kernel loaded before the clock starts (pyMRAW compiles its kernel at import). Also timed: one random
 frame from labkit (open + decode). Prints a table and writes benchmarks/results/photron.json.
 
     python benchmarks/bench_photron.py [--gb 1.0] [--keep]
@@ -24,7 +25,8 @@ HERE = Path(__file__).parent
 
 LABKIT = """
 import resource, sys, time, numpy as np
-from labkit.io import photron
+from labkit.io import photron, mraw_codec
+mraw_codec.unpack(np.zeros(3, np.uint8), 12)  # load the JIT kernel first, as pyMRAW does at import
 t = time.perf_counter()
 rec = photron.open(sys.argv[1])
 n = 0

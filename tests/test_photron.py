@@ -217,3 +217,11 @@ def test_writer_abort_leaves_nothing(tmp_path):
             w.append(np.zeros((4, 8), np.uint16))
             raise RuntimeError("camera unplugged")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_chunks_kept_by_the_caller_are_not_overwritten(photron_dir):
+    rec = photron.open(photron_dir / "ball_12bit.cihx")
+    kept = [block for _, block in rec.iter_chunks(frames=2)]  # the caller keeps every block
+    np.testing.assert_array_equal(np.concatenate(kept), rec[:])
+    firsts = [block[0].copy() for _, block in rec.iter_chunks(frames=2)]  # blocks dropped: memory reused
+    np.testing.assert_array_equal(np.stack(firsts), rec[::2])

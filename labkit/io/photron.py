@@ -7,8 +7,10 @@
     for start, block in rec.iter_chunks():    # bounded memory over the whole file
         ...
 
-Frames are decoded on access from a memory map; nothing is read at open time except the header
-and the file sizes, which must match the header exactly (a truncated or over-long `.mraw` is an
+Frames are decoded on access straight from a memory map of the `.mraw` (no copy), and the mapped
+pages of each block are released after decoding (`madvise(MADV_DONTNEED)`; the data stays in the
+page cache), so the process's memory stays bounded by one block, not by the file. Nothing is
+read at open time except the header and the file sizes, which must match the header exactly (a truncated or over-long `.mraw` is an
 error, never a partial result). Raw/Bayer exports return the CFA plane unless a CFA phase is given
 (`cfa="RGGB"` etc.), in which case frames are demosaiced to RGB with OpenCV.
 """
@@ -16,7 +18,10 @@ error, never a partial result). Raw/Bayer exports return the CFA plane unless a 
 from __future__ import annotations
 
 import abc
+import builtins
+import mmap
 import re
+import sys
 from pathlib import Path
 from typing import Iterator
 
@@ -37,7 +42,9 @@ CFA_CODES = {
     "GBRG": cv2.COLOR_BayerGR2RGB,
 }
 
-DEFAULT_CHUNK_BYTES = 64 * 2**20
+# 8 MiB of decoded frames per block: measured fastest on this 2-core machine (cache-sized blocks,
+# 3.6-4.2 GB/s against 1.9-3.6 GB/s with 64 MiB blocks)
+DEFAULT_CHUNK_BYTES = 8 * 2**20
 
 
 def find_partner_files(path: str | Path) -> tuple[Path, Path | None]:
@@ -136,12 +143,18 @@ class Recording(abc.ABC):
         """
         if frames is None:
             frames = max(1, max_bytes // (int(np.prod(self.frame_shape)) * 2))
+        spare = None
         for start in range(0, len(self), frames):
-            yield start, self._read(start, min(len(self), start + frames))
+            block = self._read(start, min(len(self), start + frames), out=spare)
+            yield start, block
+            # reuse the block's memory for the next one if the caller kept no reference to it
+            # (fresh allocations cost a page fault per 4 KiB, a third of the decode time here)
+            spare = block if sys.getrefcount(block) <= 2 and block.flags.c_contiguous else None
+            del block
 
     @abc.abstractmethod
-    def _read(self, a: int, b: int) -> np.ndarray:
-        """Decode frames a..b-1 into a (b-a, *frame_shape) uint16 array."""
+    def _read(self, a: int, b: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Decode frames a..b-1 into a (b-a, *frame_shape) uint16 array (into `out` if it fits)."""
 
     def _demosaic(self, planes: np.ndarray) -> np.ndarray:
         if not self.cfa:
@@ -165,33 +178,47 @@ class MrawRecording(Recording):
             raise PhotronFormatError(
                 f"{mraw_path}: file is {kind}: {actual} bytes, but totalFrame={header.frames} frames of "
                 f"{header.width}x{header.height} at {header.bit_depth} bit need {expected} bytes")
-        self._mm: np.memmap | None = None
+        self._map: mmap.mmap | None = None
 
     @property
     def files(self) -> list[Path]:
         return [self.header_path, self.mraw_path]
 
-    def _map(self) -> np.ndarray:
-        if self._mm is None:
-            if self.header.frames == 0:
-                self._mm = np.zeros(0, np.uint8)
-            else:
-                self._mm = np.memmap(self.mraw_path, dtype=np.uint8, mode="r")
-        return self._mm
+    def _mapped(self) -> mmap.mmap:
+        if self._map is None:
+            with builtins.open(self.mraw_path, "rb") as f:  # this module's open() reads exports
+                self._map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        return self._map
 
-    def _read(self, a: int, b: int) -> np.ndarray:
+    def _read(self, a: int, b: int, out: np.ndarray | None = None) -> np.ndarray:
         h = self.header
         fb = h.frame_bytes
-        raw = self._map()[a * fb:b * fb]
-        values = np.empty((b - a) * h.width * h.height * h.channels, np.uint16)
-        mraw_codec.unpack(np.ascontiguousarray(raw), h.channel_bits, out=values)
+        if b <= a or h.frames == 0:
+            return np.empty((0,) + self.frame_shape, np.uint16)
+        mm = self._mapped()
+        start, stop = a * fb, b * fb
+        raw = np.frombuffer(mm, np.uint8, count=stop - start, offset=start)
+        count = (b - a) * h.width * h.height * h.channels
+        flat = out.reshape(-1) if (out is not None and out.size == count and not self.cfa) else None
+        values = mraw_codec.unpack(raw, h.channel_bits, out=flat)
+        del raw
+        # drop the pages just decoded from our resident set (they stay in the page cache)
+        page = mmap.PAGESIZE
+        lo = start // page * page
+        if hasattr(mm, "madvise") and stop - lo >= page:
+            mm.madvise(mmap.MADV_DONTNEED, lo, (stop - lo) // page * page)
         if h.channels == 3:
             return values.reshape(b - a, h.height, h.width, 3)
         return self._demosaic(values.reshape(b - a, h.height, h.width))
 
     def close(self) -> None:
-        """Drop the memory map (frames can still be read; the map is reopened on demand)."""
-        self._mm = None
+        """Unmap the file (frames can still be read; it is mapped again on demand)."""
+        if self._map is not None:
+            try:
+                self._map.close()
+            except BufferError:  # a caller still holds a view; let the garbage collector close it
+                pass
+            self._map = None
 
 
 class SequenceRecording(Recording):
@@ -222,7 +249,7 @@ class SequenceRecording(Recording):
     def files(self) -> list[Path]:
         return [self.header_path, *self.frame_paths]
 
-    def _read(self, a: int, b: int) -> np.ndarray:
+    def _read(self, a: int, b: int, out: np.ndarray | None = None) -> np.ndarray:
         out = np.empty((b - a,) + self.frame_shape, np.uint16)
         for k, p in enumerate(self.frame_paths[a:b]):
             img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
