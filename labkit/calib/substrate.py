@@ -126,12 +126,24 @@ def _fit_ridges(cols, rows, ok, a, b, max_residual_px):
     ridge tops the drop stands on) and the groove depth is the distance between them.
     """
     res = rows - (a + b * cols)
-    q1, q3 = np.nanpercentile(res[ok], [25, 75])
-    # the two plateaus, leaving out the columns on the groove walls
-    upper, lower = ok & (res <= q1), ok & (res >= q3)
-    n = ok.sum()
-    if q3 - q1 < max_residual_px or upper.sum() < 0.15 * n or lower.sum() < 0.15 * n:
+    r = res[ok]
+    lo, hi = np.percentile(r, [5, 95])
+    if hi - lo < 2 * max_residual_px:
         return None
+    thr = 0.5 * (lo + hi)
+    for _ in range(5):  # two-level split (1-D k-means)
+        thr = 0.5 * (r[r < thr].mean() + r[r >= thr].mean())
+    is_upper = res < thr
+    n = ok.sum()
+    if (ok & is_upper).sum() < 0.15 * n or (ok & ~is_upper).sum() < 0.15 * n:
+        return None
+    # grooves are plateaus several columns wide; levels alternating column by column are noise
+    seq = is_upper[ok]
+    if len(seq) / (1 + np.count_nonzero(np.diff(seq.astype(int)))) < 2.0:
+        return None
+    # fit each level on its plateau columns (outer quartiles), leaving out those on the groove walls
+    q1, q3 = np.percentile(r, [25, 75])
+    upper, lower = ok & (res <= q1), ok & (res >= q3)
     fits = []
     for sel in (upper, lower):
         bb, aa = np.polyfit(cols[sel], rows[sel], 1)
