@@ -51,7 +51,9 @@ def main():
     lines += ["## Data", "", f"    {args.dataset_cmd}", "",
               "6 sequences (flat SiOx at 0.5 and 0.7 m/s, PLA at 0.55 and 0.7 m/s, PDMS at 0.7 and 0.85 m/s), 40 time "
               "steps from -1 to 12 ms, 36 views at 10 deg on the grooved substrates (4 on flat), 128 px; split by time "
-              "step (k % 10 == 3: test, == 7: val)." + (f" Rendered at commit {args.dataset_commit}." if args.dataset_commit else ""),
+              "step (k % 10 == 3: test, == 7: val)." + (f" Rendered at commit {args.dataset_commit}; later code lets the "
+              "falling drop's centre of mass (not its bottom) fall ballistically, so a dataset built now differs in "
+              "the pre-impact frames by < 0.03 mm in height." if args.dataset_commit else ""),
               "", "## Accuracy (benchmarks/eval_models.py)", ""]
     c, e = ev["test_C"], ev["test_E"]
     lines += [f"Held-out test split (time steps never seen in training, every view), 3D-IoU at {ev['resolution']}^3 "
