@@ -113,3 +113,26 @@ def test_bad_model_file(tmp_path):
         infer.load_model(p)
     with pytest.raises(ModelError, match="not found"):
         infer.load_model(tmp_path / "none.pt")
+
+
+def test_occupancy_iou_counts_voxels_not_the_substrate_plane():
+    """A disc standing on z = 0: exact field -> IoU 1 whether z = 0 counts as inside or not;
+    a disc one voxel (12.5 %) too thick -> IoU 0.6/0.675 (voxel centres, trilinear values)."""
+    from labkit.recon.data import View
+    from labkit.recon.infer import FieldResult, _grid_coords, occupancy_iou
+
+    view = View(fov_mm=4.8, z_bottom_mm=-0.3, size_px=128)
+    n = 64
+    ax = np.arange(n + 1)
+    idx = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+    p = view.denormalise(_grid_coords(idx, n))
+
+    def disc(top):
+        return lambda q: (np.hypot(q[:, 0], q[:, 1]) < 1.5) & (q[:, 2] >= 0) & (q[:, 2] <= top)
+
+    def field(top):  # smooth field, exactly 0.5 (not inside) on the plane z = 0
+        sdf = np.maximum(np.maximum(np.hypot(p[:, 0], p[:, 1]) - 1.5, -p[:, 2]), p[:, 2] - top)
+        return FieldResult(np.clip(0.5 - sdf / 0.4, 0, 1).astype(np.float32).reshape(n + 1, n + 1, n + 1), 0, n)
+
+    assert occupancy_iou(field(0.6), view, disc(0.6), stride=1) == pytest.approx(1.0, abs=0.005)
+    assert occupancy_iou(field(0.675), view, disc(0.6), stride=1) == pytest.approx(0.6 / 0.675, abs=0.005)

@@ -183,15 +183,24 @@ def mesh_from_field(res: FieldResult, view: View, level: float = 0.5) -> trimesh
 
 
 def occupancy_iou(res: FieldResult, view: View, truth_contains: Callable, stride: int = 2, level: float = 0.5) -> float:
-    """3D-IoU between the reconstruction and a ground-truth inside test on the grid (every `stride`)."""
-    v = res.values[::stride, ::stride, ::stride]
+    """3D-IoU between the reconstruction and a ground-truth inside test, voxel by voxel.
+
+    Both are compared at voxel centres (every `stride`-th voxel of the R^3 grid along each axis);
+    the reconstruction's value there is the trilinear interpolation of its 8 corner nodes. Grid
+    nodes are not used because a layer of them lies exactly on the substrate plane z = 0 (for the
+    usual views), where inside/outside is a matter of convention, and for a flat sessile drop that
+    zero-thickness layer alone is ~5 % of the voxels.
+    """
     n = res.resolution
-    ax = np.arange(0, n + 1, stride)
+    v = res.values
+    s = slice(0, n, stride)
+    centre = sum(v[dx:dx + n, dy:dy + n, dz:dz + n][s, s, s]
+                 for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)) / 8.0
+    ax = np.arange(0, n, stride) + 0.5
     I, J, K = np.meshgrid(ax, ax, ax, indexing="ij")
-    idx = np.stack([I.ravel(), J.ravel(), K.ravel()], 1)
-    pts = view.denormalise(_grid_coords(idx, n))
+    pts = view.denormalise(np.stack([I.ravel(), J.ravel(), K.ravel()], 1) / n * 2.0 - 1.0)
     gt = truth_contains(pts)
-    pr = v.ravel() > level
+    pr = centre.ravel() > level
     union = (gt | pr).sum()
     return float((gt & pr).sum() / union) if union else 1.0
 

@@ -16,8 +16,11 @@ Each shard holds, for R rotations of one shape at S x S pixels:
     grid     (R, G^3/8)  uint8     packed exact occupancy on a G^3 grid over the view (for 3D-IoU)
     attrs: case, U0_m_s, alpha_deg, t_s, time_index, rotations_deg, volume_mm3, split, camera JSON
 
-Sampling follows PIFu: surface points plus isotropic Gaussian noise (sigma = 0.05 of the view's
-half-width), and 1/16 as many uniform points, balanced between inside and outside. The split is
+Sampling follows PIFu: surface points plus isotropic Gaussian noise, and 1/16 as many uniform
+points, balanced between inside and outside. PIFu's single sigma (0.05 of the view's half-width,
+0.12 mm here) is as thick as a spreading lamella, so half the surface points use a finer sigma
+(`sigmas`, default 0.015 and 0.05 of the half-width) to teach where the surface is to a fraction
+of a pixel. The split is
 by time step (every rotation of one time step in one split). Shards are written atomically, so
 an interrupted build resumes by skipping the shards that exist.
 """
@@ -55,6 +58,8 @@ class DatasetConfig:
         {"case": "flat", "U0_m_s": 0.5, "alpha_deg": 0.0},
         {"case": "PLA", "U0_m_s": 0.55, "alpha_deg": 0.0},
         {"case": "PDMS", "U0_m_s": 0.85, "alpha_deg": 0.0},
+        {"case": "PLA", "U0_m_s": 0.45, "alpha_deg": 0.0},  # the paper's PLA and PDMS experiments
+        {"case": "PDMS", "U0_m_s": 0.88, "alpha_deg": 0.0},
     ])
     t_min_s: float = -1.0e-3
     t_max_s: float = 12.0e-3
@@ -65,6 +70,7 @@ class DatasetConfig:
     fov_mm: float = 4.8
     z_bottom_mm: float = -0.3
     points: int = 4096
+    sigmas: tuple = (0.015, 0.05)  # near-surface noise, fractions of the view's half-width
     grid: int = 64
     seed: int = 0
     blur_mm_per_mm: float = 0.044  # defocus blur radius per mm off focus: 10.6 mm pentagon at ~120 mm
@@ -109,12 +115,17 @@ def grid_points(cfg: DatasetConfig) -> np.ndarray:
     return np.stack([X.ravel(), Y.ravel(), Z.ravel()], 1)
 
 
-def sample_points(shape, rng: np.random.Generator, n: int, sigma_mm: float, lo: np.ndarray,
+def sample_points(shape, rng: np.random.Generator, n: int, sigma_mm, lo: np.ndarray,
                   hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """PIFu's sampling: surface + Gaussian noise, 1/16 uniform, balanced inside/outside."""
+    """PIFu's sampling: surface + Gaussian noise, 1/16 uniform, balanced inside/outside.
+
+    sigma_mm: one noise scale (mm) or several, spread evenly over the surface points.
+    """
     mesh = shape.mesh()
     surf = np.asarray(mesh.sample(4 * n))
-    near = surf + rng.normal(0.0, sigma_mm, surf.shape)
+    sig = np.atleast_1d(np.asarray(sigma_mm, float))
+    scale = sig[np.arange(len(surf)) % len(sig)][:, None]
+    near = surf + rng.normal(0.0, 1.0, surf.shape) * scale
     uni = rng.uniform(lo, hi, size=(n // 4, 3))
     cand = np.concatenate([near, uni])
     inside = shape.contains(cand)
@@ -165,7 +176,7 @@ def build_shard(job: dict, cfg: DatasetConfig, out: Path) -> str:
         rad_e[..., :2] = 0.0
         arr["counts_E"][r] = sensor_counts(rad_e, opt, noise=True, seed=seed + r + 1000)
         arr["mask"][r] = ren.mask
-        pts, lab = sample_points(shape, rng, P, 0.05 * h, lo, hi)
+        pts, lab = sample_points(shape, rng, P, [f * h for f in cfg.sigmas], lo, hi)
         arr["points"][r], arr["labels"][r] = pts, lab
         arr["grid"][r] = np.packbits(shape.contains(gpts))
     tmp = target.with_name(name + ".part")
@@ -190,7 +201,7 @@ def build_dataset(out: str | Path, cfg: DatasetConfig, workers: int | None = Non
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     manifest = out / "manifest.json"
-    cfg_dict = asdict(cfg)
+    cfg_dict = json.loads(json.dumps(asdict(cfg)))  # as the manifest stores it (tuples -> lists)
     if manifest.exists():
         old = json.loads(manifest.read_text())
         if old["config"] != cfg_dict:
@@ -236,7 +247,9 @@ def load_manifest(folder: str | Path) -> dict:
     p = Path(folder) / "manifest.json"
     if not p.exists():
         raise ModelError(f"{folder}: no manifest.json; not a labkit synthetic dataset")
-    return json.loads(p.read_text())
+    man = json.loads(p.read_text())
+    man["config"].setdefault("sigmas", [0.05])  # datasets from before the two-scale sampling
+    return man
 
 
 def crop_geometry(cfg_dict: dict) -> dict:

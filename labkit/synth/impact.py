@@ -47,6 +47,12 @@ class Substrate:
     Contact angles (deg) along and across the grooves; equal for a flat substrate. The paper's
     table gives PLA 63/76 and PDMS 97/107 deg (equilibrium); the lower angle and the larger
     spreading lie along the grooves.
+
+    aspect_eq / aspect_spread: footprint length along / across the grooves of the resting drop and
+    at maximum spreading. A cap with a direction-dependent contact angle alone would give only
+    1.10-1.16 for these angles; on grooved substrates the contact line is pinned on the ridges
+    across the grooves and the lamella is guided along them, and measured elongations of sessile
+    and spreading drops on such surfaces lie around 1.2-1.5. None means: from the contact angles.
     """
 
     name: str
@@ -56,6 +62,8 @@ class Substrate:
     groove_pitch_mm: float = 0.0
     groove_depth_mm: float = 0.0
     jet: bool = False
+    aspect_eq: float | None = None
+    aspect_spread: float | None = None
 
     @property
     def theta_eq_deg(self) -> float:
@@ -64,9 +72,10 @@ class Substrate:
 
 SUBSTRATES = {
     "SiOx": Substrate("SiOx", 45.0, 45.0),
-    "PLA": Substrate("PLA", 63.0, 76.0, grooved=True, groove_pitch_mm=0.154, groove_depth_mm=0.06),
+    "PLA": Substrate("PLA", 63.0, 76.0, grooved=True, groove_pitch_mm=0.154, groove_depth_mm=0.06,
+                     aspect_eq=1.25, aspect_spread=1.35),
     "PDMS": Substrate("PDMS", 97.0, 107.0, grooved=True, groove_pitch_mm=0.12, groove_depth_mm=0.06,
-                      jet=True),
+                      jet=True, aspect_eq=1.2, aspect_spread=1.35),
 }
 
 
@@ -125,10 +134,12 @@ class ImpactSequence:
         s = self.substrate
         if not s.grooved:
             return 1.0
-        ratio = (_cap_contact_radius(self.volume_mm3, s.theta_parallel_deg)
-                 / _cap_contact_radius(self.volume_mm3, s.theta_transversal_deg))
-        if spreading:  # the grooves guide the lamella: a stronger anisotropy while spreading
-            ratio = 1.0 + 1.5 * (ratio - 1.0)
+        ratio = s.aspect_spread if spreading else s.aspect_eq
+        if ratio is None:
+            ratio = (_cap_contact_radius(self.volume_mm3, s.theta_parallel_deg)
+                     / _cap_contact_radius(self.volume_mm3, s.theta_transversal_deg))
+            if spreading:  # the grooves guide the lamella: a stronger anisotropy while spreading
+                ratio = 1.0 + 1.5 * (ratio - 1.0)
         return math.sqrt(ratio)
 
     @property
