@@ -26,10 +26,25 @@ from labkit.synth.dataset import sequence_of
 HERE = Path(__file__).parent
 
 
+def orientation_bin(alpha_deg: float) -> int:
+    """The paper's observation angles: groove-to-camera angle folded to [0, 90], nearest of 0/45/90."""
+    a = alpha_deg % 180.0
+    a = min(a, 180.0 - a)
+    return 0 if a < 22.5 else 45 if a < 67.5 else 90
+
+
+def _summary(groups: dict) -> dict:
+    return {k: {"mean": float(np.mean(v)), "n": len(v)} for k, v in groups.items()}
+
+
 def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: int | None) -> dict:
+    """3D-IoU over the test split (or `limit` samples spread evenly over it), grouped per case and,
+    on the grooved substrates, per observation angle of the view."""
     data, view, _ = load_split(dataset, "test", variant)
     per_case: dict[str, list[float]] = {}
-    idx = range(len(data)) if not limit else np.linspace(0, len(data) - 1, limit).astype(int)
+    per_orientation: dict[str, list[float]] = {}
+    samples = []
+    idx = range(len(data)) if not limit else np.unique(np.linspace(0, len(data) - 1, limit).astype(int))
     cache = {}
     for i in idx:
         m = data.meta[i]
@@ -40,10 +55,16 @@ def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: i
         shape = shape.rotated(m["rotation_deg"]) if m["rotation_deg"] else shape
         f = network_field(model, data.inputs[i].astype(np.float32))
         res = extract_narrow_band(f, resolution, coarse=32)
-        per_case.setdefault(f"{m['case']} U0={m['U0_m_s']}", []).append(occupancy_iou(res, view, shape.contains))
-    allv = [v for vs in per_case.values() for v in vs]
-    return {"mean": float(np.mean(allv)), "n": len(allv),
-            "per_case": {k: {"mean": float(np.mean(v)), "n": len(v)} for k, v in per_case.items()}}
+        iou = occupancy_iou(res, view, shape.contains)
+        per_case.setdefault(f"{m['case']} U0={m['U0_m_s']}", []).append(iou)
+        alpha = (m["alpha_deg"] + m["rotation_deg"]) % 180.0  # the grooves turn with the view
+        if m["case"] != "flat":
+            per_orientation.setdefault(f"{m['case']} {orientation_bin(alpha)}", []).append(iou)
+        samples.append({"index": int(i), "case": m["case"], "U0_m_s": m["U0_m_s"], "t_s": m["t_s"],
+                        "rotation_deg": m["rotation_deg"], "iou": iou})
+    allv = [s["iou"] for s in samples]
+    return {"mean": float(np.mean(allv)), "n": len(allv), "per_case": _summary(per_case),
+            "per_orientation": _summary(per_orientation), "samples": samples}
 
 
 def sequences(out: Path, models: dict, resolution: int, frames: int) -> list[dict]:
@@ -52,6 +73,10 @@ def sequences(out: Path, models: dict, resolution: int, frames: int) -> list[dic
     from labkit.synth.camera import CameraSettings, record_impact
     from labkit.synth.impact import sequence_for
 
+    import shutil
+
+    # the exports depend on the shape model and the renderer: record them afresh each run
+    shutil.rmtree(out / "sequences", ignore_errors=True)
     rows = []
     cases = [("flat", 0.0)] + [(c, a) for c in ("PLA", "PDMS") for a in (0.0, 45.0, 90.0)]
     for case, alpha in cases:
@@ -82,10 +107,12 @@ def main():
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--skip-sequences", action="store_true")
     ap.add_argument("--skip-test", action="store_true", help="reuse the test-split results of the last run")
+    ap.add_argument("--models", nargs=2, default=(None, None), metavar=("C", "E"),
+                    help="model files to evaluate (default: the bundled ones)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    models = {v: load_model(None, v) for v in ("C", "E")}
+    models = {v: load_model(p, v) for v, p in zip(("C", "E"), args.models)}
     result = {"resolution": args.resolution, "models": {v: {"sha256": m.sha256, "path": str(m.path)} for v, m in models.items()}}
     previous = args.out / "eval_models.json"
     for v, m in models.items():
@@ -103,7 +130,8 @@ def main():
         result["sequences"] = sequences(args.out, models, args.resolution, args.frames)
     result["seconds"] = time.time() - t0
     (args.out / "eval_models.json").write_text(json.dumps(result, indent=1))
-    print(json.dumps({k: v for k, v in result.items() if k != "sequences"}, indent=1))
+    print(json.dumps({k: ({kk: vv for kk, vv in v.items() if kk != "samples"} if isinstance(v, dict) else v)
+                      for k, v in result.items() if k != "sequences"}, indent=1))
 
 
 if __name__ == "__main__":

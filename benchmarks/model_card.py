@@ -1,6 +1,7 @@
 """Write labkit/recon/models/MODEL_CARD.md from the training records and the evaluation results.
 
-    python benchmarks/model_card.py --runs runs/train_C runs/train_E --eval benchmarks/results/eval_models.json
+    python benchmarks/model_card.py --runs runs/train_C runs/train_E --eval benchmarks/results/eval_models.json \
+        --dataset runs/ds_v2 --dataset-commit COMMIT
 """
 
 from __future__ import annotations
@@ -19,10 +20,12 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", nargs="+", type=Path, required=True)
     ap.add_argument("--eval", type=Path, required=True)
-    ap.add_argument("--dataset-cmd", default="labkit synth dataset data/ds_main   # defaults: 128 px, 40 steps, 36 views, seed 0")
-    ap.add_argument("--dataset-commit", default="")
+    ap.add_argument("--dataset", type=Path, required=True, help="the dataset folder the models were trained on")
+    ap.add_argument("--dataset-commit", default="", help="the labkit commit that rendered it")
     args = ap.parse_args()
     ev = json.loads(args.eval.read_text())
+    dcfg = json.loads((args.dataset / "manifest.json").read_text())["config"]
+    dname = args.dataset.name
     lines = ["# Bundled models: small PIFu, variants C (glare points) and E (shadowgraph only)", "",
              "Files: `pifu_small_C.pt`, `pifu_small_E.pt` (float32 state dicts with their config, view, "
              "preprocessing and training history; load with `labkit.recon.infer.load_model`).", ""]
@@ -46,14 +49,16 @@ def main():
                   f"- last epoch: loss {h['loss']:.4f}, 3D-IoU train {h['iou_train']:.4f}, val {h['iou_val']:.4f} "
                   "(32^3 grid, 48 samples)",
                   f"- sha256: `{card['sha256']}`",
-                  f"- command: `labkit train data/ds_main --variant {v} --out runs/train_{v} --threads 1 "
+                  f"- command: `labkit train runs/{dname} --variant {v} --out runs/train_{v} --threads 1 "
                   f"--points {tc['points_per_sample']} --rotation-stride {tc['rotation_stride']} --max-minutes 85`", ""]
-    lines += ["## Data", "", f"    {args.dataset_cmd}", "",
-              "6 sequences (flat SiOx at 0.5 and 0.7 m/s, PLA at 0.55 and 0.7 m/s, PDMS at 0.7 and 0.85 m/s), 40 time "
-              "steps from -1 to 12 ms, 36 views at 10 deg on the grooved substrates (4 on flat), 128 px; split by time "
-              "step (k % 10 == 3: test, == 7: val)." + (f" Rendered at commit {args.dataset_commit}; later code lets the "
-              "falling drop's centre of mass (not its bottom) fall ballistically, so a dataset built now differs in "
-              "the pre-impact frames by < 0.03 mm in height." if args.dataset_commit else ""),
+    cases = ", ".join(f"{c['case']} {c['U0_m_s']} m/s" for c in dcfg["cases"])
+    lines += ["## Data", "", f"    labkit synth dataset runs/{dname}   # the defaults", "",
+              f"{len(dcfg['cases'])} sequences ({cases}), {dcfg['time_steps']} time steps from "
+              f"{dcfg['t_min_s'] * 1e3:g} to {dcfg['t_max_s'] * 1e3:g} ms, {dcfg['rotations']} views on the grooved "
+              f"substrates ({dcfg['rotations_axisymmetric']} on flat), {dcfg['size_px']} px, {dcfg['points']} occupancy "
+              f"samples per view (near-surface noise {dcfg['sigmas']} of the half-width), seed {dcfg['seed']}; split "
+              f"by time step (k % {dcfg['val_every']} == 3: test, == 7: val)."
+              + (f" Rendered at commit {args.dataset_commit}." if args.dataset_commit else ""),
               "", "## Accuracy (benchmarks/eval_models.py)", ""]
     c, e = ev["test_C"], ev["test_E"]
     lines += [f"Held-out test split (time steps never seen in training, every view), 3D-IoU at {ev['resolution']}^3 "
@@ -61,7 +66,17 @@ def main():
     for k in c["per_case"]:
         lines.append(f"| {k} | {c['per_case'][k]['mean']:.4f} | {e['per_case'].get(k, {}).get('mean', float('nan')):.4f} |")
     lines += [f"| **all ({c['n']} images)** | **{c['mean']:.4f}** | **{e['mean']:.4f}** |", "",
-              f"(1 - IoU) of C is {100 * ev['one_minus_iou_reduction_C_vs_E']:.1f} % below E's (the paper: 18.6 %).", ""]
+              f"(1 - IoU) of C is {100 * ev['one_minus_iou_reduction_C_vs_E']:.1f} % below E's (the paper: 18.6 %). "
+              "3D-IoU is counted at voxel centres (every 2nd voxel of the grid).", ""]
+    if c.get("per_orientation"):
+        lines += ["The same test images of the grooved substrates per observation angle (angle between grooves and "
+                  "camera axis, binned to the nearest of 0/45/90 deg):", "",
+                  "| substrate | alpha | C | E | (1 - IoU) of C below E's |", "|---|---|---|---|---|"]
+        for k in sorted(c["per_orientation"], key=lambda k: (k.split()[0], int(k.split()[1]))):
+            ci, ei = c["per_orientation"][k]["mean"], e["per_orientation"][k]["mean"]
+            sub, a = k.split()
+            lines.append(f"| {sub} | {a} | {ci:.4f} | {ei:.4f} | {100 * (1 - (1 - ci) / (1 - ei)):.1f} % |")
+        lines.append("")
     if "sequences" in ev:
         lines += ["Simulated impact sequences (simulated camera -> export -> calibration -> crop -> reconstruction), "
                   "110 frames at 7500 fps, U0 0.7 m/s; delta_V and sigma_V against V_GT from the falling drop:", "",
