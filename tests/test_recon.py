@@ -136,3 +136,30 @@ def test_occupancy_iou_counts_voxels_not_the_substrate_plane():
 
     assert occupancy_iou(field(0.6), view, disc(0.6), stride=1) == pytest.approx(1.0, abs=0.005)
     assert occupancy_iou(field(0.675), view, disc(0.6), stride=1) == pytest.approx(0.6 / 0.675, abs=0.005)
+
+
+def test_rotation_stride_turns_with_the_time_step(tiny_dataset):
+    """Every 2nd view, starting at the time index mod 2: the split still sees every view angle."""
+    full, _, _ = load_split(tiny_dataset, "train", "C")
+    half, _, _ = load_split(tiny_dataset, "train", "C", rotation_stride=2)
+    assert len(half) == len(full) // 2
+    assert {m["rotation_deg"] for m in half.meta} == {m["rotation_deg"] for m in full.meta}
+    for m in half.meta:
+        assert m["rotation_deg"] == [0.0, 180.0][m["time_index"] % 2]
+
+
+def test_two_scale_sampling_concentrates_points_at_the_surface():
+    from labkit.synth.dataset import sample_points
+    from labkit.synth.shapes import Sphere
+
+    ball = Sphere(1.0, (0.0, 0.0, 0.0))
+    lo, hi = np.full(3, -2.0), np.full(3, 2.0)
+
+    def near_fraction(sig):
+        pts, lab = sample_points(ball, np.random.default_rng(0), 4000, sig, lo, hi)
+        r = np.linalg.norm(pts, axis=1)
+        assert np.array_equal(lab == 1, r < 1.0)  # labels from the exact inside test
+        return np.mean(np.abs(r - 1.0) < 0.01)
+
+    one, two = near_fraction(0.1), near_fraction([0.005, 0.1])
+    assert two > 0.4 and two > 3 * one

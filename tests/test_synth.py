@@ -178,3 +178,11 @@ def test_render_sidecar_cli(tmp_path):
     side = json.loads((tmp_path / "s.json").read_text())
     assert side["camera"]["mm_per_px"] == pytest.approx(4.8 / 64)
     assert len(side["lights"]) == 2 and side["volume_mm3"] > 4.0
+
+
+@pytest.mark.parametrize("case,aspect", [("PLA", 1.25), ("PDMS", 1.2)])
+def test_resting_footprint_has_the_substrates_aspect(case, aspect):
+    seq = impact.sequence_for(case, alpha_deg=90.0)
+    body = seq.shape_at(0.2)  # long after the impact: at rest
+    b = getattr(body, "bodies", [body])[0].mesh().bounds  # without PDMS's jet droplet
+    assert (b[1, 0] - b[0, 0]) / (b[1, 1] - b[0, 1]) == pytest.approx(aspect, rel=0.02)
