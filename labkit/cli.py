@@ -392,18 +392,34 @@ def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, 
     """Reconstruct every frame of a SESSION or EXPORT in 3D; metrics go to the session file."""
     from . import workflows
 
+    from .io import photron
+
     s, ids = workflows.session_for(target, out)
     if recording:
         ids = [s.recording(recording)["id"]]
+    span = workflows.parse_frames(frames)
+    total = 0
+    for rid in ids:
+        n = len(photron.open(s.export_path(s.recording(rid))))
+        total += len(range(span[0], min(span[1], n))) if span else n
     with progress_bar() as bar:
-        task = bar.add_task("reconstruct", total=None)
-        res = workflows.reconstruct(s, ids, model, variant, resolution, workflows.parse_frames(frames), out,
+        task = bar.add_task("reconstruct", total=total)
+        res = workflows.reconstruct(s, ids, model, variant, resolution, span, out,
                                     mm_per_px, on_frame=lambda rid, fr: bar.advance(task), mesh_format=mesh_format)
+    plots = {}
+    if out:
+        for rid, d in res.items():
+            if d["reconstructed"]:
+                plots[rid] = [str(workflows.volume_plot(s, rid, d["run"], Path(out) / f"{rid}_volume.png")),
+                              str(workflows.contour_plot(s, rid, d["run"], Path(out) / f"{rid}_contours.png"))]
+                d["plots"] = plots[rid]
     if as_json:
         _print_json(res)
         return
     for rid, d in res.items():
         console.print(_recon_table(rid, d))
+        for p in plots.get(rid, []):
+            console.print(f"plot: {p}")
 
 
 def _recon_table(rid, d):

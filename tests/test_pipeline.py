@@ -5,6 +5,7 @@ import pytest
 
 from labkit import workflows
 from labkit.calib.substrate import fit_substrate_line
+from labkit.errors import LabkitError
 from labkit.io import photron
 from labkit.io.session import Session
 from labkit.recon.data import View
@@ -93,3 +94,23 @@ def test_report_groups_by_substrate_and_alpha(export, tiny_model, tmp_path):
     groups, csv_path, png = write_report(s, tmp_path / "rep")
     assert len(groups) == 1 and groups[0]["substrate"] == "SiOx" and groups[0]["recordings"] == 1
     assert csv_path.read_text().startswith("variant,substrate,alpha_deg") and png.exists()
+
+
+def test_reconstruct_cli_writes_plots_and_refuses_frames_outside(export, tiny_model, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from labkit.cli import cli
+
+    hp, st = export
+    args = ["reconstruct", str(hp), "--model", str(tiny_model), "--resolution", "32", "--mm-per-px",
+            str(st.mm_per_px), "--out", str(tmp_path / "r")]
+    r = CliRunner().invoke(cli, args + ["--frames", "50:58", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)["rec_00001"]  # the progress bar goes to stderr
+    assert d["reconstructed"] > 0
+    for p in d["plots"]:
+        assert p.endswith(".png") and (tmp_path / "r" / p.split("/")[-1]).stat().st_size > 5000
+    r = CliRunner().invoke(cli, args + ["--frames", "70:80"])
+    assert isinstance(r.exception, LabkitError) and "outside the recording's 58 frames" in str(r.exception)

@@ -154,6 +154,11 @@ def reconstruct_recording(header: str | Path, model: LoadedModel, mm_per_px: flo
     view = model.view
     S = view.size_px
     a, b = frames or (0, len(rec))
+    if not 0 <= a < len(rec) or b <= a:
+        from ..errors import LabkitError
+
+        raise LabkitError(f"{header}: frames {a}:{b} are outside the recording's {len(rec)} frames")
+    b = min(b, len(rec))
     out = Path(out_dir) if out_dir else None
     if out:
         out.mkdir(parents=True, exist_ok=True)
