@@ -7,7 +7,7 @@
    bias delta_V and uncertainty sigma_V against V_GT measured from the falling drop, and mean
    3D-IoU against the true shape. Laid out per orientation like the paper's appendix tables.
 
-    python benchmarks/eval_models.py --dataset DATASET [--resolution 128] [--out benchmarks/results]
+    python benchmarks/eval_models.py --dataset DATASET [--resolution 128] [--limit N] [--variants C E]
 """
 
 from __future__ import annotations
@@ -73,10 +73,19 @@ def sequences(out: Path, models: dict, resolution: int, frames: int) -> list[dic
     from labkit.synth.camera import CameraSettings, record_impact
     from labkit.synth.impact import sequence_for
 
+    import hashlib
     import shutil
 
-    # the exports depend on the shape model and the renderer: record them afresh each run
-    shutil.rmtree(out / "sequences", ignore_errors=True)
+    import labkit.synth as synth
+
+    # the exports depend on the shape model, the optics and the camera: record them afresh
+    # whenever that code changed (a stamp of its source beside them)
+    code = hashlib.sha256(b"".join(f.read_bytes() for f in sorted(Path(synth.__file__).parent.glob("*.py"))))
+    stamp = out / "sequences" / "code.sha256"
+    if not stamp.exists() or stamp.read_text() != code.hexdigest():
+        shutil.rmtree(out / "sequences", ignore_errors=True)
+        stamp.parent.mkdir(parents=True)
+        stamp.write_text(code.hexdigest())
     rows = []
     cases = [("flat", 0.0)] + [(c, a) for c in ("PLA", "PDMS") for a in (0.0, 45.0, 90.0)]
     for case, alpha in cases:
@@ -106,30 +115,37 @@ def main():
     ap.add_argument("--frames", type=int, default=110)
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--skip-sequences", action="store_true")
-    ap.add_argument("--skip-test", action="store_true", help="reuse the test-split results of the last run")
-    ap.add_argument("--models", nargs=2, default=(None, None), metavar=("C", "E"),
-                    help="model files to evaluate (default: the bundled ones)")
+    ap.add_argument("--variants", nargs="+", default=["C", "E"], choices=["C", "E"],
+                    help="evaluate only these; the results of the others are kept from the last run")
+    ap.add_argument("--model-C", dest="model_C", help="model file for C (default: the bundled one)")
+    ap.add_argument("--model-E", dest="model_E", help="model file for E (default: the bundled one)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "eval_models.json"
     t0 = time.time()
-    models = {v: load_model(p, v) for v, p in zip(("C", "E"), args.models)}
-    result = {"resolution": args.resolution, "models": {v: {"sha256": m.sha256, "path": str(m.path)} for v, m in models.items()}}
-    previous = args.out / "eval_models.json"
+    models = {v: load_model(getattr(args, f"model_{v}"), v) for v in args.variants}
+    result = json.loads(path.read_text()) if path.exists() and len(args.variants) < 2 else {}
+    if result.get("resolution", args.resolution) != args.resolution:
+        raise SystemExit(f"{path} holds results at another resolution; evaluate both variants")
+    result["resolution"] = args.resolution
+    result.setdefault("models", {}).update({v: {"sha256": m.sha256, "path": str(m.path)} for v, m in models.items()})
     for v, m in models.items():
-        if args.skip_test and previous.exists():
-            result[f"test_{v}"] = json.loads(previous.read_text())[f"test_{v}"]
-            continue
         print(f"test split, model {v} ...", flush=True)
         result[f"test_{v}"] = test_split_iou(args.dataset, v, m, args.resolution, args.limit)
         print(f"  mean 3D-IoU {result[f'test_{v}']['mean']:.4f} over {result[f'test_{v}']['n']} images", flush=True)
-        previous.write_text(json.dumps(result, indent=1))
-    c, e = result["test_C"]["mean"], result["test_E"]["mean"]
-    result["one_minus_iou_reduction_C_vs_E"] = 1 - (1 - c) / (1 - e)
+        path.write_text(json.dumps(result, indent=1))
+    if "test_C" in result and "test_E" in result:
+        c, e = result["test_C"]["mean"], result["test_E"]["mean"]
+        result["one_minus_iou_reduction_C_vs_E"] = 1 - (1 - c) / (1 - e)
     if not args.skip_sequences:
         print("simulated sequences ...", flush=True)
-        result["sequences"] = sequences(args.out, models, args.resolution, args.frames)
-    result["seconds"] = time.time() - t0
-    (args.out / "eval_models.json").write_text(json.dumps(result, indent=1))
+        rows = sequences(args.out, models, args.resolution, args.frames)
+        result["sequences"] = [r for r in result.get("sequences", []) if r["variant"] not in models] + rows
+    result.setdefault("seconds", {})
+    if not isinstance(result["seconds"], dict):
+        result["seconds"] = {}
+    result["seconds"]["+".join(args.variants)] = time.time() - t0
+    path.write_text(json.dumps(result, indent=1))
     print(json.dumps({k: ({kk: vv for kk, vv in v.items() if kk != "samples"} if isinstance(v, dict) else v)
                       for k, v in result.items() if k != "sequences"}, indent=1))
 
