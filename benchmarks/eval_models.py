@@ -21,7 +21,7 @@ import numpy as np
 
 from labkit.recon.data import load_split
 from labkit.recon.infer import extract_narrow_band, load_model, network_field, occupancy_iou
-from labkit.synth.dataset import sequence_of
+from labkit.synth.dataset import DatasetConfig, grid_points, sequence_of
 
 HERE = Path(__file__).parent
 
@@ -40,7 +40,9 @@ def _summary(groups: dict) -> dict:
 def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: int | None) -> dict:
     """3D-IoU over the test split (or `limit` samples spread evenly over it), grouped per case and,
     on the grooved substrates, per observation angle of the view."""
-    data, view, _ = load_split(dataset, "test", variant)
+    data, view, man = load_split(dataset, "test", variant)
+    cfg = DatasetConfig(**man["config"])
+    gpts = grid_points(cfg)
     per_case: dict[str, list[float]] = {}
     per_orientation: dict[str, list[float]] = {}
     samples = []
@@ -53,6 +55,13 @@ def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: i
             cache[key] = sequence_of({"case": m["case"], "U0_m_s": m["U0_m_s"], "alpha_deg": m["alpha_deg"]}).shape_at(m["t_s"])
         shape = cache[key]
         shape = shape.rotated(m["rotation_deg"]) if m["rotation_deg"] else shape
+        # the truth is recomputed from today's shape code: it must still be the dataset's shape
+        stored = np.unpackbits(data.grid[i]).astype(bool)
+        agree = (stored == shape.contains(gpts)).mean()
+        if agree < 0.999:
+            raise SystemExit(f"{dataset}: test sample {i} ({m['case']}, t {m['t_s']:.4g} s) differs from today's "
+                             f"shape code in {100 * (1 - agree):.2f} % of its {cfg.grid}^3 grid; evaluate on a "
+                             "dataset rendered by this code")
         f = network_field(model, data.inputs[i].astype(np.float32))
         res = extract_narrow_band(f, resolution, coarse=32)
         iou = occupancy_iou(res, view, shape.contains)
