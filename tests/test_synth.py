@@ -180,9 +180,15 @@ def test_render_sidecar_cli(tmp_path):
     assert len(side["lights"]) == 2 and side["volume_mm3"] > 4.0
 
 
-@pytest.mark.parametrize("case,aspect", [("PLA", 1.25), ("PDMS", 1.2)])
+@pytest.mark.parametrize("case,aspect", [("PLA", None), ("PDMS", None), ("PLA", 1.3)])
 def test_resting_footprint_has_the_substrates_aspect(case, aspect):
-    seq = impact.sequence_for(case, alpha_deg=90.0)
+    """Default: the ratio of the two contact angles' cap radii; or the substrate's aspect_eq."""
+    from dataclasses import replace
+
+    sub = replace(impact.SUBSTRATES[case], aspect_eq=aspect)
+    seq = impact.ImpactSequence(substrate=sub, alpha_deg=90.0)
+    want = aspect or (impact._cap_contact_radius(seq.volume_mm3, sub.theta_parallel_deg)
+                      / impact._cap_contact_radius(seq.volume_mm3, sub.theta_transversal_deg))
     body = seq.shape_at(0.2)  # long after the impact: at rest
     b = getattr(body, "bodies", [body])[0].mesh().bounds  # without PDMS's jet droplet
-    assert (b[1, 0] - b[0, 0]) / (b[1, 1] - b[0, 1]) == pytest.approx(aspect, rel=0.02)
+    assert (b[1, 0] - b[0, 0]) / (b[1, 1] - b[0, 1]) == pytest.approx(want, rel=0.02)

@@ -16,11 +16,10 @@ Each shard holds, for R rotations of one shape at S x S pixels:
     grid     (R, G^3/8)  uint8     packed exact occupancy on a G^3 grid over the view (for 3D-IoU)
     attrs: case, U0_m_s, alpha_deg, t_s, time_index, rotations_deg, volume_mm3, split, camera JSON
 
-Sampling follows PIFu: surface points plus isotropic Gaussian noise, and 1/16 as many uniform
-points, balanced between inside and outside. PIFu's single sigma (0.05 of the view's half-width,
-0.12 mm here) is as thick as a spreading lamella, so half the surface points use a finer sigma
-(`sigmas`, default 0.015 and 0.05 of the half-width) to teach where the surface is to a fraction
-of a pixel. The split is
+Sampling follows PIFu: surface points plus isotropic Gaussian noise (`sigmas`: 0.05 of the view's
+half-width, 0.12 mm here), and 1/16 as many uniform points, balanced between inside and outside.
+Several sigmas spread the surface points over several noise scales; a finer second scale (0.015)
+was tried and trained worse (more false-inside voxels away from the surface), see the model card. The split is
 by time step (every rotation of one time step in one split). Shards are written atomically, so
 an interrupted build resumes by skipping the shards that exist.
 """
@@ -58,8 +57,6 @@ class DatasetConfig:
         {"case": "flat", "U0_m_s": 0.5, "alpha_deg": 0.0},
         {"case": "PLA", "U0_m_s": 0.55, "alpha_deg": 0.0},
         {"case": "PDMS", "U0_m_s": 0.85, "alpha_deg": 0.0},
-        {"case": "PLA", "U0_m_s": 0.45, "alpha_deg": 0.0},  # the paper's PLA and PDMS experiments
-        {"case": "PDMS", "U0_m_s": 0.88, "alpha_deg": 0.0},
     ])
     t_min_s: float = -1.0e-3
     t_max_s: float = 12.0e-3
@@ -70,7 +67,7 @@ class DatasetConfig:
     fov_mm: float = 4.8
     z_bottom_mm: float = -0.3
     points: int = 4096
-    sigmas: tuple = (0.015, 0.05)  # near-surface noise, fractions of the view's half-width
+    sigmas: tuple = (0.05,)  # near-surface noise, fractions of the view's half-width
     grid: int = 64
     seed: int = 0
     blur_mm_per_mm: float = 0.044  # defocus blur radius per mm off focus: 10.6 mm pentagon at ~120 mm
@@ -203,7 +200,7 @@ def build_dataset(out: str | Path, cfg: DatasetConfig, workers: int | None = Non
     manifest = out / "manifest.json"
     cfg_dict = json.loads(json.dumps(asdict(cfg)))  # as the manifest stores it (tuples -> lists)
     if manifest.exists():
-        old = json.loads(manifest.read_text())
+        old = load_manifest(out)
         if old["config"] != cfg_dict:
             raise ModelError(f"{manifest}: the folder holds a dataset with another configuration; "
                              "use a new folder or the same options to resume")

@@ -49,10 +49,10 @@ class Substrate:
     spreading lie along the grooves.
 
     aspect_eq / aspect_spread: footprint length along / across the grooves of the resting drop and
-    at maximum spreading. A cap with a direction-dependent contact angle alone would give only
-    1.10-1.16 for these angles; on grooved substrates the contact line is pinned on the ridges
-    across the grooves and the lamella is guided along them, and measured elongations of sessile
-    and spreading drops on such surfaces lie around 1.2-1.5. None means: from the contact angles.
+    at maximum spreading. None (the default) derives them from the contact angles: the ratio of
+    the two caps' contact radii at rest (1.10-1.11 for PLA and PDMS), 1.5x its excess while
+    spreading (1.16). Pinning on the ridges can elongate drops more (1.2-1.5 is reported); set them
+    to model that. The bundled models were trained on the default.
     """
 
     name: str
@@ -72,10 +72,9 @@ class Substrate:
 
 SUBSTRATES = {
     "SiOx": Substrate("SiOx", 45.0, 45.0),
-    "PLA": Substrate("PLA", 63.0, 76.0, grooved=True, groove_pitch_mm=0.154, groove_depth_mm=0.06,
-                     aspect_eq=1.25, aspect_spread=1.35),
+    "PLA": Substrate("PLA", 63.0, 76.0, grooved=True, groove_pitch_mm=0.154, groove_depth_mm=0.06),
     "PDMS": Substrate("PDMS", 97.0, 107.0, grooved=True, groove_pitch_mm=0.12, groove_depth_mm=0.06,
-                      jet=True, aspect_eq=1.2, aspect_spread=1.35),
+                      jet=True),
 }
 
 
