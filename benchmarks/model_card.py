@@ -22,6 +22,7 @@ def main():
     ap.add_argument("--eval", type=Path, required=True)
     ap.add_argument("--dataset", type=Path, required=True, help="the dataset folder the models were trained on")
     ap.add_argument("--dataset-commit", default="", help="the labkit commit that rendered it")
+    ap.add_argument("--extra", type=Path, help="a markdown file appended to the card (experiments, caveats)")
     args = ap.parse_args()
     ev = json.loads(args.eval.read_text())
     dcfg = json.loads((args.dataset / "manifest.json").read_text())["config"]
@@ -50,7 +51,8 @@ def main():
                   "(32^3 grid, 48 samples)",
                   f"- sha256: `{card['sha256']}`",
                   f"- command: `labkit train runs/{dname} --variant {v} --out runs/train_{v} --threads 1 "
-                  f"--points {tc['points_per_sample']} --rotation-stride {tc['rotation_stride']} --max-minutes 85`", ""]
+                  f"--points {tc['points_per_sample']} --rotation-stride {tc['rotation_stride']}"
+                  + (" --turn-views" if tc.get("turn_views") else "") + " --max-minutes 85`", ""]
     cases = ", ".join(f"{c['case']} {c['U0_m_s']} m/s" for c in dcfg["cases"])
     lines += ["## Data", "", f"    labkit synth dataset runs/{dname}   # the defaults", "",
               f"{len(dcfg['cases'])} sequences ({cases}), {dcfg['time_steps']} time steps from "
@@ -95,6 +97,8 @@ def main():
               "Trained on labkit's parametric impact shapes and its geometric-optics renderer only: no DNS shapes, no "
               "real photographs. Expect a domain gap on real frames (the paper's synthetic-to-real caveats apply), and "
               "do not use it outside the 4.8 mm view (drops of about 1.5-2.5 mm diameter at 0.02 mm/px)."]
+    if args.extra:
+        lines += ["", args.extra.read_text().strip()]
     (MODELS / "MODEL_CARD.md").write_text("\n".join(lines) + "\n")
     print((MODELS / "MODEL_CARD.md").read_text())
 

@@ -250,11 +250,12 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
 @click.option("--batch", default=12, show_default=True)
 @click.option("--points", default=2048, show_default=True, help="Query points per image and step.")
 @click.option("--rotation-stride", default=1, show_default=True, help="Train on every n-th view of a time step.")
+@click.option("--turn-views", is_flag=True, help="Start that stride at view (time index mod n), so every angle is seen.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt.")
 @click.option("--max-minutes", type=float, help="Stop (resumably) after this long.")
 @click.option("--threads", type=int, help="CPU threads for torch.")
-def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, rotation_stride, seed, resume,
+def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, rotation_stride, turn_views, seed, resume,
           max_minutes, threads):
     """Train a PIFu model on a synthetic DATASET (the paper's schedule by default)."""
     from .recon.train import TrainConfig
@@ -262,7 +263,7 @@ def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, ro
 
     cfg = TrainConfig(variant=variant, size=size, epochs=epochs,
                       milestones=[int(m) for m in milestones.split(",") if m], lr=lr, batch=batch,
-                      points_per_sample=points, rotation_stride=rotation_stride, seed=seed,
+                      points_per_sample=points, rotation_stride=rotation_stride, turn_views=turn_views, seed=seed,
                       max_minutes=max_minutes, threads=threads)
     run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(m, highlight=False))
 

@@ -141,7 +141,9 @@ def test_occupancy_iou_counts_voxels_not_the_substrate_plane():
 def test_rotation_stride_turns_with_the_time_step(tiny_dataset):
     """Every 2nd view, starting at the time index mod 2: the split still sees every view angle."""
     full, _, _ = load_split(tiny_dataset, "train", "C")
-    half, _, _ = load_split(tiny_dataset, "train", "C", rotation_stride=2)
+    half, _, _ = load_split(tiny_dataset, "train", "C", rotation_stride=2, turn_views=True)
+    plain, _, _ = load_split(tiny_dataset, "train", "C", rotation_stride=2)
+    assert {m["rotation_deg"] for m in plain.meta} == {0.0}
     assert len(half) == len(full) // 2
     assert {m["rotation_deg"] for m in half.meta} == {m["rotation_deg"] for m in full.meta}
     for m in half.meta:

@@ -84,12 +84,12 @@ class SplitData:
 
 
 def load_split(folder: str | Path, split: str, variant: str, limit: int | None = None,
-               progress=None, rotation_stride: int = 1) -> tuple[SplitData, View, dict]:
+               progress=None, rotation_stride: int = 1, turn_views: bool = False) -> tuple[SplitData, View, dict]:
     """Read one split ('train', 'val' or 'test') of a dataset folder.
 
-    `rotation_stride` keeps every n-th view of each time step (n = 3: 30 deg steps of 36 views),
-    starting at view (time index mod n), so that consecutive time steps see the drop from
-    different sides and the split as a whole still covers every view angle.
+    `rotation_stride` keeps every n-th view of each time step (n = 2: 20 deg steps of 36 views),
+    from the first view, or with `turn_views` from view (time index mod n), so that consecutive
+    time steps see the drop from different sides and the split as a whole covers every angle.
     """
     folder = Path(folder)
     man = load_manifest(folder)
@@ -103,7 +103,8 @@ def load_split(folder: str | Path, split: str, variant: str, limit: int | None =
         with h5py.File(folder / s["file"], "r") as f:
             counts = f[f"counts_{variant}"][:]
             rots = json.loads(f.attrs["rotations_deg"])
-            keep = list(range(int(f.attrs["time_index"]) % rotation_stride, len(counts), rotation_stride)) or [0]
+            first = int(f.attrs["time_index"]) % rotation_stride if turn_views else 0
+            keep = list(range(first, len(counts), rotation_stride)) or [0]
             for r in keep:
                 inputs.append(prepare_counts(counts[r], variant, view).astype(np.float16))
                 meta.append({"case": f.attrs["case"], "t_s": float(f.attrs["t_s"]), "rotation_deg": rots[r],

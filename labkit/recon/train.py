@@ -37,6 +37,7 @@ class TrainConfig:
     batch: int = 12
     points_per_sample: int = 2048
     rotation_stride: int = 1  # train on every n-th view of a time step
+    turn_views: bool = False  # start that stride at view (time index mod n): every angle seen
     seed: int = 0
     eval_samples: int = 48
     eval_grid_stride: int = 2  # IoU on every 2nd cell of the stored 64^3 grid (32^3)
@@ -167,7 +168,8 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
     torch.manual_seed(cfg.seed)
     log(f"loading {dataset} (variant {cfg.variant}) ...")
     t_load = time.time()
-    train_data, view, manifest = load_split(dataset, "train", cfg.variant, rotation_stride=cfg.rotation_stride)
+    train_data, view, manifest = load_split(dataset, "train", cfg.variant, rotation_stride=cfg.rotation_stride,
+                                                   turn_views=cfg.turn_views)
     val_data, _, _ = load_split(dataset, "val", cfg.variant)
     log(f"  {len(train_data)} train / {len(val_data)} val samples in {time.time() - t_load:.0f} s")
     net_cfg = PIFuConfig.small(cfg.variant) if cfg.size == "small" else PIFuConfig(
