@@ -1,7 +1,8 @@
 """PIFu (Saito et al. 2019): stacked-hourglass image filter + pixel-aligned implicit MLP.
 
 One code path for the full-size network of the paper (4 stacks x 256 channels, MLP
-[257, 1024, 512, 256, 128, 1], 14.4 M parameters) and small CPU variants (`PIFuConfig.small()`).
+[257, 1024, 512, 256, 128, 1]; 15.4 M parameters here with 4 input channels, against the 14.4 M
+reported for PIFu) and small CPU variants (`PIFuConfig.small()`).
 
 Query convention (orthographic camera): points are given in normalised view coordinates
 (x_n, y_n, z_n) in [-1, 1]: x_n = image column direction, z_n = up (image rows grow downwards, so
