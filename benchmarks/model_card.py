@@ -25,7 +25,9 @@ def main():
     ap.add_argument("--extra", type=Path, help="a markdown file appended to the card (experiments, caveats)")
     args = ap.parse_args()
     ev = json.loads(args.eval.read_text())
-    dcfg = json.loads((args.dataset / "manifest.json").read_text())["config"]
+    from labkit.synth.dataset import load_manifest
+
+    dcfg = load_manifest(args.dataset)["config"]
     dname = args.dataset.name
     lines = ["# Bundled models: small PIFu, variants C (glare points) and E (shadowgraph only)", "",
              "Files: `pifu_small_C.pt`, `pifu_small_E.pt` (float32 state dicts with their config, view, "
@@ -77,7 +79,7 @@ def main():
         for k in sorted(c["per_orientation"], key=lambda k: (k.split()[0], int(k.split()[1]))):
             ci, ei = c["per_orientation"][k]["mean"], e["per_orientation"][k]["mean"]
             sub, a = k.split()
-            lines.append(f"| {sub} | {a} | {ci:.4f} | {ei:.4f} | {100 * (1 - (1 - ci) / (1 - ei)):.1f} % |")
+            lines.append(f"| {sub} | {a} | {ci:.4f} | {ei:.4f} | {100 * (1 - (1 - ci) / (1 - ei)) + 0.0:.1f} % |")
         lines.append("")
     if "sequences" in ev:
         lines += ["Simulated impact sequences (simulated camera -> export -> calibration -> crop -> reconstruction), "
