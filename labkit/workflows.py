@@ -132,13 +132,17 @@ def reconstruct(session: Session, rec_ids: list[str], model_name=None, variant: 
         arrays, _ = session.read_group(where)
         from .recon.pipeline import FrameResult
 
-        all_frames = [FrameResult(int(i), float(t), bool(ok), volume_mm3=float(v), iou=float(u))
-                      for i, t, ok, v, u in zip(arrays["frame"], arrays["t_s"], arrays["ok"], arrays["volume_mm3"],
-                                                arrays["iou"])]
+        all_frames = [FrameResult(int(i), float(t), bool(ok), volume_mm3=float(v), iou=float(u), queries=int(q),
+                                  seconds=float(sec))
+                      for i, t, ok, v, u, q, sec in zip(arrays["frame"], arrays["t_s"], arrays["ok"],
+                                                        arrays["volume_mm3"], arrays["iou"], arrays["queries"],
+                                                        arrays["seconds"])]
         finish_metrics(res, all_frames)
+        this_call = res.frames
+        res.frames = sorted(all_frames, key=lambda f: f.index)  # the summary covers the whole run
         summary = res.summary()
         summary["run"] = run
-        summary["flag_reasons"] = {f.index: f.reason for f in res.frames if not f.ok}
+        summary["flag_reasons"] = {f.index: f.reason for f in this_call if not f.ok}
         with session.transaction() as f:
             g = f[where]
             for k in ("delta_V", "sigma_V", "mean_iou", "V_GT_mm3"):

@@ -66,6 +66,9 @@ def test_reconstruct_flags_rows_and_resume(export, tiny_model, tmp_path):
     arrays2, _ = s.read_group(f"reconstruction/{rid}/{summ['run']}")
     assert len(arrays2["frame"]) == 58  # resumed: nothing redone
     assert again["delta_V"] == pytest.approx(summ["delta_V"], nan_ok=True)
+    # the summary of a call that had nothing left to do still covers the whole run
+    assert again["reconstructed"] == summ["reconstructed"] > 0
+    assert again["seconds_per_frame"] == pytest.approx(summ["seconds_per_frame"])
 
 
 def test_measure_cli_on_bare_export(export, tmp_path):
