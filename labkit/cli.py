@@ -223,17 +223,27 @@ def synth_render(shape, size, fov, out, no_lateral, spp, scattering, elevation, 
 @click.option("--seed", default=0, show_default=True)
 @click.option("--workers", type=int, help="Processes (default: all cores).")
 @click.option("--quick", is_flag=True, help="A tiny dataset for trying things out (2 cases, 10 steps, 64 px).")
-def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick):
+@click.option("--part", metavar="K/N", help="Build only shards K, K+N, K+2N, ... (machine K of N sharing OUT).")
+def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick, part):
     """Render a labelled training dataset into folder OUT (resumable: run again to continue)."""
     from .synth.dataset import DatasetConfig, build_dataset
 
+    part_kn = None
+    if part is not None:
+        try:
+            k, n = (int(v) for v in part.split("/"))
+        except ValueError:
+            raise LabkitError(f"--part must look like K/N (e.g. 0/4), got {part!r}") from None
+        if not (n >= 1 and 0 <= k < n):
+            raise LabkitError(f"--part {part}: need 0 <= K < N")
+        part_kn = (k, n)
     cfg = DatasetConfig(size_px=size, time_steps=time_steps, rotations=rotations, points=points, seed=seed)
     if quick:
         cfg = DatasetConfig(cases=cfg.cases[:2], time_steps=10, rotations=4, size_px=64, points=1024, grid=32,
                             seed=seed)
     with progress_bar() as bar:
         task = bar.add_task("render", total=None)
-        build_dataset(out, cfg, workers, progress=lambda d, n: bar.update(task, completed=d, total=n))
+        build_dataset(out, cfg, workers, progress=lambda d, n: bar.update(task, completed=d, total=n), part=part_kn)
     console.print(f"dataset ready in {out}")
 
 
@@ -249,21 +259,23 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
 @click.option("--lr", default=1e-3, show_default=True)
 @click.option("--batch", default=12, show_default=True)
 @click.option("--points", default=2048, show_default=True, help="Query points per image and step.")
+@click.option("--feature-stride", type=click.Choice(["2", "4"]), default="4", show_default=True,
+              help="Small network: feature maps at 1/4 of the input (PIFu) or 1/2 (finer, ~2.5x slower).")
 @click.option("--rotation-stride", default=1, show_default=True, help="Train on every n-th view of a time step.")
 @click.option("--turn-views", is_flag=True, help="Start that stride at view (time index mod n), so every angle is seen.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt.")
 @click.option("--max-minutes", type=float, help="Stop (resumably) after this long.")
 @click.option("--threads", type=int, help="CPU threads for torch.")
-def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, rotation_stride, turn_views, seed, resume,
-          max_minutes, threads):
+def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, feature_stride, rotation_stride, turn_views,
+          seed, resume, max_minutes, threads):
     """Train a PIFu model on a synthetic DATASET (the paper's schedule by default)."""
     from .recon.train import TrainConfig
     from .recon.train import train as run_training
 
     cfg = TrainConfig(variant=variant, size=size, epochs=epochs,
                       milestones=[int(m) for m in milestones.split(",") if m], lr=lr, batch=batch,
-                      points_per_sample=points, rotation_stride=rotation_stride, turn_views=turn_views, seed=seed,
+                      points_per_sample=points, feature_stride=int(feature_stride), rotation_stride=rotation_stride, turn_views=turn_views, seed=seed,
                       max_minutes=max_minutes, threads=threads)
     run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(m, highlight=False))
 

@@ -165,3 +165,49 @@ def test_two_scale_sampling_concentrates_points_at_the_surface():
 
     one, two = near_fraction(0.1), near_fraction([0.005, 0.1])
     assert two > 0.4 and two > 3 * one
+
+
+def test_feature_stride_two_keeps_half_resolution_maps():
+    """feature_stride=2 leaves out the stem's pool: maps at 1/2 of the input, same parameters."""
+    c4, c2 = PIFuConfig.small("C"), PIFuConfig.small("C", feature_stride=2)
+    m4, m2 = PIFu(c4), PIFu(c2)
+    x = torch.rand(1, 4, 64, 64)
+    assert m4.features(x)[0].shape[-2:] == (16, 16) and m2.features(x)[0].shape[-2:] == (32, 32)
+    assert count_parameters(m4) == count_parameters(m2)
+    m2.load_state_dict(m4.state_dict())  # a pool holds no weights: the same state fits both
+    old = c4.to_dict()
+    del old["feature_stride"]  # model files written before the option load with PIFu's 4
+    assert PIFuConfig(**old).feature_stride == 4
+    with pytest.raises(ValueError, match="feature_stride"):
+        PIFu(PIFuConfig.small("C", feature_stride=3))
+
+
+def test_flush_denormals_is_switched_on_by_loading_a_model():
+    torch.set_flush_denormal(False)
+    tiny = torch.tensor([1e-39], dtype=torch.float32)
+    assert float(tiny * 1.0) != 0.0  # a denormal survives arithmetic by default
+    infer.load_model(None, "E")
+    try:
+        assert float(tiny * 1.0) == 0.0
+    finally:
+        torch.set_flush_denormal(True)
+
+
+def test_dataset_parts_are_disjoint_and_complete(tmp_path):
+    """--part K/N: N builders of one folder write disjoint shards whose union is the dataset."""
+    cfg = DatasetConfig(cases=[{"case": "flat", "U0_m_s": 0.7, "alpha_deg": 0.0}], time_steps=4, rotations=1,
+                        size_px=32, points=64, grid=16)
+    before: set = set()
+    for k in range(3):
+        calls = []
+        build_dataset(tmp_path, cfg, workers=1, part=(k, 3), progress=lambda d, n: calls.append((d, n)))
+        now = {p.name for p in tmp_path.glob("shard_*.h5")}
+        new = now - before
+        assert new and all(int(name[6:11]) % 3 == k for name in new)  # shard_00004.h5 -> 4
+        assert calls[-1] == (len(new), len(new))  # progress counts this part only
+        man = json.loads((tmp_path / "manifest.json").read_text())
+        assert ("finished" in man) == (k == 2)  # finished only once every shard exists
+        before = now
+    assert before == {s["file"] for s in man["shards"]}
+    with pytest.raises(ValueError, match="part"):
+        build_dataset(tmp_path, cfg, workers=1, part=(3, 3))

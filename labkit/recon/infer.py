@@ -56,11 +56,12 @@ def resolve_model(name: str | Path | None, variant: str = "C") -> Path:
 
 def load_model(name: str | Path | None = None, variant: str = "C", device: torch.device | None = None) -> LoadedModel:
     """Load a model file written by labkit.recon.train.save_model (a LoadedModel is passed through)."""
-    from .train import file_sha256, pick_device
+    from .train import file_sha256, flush_denormals, pick_device
 
     if isinstance(name, LoadedModel):
         return name
     path = resolve_model(name, variant)
+    flush_denormals()
     device = device or pick_device()
     try:
         obj = torch.load(path, map_location="cpu", weights_only=False)

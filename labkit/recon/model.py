@@ -32,13 +32,17 @@ class PIFuConfig:
     mlp: list = field(default_factory=lambda: [257, 1024, 512, 256, 128, 1])
     norm_groups: int = 32
     variant: str = "C"
+    # Feature maps at 1/feature_stride of the input. PIFu's 4 gives 128 px maps from its 512 px
+    # images; our 128 px inputs at 4 give 32 px maps (150 um cells for a 4.8 mm view), coarse for
+    # a spreading lamella, so the small variant may drop the stem's pool (2: 64 px maps).
+    feature_stride: int = 4
 
     @classmethod
-    def small(cls, variant: str = "C", in_channels: int | None = None) -> "PIFuConfig":
+    def small(cls, variant: str = "C", in_channels: int | None = None, feature_stride: int = 4) -> "PIFuConfig":
         """The CPU-friendly variant bundled with labkit: 2 stacks x 64 channels, MLP [65, 256, 128, 64, 1]."""
         return cls(in_channels=in_channels or (4 if variant == "C" else 2), stem_channels=32,
                    hg_channels=64, stacks=2, hg_depth=2, mlp=[65, 256, 128, 64, 1], norm_groups=8,
-                   variant=variant)
+                   variant=variant, feature_stride=feature_stride)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -87,14 +91,18 @@ class HourGlass(nn.Module):
 class HGFilter(nn.Module):
     """Stacked-hourglass filter: 7x7 stride-2 stem, pool to 1/4 resolution, `stacks` hourglasses.
 
-    Returns the list of every stack's feature map (B, hg_channels, H/4, W/4).
+    Returns the list of every stack's feature map (B, hg_channels, H/s, W/s), s = feature_stride
+    (4 as in PIFu; 2 leaves out the pool).
     """
 
     def __init__(self, cfg: PIFuConfig):
         super().__init__()
+        if cfg.feature_stride not in (2, 4):
+            raise ValueError(f"feature_stride must be 2 or 4, got {cfg.feature_stride}")
         g, s, c = cfg.norm_groups, cfg.stem_channels, cfg.hg_channels
         self.stem = nn.Sequential(nn.Conv2d(cfg.in_channels, s, 7, 2, 3), _norm(s, g), nn.ReLU(True))
-        self.pre = nn.Sequential(ConvBlock(s, 2 * s, g), nn.AvgPool2d(2, 2), ConvBlock(2 * s, 2 * s, g),
+        pool = nn.AvgPool2d(2, 2) if cfg.feature_stride == 4 else nn.Identity()
+        self.pre = nn.Sequential(ConvBlock(s, 2 * s, g), pool, ConvBlock(2 * s, 2 * s, g),
                                  ConvBlock(2 * s, c, g))
         self.hgs = nn.ModuleList()
         self.tails = nn.ModuleList()

@@ -36,6 +36,7 @@ class TrainConfig:
     lr: float = 1e-3
     batch: int = 12
     points_per_sample: int = 2048
+    feature_stride: int = 4  # small network only: 4 as in PIFu, 2 for finer feature maps
     rotation_stride: int = 1  # train on every n-th view of a time step
     turn_views: bool = False  # start that stride at view (time index mod n): every angle seen
     seed: int = 0
@@ -49,6 +50,17 @@ class TrainConfig:
 def pick_device() -> torch.device:
     """CUDA when present, else CPU."""
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def flush_denormals() -> None:
+    """Treat denormal floats as zero on the CPU.
+
+    Trained weights and activations hold many values below float32's normal range, and x86 cores
+    compute on those in microcode: a training step of the small model on one core took 1.86 s from
+    the bundled weights against 0.57 s from fresh ones, and 0.57 s from both with this switch
+    (`benchmarks/bench_denormal.py`). The values lost are below 1.2e-38.
+    """
+    torch.set_flush_denormal(True)
 
 
 def _grid_subset(cfg_dataset: dict, stride: int) -> tuple[np.ndarray, np.ndarray]:
@@ -164,6 +176,7 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
         raise ModelError(f"{ckpt_path} exists: pass --resume to continue that run, or choose a new --out")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    flush_denormals()
     device = pick_device()
     torch.manual_seed(cfg.seed)
     log(f"loading {dataset} (variant {cfg.variant}) ...")
@@ -172,7 +185,7 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
                                                    turn_views=cfg.turn_views)
     val_data, _, _ = load_split(dataset, "val", cfg.variant)
     log(f"  {len(train_data)} train / {len(val_data)} val samples in {time.time() - t_load:.0f} s")
-    net_cfg = PIFuConfig.small(cfg.variant) if cfg.size == "small" else PIFuConfig(
+    net_cfg = PIFuConfig.small(cfg.variant, feature_stride=cfg.feature_stride) if cfg.size == "small" else PIFuConfig(
         in_channels=train_data.inputs.shape[1], variant=cfg.variant)
     model = PIFu(net_cfg).to(device)
     opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)

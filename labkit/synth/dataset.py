@@ -30,6 +30,7 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import socket
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -193,8 +194,18 @@ def _worker(args):
     return job["shard"], build_shard(job, DatasetConfig(**cfg_dict), Path(out))
 
 
-def build_dataset(out: str | Path, cfg: DatasetConfig, workers: int | None = None, progress=None) -> Path:
-    """Build (or resume) a dataset in folder `out`. `progress(done, total)` is called per shard."""
+def build_dataset(out: str | Path, cfg: DatasetConfig, workers: int | None = None, progress=None,
+                  part: tuple[int, int] | None = None) -> Path:
+    """Build (or resume) a dataset in folder `out`. `progress(done, total)` is called per shard.
+
+    `part=(k, n)` builds only the shards whose index is k mod n, so that n machines sharing the
+    folder (same options) build disjoint parts; each shard is written under a temporary name and
+    renamed, and training reads whichever shards exist. `progress` then counts that part only.
+    """
+    if part is not None:
+        k, n = part
+        if not (isinstance(k, int) and isinstance(n, int) and n >= 1 and 0 <= k < n):
+            raise ValueError(f"part must be (k, n) with 0 <= k < n, got {part!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     manifest = out / "manifest.json"
@@ -206,10 +217,12 @@ def build_dataset(out: str | Path, cfg: DatasetConfig, workers: int | None = Non
                              "use a new folder or the same options to resume")
     jobs = cfg.jobs()
     _write_manifest(manifest, cfg_dict, jobs, out, started=time.time())
-    todo = [j for j in jobs if not (out / f"shard_{j['shard']:05d}.h5").exists()]
-    done = len(jobs) - len(todo)
+    mine = [j for j in jobs if part is None or j["shard"] % part[1] == part[0]]
+    todo = [j for j in mine if not (out / f"shard_{j['shard']:05d}.h5").exists()]
+    done = len(mine) - len(todo)
+    total = len(mine)
     if progress:
-        progress(done, len(jobs))
+        progress(done, total)
     workers = workers or min(os.cpu_count() or 1, 8)
     args = [(j, cfg_dict, str(out)) for j in todo]
     if workers > 1 and len(args) > 1:
@@ -218,14 +231,15 @@ def build_dataset(out: str | Path, cfg: DatasetConfig, workers: int | None = Non
             for _ in pool.imap_unordered(_worker, args):
                 done += 1
                 if progress:
-                    progress(done, len(jobs))
+                    progress(done, total)
     else:
         for a in args:
             _worker(a)
             done += 1
             if progress:
-                progress(done, len(jobs))
-    _write_manifest(manifest, cfg_dict, jobs, out, finished=time.time())
+                progress(done, total)
+    if all((out / f"shard_{j['shard']:05d}.h5").exists() for j in jobs):
+        _write_manifest(manifest, cfg_dict, jobs, out, finished=time.time())
     return out
 
 
@@ -235,7 +249,8 @@ def _write_manifest(path: Path, cfg_dict, jobs, out: Path, **times) -> None:
             "config": cfg_dict, "shards": [{"file": f"shard_{j['shard']:05d}.h5", "split": j["split"],
                                             "case": j["case"], "t_s": j["t_s"]} for j in jobs],
             **{k: v for k, v in old.items() if k in ("started", "finished")}, **times}
-    tmp = path.with_name(path.name + ".part")
+    # a name of our own: with --part, several machines may rewrite the manifest at once
+    tmp = path.with_name(f"{path.name}.{socket.gethostname()}.{os.getpid()}.part")
     tmp.write_text(json.dumps(data, indent=1))
     os.replace(tmp, path)
 
