@@ -40,7 +40,8 @@ def main():
         h = card["history"][-1]
         lines += [f"## Variant {v}", "",
                   f"- network: {cfg['stacks']} hourglass stacks x {cfg['hg_channels']} channels (stem {cfg['stem_channels']}), "
-                  f"MLP {cfg['mlp']}, {cfg['in_channels']} input channels, "
+                  f"MLP {cfg['mlp']}, {cfg['in_channels']} input channels, feature maps at 1/{cfg.get('feature_stride', 4)} "
+                  "of the input, "
                   f"{sum(t.numel() for t in obj['state_dict'].values()) / 1e6:.2f} M parameters",
                   f"- view: {obj['view']['fov_mm']} mm square, bottom {obj['view']['z_bottom_mm']} mm below the substrate, "
                   f"{obj['view']['size_px']} px",
@@ -54,7 +55,9 @@ def main():
                   f"- sha256: `{card['sha256']}`",
                   f"- command: `labkit train runs/{dname} --variant {v} --out runs/train_{v} --threads 1 "
                   f"--points {tc['points_per_sample']} --rotation-stride {tc['rotation_stride']}"
-                  + (" --turn-views" if tc.get("turn_views") else "") + " --max-minutes 85`", ""]
+                  + f" --feature-stride {tc.get('feature_stride', 4)}"
+                  + (" --turn-views" if tc.get("turn_views") else "") + f" --max-minutes {tc.get('max_minutes') or 85:g}`",
+                  ""]
     cases = ", ".join(f"{c['case']} {c['U0_m_s']} m/s" for c in dcfg["cases"])
     lines += ["## Data", "", f"    labkit synth dataset runs/{dname}   # the defaults", "",
               f"{len(dcfg['cases'])} sequences ({cases}), {dcfg['time_steps']} time steps from "

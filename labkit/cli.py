@@ -259,8 +259,9 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
 @click.option("--lr", default=1e-3, show_default=True)
 @click.option("--batch", default=12, show_default=True)
 @click.option("--points", default=2048, show_default=True, help="Query points per image and step.")
-@click.option("--feature-stride", type=click.Choice(["2", "4"]), default="4", show_default=True,
-              help="Small network: feature maps at 1/4 of the input (PIFu) or 1/2 (finer, ~2.5x slower).")
+@click.option("--feature-stride", type=click.Choice(["2", "4"]), default="2", show_default=True,
+              help="Small network: feature maps at 1/2 of the input (the bundled models) or 1/4 (PIFu's; ~2.5x "
+                   "faster, less accurate on thin lamellae).")
 @click.option("--rotation-stride", default=1, show_default=True, help="Train on every n-th view of a time step.")
 @click.option("--turn-views", is_flag=True, help="Start that stride at view (time index mod n), so every angle is seen.")
 @click.option("--seed", default=0, show_default=True)

@@ -169,13 +169,13 @@ def test_two_scale_sampling_concentrates_points_at_the_surface():
 
 def test_feature_stride_two_keeps_half_resolution_maps():
     """feature_stride=2 leaves out the stem's pool: maps at 1/2 of the input, same parameters."""
-    c4, c2 = PIFuConfig.small("C"), PIFuConfig.small("C", feature_stride=2)
+    c4, c2 = PIFuConfig.small("C", feature_stride=4), PIFuConfig.small("C")
     m4, m2 = PIFu(c4), PIFu(c2)
     x = torch.rand(1, 4, 64, 64)
     assert m4.features(x)[0].shape[-2:] == (16, 16) and m2.features(x)[0].shape[-2:] == (32, 32)
     assert count_parameters(m4) == count_parameters(m2)
     m2.load_state_dict(m4.state_dict())  # a pool holds no weights: the same state fits both
-    old = c4.to_dict()
+    old = c2.to_dict()
     del old["feature_stride"]  # model files written before the option load with PIFu's 4
     assert PIFuConfig(**old).feature_stride == 4
     with pytest.raises(ValueError, match="feature_stride"):

@@ -38,8 +38,9 @@ class PIFuConfig:
     feature_stride: int = 4
 
     @classmethod
-    def small(cls, variant: str = "C", in_channels: int | None = None, feature_stride: int = 4) -> "PIFuConfig":
-        """The CPU-friendly variant bundled with labkit: 2 stacks x 64 channels, MLP [65, 256, 128, 64, 1]."""
+    def small(cls, variant: str = "C", in_channels: int | None = None, feature_stride: int = 2) -> "PIFuConfig":
+        """The CPU-friendly variant bundled with labkit: 2 stacks x 64 channels, MLP [65, 256, 128, 64, 1],
+        feature maps at 1/2 of the input."""
         return cls(in_channels=in_channels or (4 if variant == "C" else 2), stem_channels=32,
                    hg_channels=64, stacks=2, hg_depth=2, mlp=[65, 256, 128, 64, 1], norm_groups=8,
                    variant=variant, feature_stride=feature_stride)

@@ -36,7 +36,7 @@ class TrainConfig:
     lr: float = 1e-3
     batch: int = 12
     points_per_sample: int = 2048
-    feature_stride: int = 4  # small network only: 4 as in PIFu, 2 for finer feature maps
+    feature_stride: int = 2  # small network only: 2 (the bundled models) or 4 as in PIFu
     rotation_stride: int = 1  # train on every n-th view of a time step
     turn_views: bool = False  # start that stride at view (time index mod n): every angle seen
     seed: int = 0
