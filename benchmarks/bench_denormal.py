@@ -1,7 +1,8 @@
 """Benchmark: what denormal floats cost the bundled model on the CPU, and what flushing them saves.
 
-Trained weights (and the activations they produce) contain many float32 values below the normal
-range (< 1.2e-38); x86 cores compute on those slowly. labkit therefore switches
+Training on from trained weights produces many float32 values below the normal range
+(< 1.2e-38) in gradients and activations (the weights themselves hold none: see the table's
+share); x86 cores compute on those slowly. labkit therefore switches
 `torch.set_flush_denormal(True)` on before training and inference (`labkit.recon.train.flush_denormals`).
 This script measures, in one run and on one thread, for the bundled model's weights and for
 freshly initialised ones, with the switch off and on:

@@ -54,6 +54,7 @@ def main():
                   "(32^3 grid, 48 samples)",
                   f"- sha256: `{card['sha256']}`",
                   f"- command: `labkit train runs/{dname} --variant {v} --out runs/train_{v} --threads 1 "
+                  f"--epochs {tc['epochs']} --milestones {','.join(str(m) for m in tc['milestones'])} "
                   f"--points {tc['points_per_sample']} --rotation-stride {tc['rotation_stride']}"
                   + f" --feature-stride {tc.get('feature_stride', 4)}"
                   + (" --turn-views" if tc.get("turn_views") else "") + f" --max-minutes {tc.get('max_minutes') or 85:g}`",

@@ -55,10 +55,12 @@ def pick_device() -> torch.device:
 def flush_denormals() -> None:
     """Treat denormal floats as zero on the CPU.
 
-    Trained weights and activations hold many values below float32's normal range, and x86 cores
-    compute on those in microcode: a training step of the small model on one core took 1.86 s from
-    the bundled weights against 0.57 s from fresh ones, and 0.57 s from both with this switch
-    (`benchmarks/bench_denormal.py`). The values lost are below 1.2e-38.
+    Training on from trained weights produces many values below float32's normal range (in the
+    gradients and activations, not the weights themselves), and x86 cores compute on those in
+    microcode: one training step of the small model on one core took 1.86 s from the first
+    bundled weights against 0.57 s from fresh ones, and 0.57 s from both with this switch
+    (`benchmarks/bench_denormal.py`; inference was not measurably affected). The values lost are
+    below 1.2e-38.
     """
     torch.set_flush_denormal(True)
 
