@@ -33,6 +33,11 @@ def orientation_bin(alpha_deg: float) -> int:
     return 0 if a < 22.5 else 45 if a < 67.5 else 90
 
 
+def case_label(m: dict) -> str:
+    """'PLA U0=0.7', with ' aspect 1.4' where the case sets its own footprint anisotropy."""
+    return f"{m['case']} U0={m['U0_m_s']}" + (f" aspect {m['aspect_eq']:g}" if "aspect_eq" in m else "")
+
+
 def _summary(groups: dict) -> dict:
     return {k: {"mean": float(np.mean(v)), "n": len(v)} for k, v in groups.items()}
 
@@ -50,9 +55,9 @@ def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: i
     cache = {}
     for i in idx:
         m = data.meta[i]
-        key = (m["case"], m["U0_m_s"], m["alpha_deg"], m["t_s"])
+        key = (case_label(m), m["alpha_deg"], m["t_s"])
         if key not in cache:
-            cache[key] = sequence_of({"case": m["case"], "U0_m_s": m["U0_m_s"], "alpha_deg": m["alpha_deg"]}).shape_at(m["t_s"])
+            cache[key] = sequence_of(m).shape_at(m["t_s"])
         shape = cache[key]
         shape = shape.rotated(m["rotation_deg"]) if m["rotation_deg"] else shape
         # the truth is recomputed from today's shape code: it must still be the dataset's shape
@@ -65,18 +70,22 @@ def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: i
         f = network_field(model, data.inputs[i].astype(np.float32))
         res = extract_narrow_band(f, resolution, coarse=32)
         iou = occupancy_iou(res, view, shape.contains)
-        per_case.setdefault(f"{m['case']} U0={m['U0_m_s']}", []).append(iou)
+        per_case.setdefault(case_label(m), []).append(iou)
         alpha = (m["alpha_deg"] + m["rotation_deg"]) % 180.0  # the grooves turn with the view
         if m["case"] != "flat":
-            per_orientation.setdefault(f"{m['case']} {orientation_bin(alpha)}", []).append(iou)
+            pinned = f" aspect {m['aspect_eq']:g}" if "aspect_eq" in m else ""
+            per_orientation.setdefault(f"{m['case']}{pinned} {orientation_bin(alpha)}", []).append(iou)
         samples.append({"index": int(i), "case": m["case"], "U0_m_s": m["U0_m_s"], "t_s": m["t_s"],
+                        **{k: m[k] for k in ("aspect_eq", "aspect_spread") if k in m},
                         "rotation_deg": m["rotation_deg"], "iou": iou})
     allv = [s["iou"] for s in samples]
     return {"mean": float(np.mean(allv)), "n": len(allv), "per_case": _summary(per_case),
             "per_orientation": _summary(per_orientation), "samples": samples}
 
 
-def sequences(out: Path, models: dict, resolution: int, frames: int) -> list[dict]:
+def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tuple | None = None) -> list[dict]:
+    """Simulated recordings at U0 = 0.7 m/s: flat, PLA and PDMS at alpha 0/45/90 with the contact-angle
+    anisotropy, and with `aspects` = (aspect_eq, aspect_spread) the grooved ones once more at that."""
     from labkit import workflows
     from labkit.io.session import Session
     from labkit.synth.camera import CameraSettings, record_impact
@@ -96,22 +105,27 @@ def sequences(out: Path, models: dict, resolution: int, frames: int) -> list[dic
         stamp.parent.mkdir(parents=True)
         stamp.write_text(code.hexdigest())
     rows = []
-    cases = [("flat", 0.0)] + [(c, a) for c in ("PLA", "PDMS") for a in (0.0, 45.0, 90.0)]
-    for case, alpha in cases:
-        folder = out / "sequences" / f"{case}_a{alpha:g}"
+    cases = [("flat", 0.0, {})] + [(c, a, {}) for c in ("PLA", "PDMS") for a in (0.0, 45.0, 90.0)]
+    if aspects:
+        pin = {"aspect_eq": aspects[0], "aspect_spread": aspects[1]}
+        cases += [(c, a, pin) for c in ("PLA", "PDMS") for a in (0.0, 45.0, 90.0)]
+    for case, alpha, extra in cases:
+        tag = f"_aspect{extra['aspect_eq']:g}" if extra else ""
+        folder = out / "sequences" / f"{case}{tag}_a{alpha:g}"
         folder.mkdir(parents=True, exist_ok=True)
         header = folder / "drop.cihx"
         if not header.exists():
-            record_impact(header, sequence_for(case, U0_m_s=0.7, alpha_deg=alpha), CameraSettings(frames=frames))
+            record_impact(header, sequence_for(case, U0_m_s=0.7, alpha_deg=alpha, **extra),
+                          CameraSettings(frames=frames))
         s = Session.create(folder / "session.h5", exist_ok=True)
         s.write_group("calibration/scale", {}, {"mm_per_px": 0.02, "source": "simulated camera"})
         rid, _ = s.add_recording(header, {"substrate": case, "alpha_deg": alpha})
         for variant, model in models.items():
             summ = workflows.reconstruct(s, [rid], model, variant, resolution)[rid]
-            rows.append({"case": case, "alpha_deg": alpha, "variant": variant, "delta_V": summ["delta_V"],
+            rows.append({"case": case, **extra, "alpha_deg": alpha, "variant": variant, "delta_V": summ["delta_V"],
                          "sigma_V": summ["sigma_V"], "mean_iou": summ["mean_iou"],
                          "frames": summ["reconstructed"], "seconds_per_frame": summ["seconds_per_frame"]})
-            print(f"  {case:5} alpha {alpha:4.0f}  {variant}: delta_V {100 * summ['delta_V']:5.2f} %  "
+            print(f"  {case:5}{tag:11} alpha {alpha:4.0f}  {variant}: delta_V {100 * summ['delta_V']:5.2f} %  "
                   f"sigma_V {100 * summ['sigma_V']:5.2f} %  IoU {summ['mean_iou']:.4f}", flush=True)
     return rows
 
@@ -124,6 +138,8 @@ def main():
     ap.add_argument("--frames", type=int, default=110)
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--skip-sequences", action="store_true")
+    ap.add_argument("--sequence-aspects", metavar="EQ,SPREAD",
+                    help="also simulate the grooved sequences with this footprint anisotropy (e.g. 1.4,1.5)")
     ap.add_argument("--variants", nargs="+", default=["C", "E"], choices=["C", "E"],
                     help="evaluate only these; the results of the others are kept from the last run")
     ap.add_argument("--model-C", dest="model_C", help="model file for C (default: the bundled one)")
@@ -148,7 +164,8 @@ def main():
         result["one_minus_iou_reduction_C_vs_E"] = 1 - (1 - c) / (1 - e)
     if not args.skip_sequences:
         print("simulated sequences ...", flush=True)
-        rows = sequences(args.out, models, args.resolution, args.frames)
+        aspects = tuple(float(v) for v in args.sequence_aspects.split(",")) if args.sequence_aspects else None
+        rows = sequences(args.out, models, args.resolution, args.frames, aspects)
         result["sequences"] = [r for r in result.get("sequences", []) if r["variant"] not in models] + rows
     result.setdefault("seconds", {})
     if not isinstance(result["seconds"], dict):

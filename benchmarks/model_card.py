@@ -23,6 +23,7 @@ def main():
     ap.add_argument("--dataset", type=Path, required=True, help="the dataset folder the models were trained on")
     ap.add_argument("--dataset-commit", default="", help="the labkit commit that rendered it")
     ap.add_argument("--extra", type=Path, help="a markdown file appended to the card (experiments, caveats)")
+    ap.add_argument("--cases", help="the cases file the dataset was built with (--cases of labkit synth dataset)")
     args = ap.parse_args()
     ev = json.loads(args.eval.read_text())
     from labkit.synth.dataset import load_manifest
@@ -59,8 +60,12 @@ def main():
                   + f" --feature-stride {tc.get('feature_stride', 4)}"
                   + (" --turn-views" if tc.get("turn_views") else "") + f" --max-minutes {tc.get('max_minutes') or 85:g}`",
                   ""]
-    cases = ", ".join(f"{c['case']} {c['U0_m_s']} m/s" for c in dcfg["cases"])
-    lines += ["## Data", "", f"    labkit synth dataset runs/{dname}   # the defaults", "",
+    cases = ", ".join(f"{c['case']} {c['U0_m_s']} m/s"
+                      + (f" aspect {c['aspect_eq']:g}/{c.get('aspect_spread', float('nan')):g}" if "aspect_eq" in c else "")
+                      for c in dcfg["cases"])
+    build = (f"labkit synth dataset runs/{dname} --cases {args.cases}" if args.cases
+             else f"labkit synth dataset runs/{dname}   # the defaults")
+    lines += ["## Data", "", f"    {build}", "",
               f"{len(dcfg['cases'])} sequences ({cases}), {dcfg['time_steps']} time steps from "
               f"{dcfg['t_min_s'] * 1e3:g} to {dcfg['t_max_s'] * 1e3:g} ms, {dcfg['rotations']} views on the grooved "
               f"substrates ({dcfg['rotations_axisymmetric']} on flat), {dcfg['size_px']} px, {dcfg['points']} occupancy "
@@ -80,9 +85,9 @@ def main():
         lines += ["The same test images of the grooved substrates per observation angle (angle between grooves and "
                   "camera axis, binned to the nearest of 0/45/90 deg):", "",
                   "| substrate | alpha | C | E | (1 - IoU) of C below E's |", "|---|---|---|---|---|"]
-        for k in sorted(c["per_orientation"], key=lambda k: (k.split()[0], int(k.split()[1]))):
+        for k in sorted(c["per_orientation"], key=lambda k: (k.rsplit(" ", 1)[0], int(k.rsplit(" ", 1)[1]))):
             ci, ei = c["per_orientation"][k]["mean"], e["per_orientation"][k]["mean"]
-            sub, a = k.split()
+            sub, a = k.rsplit(" ", 1)
             lines.append(f"| {sub} | {a} | {ci:.4f} | {ei:.4f} | {100 * (1 - (1 - ci) / (1 - ei)) + 0.0:.1f} % |")
         lines.append("")
     if "sequences" in ev:
@@ -91,8 +96,11 @@ def main():
                   "| substrate | alpha | C: delta_V | C: sigma_V | C: 3D-IoU | E: delta_V | E: sigma_V | E: 3D-IoU |",
                   "|---|---|---|---|---|---|---|---|"]
         seq = ev["sequences"]
-        for case, alpha in sorted({(r["case"], r["alpha_deg"]) for r in seq}):
-            r = {x["variant"]: x for x in seq if x["case"] == case and x["alpha_deg"] == alpha}
+        def label(x):
+            return x["case"] + (f" aspect {x['aspect_eq']:g}" if "aspect_eq" in x else "")
+
+        for case, alpha in sorted({(label(r), r["alpha_deg"]) for r in seq}):
+            r = {x["variant"]: x for x in seq if label(x) == case and x["alpha_deg"] == alpha}
             cells = []
             for v in ("C", "E"):
                 x = r.get(v)

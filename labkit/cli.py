@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import click
+import yaml
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
@@ -224,9 +225,12 @@ def synth_render(shape, size, fov, out, no_lateral, spp, scattering, elevation, 
 @click.option("--workers", type=int, help="Processes (default: all cores).")
 @click.option("--quick", is_flag=True, help="A tiny dataset for trying things out (2 cases, 10 steps, 64 px).")
 @click.option("--part", metavar="K/N", help="Build only shards K, K+N, K+2N, ... (machine K of N sharing OUT).")
-def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick, part):
+@click.option("--cases", "cases_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="YAML list of sequences: case (flat|PLA|PDMS), U0_m_s, alpha_deg, and for grooved substrates "
+                   "optionally aspect_eq / aspect_spread (footprint length along/across the grooves).")
+def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick, part, cases_file):
     """Render a labelled training dataset into folder OUT (resumable: run again to continue)."""
-    from .synth.dataset import DatasetConfig, build_dataset
+    from .synth.dataset import DatasetConfig, build_dataset, check_cases
 
     part_kn = None
     if part is not None:
@@ -238,6 +242,19 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
             raise LabkitError(f"--part {part}: need 0 <= K < N")
         part_kn = (k, n)
     cfg = DatasetConfig(size_px=size, time_steps=time_steps, rotations=rotations, points=points, seed=seed)
+    if cases_file is not None:
+        try:
+            listed = yaml.safe_load(cases_file.read_text())
+        except yaml.YAMLError as e:
+            raise LabkitError(f"{cases_file}: not valid YAML: {e}") from None
+        if isinstance(listed, dict) and "cases" in listed:
+            listed = listed["cases"]
+        if not isinstance(listed, list):
+            raise LabkitError(f"{cases_file}: expected a list of cases (or a mapping with 'cases:')")
+        try:
+            cfg.cases = check_cases(listed)
+        except LabkitError as e:
+            raise LabkitError(f"{cases_file}: {e}") from None
     if quick:
         cfg = DatasetConfig(cases=cfg.cases[:2], time_steps=10, rotations=4, size_px=64, points=1024, grid=32,
                             seed=seed)

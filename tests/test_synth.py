@@ -192,3 +192,51 @@ def test_resting_footprint_has_the_substrates_aspect(case, aspect):
     body = seq.shape_at(0.2)  # long after the impact: at rest
     b = getattr(body, "bodies", [body])[0].mesh().bounds  # without PDMS's jet droplet
     assert (b[1, 0] - b[0, 0]) / (b[1, 1] - b[0, 1]) == pytest.approx(want, rel=0.02)
+
+
+def test_dataset_case_with_its_own_anisotropy_and_clear_errors():
+    """A case may set aspect_eq/aspect_spread; it reaches the shape, and bad cases are named."""
+    from labkit.errors import LabkitError
+    from labkit.synth.dataset import check_cases, sequence_of
+
+    cases = check_cases([{"case": "PLA"}, {"case": "PLA", "aspect_eq": 1.4, "aspect_spread": 1.5}])
+    assert cases[0]["U0_m_s"] == 0.7 and cases[0]["alpha_deg"] == 0.0
+    plain, pinned = (sequence_of(c) for c in cases)
+    assert pinned.substrate.aspect_eq == 1.4 and plain.substrate.aspect_eq is None
+    b = pinned.shape_at(0.2)
+    b = getattr(b, "bodies", [b])[0].mesh().bounds
+    # alpha 0: the grooves, and the long axis, along the camera axis y
+    assert (b[1, 1] - b[0, 1]) / (b[1, 0] - b[0, 0]) == pytest.approx(1.4, rel=0.02)
+    with pytest.raises(LabkitError, match="grooved"):
+        check_cases([{"case": "flat", "aspect_eq": 1.3}])
+    with pytest.raises(LabkitError, match="unknown keys.*speed"):
+        check_cases([{"case": "PLA", "speed": 0.7}])
+    with pytest.raises(LabkitError, match="aspect_eq = 0.5"):
+        check_cases([{"case": "PDMS", "aspect_eq": 0.5}])
+    with pytest.raises(LabkitError, match="unknown case 'glass'"):
+        check_cases([{"case": "glass"}])
+
+
+def test_synth_dataset_cli_takes_a_cases_file(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from labkit.cli import cli
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("- {case: flat, aspect_eq: 1.2}\n")
+    r = CliRunner().invoke(cli, ["synth", "dataset", str(tmp_path / "ds"), "--cases", str(bad)])
+    assert r.exit_code != 0 and "bad.yaml" in str(r.exception) and "grooved" in str(r.exception)
+    assert not (tmp_path / "ds" / "manifest.json").exists()
+    good = tmp_path / "cases.yaml"
+    good.write_text("cases:\n  - {case: PDMS, U0_m_s: 0.8, aspect_eq: 1.3}\n")
+    r = CliRunner().invoke(cli, ["synth", "dataset", str(tmp_path / "ds"), "--cases", str(good), "--size", "32",
+                                 "--time-steps", "1", "--rotations", "2", "--points", "64", "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    man = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    assert man["config"]["cases"] == [{"case": "PDMS", "U0_m_s": 0.8, "alpha_deg": 0.0, "aspect_eq": 1.3}]
+    import h5py
+
+    with h5py.File(tmp_path / "ds" / man["shards"][0]["file"]) as f:
+        assert f.attrs["aspect_eq"] == 1.3 and f["counts_C"].shape == (2, 32, 32, 3)

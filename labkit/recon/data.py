@@ -110,7 +110,8 @@ def load_split(folder: str | Path, split: str, variant: str, limit: int | None =
                 meta.append({"case": f.attrs["case"], "t_s": float(f.attrs["t_s"]), "rotation_deg": rots[r],
                              "volume_mm3": float(f.attrs["volume_mm3"]), "shard": s["file"],
                              "U0_m_s": float(f.attrs["U0_m_s"]), "alpha_deg": float(f.attrs["alpha_deg"]),
-                             "time_index": int(f.attrs["time_index"])})
+                             "time_index": int(f.attrs["time_index"]),
+                             **{k: float(f.attrs[k]) for k in ("aspect_eq", "aspect_spread") if k in f.attrs}})
             points.append(view.normalise(f["points"][keep]))
             labels.append(f["labels"][keep])
             grids.append(f["grid"][keep])

@@ -92,8 +92,33 @@ class DatasetConfig:
         return out
 
 
+CASE_KEYS = ("case", "U0_m_s", "alpha_deg", "aspect_eq", "aspect_spread")
+
+
 def sequence_of(job: dict) -> ImpactSequence:
-    return sequence_for(job["case"], U0_m_s=job["U0_m_s"], alpha_deg=job["alpha_deg"])
+    """The impact sequence of a dataset case (a job, a shard's attrs or a sample's meta)."""
+    extra = {k: float(job[k]) for k in ("aspect_eq", "aspect_spread") if k in job}
+    return sequence_for(job["case"], U0_m_s=float(job["U0_m_s"]), alpha_deg=float(job["alpha_deg"]), **extra)
+
+
+def check_cases(cases: list) -> list:
+    """Validate a list of case dicts (as in a cases YAML file); returns it with defaults filled in."""
+    out = []
+    for i, c in enumerate(cases):
+        if not isinstance(c, dict) or "case" not in c:
+            raise ModelError(f"case {i}: expected a mapping with at least 'case' (flat, PLA or PDMS), got {c!r}")
+        unknown = set(c) - set(CASE_KEYS)
+        if unknown:
+            raise ModelError(f"case {i}: unknown keys {sorted(unknown)}; allowed: {', '.join(CASE_KEYS)}")
+        c = {"U0_m_s": 0.7, "alpha_deg": 0.0, **c}
+        try:
+            sequence_of(c)
+        except (TypeError, ValueError) as e:
+            raise ModelError(f"case {i}: {e}") from None
+        out.append(c)
+    if not out:
+        raise ModelError("no cases given")
+    return out
 
 
 def optics_for(seq: ImpactSequence, camera: Camera, lateral: bool = True) -> RigOptics:

@@ -233,11 +233,24 @@ def _with_volume(body: RevolvedBody, volume: float) -> RevolvedBody:
     return RevolvedBody(body.rho, body.zlo * f, body.zhi * f, body.sx, body.sy, body.yaw_deg, body.center)
 
 
-def sequence_for(case: str, **kw) -> ImpactSequence:
-    """A named case like the paper's: 'flat' (SiOx), 'PLA' or 'PDMS', with alpha and speed in kw."""
+def sequence_for(case: str, aspect_eq: float | None = None, aspect_spread: float | None = None,
+                 **kw) -> ImpactSequence:
+    """A named case like the paper's: 'flat' (SiOx), 'PLA' or 'PDMS', with alpha and speed in kw.
+
+    aspect_eq / aspect_spread override the grooved substrate's footprint anisotropy (see Substrate);
+    on the flat substrate they must be left out.
+    """
+    from ..errors import LabkitError
+
     sub = {"flat": "SiOx", "sioX": "SiOx"}.get(case, case)
     if sub not in SUBSTRATES:
-        from ..errors import LabkitError
-
         raise LabkitError(f"unknown case {case!r}; expected one of flat, {', '.join(SUBSTRATES)}")
-    return ImpactSequence(substrate=SUBSTRATES[sub], **kw)
+    substrate = SUBSTRATES[sub]
+    if aspect_eq is not None or aspect_spread is not None:
+        if not substrate.grooved:
+            raise LabkitError(f"case {case!r}: aspect_eq/aspect_spread need a grooved substrate (PLA or PDMS)")
+        for name, v in (("aspect_eq", aspect_eq), ("aspect_spread", aspect_spread)):
+            if v is not None and not 1.0 <= v <= 3.0:
+                raise LabkitError(f"case {case!r}: {name} = {v} is outside 1..3 (length along / across the grooves)")
+        substrate = replace(substrate, aspect_eq=aspect_eq, aspect_spread=aspect_spread)
+    return ImpactSequence(substrate=substrate, **kw)
