@@ -8,6 +8,7 @@
    3D-IoU against the true shape. Laid out per orientation like the paper's appendix tables.
 
     python benchmarks/eval_models.py --dataset DATASET [--resolution 128] [--limit N] [--variants C E]
+    python benchmarks/eval_models.py --merge C/eval_models.json E/eval_models.json --out DIR
 """
 
 from __future__ import annotations
@@ -132,7 +133,7 @@ def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tu
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--dataset", type=Path, required=True)
+    ap.add_argument("--dataset", type=Path, help="the dataset whose test split is evaluated (not needed with --merge)")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--limit", type=int, default=None, help="test samples per model (default: all)")
     ap.add_argument("--frames", type=int, default=110)
@@ -144,9 +145,32 @@ def main():
                     help="evaluate only these; the results of the others are kept from the last run")
     ap.add_argument("--model-C", dest="model_C", help="model file for C (default: the bundled one)")
     ap.add_argument("--model-E", dest="model_E", help="model file for E (default: the bundled one)")
+    ap.add_argument("--merge", nargs=2, type=Path, metavar=("C_JSON", "E_JSON"),
+                    help="only combine two runs made in parallel (--variants C and --variants E, separate --out) "
+                         "into OUT/eval_models.json")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "eval_models.json"
+    if args.merge:
+        runs = [json.loads(p.read_text()) for p in args.merge]
+        if runs[0]["resolution"] != runs[1]["resolution"]:
+            raise SystemExit("the two runs were made at different resolutions")
+        result = {"resolution": runs[0]["resolution"], "models": {}, "sequences": [], "seconds": {}}
+        for v, r in zip(("C", "E"), runs):
+            if f"test_{v}" not in r:
+                raise SystemExit(f"the {v} run has no test_{v}")
+            result[f"test_{v}"] = r[f"test_{v}"]
+            result["models"][v] = r["models"][v]
+            result["sequences"] += [x for x in r.get("sequences", []) if x["variant"] == v]
+            result["seconds"].update(r.get("seconds", {}))
+        c, e = result["test_C"]["mean"], result["test_E"]["mean"]
+        result["one_minus_iou_reduction_C_vs_E"] = 1 - (1 - c) / (1 - e)
+        path.write_text(json.dumps(result, indent=1))
+        print(f"{path}: C {c:.4f}, E {e:.4f}, (1 - IoU) of C {100 * result['one_minus_iou_reduction_C_vs_E']:.1f} % "
+              "below E's")
+        return
+    if args.dataset is None:
+        raise SystemExit("--dataset is required")
     t0 = time.time()
     models = {v: load_model(getattr(args, f"model_{v}"), v) for v in args.variants}
     result = json.loads(path.read_text()) if path.exists() and len(args.variants) < 2 else {}

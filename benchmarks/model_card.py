@@ -24,6 +24,7 @@ def main():
     ap.add_argument("--dataset-commit", default="", help="the labkit commit that rendered it")
     ap.add_argument("--extra", type=Path, help="a markdown file appended to the card (experiments, caveats)")
     ap.add_argument("--cases", help="the cases file the dataset was built with (--cases of labkit synth dataset)")
+    ap.add_argument("--ablation", nargs="*", type=Path, help="glare_ablation.py JSON files to quote")
     args = ap.parse_args()
     ev = json.loads(args.eval.read_text())
     from labkit.synth.dataset import load_manifest
@@ -107,6 +108,14 @@ def main():
                 cells += [f"{100 * x['delta_V']:.2f} %", f"{100 * x['sigma_V']:.2f} %", f"{x['mean_iou']:.4f}"] if x else ["", "", ""]
             lines.append(f"| {case} | {alpha:g} | " + " | ".join(cells) + " |")
         lines.append("")
+    for path in args.ablation or []:
+        ab = json.loads(path.read_text())
+        rows = {r["input"]: r["mean"] for r in ab["models"] if r["variant"] == "C" and r["sha256"] == ev["models"]["C"]["sha256"][:12]}
+        if len(rows) == 2:
+            lines += [f"Glare-point ablation (`benchmarks/glare_ablation.py`, {ab['n']} {ab['split']} images of "
+                      f"{Path(ab['dataset']).name}, 64^3 truth): C {rows['as trained']:.4f} with its glare points, "
+                      f"{rows['without glare points']:.4f} with them blanked. **This C model does not use its glare "
+                      "points**; its lead over E is not theirs.", ""]
     lines += ["## Limits", "",
               "Trained on labkit's parametric impact shapes and its geometric-optics renderer only: no DNS shapes, no "
               "real photographs. Expect a domain gap on real frames (the paper's synthetic-to-real caveats apply), and "

@@ -93,6 +93,12 @@ def test_training_learns_and_resumes(tiny_dataset, tmp_path):
     card = json.loads((tmp_path / "run" / "model.json").read_text())
     hist = card["history"]
     assert len(hist) == 3 and hist[-1]["loss"] < hist[0]["loss"]
+    # a C run also logs its validation IoU with the glare points blanked (does it use them?)
+    assert all(0.0 <= h["iou_val_no_glare"] <= 1.0 for h in hist)
+    import h5py
+
+    with h5py.File(tmp_path / "run" / "train_log.h5") as f:
+        assert f["iou_val_no_glare"].shape == (3,)
     assert (tmp_path / "run" / "training.png").exists()
     with pytest.raises(ModelError, match="--resume"):
         train(tiny_dataset, tmp_path / "run", cfg, log=lambda m: None)

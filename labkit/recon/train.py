@@ -79,8 +79,12 @@ def _grid_subset(cfg_dataset: dict, stride: int) -> tuple[np.ndarray, np.ndarray
 
 @torch.no_grad()
 def evaluate_iou(model: PIFu, data: SplitData, view: View, grid_idx: np.ndarray, grid_pts_mm: np.ndarray,
-                 device: torch.device, samples: int, seed: int = 0, batch: int = 4) -> float:
-    """Mean 3D-IoU (occupancy > 0.5) over `samples` samples of a split, on the sub-grid."""
+                 device: torch.device, samples: int, seed: int = 0, batch: int = 4, blank_glare: bool = False) -> float:
+    """Mean 3D-IoU (occupancy > 0.5) over `samples` samples of a split, on the sub-grid.
+
+    blank_glare: zero a C input's red and green channels (the lateral LEDs' glare points) first; a
+    C model whose IoU does not drop then is not using the glare points.
+    """
     model.eval()
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(data), min(samples, len(data)), replace=False)
@@ -89,6 +93,8 @@ def evaluate_iou(model: PIFu, data: SplitData, view: View, grid_idx: np.ndarray,
     for k in range(0, len(pick), batch):
         idx = pick[k:k + batch]
         img = torch.from_numpy(data.inputs[idx].astype(np.float32)).to(device)
+        if blank_glare:
+            img[:, :2] = 0.0
         feats = model.features(img)[-1]
         occ = []
         for s in range(0, len(pts), 65536):
@@ -151,6 +157,8 @@ def _plot(history: list, path: Path) -> None:
     ax[0].set_yscale("log")
     ax[1].plot(ep, [h["iou_train"] for h in history], "o-", label="train")
     ax[1].plot(ep, [h["iou_val"] for h in history], "s-", label="val")
+    if any("iou_val_no_glare" in h for h in history):
+        ax[1].plot(ep, [h.get("iou_val_no_glare", np.nan) for h in history], "s--", label="val, glare points blanked")
     ax[1].set_xlabel("epoch")
     ax[1].set_ylabel("3D-IoU")
     ax[1].legend()
@@ -164,8 +172,8 @@ def _plot(history: list, path: Path) -> None:
 def _write_log(history: list, path: Path) -> None:
     tmp = path.with_name(path.name + ".part")
     with h5py.File(tmp, "w") as f:
-        for key in history[0]:
-            f.create_dataset(key, data=np.array([h[key] for h in history]))
+        for key in dict.fromkeys(k for h in history for k in h):  # a resumed run may add keys
+            f.create_dataset(key, data=np.array([h.get(key, np.nan) for h in history], float))
     os.replace(tmp, path)
 
 
@@ -255,8 +263,13 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
         entry = {"epoch": state["epoch"] + 1, "loss": state["loss_sum"] / max(state["loss_n"], 1),
                  "iou_train": iou_t, "iou_val": iou_v, "lr": opt.param_groups[0]["lr"],
                  "epoch_s": time.time() - t_epoch}
+        glare = ""
+        if cfg.variant == "C":  # is the model using the glare points at all?
+            entry["iou_val_no_glare"] = evaluate_iou(model, val_data, view, grid_idx, grid_pts, device,
+                                                     cfg.eval_samples, cfg.seed, blank_glare=True)
+            glare = f" (without glare points {entry['iou_val_no_glare']:.4f})"
         state["history"].append(entry)
-        log(f"epoch {entry['epoch']}: loss {entry['loss']:.4f}  3D-IoU train {iou_t:.4f}  val {iou_v:.4f}")
+        log(f"epoch {entry['epoch']}: loss {entry['loss']:.4f}  3D-IoU train {iou_t:.4f}  val {iou_v:.4f}{glare}")
         sched.step()
         state["epoch"] += 1
         state["perm"] = None

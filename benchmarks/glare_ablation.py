@@ -1,0 +1,107 @@
+"""Does a C model use the glare points? Its 3D-IoU with and without the lateral lights' channels.
+
+The C input is (red, green, blue, mask): red and green carry the two lateral LEDs' glare points,
+blue the backlight. Zeroing red and green leaves the shadowgraph a C model would see without the
+lateral LEDs. If the IoU does not move, the model reconstructs from the silhouette alone and its
+margin over an E model does not come from the glare points.
+
+IoU here is against the dataset's stored G^3 exact occupancy (voxel centres), per case and time
+window, on `--samples` images of a split spread evenly over it; E models can be listed for
+comparison (they are evaluated once, on their own input).
+
+    python benchmarks/glare_ablation.py --dataset DATASET --model-C F [--model-C F2 ...] [--model-E F]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from labkit.recon.data import load_split
+from labkit.recon.infer import load_model
+
+HERE = Path(__file__).parent
+
+
+def group_of(meta: dict) -> str:
+    pinned = f" aspect {meta['aspect_eq']:g}" if "aspect_eq" in meta else ""
+    phase = "falling" if meta["t_s"] < 0.5e-3 else "spreading" if meta["t_s"] < 5e-3 else "resting"
+    return f"{meta['case']}{pinned} {phase}"
+
+
+def ious(model, data, view, pts, pick, blank_glare: bool) -> list[float]:
+    out = []
+    dev = model.device
+    with torch.no_grad():
+        for i in pick:
+            x = torch.from_numpy(data.inputs[i:i + 1].astype(np.float32)).to(dev)
+            if blank_glare:
+                x[:, :2] = 0.0
+            feats = model.net.features(x)[-1]
+            occ = torch.cat([model.net.query(feats, pts[s:s + 65536][None]) for s in range(0, len(pts), 65536)], 1)
+            pred = (occ[0] > 0.5).cpu().numpy()
+            gt = np.unpackbits(data.grid[i])[: len(pred)].astype(bool)
+            out.append(float((pred & gt).sum() / max((pred | gt).sum(), 1)))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dataset", type=Path, required=True)
+    ap.add_argument("--split", default="test", choices=["train", "val", "test"])
+    ap.add_argument("--samples", type=int, default=160)
+    ap.add_argument("--model-C", dest="model_C", nargs="+", required=True)
+    ap.add_argument("--model-E", dest="model_E", nargs="*", default=[])
+    ap.add_argument("--out", type=Path, default=HERE / "results" / "glare_ablation.json")
+    args = ap.parse_args()
+    from labkit.synth.dataset import grid_points, DatasetConfig
+
+    t0 = time.time()
+    result = {"dataset": str(args.dataset), "split": args.split, "models": []}
+    data = {}
+    for variant in ("C", "E"):
+        if variant == "E" and not args.model_E:
+            continue
+        d, view, man = load_split(args.dataset, args.split, variant)
+        data[variant] = d
+    cfg = DatasetConfig(**man["config"])
+    pts = torch.from_numpy(view.normalise(grid_points(cfg)).astype(np.float32))
+    n = len(data["C"])
+    pick = np.unique(np.linspace(0, n - 1, min(args.samples, n)).astype(int))
+    groups = [group_of(data["C"].meta[i]) for i in pick]
+    rows = []
+    for variant, files in (("C", args.model_C), ("E", args.model_E)):
+        for f in files:
+            m = load_model(f, variant)
+            p = pts.to(m.device)
+            runs = {"as trained": ious(m, data[variant], view, p, pick, False)}
+            if variant == "C":
+                runs["without glare points"] = ious(m, data[variant], view, p, pick, True)
+            for label, v in runs.items():
+                per = {}
+                for g, x in zip(groups, v):
+                    per.setdefault(g, []).append(x)
+                rows.append({"model": Path(f).name, "sha256": m.sha256[:12], "variant": variant, "input": label,
+                             "mean": float(np.mean(v)), "per_group": {g: float(np.mean(x)) for g, x in per.items()}})
+                print(f"{variant} {m.sha256[:10]} {label:22s} 3D-IoU {np.mean(v):.4f}", flush=True)
+    result["models"] = rows
+    result["n"] = len(pick)
+    result["seconds"] = time.time() - t0
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    names = sorted({g for r in rows for g in r["per_group"]})
+    head = ["group"] + [f"{r['variant']} {r['sha256'][:8]} {r['input']}" for r in rows]
+    print("\n| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+    for g in names + ["all"]:
+        cells = [r["per_group"].get(g, float("nan")) if g != "all" else r["mean"] for r in rows]
+        print(f"| {g} | " + " | ".join(f"{c:.4f}" for c in cells) + " |")
+    print(f"\n{len(pick)} {args.split} images of {args.dataset}, {result['seconds']:.0f} s; wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
