@@ -24,6 +24,7 @@ import torch
 
 from labkit.recon.data import load_split
 from labkit.recon.infer import load_model
+from labkit.recon.preprocess import glare_options
 
 HERE = Path(__file__).parent
 
@@ -63,25 +64,30 @@ def main():
 
     t0 = time.time()
     result = {"dataset": str(args.dataset), "split": args.split, "models": []}
-    data = {}
-    for variant in ("C", "E"):
-        if variant == "E" and not args.model_E:
-            continue
-        d, view, man = load_split(args.dataset, args.split, variant)
-        data[variant] = d
+    cache = {}
+
+    def data_for(variant: str, glare: dict):
+        """The split as this model's preprocessing makes it (grown glare points or plain)."""
+        key = (variant, json.dumps(glare, sort_keys=True))
+        if key not in cache:
+            cache[key] = load_split(args.dataset, args.split, variant, glare=glare)
+        return cache[key]
+
+    dC, view, man = data_for("C", {})
     cfg = DatasetConfig(**man["config"])
     pts = torch.from_numpy(view.normalise(grid_points(cfg)).astype(np.float32))
-    n = len(data["C"])
+    n = len(dC)
     pick = np.unique(np.linspace(0, n - 1, min(args.samples, n)).astype(int))
-    groups = [group_of(data["C"].meta[i]) for i in pick]
+    groups = [group_of(dC.meta[i]) for i in pick]
     rows = []
     for variant, files in (("C", args.model_C), ("E", args.model_E)):
         for f in files:
             m = load_model(f, variant)
             p = pts.to(m.device)
-            runs = {"as trained": ious(m, data[variant], view, p, pick, False)}
+            d = data_for(variant, glare_options(m.meta["preprocess"]))[0]
+            runs = {"as trained": ious(m, d, view, p, pick, False)}
             if variant == "C":
-                runs["without glare points"] = ious(m, data[variant], view, p, pick, True)
+                runs["without glare points"] = ious(m, d, view, p, pick, True)
             for label, v in runs.items():
                 per = {}
                 for g, x in zip(groups, v):

@@ -217,3 +217,42 @@ def test_dataset_parts_are_disjoint_and_complete(tmp_path):
     assert before == {s["file"] for s in man["shards"]}
     with pytest.raises(ValueError, match="part"):
         build_dataset(tmp_path, cfg, workers=1, part=(3, 3))
+
+
+def test_glare_channels_are_grown_scaled_and_masked():
+    from labkit.errors import CalibrationError
+    from labkit.recon.preprocess import network_input
+
+    yy, xx = np.mgrid[:32, :32]
+    mask = (yy - 16) ** 2 + (xx - 16) ** 2 <= 100
+    lights = np.zeros((32, 32, 3), np.float32)
+    lights[..., 2] = 0.4
+    lights[16, 16, 0] = 0.3  # one glare pixel in red, one at the mask's edge in green
+    lights[16, 26, 1] = 0.3
+    plain = network_input(lights, mask, "C", gain=1.0)
+    assert (plain[0] > 0).sum() == 1 and plain[0].max() == pytest.approx(0.3)
+    x = network_input(lights, mask, "C", gain=1.0, glare_gain=2.0, glare_dilate_px=2)
+    assert (x[0] > 0).sum() == 13  # a disk of radius 2
+    assert x[0].max() == pytest.approx(0.6)
+    assert not (x[1] * ~mask).any() and 0 < (x[1] > 0).sum() < 13  # cut by the mask
+    np.testing.assert_array_equal(x[2:], plain[2:])  # the shadowgraph and the mask are untouched
+    with pytest.raises(CalibrationError, match="glare_dilate_px"):
+        network_input(lights, mask, "C", gain=1.0, glare_dilate_px=1.5)
+    with pytest.raises(CalibrationError, match="glare_gain"):
+        network_input(lights, mask, "C", gain=1.0, glare_gain=0)
+
+
+def test_glare_options_travel_with_the_model(tiny_dataset, tmp_path):
+    from labkit.recon.preprocess import glare_options
+
+    cfg = TrainConfig(variant="C", epochs=1, milestones=[], batch=4, points_per_sample=128, eval_samples=2,
+                      threads=1, glare_gain=2.0, glare_dilate_px=1)
+    m = infer.load_model(train(tiny_dataset, tmp_path / "g", cfg, log=lambda m: None))
+    assert glare_options(m.meta["preprocess"]) == {"glare_gain": 2.0, "glare_dilate_px": 1}
+    # what the model was trained on is what its options give
+    grown, _, _ = load_split(tiny_dataset, "val", "C", glare=glare_options(m.meta["preprocess"]), limit=3)
+    plain, _, _ = load_split(tiny_dataset, "val", "C", limit=3)
+    assert (grown.inputs[:, :2] > 0).sum() > (plain.inputs[:, :2] > 0).sum()
+    np.testing.assert_array_equal(grown.inputs[:, 2:], plain.inputs[:, 2:])
+    with pytest.raises(ModelError, match="variant C only"):
+        train(tiny_dataset, tmp_path / "e", TrainConfig(**{**cfg.__dict__, "variant": "E"}), log=lambda m: None)

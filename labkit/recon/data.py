@@ -59,14 +59,18 @@ class View:
         return {"fov_mm": self.fov_mm, "z_bottom_mm": self.z_bottom_mm, "size_px": self.size_px}
 
 
-def prepare_counts(counts: np.ndarray, variant: str, view: View, sensor: Sensor | None = None) -> np.ndarray:
-    """Camera counts (S, S, 3) of a view-cropped frame -> network input (C, S, S) float32."""
+def prepare_counts(counts: np.ndarray, variant: str, view: View, sensor: Sensor | None = None,
+                   glare: dict | None = None) -> np.ndarray:
+    """Camera counts (S, S, 3) of a view-cropped frame -> network input (C, S, S) float32.
+
+    `glare`: glare-channel options of `preprocess.network_input` (glare_gain, glare_dilate_px).
+    """
     sensor = sensor or Sensor()
     lights, _ = unmix(counts, sensor.crosstalk, dark=sensor.dark_counts)
     blue = lights[..., 2]
     background = float(np.percentile(blue, 95))
     mask = shadow_mask(blue, background, substrate_row=view.substrate_row)
-    return network_input(lights, mask, variant, gain=sensor.full_scale)
+    return network_input(lights, mask, variant, gain=sensor.full_scale, **(glare or {}))
 
 
 @dataclass
@@ -84,9 +88,12 @@ class SplitData:
 
 
 def load_split(folder: str | Path, split: str, variant: str, limit: int | None = None,
-               progress=None, rotation_stride: int = 1, turn_views: bool = False) -> tuple[SplitData, View, dict]:
+               progress=None, rotation_stride: int = 1, turn_views: bool = False,
+               glare: dict | None = None) -> tuple[SplitData, View, dict]:
     """Read one split ('train', 'val' or 'test') of a dataset folder.
 
+    `glare`: glare-channel options for C inputs (see `prepare_counts`); a model's own are
+    `preprocess.glare_options(model.meta["preprocess"])`.
     `rotation_stride` keeps every n-th view of each time step (n = 2: 20 deg steps of 36 views),
     from the first view, or with `turn_views` from view (time index mod n), so that consecutive
     time steps see the drop from different sides and the split as a whole covers every angle.
@@ -106,7 +113,7 @@ def load_split(folder: str | Path, split: str, variant: str, limit: int | None =
             first = int(f.attrs["time_index"]) % rotation_stride if turn_views else 0
             keep = list(range(first, len(counts), rotation_stride)) or [0]
             for r in keep:
-                inputs.append(prepare_counts(counts[r], variant, view).astype(np.float16))
+                inputs.append(prepare_counts(counts[r], variant, view, glare=glare).astype(np.float16))
                 meta.append({"case": f.attrs["case"], "t_s": float(f.attrs["t_s"]), "rotation_deg": rots[r],
                              "volume_mm3": float(f.attrs["volume_mm3"]), "shard": s["file"],
                              "U0_m_s": float(f.attrs["U0_m_s"]), "alpha_deg": float(f.attrs["alpha_deg"]),

@@ -33,7 +33,7 @@ from ..calib.substrate import SubstrateLine, fit_substrate_line
 from ..io import photron
 from .data import View
 from .infer import LoadedModel, contours, extract_narrow_band, mesh_from_field, network_field, occupancy_iou
-from .preprocess import network_input, shadow_mask, unmix
+from .preprocess import glare_options, network_input, shadow_mask, unmix
 
 
 @dataclass
@@ -190,7 +190,7 @@ def reconstruct_recording(header: str | Path, model: LoadedModel, mm_per_px: flo
         elif (sat & mask).sum() > 0.05 * mask.sum():
             fr.reason = f"{100 * (sat & mask).sum() / mask.sum():.0f} % of the drop is saturated"
         else:
-            x = network_input(lights, mask, model.variant, gain)
+            x = network_input(lights, mask, model.variant, gain, **glare_options(pre))
             field_fn = network_field(model, x)
             res = extract_narrow_band(field_fn, resolution, coarse=min(coarse, resolution))
             mesh = mesh_from_field(res, view)

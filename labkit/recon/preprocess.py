@@ -6,6 +6,11 @@ same kind of input in training and in use.
 Network input channels (float32, (C, S, S)):
 - variant "C" (glare points): unmixed red, green, blue, each multiplied by the mask, then the mask;
 - variant "E" (shadowgraph only): masked blue, then the mask.
+
+A C model may ask for its glare channels (red, green) to be made salient: each glare point, about
+a dozen pixels at a third of full scale in our 128 px views, is grown by a grey dilation of
+`glare_dilate_px` and scaled by `glare_gain`. The options live in the model file's preprocessing
+meta, so real frames are prepared exactly as the model's training images were.
 """
 
 from __future__ import annotations
@@ -67,17 +72,42 @@ def shadow_mask(blue: np.ndarray, background: float, substrate_row: float | None
     return filled
 
 
-def network_input(lights: np.ndarray, mask: np.ndarray, variant: str, gain: float) -> np.ndarray:
-    """Stack the network input (C, H, W) float32 from unmixed light signals and the mask.
+GLARE_KEYS = ("glare_gain", "glare_dilate_px")
 
-    `gain` scales light signals to about [0, 1] (fixed per rig, never per frame).
+
+def glare_options(preprocess: dict | None) -> dict:
+    """The glare-channel options stored in a model's preprocessing meta (none: plain channels)."""
+    pre = preprocess or {}
+    return {k: pre[k] for k in GLARE_KEYS if k in pre}
+
+
+def _disk(radius: int) -> np.ndarray:
+    r = np.arange(-radius, radius + 1)
+    return (r[:, None] ** 2 + r[None, :] ** 2) <= radius * radius
+
+
+def network_input(lights: np.ndarray, mask: np.ndarray, variant: str, gain: float,
+                  glare_gain: float = 1.0, glare_dilate_px: int = 0) -> np.ndarray:
+    """Stack the network input (C, H, W) float32 from unmixed light signals (H, W, 3) and the mask (H, W).
+
+    `gain` scales light signals to about [0, 1] (fixed per rig, never per frame). For variant C,
+    the red and green (glare) channels are then dilated by a disk of radius `glare_dilate_px`
+    pixels, multiplied by `glare_gain`, clipped to 1.5 and masked again.
     """
     if variant not in VARIANT_CHANNELS:
         raise CalibrationError(f"variant {variant!r} is not 'C' or 'E'")
+    if glare_gain <= 0 or int(glare_dilate_px) != glare_dilate_px or glare_dilate_px < 0:
+        raise CalibrationError(f"glare_gain must be > 0 and glare_dilate_px a whole number >= 0, "
+                               f"got {glare_gain} and {glare_dilate_px}")
     m = mask.astype(np.float32)
     norm = np.clip(lights / gain, 0.0, 1.5) * m[..., None]
     if variant == "C":
-        chans = [norm[..., 0], norm[..., 1], norm[..., 2], m]
+        glare = [norm[..., 0], norm[..., 1]]
+        if glare_dilate_px:
+            glare = [ndimage.grey_dilation(g, footprint=_disk(int(glare_dilate_px))) for g in glare]
+        if glare_dilate_px or glare_gain != 1.0:
+            glare = [np.clip(g * glare_gain, 0.0, 1.5) * m for g in glare]
+        chans = [glare[0], glare[1], norm[..., 2], m]
     else:
         chans = [norm[..., 2], m]
     return np.stack(chans, 0).astype(np.float32)

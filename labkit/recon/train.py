@@ -13,7 +13,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import h5py
@@ -39,6 +39,8 @@ class TrainConfig:
     feature_stride: int = 2  # small network only: 2 (the bundled models) or 4 as in PIFu
     rotation_stride: int = 1  # train on every n-th view of a time step
     turn_views: bool = False  # start that stride at view (time index mod n): every angle seen
+    glare_gain: float = 1.0  # C only: scale of the glare channels (preprocess.network_input)
+    glare_dilate_px: int = 0  # C only: grow each glare point by a disk of this radius, px
     seed: int = 0
     eval_samples: int = 48
     eval_grid_stride: int = 2  # IoU on every 2nd cell of the stored 64^3 grid (32^3)
@@ -122,6 +124,13 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _glare(cfg: TrainConfig) -> dict:
+    """The glare options a C run trains with (none for E, and none left at their defaults)."""
+    if cfg.variant != "C" or (cfg.glare_gain == 1.0 and cfg.glare_dilate_px == 0):
+        return {}
+    return {"glare_gain": float(cfg.glare_gain), "glare_dilate_px": int(cfg.glare_dilate_px)}
+
+
 def save_model(model: PIFu, path: Path, view: View, train_cfg: TrainConfig, manifest: dict,
                history: list, extra: dict | None = None) -> str:
     """Write a self-contained model file; returns its SHA-256.
@@ -135,7 +144,7 @@ def save_model(model: PIFu, path: Path, view: View, train_cfg: TrainConfig, mani
         "config": model.cfg.to_dict(), "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "view": view.to_dict(), "variant": model.cfg.variant,
         "preprocess": {"crosstalk": np.asarray(sensor.crosstalk).tolist(), "dark_counts": sensor.dark_counts,
-                       "gain": sensor.full_scale, "bits": sensor.bits},
+                       "gain": sensor.full_scale, "bits": sensor.bits, **_glare(train_cfg)},
         "train_config": asdict(train_cfg), "dataset_config": manifest["config"], "history": history,
         **(extra or {}),
     }
@@ -191,9 +200,12 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
     torch.manual_seed(cfg.seed)
     log(f"loading {dataset} (variant {cfg.variant}) ...")
     t_load = time.time()
+    if cfg.variant != "C" and _glare(replace(cfg, variant="C")):
+        raise ModelError("glare options (--glare-gain, --glare-dilate) are for variant C only")
+    glare = _glare(cfg)
     train_data, view, manifest = load_split(dataset, "train", cfg.variant, rotation_stride=cfg.rotation_stride,
-                                                   turn_views=cfg.turn_views)
-    val_data, _, _ = load_split(dataset, "val", cfg.variant)
+                                            turn_views=cfg.turn_views, glare=glare)
+    val_data, _, _ = load_split(dataset, "val", cfg.variant, glare=glare)
     log(f"  {len(train_data)} train / {len(val_data)} val samples in {time.time() - t_load:.0f} s")
     net_cfg = PIFuConfig.small(cfg.variant, feature_stride=cfg.feature_stride) if cfg.size == "small" else PIFuConfig(
         in_channels=train_data.inputs.shape[1], variant=cfg.variant)
