@@ -7,7 +7,9 @@ margin over an E model does not come from the glare points.
 
 IoU here is against the dataset's stored G^3 exact occupancy (voxel centres), per case and time
 window, on `--samples` images of a split spread evenly over it; E models can be listed for
-comparison (they are evaluated once, on their own input).
+comparison (they are evaluated once, on their own input). Each row also gives the silhouette IoU
+(occupancy projected along the camera axis) and the share of wrong voxels inside both
+silhouettes: errors in depth, which the silhouette cannot show.
 
     python benchmarks/glare_ablation.py --dataset DATASET --model-C F [--model-C F2 ...] [--model-E F]
 """
@@ -35,7 +37,10 @@ def group_of(meta: dict) -> str:
     return f"{meta['case']}{pinned} {phase}"
 
 
-def ious(model, data, view, pts, pick, blank_glare: bool) -> list[float]:
+def ious(model, data, view, pts, pick, blank_glare: bool, grid: int) -> list[tuple[float, float, float]]:
+    """Per image: 3D-IoU; IoU of the silhouettes (occupancy projected along the camera axis y);
+    and the share of wrong voxels that lie inside both silhouettes, i.e. errors in depth that the
+    silhouette cannot show and that only depth cues such as glare points can fix."""
     out = []
     dev = model.device
     with torch.no_grad():
@@ -47,7 +52,12 @@ def ious(model, data, view, pts, pick, blank_glare: bool) -> list[float]:
             occ = torch.cat([model.net.query(feats, pts[s:s + 65536][None]) for s in range(0, len(pts), 65536)], 1)
             pred = (occ[0] > 0.5).cpu().numpy()
             gt = np.unpackbits(data.grid[i])[: len(pred)].astype(bool)
-            out.append(float((pred & gt).sum() / max((pred | gt).sum(), 1)))
+            P, G = pred.reshape(grid, grid, grid), gt.reshape(grid, grid, grid)  # axes x, y (depth), z
+            ps, gs = P.any(1), G.any(1)
+            wrong = P ^ G
+            out.append((float((P & G).sum() / max((P | G).sum(), 1)),
+                        float((ps & gs).sum() / max((ps | gs).sum(), 1)),
+                        float((wrong & (ps & gs)[:, None, :]).sum() / max(wrong.sum(), 1))))
     return out
 
 
@@ -85,16 +95,21 @@ def main():
             m = load_model(f, variant)
             p = pts.to(m.device)
             d = data_for(variant, glare_options(m.meta["preprocess"]))[0]
-            runs = {"as trained": ious(m, d, view, p, pick, False)}
+            runs = {"as trained": ious(m, d, view, p, pick, False, cfg.grid)}
             if variant == "C":
-                runs["without glare points"] = ious(m, d, view, p, pick, True)
-            for label, v in runs.items():
+                runs["without glare points"] = ious(m, d, view, p, pick, True, cfg.grid)
+            for label, trip in runs.items():
+                v = [t[0] for t in trip]
                 per = {}
                 for g, x in zip(groups, v):
                     per.setdefault(g, []).append(x)
                 rows.append({"model": Path(f).name, "sha256": m.sha256[:12], "variant": variant, "input": label,
-                             "mean": float(np.mean(v)), "per_group": {g: float(np.mean(x)) for g, x in per.items()}})
-                print(f"{variant} {m.sha256[:10]} {label:22s} 3D-IoU {np.mean(v):.4f}", flush=True)
+                             "mean": float(np.mean(v)), "per_group": {g: float(np.mean(x)) for g, x in per.items()},
+                             "silhouette_iou": float(np.mean([t[1] for t in trip])),
+                             "depth_error_share": float(np.mean([t[2] for t in trip]))})
+                print(f"{variant} {m.sha256[:10]} {label:22s} 3D-IoU {np.mean(v):.4f}  silhouette IoU "
+                      f"{rows[-1]['silhouette_iou']:.4f}  wrong voxels inside both silhouettes "
+                      f"{100 * rows[-1]['depth_error_share']:.0f} %", flush=True)
     result["models"] = rows
     result["n"] = len(pick)
     result["seconds"] = time.time() - t0
