@@ -281,6 +281,8 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
                    "faster, less accurate on thin lamellae).")
 @click.option("--rotation-stride", default=1, show_default=True, help="Train on every n-th view of a time step.")
 @click.option("--turn-views", is_flag=True, help="Start that stride at view (time index mod n), so every angle is seen.")
+@click.option("--hg-depth", default=2, show_default=True,
+              help="Small network: levels of each hourglass (2 as in PIFu; 4 reaches across the whole drop).")
 @click.option("--glare-gain", default=1.0, show_default=True,
               help="Variant C: multiply the glare (red, green) channels by this.")
 @click.option("--glare-dilate", default=0, show_default=True,
@@ -290,14 +292,14 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
 @click.option("--max-minutes", type=float, help="Stop (resumably) after this long.")
 @click.option("--threads", type=int, help="CPU threads for torch.")
 def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, feature_stride, rotation_stride, turn_views,
-          glare_gain, glare_dilate, seed, resume, max_minutes, threads):
+          hg_depth, glare_gain, glare_dilate, seed, resume, max_minutes, threads):
     """Train a PIFu model on a synthetic DATASET (the paper's schedule by default)."""
     from .recon.train import TrainConfig
     from .recon.train import train as run_training
 
     cfg = TrainConfig(variant=variant, size=size, epochs=epochs,
                       milestones=[int(m) for m in milestones.split(",") if m], lr=lr, batch=batch,
-                      points_per_sample=points, feature_stride=int(feature_stride), rotation_stride=rotation_stride, turn_views=turn_views,
+                      points_per_sample=points, feature_stride=int(feature_stride), hg_depth=hg_depth, rotation_stride=rotation_stride, turn_views=turn_views,
                       glare_gain=glare_gain, glare_dilate_px=glare_dilate, seed=seed, max_minutes=max_minutes, threads=threads)
     run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(m, highlight=False))
 

@@ -188,6 +188,23 @@ def test_feature_stride_two_keeps_half_resolution_maps():
         PIFu(PIFuConfig.small("C", feature_stride=3))
 
 
+def test_deeper_hourglass_has_coarser_innermost_maps():
+    """hg_depth halves the hourglass's coarsest map per level: 128 px input, 64 px maps -> 16 px at
+    PIFu's depth 2, 4 px at depth 4; both keep the 64 px output maps."""
+    from labkit.recon.model import HourGlass
+
+    for depth, coarsest in ((2, 16), (4, 4)):
+        m = PIFu(PIFuConfig.small("C", hg_depth=depth)).eval()
+        inner = m.filter.hgs[0][0]
+        while isinstance(inner.low2, HourGlass):
+            inner = inner.low2
+        seen = []
+        inner.low2.register_forward_hook(lambda mod, inp, out: seen.append(out.shape[-1]))
+        with torch.no_grad():
+            f = m.features(torch.rand(1, 4, 128, 128))
+        assert seen == [coarsest] and f[-1].shape[-2:] == (64, 64)
+
+
 def test_flush_denormals_is_switched_on_by_loading_a_model():
     torch.set_flush_denormal(False)
     tiny = torch.tensor([1e-39], dtype=torch.float32)

@@ -38,11 +38,14 @@ class PIFuConfig:
     feature_stride: int = 4
 
     @classmethod
-    def small(cls, variant: str = "C", in_channels: int | None = None, feature_stride: int = 2) -> "PIFuConfig":
+    def small(cls, variant: str = "C", in_channels: int | None = None, feature_stride: int = 2,
+              hg_depth: int = 2) -> "PIFuConfig":
         """The CPU-friendly variant bundled with labkit: 2 stacks x 64 channels, MLP [65, 256, 128, 64, 1],
-        feature maps at 1/2 of the input."""
+        feature maps at 1/2 of the input. Each extra level of `hg_depth` halves the hourglass's
+        coarsest map (2: 1/8 of the input, 16 px for 128 px images; 4: 4 px, a receptive field
+        over the whole drop)."""
         return cls(in_channels=in_channels or (4 if variant == "C" else 2), stem_channels=32,
-                   hg_channels=64, stacks=2, hg_depth=2, mlp=[65, 256, 128, 64, 1], norm_groups=8,
+                   hg_channels=64, stacks=2, hg_depth=hg_depth, mlp=[65, 256, 128, 64, 1], norm_groups=8,
                    variant=variant, feature_stride=feature_stride)
 
     def to_dict(self) -> dict:

@@ -1,0 +1,131 @@
+"""Can a model tell a view at +phi from the view at -phi? The test the glare points are there for.
+
+An orthographic camera sees the same silhouette of a shape and of its mirror image in depth. On the
+grooved substrates the views of one time step at rotations +phi and -phi are such a pair: their
+silhouettes agree to an IoU of 0.99 and more, but the drops differ (3D-IoU 0.83-0.90 between the
+two at phi = 20-60 deg), and only depth cues such as the lateral LEDs' glare points (several pixels
+apart between the two views) can tell them apart. A model that reads those cues matches its own
+view's ground truth better than the mirror view's; one that reconstructs from the silhouette
+hedges between the two and scores about the same on both.
+
+Per model: mean 3D-IoU of its prediction for view a against a's ground truth ("own") and against
+the mirror view b's ("mirror"), and their difference ("discrimination"); for C models also with
+the glare channels blanked. Pairs: every test time step of the grooved cases, phi in --angles.
+
+    python benchmarks/mirror_views.py --dataset DATASET --model-C F [F2 ...] --model-E F [...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from labkit.recon.data import View, prepare_counts
+from labkit.recon.infer import load_model
+from labkit.recon.preprocess import glare_options
+from labkit.synth.dataset import DatasetConfig, grid_points, load_manifest
+
+HERE = Path(__file__).parent
+
+
+def mirror_pairs(dataset: Path, split: str, angles: list[int]) -> list[dict]:
+    """Raw counts and exact occupancy of the +phi / -phi views of each grooved time step."""
+    man = load_manifest(dataset)
+    pairs = []
+    for s in man["shards"]:
+        if s["split"] != split or not (dataset / s["file"]).exists():
+            continue
+        with h5py.File(dataset / s["file"], "r") as f:
+            if f.attrs["case"] == "flat":
+                continue
+            rots = [round(r) % 360 for r in json.loads(f.attrs["rotations_deg"])]
+            for phi in angles:
+                if phi not in rots or (360 - phi) % 360 not in rots:
+                    continue
+                i, j = rots.index(phi), rots.index((360 - phi) % 360)
+                pairs.append({"case": str(f.attrs["case"]), "t_s": float(f.attrs["t_s"]), "phi": phi,
+                              "counts": {v: (f[f"counts_{v}"][i], f[f"counts_{v}"][j]) for v in ("C", "E")},
+                              "grid": (f["grid"][i], f["grid"][j])})
+    return pairs
+
+
+def predict(model, x: np.ndarray, pts: torch.Tensor) -> np.ndarray:
+    with torch.no_grad():
+        img = torch.from_numpy(x[None].astype(np.float32)).to(model.device)
+        feats = model.net.features(img)[-1]
+        occ = torch.cat([model.net.query(feats, pts[s:s + 65536][None]) for s in range(0, len(pts), 65536)], 1)
+    return (occ[0] > 0.5).cpu().numpy()
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def score(model, variant: str, pairs: list[dict], view: View, pts: torch.Tensor, n: int, blank: bool) -> dict:
+    own, mirror, gt_pair = [], [], []
+    glare = glare_options(model.meta["preprocess"])
+    for p in pairs:
+        for a, b in ((0, 1), (1, 0)):
+            x = prepare_counts(p["counts"][variant][a], variant, view, glare=glare)
+            if blank:
+                x[:2] = 0.0
+            pred = predict(model, x, pts)
+            ga, gb = (np.unpackbits(p["grid"][k])[:n].astype(bool) for k in (a, b))
+            own.append(iou(pred, ga))
+            mirror.append(iou(pred, gb))
+            gt_pair.append(iou(ga, gb))
+    own, mirror = np.array(own), np.array(mirror)
+    return {"own": float(own.mean()), "mirror": float(mirror.mean()), "discrimination": float((own - mirror).mean()),
+            "prefers_own": float((own > mirror).mean()), "gt_pair_iou": float(np.mean(gt_pair)), "n_views": len(own)}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--dataset", type=Path, required=True)
+    ap.add_argument("--split", default="test", choices=["train", "val", "test"])
+    ap.add_argument("--angles", default="20,40,60", help="phi, deg, comma-separated (views +phi and -phi)")
+    ap.add_argument("--model-C", dest="model_C", nargs="*", default=[])
+    ap.add_argument("--model-E", dest="model_E", nargs="*", default=[])
+    ap.add_argument("--out", type=Path, default=HERE / "results" / "mirror_views.json")
+    args = ap.parse_args()
+    t0 = time.time()
+    man = load_manifest(args.dataset)
+    cfg = DatasetConfig(**man["config"])
+    view = View(cfg.fov_mm, cfg.z_bottom_mm, cfg.size_px)
+    pts = torch.from_numpy(view.normalise(grid_points(cfg)).astype(np.float32))
+    pairs = mirror_pairs(args.dataset, args.split, [int(a) for a in args.angles.split(",")])
+    if not pairs:
+        raise SystemExit(f"{args.dataset}: no grooved {args.split} time steps with views at +-({args.angles}) deg")
+    rows = []
+    for variant, files in (("C", args.model_C), ("E", args.model_E)):
+        for f in files:
+            m = load_model(f, variant)
+            for blank in ((False, True) if variant == "C" else (False,)):
+                r = score(m, variant, pairs, view, pts.to(m.device), cfg.grid ** 3, blank)
+                r.update(model=Path(f).name, sha256=m.sha256[:12], variant=variant,
+                         input="without glare points" if blank else "as trained")
+                rows.append(r)
+                print(f"{variant} {r['sha256'][:10]} {r['input']:21s} own {r['own']:.4f}  mirror {r['mirror']:.4f}  "
+                      f"discrimination {r['discrimination']:+.4f}  prefers own {100 * r['prefers_own']:.0f} %",
+                      flush=True)
+    result = {"dataset": str(args.dataset), "split": args.split, "angles_deg": args.angles, "pairs": len(pairs),
+              "gt_pair_iou": rows[0]["gt_pair_iou"] if rows else None, "models": rows,
+              "seconds": time.time() - t0}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    print(f"\n| model | input | own | mirror | discrimination | prefers own |\n|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['variant']} {r['sha256'][:8]} | {r['input']} | {r['own']:.4f} | {r['mirror']:.4f} | "
+              f"{r['discrimination']:+.4f} | {100 * r['prefers_own']:.0f} % |")
+    print(f"\n{len(pairs)} pairs ({2 * len(pairs)} views) of {args.dataset} {args.split}; ground-truth 3D-IoU between "
+          f"the two views of a pair {result['gt_pair_iou']:.3f}; {result['seconds']:.0f} s; wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
