@@ -12,7 +12,12 @@ Per model: mean 3D-IoU of its prediction for view a against a's ground truth ("o
 the mirror view b's ("mirror"), and their difference ("discrimination"); for C models also with
 the glare channels blanked. Pairs: every test time step of the grooved cases, phi in --angles.
 
-    python benchmarks/mirror_views.py --dataset DATASET --model-C F [F2 ...] --model-E F [...]
+With --probe, the data side first: a small CNN (four strided convolutions, global pooling) is
+trained on the train split to tell from one input which way the drop is turned (the sign of
+sin 2 phi), for the C input, the C input with the glare channels blanked and the E input, and its
+accuracy on the test split printed: how much of the answer each input holds.
+
+    python benchmarks/mirror_views.py --dataset DATASET --model-C F [F2 ...] --model-E F [...] [--probe]
 """
 
 from __future__ import annotations
@@ -85,6 +90,45 @@ def score(model, variant: str, pairs: list[dict], view: View, pts: torch.Tensor,
             "prefers_own": float((own > mirror).mean()), "gt_pair_iou": float(np.mean(gt_pair)), "n_views": len(own)}
 
 
+def turn_probe(dataset: Path, epochs: int = 15, seed: int = 0) -> dict:
+    """Test accuracy of a small CNN telling sign(sin 2 phi) per input kind (see module docstring)."""
+    import torch.nn as nn
+
+    from labkit.recon.data import load_split
+
+    def views(split: str, variant: str, blank: bool):
+        d, _, _ = load_split(dataset, split, variant, rotation_stride=2 if split == "train" else 1)
+        keep = [i for i, m in enumerate(d.meta)
+                if m["case"] != "flat" and round(m["rotation_deg"]) % 90 and m["t_s"] > 0.5e-3]
+        x = torch.from_numpy(d.inputs[keep].astype(np.float32))
+        if blank:
+            x[:, :2] = 0.0
+        y = torch.tensor([float(np.sin(np.radians(2 * d.meta[i]["rotation_deg"])) > 0) for i in keep])
+        return x, y
+
+    out = {}
+    for label, variant, blank in (("C", "C", False), ("C, glare blanked", "C", True), ("E", "E", False)):
+        torch.manual_seed(seed)
+        (xt, yt), (xe, ye) = views("train", variant, blank), views("test", variant, blank)
+        net = nn.Sequential(nn.Conv2d(xt.shape[1], 16, 5, 2, 2), nn.ReLU(), nn.Conv2d(16, 32, 3, 2, 1), nn.ReLU(),
+                            nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(), nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(),
+                            nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(64, 1))
+        opt = torch.optim.Adam(net.parameters(), 1e-3)
+        for _ in range(epochs):
+            perm = torch.randperm(len(xt))
+            for k in range(0, len(xt), 32):
+                i = perm[k:k + 32]
+                loss = nn.functional.binary_cross_entropy_with_logits(net(xt[i])[:, 0], yt[i])
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+        with torch.no_grad():
+            out[label] = float(((net(xe)[:, 0] > 0).float() == ye).float().mean())
+        print(f"turn probe, {label:17s} input: test accuracy {out[label]:.3f} ({len(xt)} train / {len(xe)} test "
+              "views)", flush=True)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", type=Path, required=True)
@@ -93,8 +137,10 @@ def main():
     ap.add_argument("--model-C", dest="model_C", nargs="*", default=[])
     ap.add_argument("--model-E", dest="model_E", nargs="*", default=[])
     ap.add_argument("--out", type=Path, default=HERE / "results" / "mirror_views.json")
+    ap.add_argument("--probe", action="store_true", help="first train the small CNN that tells the turn")
     args = ap.parse_args()
     t0 = time.time()
+    probe = turn_probe(args.dataset) if args.probe else None
     man = load_manifest(args.dataset)
     cfg = DatasetConfig(**man["config"])
     view = View(cfg.fov_mm, cfg.z_bottom_mm, cfg.size_px)
@@ -115,7 +161,7 @@ def main():
                       f"discrimination {r['discrimination']:+.4f}  prefers own {100 * r['prefers_own']:.0f} %",
                       flush=True)
     result = {"dataset": str(args.dataset), "split": args.split, "angles_deg": args.angles, "pairs": len(pairs),
-              "gt_pair_iou": rows[0]["gt_pair_iou"] if rows else None, "models": rows,
+              "gt_pair_iou": rows[0]["gt_pair_iou"] if rows else None, "models": rows, "turn_probe_accuracy": probe,
               "seconds": time.time() - t0}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
@@ -124,7 +170,7 @@ def main():
         print(f"| {r['variant']} {r['sha256'][:8]} | {r['input']} | {r['own']:.4f} | {r['mirror']:.4f} | "
               f"{r['discrimination']:+.4f} | {100 * r['prefers_own']:.0f} % |")
     print(f"\n{len(pairs)} pairs ({2 * len(pairs)} views) of {args.dataset} {args.split}; ground-truth 3D-IoU between "
-          f"the two views of a pair {result['gt_pair_iou']:.3f}; {result['seconds']:.0f} s; wrote {args.out}")
+          f"the two views of a pair {result['gt_pair_iou'] or float('nan'):.3f}; {result['seconds']:.0f} s; wrote {args.out}")
 
 
 if __name__ == "__main__":
