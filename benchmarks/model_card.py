@@ -25,6 +25,7 @@ def main():
     ap.add_argument("--extra", type=Path, help="a markdown file appended to the card (experiments, caveats)")
     ap.add_argument("--cases", help="the cases file the dataset was built with (--cases of labkit synth dataset)")
     ap.add_argument("--ablation", nargs="*", type=Path, help="glare_ablation.py JSON files to quote")
+    ap.add_argument("--mirror", nargs="*", type=Path, help="mirror_views.py JSON files to quote")
     args = ap.parse_args()
     ev = json.loads(args.eval.read_text())
     from labkit.synth.dataset import load_manifest
@@ -37,13 +38,13 @@ def main():
     for run in args.runs:
         card = json.loads((run / "model.json").read_text())
         obj = torch.load(run / "model.pt", map_location="cpu", weights_only=False)
-        cfg, tc = obj["config"], card["train_config"]
+        cfg, tc, pre = obj["config"], card["train_config"], obj["preprocess"]
         v = tc["variant"]
         h = card["history"][-1]
         lines += [f"## Variant {v}", "",
-                  f"- network: {cfg['stacks']} hourglass stacks x {cfg['hg_channels']} channels (stem {cfg['stem_channels']}), "
-                  f"MLP {cfg['mlp']}, {cfg['in_channels']} input channels, feature maps at 1/{cfg.get('feature_stride', 4)} "
-                  "of the input, "
+                  f"- network: {cfg['stacks']} hourglass stacks x {cfg['hg_channels']} channels (stem {cfg['stem_channels']}, "
+                  f"hourglass depth {cfg.get('hg_depth', 2)}), MLP {cfg['mlp']}, {cfg['in_channels']} input channels, "
+                  f"feature maps at 1/{cfg.get('feature_stride', 4)} of the input, "
                   f"{sum(t.numel() for t in obj['state_dict'].values()) / 1e6:.2f} M parameters",
                   f"- view: {obj['view']['fov_mm']} mm square, bottom {obj['view']['z_bottom_mm']} mm below the substrate, "
                   f"{obj['view']['size_px']} px",
@@ -54,11 +55,16 @@ def main():
                   "(2 shared cores, 1 torch thread, the other variant training alongside)",
                   f"- last epoch: loss {h['loss']:.4f}, 3D-IoU train {h['iou_train']:.4f}, val {h['iou_val']:.4f} "
                   "(32^3 grid, 48 samples)",
+                  *([f"- glare channels: each glare point grown by a disk of {pre['glare_dilate_px']} px and scaled "
+                     f"x{pre['glare_gain']:g} (`preprocess.network_input`; stored in the model, applied to real frames "
+                     "alike)"] if "glare_gain" in pre else []),
                   f"- sha256: `{card['sha256']}`",
                   f"- command: `labkit train runs/{dname} --variant {v} --out runs/train_{v} --threads 1 "
                   f"--epochs {tc['epochs']} --milestones {','.join(str(m) for m in tc['milestones'])} "
                   f"--points {tc['points_per_sample']} --rotation-stride {tc['rotation_stride']}"
                   + f" --feature-stride {tc.get('feature_stride', 4)}"
+                  + (f" --hg-depth {tc['hg_depth']}" if tc.get("hg_depth", 2) != 2 else "")
+                  + (f" --glare-gain {tc['glare_gain']:g} --glare-dilate {tc['glare_dilate_px']}" if "glare_gain" in pre else "")
                   + (" --turn-views" if tc.get("turn_views") else "") + f" --max-minutes {tc.get('max_minutes') or 85:g}`",
                   ""]
     cases = ", ".join(f"{c['case']} {c['U0_m_s']} m/s"
@@ -112,10 +118,28 @@ def main():
         ab = json.loads(path.read_text())
         rows = {r["input"]: r["mean"] for r in ab["models"] if r["variant"] == "C" and r["sha256"] == ev["models"]["C"]["sha256"][:12]}
         if len(rows) == 2:
+            gap = rows["as trained"] - rows["without glare points"]
+            verdict = ("**This C model does not use its glare points**; its lead over E is not theirs." if gap < 0.002
+                       else f"Blanking them costs it {gap:.4f}: this C model uses its glare points.")
             lines += [f"Glare-point ablation (`benchmarks/glare_ablation.py`, {ab['n']} {ab['split']} images of "
                       f"{Path(ab['dataset']).name}, 64^3 truth): C {rows['as trained']:.4f} with its glare points, "
-                      f"{rows['without glare points']:.4f} with them blanked. **This C model does not use its glare "
-                      "points**; its lead over E is not theirs.", ""]
+                      f"{rows['without glare points']:.4f} with them blanked. {verdict}", ""]
+    for path in args.mirror or []:
+        mv = json.loads(path.read_text())
+        rows = [r for r in mv["models"] if r["sha256"] in (ev["models"]["C"]["sha256"][:12], ev["models"]["E"]["sha256"][:12])]
+        if rows:
+            lines += [f"Mirror views (`benchmarks/mirror_views.py`, {mv['pairs']} pairs of {mv['split']} views at +-phi, "
+                      f"phi = {mv['angles_deg']} deg, of {Path(mv['dataset']).name}: the same silhouette, 3D-IoU "
+                      f"{mv['gt_pair_iou']:.3f} between the two drops). A model that tells the two apart scores higher "
+                      "against its own view's truth than against the mirror view's:", "",
+                      "| model | input | own | mirror | discrimination |", "|---|---|---|---|---|"]
+            lines += [f"| {r['variant']} | {r['input']} | {r['own']:.4f} | {r['mirror']:.4f} | {r['discrimination']:+.4f} |"
+                      for r in rows]
+            if mv.get("turn_probe_accuracy"):
+                lines += ["", "A small CNN trained to tell which way the drop is turned from one input reaches on the "
+                          "test views: " + ", ".join(f"{k} {v:.3f}" for k, v in mv["turn_probe_accuracy"].items())
+                          + " (chance 0.5)."]
+            lines.append("")
     lines += ["## Limits", "",
               "Trained on labkit's parametric impact shapes and its geometric-optics renderer only: no DNS shapes, no "
               "real photographs. Expect a domain gap on real frames (the paper's synthetic-to-real caveats apply), and "
