@@ -188,6 +188,29 @@ def test_feature_stride_two_keeps_half_resolution_maps():
         PIFu(PIFuConfig.small("C", feature_stride=3))
 
 
+def test_global_code_reaches_every_query():
+    """With global_channels, a change far from a query point changes its occupancy through the
+    image-wide code even where the pixel-aligned features do not differ; old configs load without it."""
+    torch.manual_seed(0)
+    cfg = PIFuConfig.small("C", global_channels=8)
+    assert cfg.mlp[0] == 64 + 1 + 8
+    m = PIFu(cfg).eval()
+    feats = m.features(torch.rand(1, 4, 64, 64))[-1]
+    pts = torch.zeros(1, 5, 3)
+    far = feats.clone()
+    far[..., :4, :4] += 1.0  # a corner far from the query pixel (the centre)
+    with torch.no_grad():
+        assert not torch.allclose(m.query(feats, pts), m.query(far, pts))
+    plain = PIFu(PIFuConfig.small("C")).eval()
+    with torch.no_grad():
+        assert torch.allclose(plain.query(feats, pts), plain.query(far, pts))
+    old = PIFuConfig.small("C").to_dict()
+    del old["global_channels"]  # model files written before the option
+    assert PIFu(PIFuConfig(**old)).global_code is None
+    with pytest.raises(ValueError, match="global_channels"):
+        PIFu(PIFuConfig(**{**cfg.to_dict(), "mlp": [65, 256, 1]}))
+
+
 def test_deeper_hourglass_has_coarser_innermost_maps():
     """hg_depth halves the hourglass's coarsest map per level: 128 px input, 64 px maps -> 16 px at
     PIFu's depth 2, 4 px at depth 4; both keep the 64 px output maps."""
@@ -263,9 +286,10 @@ def test_glare_options_travel_with_the_model(tiny_dataset, tmp_path):
     from labkit.recon.preprocess import glare_options
 
     cfg = TrainConfig(variant="C", epochs=1, milestones=[], batch=4, points_per_sample=128, eval_samples=2,
-                      threads=1, glare_gain=2.0, glare_dilate_px=1)
+                      threads=1, glare_gain=2.0, glare_dilate_px=1, hg_depth=3, global_channels=4)
     m = infer.load_model(train(tiny_dataset, tmp_path / "g", cfg, log=lambda m: None))
     assert glare_options(m.meta["preprocess"]) == {"glare_gain": 2.0, "glare_dilate_px": 1}
+    assert (m.net.cfg.hg_depth, m.net.cfg.global_channels) == (3, 4)  # the network options load back too
     # what the model was trained on is what its options give
     grown, _, _ = load_split(tiny_dataset, "val", "C", glare=glare_options(m.meta["preprocess"]), limit=3)
     plain, _, _ = load_split(tiny_dataset, "val", "C", limit=3)

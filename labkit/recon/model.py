@@ -36,17 +36,22 @@ class PIFuConfig:
     # images; our 128 px inputs at 4 give 32 px maps (150 um cells for a 4.8 mm view), coarse for
     # a spreading lamella, so the small variant may drop the stem's pool (2: 64 px maps).
     feature_stride: int = 4
+    # Optional (not in PIFu): a global code of this many channels, the stack's feature map
+    # averaged over the image and passed through a linear layer, appended to every query's MLP
+    # input, so that the MLP can know image-wide facts such as which way the drop is turned
+    # (the +phi / -phi views share one silhouette; see benchmarks/mirror_views.py). 0: off.
+    global_channels: int = 0
 
     @classmethod
     def small(cls, variant: str = "C", in_channels: int | None = None, feature_stride: int = 2,
-              hg_depth: int = 2) -> "PIFuConfig":
+              hg_depth: int = 2, global_channels: int = 0) -> "PIFuConfig":
         """The CPU-friendly variant bundled with labkit: 2 stacks x 64 channels, MLP [65, 256, 128, 64, 1],
         feature maps at 1/2 of the input. Each extra level of `hg_depth` halves the hourglass's
         coarsest map (2: 1/8 of the input, 16 px for 128 px images; 4: 4 px, a receptive field
         over the whole drop)."""
         return cls(in_channels=in_channels or (4 if variant == "C" else 2), stem_channels=32,
-                   hg_channels=64, stacks=2, hg_depth=hg_depth, mlp=[65, 256, 128, 64, 1], norm_groups=8,
-                   variant=variant, feature_stride=feature_stride)
+                   hg_channels=64, stacks=2, hg_depth=hg_depth, mlp=[65 + global_channels, 256, 128, 64, 1],
+                   norm_groups=8, variant=variant, feature_stride=feature_stride, global_channels=global_channels)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -154,11 +159,14 @@ class PIFu(nn.Module):
 
     def __init__(self, cfg: PIFuConfig):
         super().__init__()
-        if cfg.mlp[0] != cfg.hg_channels + 1:
-            raise ValueError(f"MLP input {cfg.mlp[0]} must be hg_channels + 1 = {cfg.hg_channels + 1}")
+        want = cfg.hg_channels + 1 + cfg.global_channels
+        if cfg.mlp[0] != want:
+            raise ValueError(f"MLP input {cfg.mlp[0]} must be hg_channels + 1 + global_channels = {want}")
         self.cfg = cfg
         self.filter = HGFilter(cfg)
         self.mlp = SurfaceMLP(cfg.mlp)
+        self.global_code = (nn.Sequential(nn.Linear(cfg.hg_channels, cfg.global_channels), nn.ReLU())
+                            if cfg.global_channels else None)
 
     def features(self, images: torch.Tensor) -> list[torch.Tensor]:
         """Run the image filter once: (B, C, H, W) -> per-stack feature maps."""
@@ -169,7 +177,11 @@ class PIFu(nn.Module):
         grid = torch.stack([points[..., 0], -points[..., 2]], -1).unsqueeze(2)  # (B, P, 1, 2)
         sampled = F.grid_sample(feats, grid, mode="bilinear", align_corners=True).squeeze(-1)  # (B, C, P)
         z = points[..., 1].unsqueeze(1)  # depth channel, scaled like xy
-        return self.mlp(torch.cat([sampled, z], 1)).squeeze(1)
+        parts = [sampled, z]
+        if self.global_code is not None:
+            code = self.global_code(feats.mean((2, 3)))  # (B, G)
+            parts.append(code.unsqueeze(-1).expand(-1, -1, sampled.shape[-1]))
+        return self.mlp(torch.cat(parts, 1)).squeeze(1)
 
     def forward(self, images: torch.Tensor, points: torch.Tensor, all_stacks: bool = True) -> list[torch.Tensor]:
         """Occupancy predictions of every stack (training) or of the last one only."""

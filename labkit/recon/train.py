@@ -38,6 +38,7 @@ class TrainConfig:
     points_per_sample: int = 2048
     feature_stride: int = 2  # small network only: 2 (the bundled models) or 4 as in PIFu
     hg_depth: int = 2  # small network only: levels of each hourglass (PIFu's 2)
+    global_channels: int = 0  # small network only: image-wide code appended to each query (model.PIFuConfig)
     rotation_stride: int = 1  # train on every n-th view of a time step
     turn_views: bool = False  # start that stride at view (time index mod n): every angle seen
     glare_gain: float = 1.0  # C only: scale of the glare channels (preprocess.network_input)
@@ -209,7 +210,8 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
     val_data, _, _ = load_split(dataset, "val", cfg.variant, glare=glare)
     log(f"  {len(train_data)} train / {len(val_data)} val samples in {time.time() - t_load:.0f} s")
     net_cfg = PIFuConfig.small(cfg.variant, feature_stride=cfg.feature_stride,
-                                                             hg_depth=cfg.hg_depth) if cfg.size == "small" else PIFuConfig(
+                                                             hg_depth=cfg.hg_depth,
+                                                             global_channels=cfg.global_channels) if cfg.size == "small" else PIFuConfig(
         in_channels=train_data.inputs.shape[1], variant=cfg.variant)
     model = PIFu(net_cfg).to(device)
     opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
