@@ -10,7 +10,8 @@ hedges between the two and scores about the same on both.
 
 Per model: mean 3D-IoU of its prediction for view a against a's ground truth ("own") and against
 the mirror view b's ("mirror"), and their difference ("discrimination"); for C models also with
-the glare channels blanked. Pairs: every test time step of the grooved cases, phi in --angles.
+the glare channels blanked; and how symmetric front to back its drops are ("symmetry", 3D-IoU of
+a prediction with its mirror image in depth; the true drops score the ground-truth pair IoU). Pairs: every test time step of the grooved cases, phi in --angles.
 
 With --probe, the data side first: a small CNN (four strided convolutions, global pooling) is
 trained on the train split to tell from one input which way the drop is turned (the sign of
@@ -73,7 +74,10 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def score(model, variant: str, pairs: list[dict], view: View, pts: torch.Tensor, n: int, blank: bool) -> dict:
-    own, mirror, gt_pair = [], [], []
+    """`symmetry`: 3D-IoU of each prediction with its own mirror image in depth (1: a drop
+    symmetric front to back, the hedge between the two views)."""
+    own, mirror, gt_pair, sym = [], [], [], []
+    g = round(n ** (1 / 3))
     glare = glare_options(model.meta["preprocess"])
     for p in pairs:
         for a, b in ((0, 1), (1, 0)):
@@ -85,9 +89,12 @@ def score(model, variant: str, pairs: list[dict], view: View, pts: torch.Tensor,
             own.append(iou(pred, ga))
             mirror.append(iou(pred, gb))
             gt_pair.append(iou(ga, gb))
+            P = pred.reshape(g, g, g)  # axes x, y (depth, symmetric about the axis), z
+            sym.append(iou(P, P[:, ::-1]))
     own, mirror = np.array(own), np.array(mirror)
     return {"own": float(own.mean()), "mirror": float(mirror.mean()), "discrimination": float((own - mirror).mean()),
-            "prefers_own": float((own > mirror).mean()), "gt_pair_iou": float(np.mean(gt_pair)), "n_views": len(own)}
+            "prefers_own": float((own > mirror).mean()), "gt_pair_iou": float(np.mean(gt_pair)),
+            "symmetry": float(np.mean(sym)), "n_views": len(own)}
 
 
 def turn_probe(dataset: Path, epochs: int = 15, seed: int = 0) -> dict:
@@ -158,17 +165,18 @@ def main():
                          input="without glare points" if blank else "as trained")
                 rows.append(r)
                 print(f"{variant} {r['sha256'][:10]} {r['input']:21s} own {r['own']:.4f}  mirror {r['mirror']:.4f}  "
-                      f"discrimination {r['discrimination']:+.4f}  prefers own {100 * r['prefers_own']:.0f} %",
+                      f"discrimination {r['discrimination']:+.4f}  prefers own {100 * r['prefers_own']:.0f} %  "
+                      f"front-back symmetry {r['symmetry']:.4f}",
                       flush=True)
     result = {"dataset": str(args.dataset), "split": args.split, "angles_deg": args.angles, "pairs": len(pairs),
               "gt_pair_iou": rows[0]["gt_pair_iou"] if rows else None, "models": rows, "turn_probe_accuracy": probe,
               "seconds": time.time() - t0}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
-    print(f"\n| model | input | own | mirror | discrimination | prefers own |\n|---|---|---|---|---|---|")
+    print(f"\n| model | input | own | mirror | discrimination | prefers own | symmetry |\n|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['variant']} {r['sha256'][:8]} | {r['input']} | {r['own']:.4f} | {r['mirror']:.4f} | "
-              f"{r['discrimination']:+.4f} | {100 * r['prefers_own']:.0f} % |")
+              f"{r['discrimination']:+.4f} | {100 * r['prefers_own']:.0f} % | {r['symmetry']:.4f} |")
     print(f"\n{len(pairs)} pairs ({2 * len(pairs)} views) of {args.dataset} {args.split}; ground-truth 3D-IoU between "
           f"the two views of a pair {result['gt_pair_iou'] or float('nan'):.3f}; {result['seconds']:.0f} s; wrote {args.out}")
 
