@@ -211,6 +211,24 @@ def test_global_code_reaches_every_query():
         PIFu(PIFuConfig(**{**cfg.to_dict(), "mlp": [65, 256, 1]}))
 
 
+def test_footprint_axes_give_the_long_axis_and_the_turn():
+    from labkit.recon.train import footprint_axes
+
+    g = 16
+    c = np.arange(g) - (g - 1) / 2
+    X, Y, Z = np.meshgrid(c, c, c, indexing="ij")
+
+    def drop(theta_deg):  # an elliptic footprint, long axis at theta from the image's x axis
+        t = np.radians(theta_deg)
+        u, v = X * np.cos(t) + Y * np.sin(t), -X * np.sin(t) + Y * np.cos(t)
+        return np.packbits(((u / 6) ** 2 + (v / 3) ** 2 <= 1) & (Z < 0))
+
+    ax = footprint_axes(np.stack([drop(0), drop(90), drop(45), drop(-45), drop(30) * 0]), g)
+    assert ax[0, 0] > 0.3 and abs(ax[0, 1]) < 1e-6 and ax[1, 0] < -0.3
+    assert ax[2, 1] > 0.3 and ax[3, 1] < -0.3 and abs(ax[2, 0]) < 0.1  # +45 and -45: the turn's sign
+    np.testing.assert_array_equal(ax[4], 0.0)  # an empty grid: no axis
+
+
 def test_deeper_hourglass_has_coarser_innermost_maps():
     """hg_depth halves the hourglass's coarsest map per level: 128 px input, 64 px maps -> 16 px at
     PIFu's depth 2, 4 px at depth 4; both keep the 64 px output maps."""
@@ -286,10 +304,10 @@ def test_glare_options_travel_with_the_model(tiny_dataset, tmp_path):
     from labkit.recon.preprocess import glare_options
 
     cfg = TrainConfig(variant="C", epochs=1, milestones=[], batch=4, points_per_sample=128, eval_samples=2,
-                      threads=1, glare_gain=2.0, glare_dilate_px=1, hg_depth=3, global_channels=4)
+                      threads=1, glare_gain=2.0, glare_dilate_px=1, hg_depth=3, global_channels=4, turn_weight=1.0)
     m = infer.load_model(train(tiny_dataset, tmp_path / "g", cfg, log=lambda m: None))
     assert glare_options(m.meta["preprocess"]) == {"glare_gain": 2.0, "glare_dilate_px": 1}
-    assert (m.net.cfg.hg_depth, m.net.cfg.global_channels) == (3, 4)  # the network options load back too
+    assert (m.net.cfg.hg_depth, m.net.cfg.global_channels, m.net.cfg.turn_head) == (3, 4, True)  # and load back
     # what the model was trained on is what its options give
     grown, _, _ = load_split(tiny_dataset, "val", "C", glare=glare_options(m.meta["preprocess"]), limit=3)
     plain, _, _ = load_split(tiny_dataset, "val", "C", limit=3)

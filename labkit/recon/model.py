@@ -41,17 +41,21 @@ class PIFuConfig:
     # input, so that the MLP can know image-wide facts such as which way the drop is turned
     # (the +phi / -phi views share one silhouette; see benchmarks/mirror_views.py). 0: off.
     global_channels: int = 0
+    # With a global code: a head predicting the footprint's principal-axis direction from it
+    # (an auxiliary target in training, see train.footprint_axes; unused in inference).
+    turn_head: bool = False
 
     @classmethod
     def small(cls, variant: str = "C", in_channels: int | None = None, feature_stride: int = 2,
-              hg_depth: int = 2, global_channels: int = 0) -> "PIFuConfig":
+              hg_depth: int = 2, global_channels: int = 0, turn_head: bool = False) -> "PIFuConfig":
         """The CPU-friendly variant bundled with labkit: 2 stacks x 64 channels, MLP [65, 256, 128, 64, 1],
         feature maps at 1/2 of the input. Each extra level of `hg_depth` halves the hourglass's
         coarsest map (2: 1/8 of the input, 16 px for 128 px images; 4: 4 px, a receptive field
         over the whole drop)."""
         return cls(in_channels=in_channels or (4 if variant == "C" else 2), stem_channels=32,
                    hg_channels=64, stacks=2, hg_depth=hg_depth, mlp=[65 + global_channels, 256, 128, 64, 1],
-                   norm_groups=8, variant=variant, feature_stride=feature_stride, global_channels=global_channels)
+                   norm_groups=8, variant=variant, feature_stride=feature_stride, global_channels=global_channels,
+                   turn_head=turn_head)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -167,6 +171,9 @@ class PIFu(nn.Module):
         self.mlp = SurfaceMLP(cfg.mlp)
         self.global_code = (nn.Sequential(nn.Linear(cfg.hg_channels, cfg.global_channels), nn.ReLU())
                             if cfg.global_channels else None)
+        if cfg.turn_head and not cfg.global_channels:
+            raise ValueError("turn_head needs global_channels > 0")
+        self.turn_head = nn.Linear(cfg.global_channels, 2) if cfg.turn_head else None
 
     def features(self, images: torch.Tensor) -> list[torch.Tensor]:
         """Run the image filter once: (B, C, H, W) -> per-stack feature maps."""
@@ -182,6 +189,10 @@ class PIFu(nn.Module):
             code = self.global_code(feats.mean((2, 3)))  # (B, G)
             parts.append(code.unsqueeze(-1).expand(-1, -1, sampled.shape[-1]))
         return self.mlp(torch.cat(parts, 1)).squeeze(1)
+
+    def turn(self, feats: torch.Tensor) -> torch.Tensor:
+        """The turn head's (B, 2) estimate of the footprint axis (train.footprint_axes) from one stack's features."""
+        return self.turn_head(self.global_code(feats.mean((2, 3))))
 
     def forward(self, images: torch.Tensor, points: torch.Tensor, all_stacks: bool = True) -> list[torch.Tensor]:
         """Occupancy predictions of every stack (training) or of the last one only."""

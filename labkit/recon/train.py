@@ -39,6 +39,7 @@ class TrainConfig:
     feature_stride: int = 2  # small network only: 2 (the bundled models) or 4 as in PIFu
     hg_depth: int = 2  # small network only: levels of each hourglass (PIFu's 2)
     global_channels: int = 0  # small network only: image-wide code appended to each query (model.PIFuConfig)
+    turn_weight: float = 0.0  # > 0: also fit the footprint axis from the global code (footprint_axes), this weight
     rotation_stride: int = 1  # train on every n-th view of a time step
     turn_views: bool = False  # start that stride at view (time index mod n): every angle seen
     glare_gain: float = 1.0  # C only: scale of the glare channels (preprocess.network_input)
@@ -49,6 +50,32 @@ class TrainConfig:
     checkpoint_minutes: float = 5.0
     max_minutes: float | None = None  # stop (resumable) after this long
     threads: int | None = None
+
+
+def footprint_axes(grid_packed: np.ndarray, g: int, chunk: int = 256) -> np.ndarray:
+    """Auxiliary targets: the principal axis of each drop's footprint in the camera frame.
+
+    grid_packed: (N, g^3/8) packed exact occupancy on the g^3 grid (axes x, y = depth, z).
+    Returns (N, 2) float32: e * (cos 2 theta, sin 2 theta), theta the angle of the long axis of the
+    shape's projection onto the substrate plane from the image's x axis, e = (l1 - l2) / (l1 + l2)
+    from its second moments (0 for a round footprint). The sign of sin 2 theta is which way the drop
+    is turned, the one thing the views at +phi and -phi do not share.
+    """
+    c = np.arange(g) - (g - 1) / 2
+    out = np.zeros((len(grid_packed), 2), np.float32)
+    for s in range(0, len(grid_packed), chunk):
+        occ = np.unpackbits(grid_packed[s:s + chunk], axis=1)[:, :g ** 3].reshape(-1, g, g, g)
+        foot = occ.any(3).astype(np.float64)  # (n, x, y)
+        w = foot.sum((1, 2)) + 1e-9
+        mx = (foot * c[:, None]).sum((1, 2)) / w
+        my = (foot * c[None, :]).sum((1, 2)) / w
+        dx, dy = c[None, :, None] - mx[:, None, None], c[None, None, :] - my[:, None, None]
+        ixx, iyy, ixy = ((foot * dx * dx).sum((1, 2)) / w, (foot * dy * dy).sum((1, 2)) / w,
+                         (foot * dx * dy).sum((1, 2)) / w)
+        tr = ixx + iyy + 1e-9
+        out[s:s + chunk, 0] = (ixx - iyy) / tr  # e cos 2 theta
+        out[s:s + chunk, 1] = 2 * ixy / tr  # e sin 2 theta
+    return out
 
 
 def pick_device() -> torch.device:
@@ -205,13 +232,16 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
     if cfg.variant != "C" and _glare(replace(cfg, variant="C")):
         raise ModelError("glare options (--glare-gain, --glare-dilate) are for variant C only")
     glare = _glare(cfg)
+    if cfg.turn_weight > 0 and not cfg.global_channels:
+        raise ModelError("--turn-weight needs --global-channels > 0 (the turn is read from the global code)")
     train_data, view, manifest = load_split(dataset, "train", cfg.variant, rotation_stride=cfg.rotation_stride,
                                             turn_views=cfg.turn_views, glare=glare)
     val_data, _, _ = load_split(dataset, "val", cfg.variant, glare=glare)
     log(f"  {len(train_data)} train / {len(val_data)} val samples in {time.time() - t_load:.0f} s")
     net_cfg = PIFuConfig.small(cfg.variant, feature_stride=cfg.feature_stride,
                                                              hg_depth=cfg.hg_depth,
-                                                             global_channels=cfg.global_channels) if cfg.size == "small" else PIFuConfig(
+                                                             global_channels=cfg.global_channels,
+                                                             turn_head=cfg.turn_weight > 0) if cfg.size == "small" else PIFuConfig(
         in_channels=train_data.inputs.shape[1], variant=cfg.variant)
     model = PIFu(net_cfg).to(device)
     opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
@@ -241,6 +271,8 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
 
     P = cfg.points_per_sample
     n_avail = train_data.points.shape[1]
+    turn_targets = (torch.from_numpy(footprint_axes(train_data.grid, manifest["config"]["grid"]))
+                    if cfg.turn_weight > 0 else None)
     while state["epoch"] < cfg.epochs:
         if state["perm"] is None:
             state["perm"] = np.random.default_rng(cfg.seed + state["epoch"]).permutation(len(train_data)).tolist()
@@ -254,8 +286,14 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
             img = torch.from_numpy(train_data.inputs[idx].astype(np.float32)).to(device)
             pts = torch.from_numpy(train_data.points[idx][:, sub]).to(device)
             lab = torch.from_numpy(train_data.labels[idx][:, sub].astype(np.float32)).to(device)
-            preds = model(img, pts, all_stacks=True)
-            loss = torch.stack([((p - lab) ** 2).mean() for p in preds]).mean()
+            if turn_targets is None:
+                preds = model(img, pts, all_stacks=True)
+                loss = torch.stack([((p - lab) ** 2).mean() for p in preds]).mean()
+            else:
+                feats = model.features(img)
+                loss = torch.stack([((model.query(f, pts) - lab) ** 2).mean() for f in feats]).mean()
+                tgt = turn_targets[idx].to(device)
+                loss = loss + cfg.turn_weight * torch.stack([((model.turn(f) - tgt) ** 2).mean() for f in feats]).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
