@@ -132,11 +132,15 @@ def main():
                       f"phi = {mv['angles_deg']} deg, of {Path(mv['dataset']).name}: the same silhouette, 3D-IoU "
                       f"{mv['gt_pair_iou']:.3f} between the two drops). A model that tells the two apart scores higher "
                       "against its own view's truth than against the mirror view's:", "",
-                      "| model | input | own | mirror | discrimination | front-back symmetry |", "|---|---|---|---|---|---|"]
-            lines += [f"| {r['variant']} | {r['input']} | {r['own']:.4f} | {r['mirror']:.4f} | {r['discrimination']:+.4f} | "
-                      f"{r.get('symmetry', float('nan')):.4f} |" for r in rows]
-            lines += ["", "(front-back symmetry: 3D-IoU of a prediction with its mirror image in depth; the true drops: "
-                      f"{mv['gt_pair_iou']:.3f}.)"]
+                      ]
+            sym = all("symmetry" in r for r in rows)
+            lines += ["| model | input | own | mirror | discrimination |" + (" front-back symmetry |" if sym else ""),
+                      "|---|---|---|---|---|" + ("---|" if sym else "")]
+            lines += [f"| {r['variant']} | {r['input']} | {r['own']:.4f} | {r['mirror']:.4f} | {r['discrimination']:+.4f} |"
+                      + (f" {r['symmetry']:.4f} |" if sym else "") for r in rows]
+            if sym:
+                lines += ["", "(front-back symmetry: 3D-IoU of a prediction with its mirror image in depth; the true "
+                          f"drops: {mv['gt_pair_iou']:.3f}.)"]
             if mv.get("turn_probe_accuracy"):
                 lines += ["", "A small CNN trained to tell which way the drop is turned from one input reaches on the "
                           "test views: " + ", ".join(f"{k} {v:.3f}" for k, v in mv["turn_probe_accuracy"].items())
