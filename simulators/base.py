@@ -79,7 +79,7 @@ class DeviceSim:
             return sum(len(c) for t, c in self._out if t <= now)
 
     # -- device side
-    def reply(self, text: str | bytes, terminate: bool = True) -> None:
+    def reply(self, text: str | bytes, terminate: bool = True, delay: float = 0.0) -> None:
         data = text.encode() if isinstance(text, str) else text
         if terminate:
             data += self.terminator
@@ -87,8 +87,10 @@ class DeviceSim:
             data = bytes(self._rng.randrange(256) for _ in range(max(3, len(data))))
         if "lost_terminator" in self.faults and data.endswith(self.terminator):
             data = data[: -len(self.terminator)]
-        delay = self.slow_s if "slow" in self.faults else 0.0
-        self._out.append((time.monotonic() + delay, data))
+        delay += self.slow_s if "slow" in self.faults else 0.0
+        # FIFO like a UART: nothing overtakes a reply that is still due
+        ready = max(time.monotonic() + delay, self._out[-1][0] if self._out else 0.0)
+        self._out.append((ready, data))
 
     def clear_output(self) -> None:
         self._out.clear()

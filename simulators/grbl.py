@@ -2,10 +2,24 @@
 
 Follows the replies recorded from real firmware (tests/data/grbl-1.1h-transcripts.txt): `ok` or
 `error:N` per line; `?` answers a status report with no `ok`; `!` feed hold, `~` resume, 0x18
-soft reset (modal state back to G21 G90; a reset during motion raises ALARM:3 and locks until
-`$X`), 0x85 jog cancel; `$J=` jogs past soft limits give error:15 while G-code moves alarm
-(ALARM:2) and leave the firmware silent until a soft reset. Motion follows the commanded feed
-with the `$120` acceleration, capped by `$110`.
+soft reset (modal state back to G21 G90), 0x85 jog cancel; `$J=` jogs past soft limits give
+error:15 while G-code moves alarm (ALARM:2) and leave the firmware silent until a soft reset.
+Motion follows the commanded feed with the `$120` acceleration, capped by `$110`.
+
+Timing and state as the 1.1h firmware has them (DESIGN.md section 4):
+- status reports follow `$10` (bit 0: MPos, else WPos; bit 1: `Bf:`), carry `WCO:` every 10
+  (idle) or 30 (busy) reports and `Ov:` on the report after it and then every 10/20; `Pn:` is
+  the live level of the probe input (the light barrier: blocked for `barrier_s` after a drop
+  detaches, as a pulse-stretching light-barrier module holds it);
+- after ALARM:N it waits 500 ms (a reset meanwhile is discarded), then `[MSG:Reset to
+  continue]` for ALARM:1/2; a reset in motion answers ALARM:3 and its banner ~1 s later and locks;
+  a reset in a completed feed hold gives Idle;
+- a dwell `G4 Pn` is answered once all earlier motion is done and n s have passed (later lines
+  wait in the serial buffer); G-code during a jog is error:9;
+- `$22=1` at power-up starts in Alarm; `$H` homes (error:5 with homing off; MPos = -$27 after
+  it); `$20=1` without homing is error:10; `$#`, `$N`, `$C` answer data;
+- `start_delay_s` (default 0) delays the planner's start of a move queued while idle: `?`
+  then answers Idle although `ok` came, the race the real firmware shows 0-2 times in 30 moves.
 
 The Z axis pushes the plunger of a syringe: volume = travel x pi d^2 / 4. Liquid collects as a
 pendant drop at the cannula and detaches when it reaches Tate's law volume
@@ -86,6 +100,7 @@ class Syringe:
     harkins_brown: float = 0.65
     rho: float = 998.0
     sigma: float = 0.0728
+    push_sign: int = 1  # +1: +Z pushes the plunger in; -1: -Z does (home switch at the retracted end)
     pendant_ul: float = 0.0
     drops: int = 0
     drop_volumes_ul: list = field(default_factory=list)
@@ -103,22 +118,38 @@ class Syringe:
 class GrblSim(DeviceSim):
     """See the module docstring. `on_drop(volume_ul)` is called when a drop detaches."""
 
-    def __init__(self, faults=None, syringe: Syringe | None = None, on_drop=None, **kw):
+    def __init__(self, faults=None, syringe: Syringe | None = None, on_drop=None, settings: dict | None = None,
+                 start_delay_s: float = 0.0, barrier_s: float = 0.1, **kw):
         super().__init__(faults, **kw)
         self.settings = dict(DEFAULT_SETTINGS)
+        for k, v in (settings or {}).items():  # as stored in EEPROM before power-up
+            self.settings[int(k)] = str(v)
         self.syringe = syringe or Syringe()
         self.on_drop = on_drop
+        self.start_delay_s = start_delay_s
+        self.barrier_s = barrier_s
         self.pos = (0.0, 0.0, 0.0)
+        self.g92 = (0.0, 0.0, 0.0)  # work coordinate offset (G92), reported as WCO
         self.queue: list[Move] = []
         self.state = "Idle"
         self.alarm_silent = False  # after ALARM:1/2 nothing is answered until 0x18
-        self.locked = False  # alarm lock (needs $X)
+        self.alarm_t = -1e9  # when the last ALARM:N was printed (resets within 500 ms are discarded)
+        self.locked = False  # alarm lock (needs $X or $H)
         self.hold = False
-        self.probe_latched = False
+        self.check_mode = False
+        self.barrier_until = -1.0  # probe pin blocked until then (monotonic s)
         self.line_buf = b""
+        self.waiting: list[str] = []  # lines held in the serial buffer while a dwell or homing runs
+        self.sync: dict | None = None  # the dwell or homing cycle the line parser waits for
+        self.wco_count = 0
+        self.ovr_count = 0
         self._reset_modal()
         self.booted = time.monotonic()
         self.reply("\r\n" + BANNER)
+        if self.settings[22] == "1":  # HOMING_INIT_LOCK: power-up in Alarm until $H or $X
+            self.locked = True
+            self.state = "Alarm"
+            self.reply("[MSG:'$H'|'$X' to unlock]")
 
     def _reset_modal(self):
         self.absolute = True
@@ -131,12 +162,37 @@ class GrblSim(DeviceSim):
 
     def advance(self) -> None:
         now = time.monotonic()
+        self._advance_motion(now)
+        self._advance_sync(now)
+
+    def _advance_sync(self, now: float) -> None:
+        """Answer a dwell or homing cycle once due, then parse the lines that waited behind it."""
+        while self.sync is not None and not self.queue and not self.hold:
+            if self.sync.get("t_start") is None:
+                self.sync["t_start"] = now
+            if now - self.sync["t_start"] < self.sync["dwell_s"]:
+                return
+            done, self.sync = self.sync, None
+            if done["kind"] == "home":
+                pulloff = float(self.settings[27])
+                self.pos = tuple(-pulloff for _ in range(3))
+                self.locked = False
+                self.state = "Idle"
+            self.reply("ok")
+            while self.waiting and self.sync is None and not self.alarm_silent:
+                self._line(self.waiting.pop(0))
+
+    def _advance_motion(self, now: float) -> None:
         while self.queue:
             m = self.queue[0]
             if self.hold or "stall" in self.faults:
                 return  # held (progress kept in done_s) or a stalled motor: no progress
             if m.t0 is None:
                 m.t0 = now - m.done_s
+            if now < m.t0:
+                return  # the planner has not started it yet (start_delay_s)
+            if self.state == "Idle":
+                self.state = "Jog" if m.jog else "Run"
             tau = now - m.t0
             T = m.duration(self.accel)
             new = m.position(tau, self.accel)
@@ -152,16 +208,16 @@ class GrblSim(DeviceSim):
             self.state = "Idle"
 
     def _push_plunger(self, z0: float, z1: float) -> None:
-        dz = z1 - z0
+        s = self.syringe
+        dz = (z1 - z0) * s.push_sign
         if dz <= 0:
             return
-        s = self.syringe
         s.pendant_ul += dz * s.ul_per_mm
         while s.pendant_ul >= s.detach_ul:
             s.pendant_ul -= s.detach_ul
             s.drops += 1
             s.drop_volumes_ul.append(s.detach_ul)
-            self.probe_latched = True
+            self.barrier_until = time.monotonic() + self.barrier_s
             if self.on_drop:
                 self.on_drop(s.detach_ul)
 
@@ -170,6 +226,8 @@ class GrblSim(DeviceSim):
         for byte in data:
             b = bytes([byte])
             if b == b"\x18":
+                if time.monotonic() - self.alarm_t < 0.5:
+                    continue  # report_alarm_message's 500 ms delay: this reset is discarded
                 self._soft_reset()
                 continue
             if self.alarm_silent:
@@ -177,7 +235,7 @@ class GrblSim(DeviceSim):
             if b == b"?":
                 self._status()
             elif b == b"!":
-                if self.state in ("Run", "Jog"):
+                if self.state in ("Run", "Jog") or (self.state == "Idle" and self.queue):
                     self._freeze()
                     self.hold = True
                     self.state = "Hold:0"
@@ -197,7 +255,10 @@ class GrblSim(DeviceSim):
             elif b in (b"\n", b"\r"):
                 line, self.line_buf = self.line_buf.decode(errors="replace"), b""
                 if line.strip():
-                    self._line(line.strip())
+                    if self.sync is not None:
+                        self.waiting.append(line.strip())  # GRBL parses nothing during a dwell/homing
+                    else:
+                        self._line(line.strip())
             else:
                 self.line_buf += b
 
@@ -210,35 +271,79 @@ class GrblSim(DeviceSim):
                 m.t0 = None
 
     def _soft_reset(self):
-        moving = self.state in ("Run", "Jog", "Hold:0") and bool(self.queue)
         self.advance()
+        homing = self.sync is not None and self.sync["kind"] == "home"
+        # a completed feed hold (Hold:0) is not motion: the real firmware resets it to Idle
+        moving = homing or (self.state in ("Run", "Jog") and bool(self.queue) and not self.hold)
         self._freeze()
         self.queue.clear()
         self.hold = False
         self.line_buf = b""
+        self.waiting.clear()
+        self.sync = None
         self._reset_modal()
         was_silent = self.alarm_silent
         self.alarm_silent = False
+        delay = 0.0
         if moving:
-            self.reply("ALARM:3")
+            self.reply("ALARM:6" if homing else "ALARM:3")
+            self.alarm_t = time.monotonic()
             self.locked = True
+            delay = 1.0  # the banner comes about 1 s after a reset in motion
         if was_silent:
             self.reply("ok")
-        self.reply("\r\n" + BANNER)
+        self.reply("\r\n" + BANNER, delay=delay)
         if self.locked:
-            self.reply("[MSG:'$H'|'$X' to unlock]")
+            self.reply("[MSG:'$H'|'$X' to unlock]", delay=delay)
             self.state = "Alarm"
         else:
             self.state = "Idle"
 
+    def _alarm(self, code: int) -> None:
+        """ALARM:1/2: stop, lock, fall silent; the message follows after the 500 ms delay."""
+        self.queue.clear()
+        self.sync = None
+        self.waiting.clear()
+        self.state = "Alarm"
+        self.locked = True
+        self.alarm_silent = True
+        self.reply(f"ALARM:{code}")
+        self.alarm_t = time.monotonic()
+        self.reply("[MSG:Reset to continue]", delay=0.5)
+
     def _status(self):
-        x, y, z = self.pos
-        fs = int(self.queue[0].feed) if (self.queue and not self.hold and self.state in ("Run", "Jog")) else 0
-        pins = "P" if self.probe_latched else ""
-        self.probe_latched = False
-        report = f"<{self.state}|MPos:{x:.3f},{y:.3f},{z:.3f}|FS:{fs},0"
-        if pins:
-            report += f"|Pn:{pins}"
+        mask = int(float(self.settings[10]))
+        pos = self.pos if mask & 1 else tuple(a - b for a, b in zip(self.pos, self.g92))
+        running = self.queue and not self.hold and self.state in ("Run", "Jog") and self.queue[0].t0 is not None \
+            and time.monotonic() >= self.queue[0].t0
+        fs = int(self.queue[0].feed) if running else 0
+        report = f"<{self.state}|{'MPos' if mask & 1 else 'WPos'}:{pos[0]:.3f},{pos[1]:.3f},{pos[2]:.3f}"
+        if mask & 2:
+            report += f"|Bf:{15 - min(len(self.queue), 15)},128"
+        report += f"|FS:{fs},0"
+        if time.monotonic() < self.barrier_until:
+            report += "|Pn:P"
+        busy = self.state not in ("Idle", "Alarm", "Check", "Sleep")
+        # report.c's refresh counters: WCO every 10 (idle) / 30 (busy) reports, Ov on the next one
+        if self.wco_count > 0:
+            self.wco_count -= 1
+            wco = False
+        else:
+            self.wco_count = 29 if busy else 9
+            if self.ovr_count == 0:
+                self.ovr_count = 1
+            wco = True
+        if self.ovr_count > 0:
+            self.ovr_count -= 1
+            ovr = False
+        else:
+            self.ovr_count = 19 if busy else 9
+            ovr = True
+        if wco:
+            o = self.g92
+            report += f"|WCO:{o[0]:.3f},{o[1]:.3f},{o[2]:.3f}"
+        if ovr:
+            report += "|Ov:100,100,100"
         self.reply(report + ">")
 
     # ------------------------------------------------------------ lines
@@ -246,14 +351,16 @@ class GrblSim(DeviceSim):
         up = line.upper()
         if up.startswith("$"):
             return self._dollar(up)
-        if self.locked:
-            return self.reply("error:9")
+        if self.locked or self.state == "Jog":
+            return self.reply("error:9")  # G-code is locked out during an alarm or a jog
         self._gcode(up)
 
     def _dollar(self, cmd: str) -> None:
         if cmd == "$I":
             return self.reply("[VER:1.1h.20190830:]\r\n[OPT:V,15,128]\r\nok")
         if cmd == "$$":
+            if self.state in ("Run", "Hold:0", "Hold:1"):
+                return self.reply("error:8")
             body = "\r\n".join(f"${k}={v}" for k, v in self.settings.items())
             return self.reply(body + "\r\nok")
         if cmd == "$G":
@@ -265,6 +372,40 @@ class GrblSim(DeviceSim):
                 self.state = "Idle"
                 return self.reply("[MSG:Caution: Unlocked]\r\nok")
             return self.reply("ok")
+        if cmd == "$C":
+            if self.check_mode:
+                self.check_mode = False
+                self.reply("[MSG:Disabled]\r\nok")
+                return self._soft_reset()
+            if self.state != "Idle":
+                return self.reply("error:8")
+            self.check_mode = True
+            self.state = "Check"
+            return self.reply("[MSG:Enabled]\r\nok")
+        idle = self.state in ("Idle", "Alarm", "Check")
+        if cmd == "$#":
+            if not idle:
+                return self.reply("error:8")
+            z = "0.000,0.000,0.000"
+            o = ",".join(f"{v:.3f}" for v in self.g92)
+            lines = [f"[G{n}:{z}]" for n in range(54, 60)] + [f"[G28:{z}]", f"[G30:{z}]", f"[G92:{o}]",
+                                                              "[TLO:0.000]", f"[PRB:{z}:0]"]
+            return self.reply("\r\n".join(lines) + "\r\nok")
+        if cmd == "$N":
+            if not idle:
+                return self.reply("error:8")
+            return self.reply("$N0=\r\n$N1=\r\nok")
+        if cmd == "$H":
+            if self.settings[22] != "1":
+                return self.reply("error:5")
+            if not idle:
+                return self.reply("error:8")
+            seek = float(self.settings[25]) / 60.0  # mm/s
+            travel = max(float(self.settings[130 + i]) for i in range(3))
+            dist = min(max(abs(v) for v in self.pos) + float(self.settings[27]), 1.5 * travel)
+            self.state = "Home"
+            self.sync = {"kind": "home", "dwell_s": 0.05 + dist / seek}
+            return
         if cmd == "$":
             return self.reply("[HLP:$$ $# $G $I $N $x=val $Nx=line $J=line $SLP $C $X $H ~ ! ? ctrl-x]\r\nok")
         if cmd.startswith("$J="):
@@ -284,6 +425,8 @@ class GrblSim(DeviceSim):
                 return self.reply("error:2")
             if num < 0:
                 return self.reply("error:4")
+            if key == 20 and int(num) and self.settings[22] != "1":
+                return self.reply("error:10")  # soft limits need homing
             if key in _BOOLEAN_SETTINGS:
                 num = int(num)
                 self.settings[key] = str(num)
@@ -349,7 +492,8 @@ class GrblSim(DeviceSim):
             return
         feed = min(feed, float(self.settings[112]))
         self._enqueue(Move(self._last_end(), target, feed, jog=True))
-        self.state = "Jog" if not self.hold else self.state
+        if not self.hold and self._started():
+            self.state = "Jog"
         self.reply("ok")
 
     def _last_end(self):
@@ -371,6 +515,8 @@ class GrblSim(DeviceSim):
                     motion = int(g)
                 elif g == 4:
                     motion = 4
+                elif g == 92:
+                    motion = 92
                 elif g == 90:
                     self.absolute = True
                 elif g == 91:
@@ -399,7 +545,18 @@ class GrblSim(DeviceSim):
                 return self.reply("error:22")
             self.feed_rate = feed
         if motion == 4:
-            self._enqueue(Move(self._last_end(), self._last_end(), 0.0, dwell_s=dwell or 0.0))
+            if dwell is None:
+                return self.reply("error:28")
+            self.sync = {"kind": "dwell", "dwell_s": dwell}  # ok once the planner is empty + dwell
+            return self.advance()
+        if motion == 92:
+            cur = self._last_end()
+            off = list(self.g92)
+            for letter, val in axis_words:
+                i = _AXES.index(letter)
+                off[i] = cur[i] - float(val)
+            self.g92 = tuple(off)
+            self.wco_count = 0  # a changed offset is reported in the next status
             return self.reply("ok")
         if motion in (2, 3):
             return self.reply("error:22" if not self.feed_rate else "error:26")
@@ -411,17 +568,15 @@ class GrblSim(DeviceSim):
         if err:
             return self.reply(err)
         if not self._soft_limit_ok(target):
-            self.queue.clear()
-            self.state = "Alarm"
-            self.locked = True
-            self.alarm_silent = True
-            return self.reply("ALARM:2\r\n[MSG:Reset to continue]")
+            return self._alarm(2)
         if self._hard_limit():
             return
+        if self.check_mode:
+            return self.reply("ok")
         rate = float(self.settings[112])
         feed = rate if motion in (0, None) and not self.feed_rate else (rate if motion == 0 else min(self.feed_rate, rate))
         self._enqueue(Move(self._last_end(), target, feed))
-        if not self.hold:
+        if not self.hold and self._started():
             self.state = "Run"
         self.reply("ok")
 
@@ -430,17 +585,19 @@ class GrblSim(DeviceSim):
         if "alarm" not in self.faults:
             return False
         self.faults.discard("alarm")
-        self.queue.clear()
-        self.state = "Alarm"
-        self.locked = True
-        self.alarm_silent = True
-        self.reply("ALARM:1\r\n[MSG:Reset to continue]")
+        self._alarm(1)
         return True
+
+    def _started(self) -> bool:
+        m = self.queue[0] if self.queue else None
+        return m is not None and m.t0 is not None and time.monotonic() >= m.t0
 
     def _enqueue(self, move: Move) -> None:
         self.queue.append(move)
         if len(self.queue) == 1 and not self.hold:
-            move.t0 = time.monotonic()
+            move.t0 = time.monotonic() + self.start_delay_s
+            if self.start_delay_s:
+                self.state = "Idle"  # queued, not yet started: `?` says Idle after the ok
         if "disconnect" in self.faults and move.end[2] != move.start[2]:
             self.faults.discard("disconnect")  # one unplugging
             self.broken = True

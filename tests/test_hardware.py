@@ -56,6 +56,7 @@ def test_simulator_answers_like_real_firmware(sent, expected):
 
 
 def test_simulator_status_and_hold_format():
+    # issue 15: the real firmware adds WCO:/Ov: fields and resets a completed hold to Idle (no ALARM:3)
     sim = simulators.make("grbl")
     sim.clear_output()
     sim.feed(b"G21 G91\nG1 Z5 F60\n")
@@ -66,24 +67,125 @@ def test_simulator_status_and_hold_format():
     sim.feed(b"!")
     time.sleep(0.05)
     sim.feed(b"?")
-    assert re.fullmatch(rb"<Hold:0\|MPos:0\.000,0\.000,0\.\d{3}\|FS:0,0>\r\n", sim.read(1000))
+    assert re.fullmatch(rb"<Hold:0\|MPos:0\.000,0\.000,0\.\d{3}\|FS:0,0(\|WCO:[-\d.,]+)?(\|Ov:100,100,100)?>\r\n",
+                        sim.read(1000))
     sim.feed(b"\x18")
-    assert sim.read(1000) == b"ALARM:3\r\n\r\nGrbl 1.1h ['$' for help]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
+    assert sim.read(1000) == b"\r\nGrbl 1.1h ['$' for help]\r\n"  # completed hold: Idle, no alarm
+    sim.feed(b"?")
+    assert sim.read(1000).startswith(b"<Idle|")
+
+
+def test_simulator_reset_in_motion_alarm3_banner_after_1s_and_lock():
+    sim = simulators.make("grbl")
+    sim.clear_output()
+    sim.feed(b"G91 G1 Z5 F60\n")
+    time.sleep(0.05)
+    sim.feed(b"\x18")
+    assert sim.read(1000) == b"ok\r\nALARM:3\r\n"  # the banner is not there yet
+    time.sleep(1.05)
+    assert sim.read(1000) == b"\r\nGrbl 1.1h ['$' for help]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
     sim.feed(b"G1 Z1\n")
     assert sim.read(100) == b"error:9\r\n"  # locked until $X
 
 
 def test_soft_limits_jog_vs_gcode():
+    # issue 15: $20=1 needs homing ($22=1) first (error:10), as transcript 1 shows
     sim = simulators.make("grbl")
     sim.clear_output()
-    sim.feed(b"$20=1\n$130=10\n$J=G90 X5 F100\n")
-    assert sim.read(100) == b"ok\r\nok\r\nerror:15\r\n"
+    sim.feed(b"$20=1\n")
+    assert sim.read(100) == b"error:10\r\n"
+    sim.feed(b"$22=1\n$20=1\n$130=10\n$J=G90 X5 F100\n")
+    assert sim.read(100) == b"ok\r\nok\r\nok\r\nerror:15\r\n"
     sim.feed(b"G90 G0 X5\n")
-    assert sim.read(100) == b"ALARM:2\r\n[MSG:Reset to continue]\r\n"
+    assert sim.read(100) == b"ALARM:2\r\n"
+    sim.feed(b"\x18")  # inside report_alarm_message's 500 ms delay: discarded
     sim.feed(b"?$X\n")
     assert sim.read(100) == b""  # silent until a soft reset
+    time.sleep(0.55)
+    assert sim.read(100) == b"[MSG:Reset to continue]\r\n"
     sim.feed(b"\x18")
-    assert b"Grbl 1.1h" in sim.read(200)
+    assert sim.read(200) == b"ok\r\n\r\nGrbl 1.1h ['$' for help]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
+
+
+def test_simulator_status_follows_dollar10_with_wco_and_ov_cadence():
+    sim = simulators.make("grbl")
+    sim.clear_output()
+    sim.feed(b"G92 Z-2\n?")  # work Z = -2 at machine Z = 0: WCO = 2
+    assert sim.read(1000) == b"ok\r\n<Idle|MPos:0.000,0.000,0.000|FS:0,0|WCO:0.000,0.000,2.000>\r\n"
+    sim.feed(b"?")
+    assert sim.read(1000) == b"<Idle|MPos:0.000,0.000,0.000|FS:0,0|Ov:100,100,100>\r\n"
+    sim.feed(b"$10=0\n?")
+    assert sim.read(1000) == b"ok\r\n<Idle|WPos:0.000,0.000,-2.000|FS:0,0>\r\n"
+    sim.feed(b"$10=3\n?")
+    assert sim.read(1000) == b"ok\r\n<Idle|MPos:0.000,0.000,0.000|Bf:15,128|FS:0,0>\r\n"
+    reports = []
+    for _ in range(20):
+        sim.feed(b"?")
+        reports.append(sim.read(1000))
+    wco = [i for i, r in enumerate(reports) if b"WCO:" in r]
+    assert len(wco) == 2 and wco[1] - wco[0] == 10  # idle refresh: every 10 reports
+    assert all(b"Ov:" in reports[i + 1] for i in wco)
+
+
+def test_simulator_dwell_answers_after_motion_and_its_time():
+    sim = simulators.make("grbl")
+    sim.clear_output()
+    sim.feed(b"G91 G1 Z0.5 F300\nG4 P0\n$I\n")  # a 0.45 s move at $122 = 10 mm/s^2
+    assert sim.read(100) == b"ok\r\n"  # G4's ok (and the $I behind it) wait for the move
+    time.sleep(0.3)
+    assert sim.read(1000) == b""
+    time.sleep(0.25)
+    assert sim.read(1000).startswith(b"ok\r\n[VER:1.1h")
+    t0 = time.monotonic()
+    sim.feed(b"G4 P1\n")
+    while not sim.read(100):
+        time.sleep(0.01)
+    assert 0.95 < time.monotonic() - t0 < 1.3  # as the firmware: G4 P1 answers after 1 s
+
+
+def test_simulator_homing_power_up_lock_and_data_commands():
+    sim = simulators.make("grbl")
+    sim.clear_output()
+    sim.feed(b"$H\n")
+    assert sim.read(100) == b"error:5\r\n"  # homing off
+    sim.feed(b"$N\n$#\n")
+    out = sim.read(2000)
+    assert out.startswith(b"$N0=\r\n$N1=\r\nok\r\n[G54:0.000,0.000,0.000]\r\n") and b"[TLO:0.000]" in out
+    sim.feed(b"$C\n")
+    assert sim.read(100) == b"[MSG:Enabled]\r\nok\r\n"
+    sim.feed(b"$C\n")
+    assert sim.read(200) == b"[MSG:Disabled]\r\nok\r\n\r\nGrbl 1.1h ['$' for help]\r\n"
+    homed = simulators.make("grbl", settings={22: 1, 20: 1})
+    assert homed.read(200) == b"\r\nGrbl 1.1h ['$' for help]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
+    homed.feed(b"?")
+    assert homed.read(200).startswith(b"<Alarm|")
+    homed.feed(b"$H\n?")
+    assert homed.read(200).startswith(b"<Home|")
+    time.sleep(0.3)
+    homed.feed(b"?")
+    assert homed.read(200).startswith(b"ok\r\n<Idle|MPos:-1.000,-1.000,-1.000|")
+
+
+def test_simulator_early_idle_race_is_reproducible():
+    sim = simulators.make("grbl", start_delay_s=0.05)
+    sim.clear_output()
+    sim.feed(b"G91 G1 Z0.2 F300\n?")
+    assert sim.read(1000).startswith(b"ok\r\n<Idle|")  # ok came, the planner has not started
+    time.sleep(0.08)
+    sim.feed(b"?")
+    assert sim.read(1000).startswith(b"<Run|")
+
+
+def test_simulator_probe_pin_is_live():
+    sim = simulators.make("grbl", barrier_s=0.1)
+    sim.clear_output()
+    sim.feed(b"G91 G1 Z0.35 F600\n")  # 5.8 uL: one drop detaches
+    time.sleep(0.45)
+    sim.feed(b"?")
+    assert sim.syringe.drops == 1 and b"|Pn:P" in sim.read(1000)
+    time.sleep(0.15)
+    sim.feed(b"?")
+    assert b"Pn:" not in sim.read(1000)  # the barrier clears again: a level, not a latch
 
 
 # ------------------------------------------------------------------ GRBL driver, byte exchanges

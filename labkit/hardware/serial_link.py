@@ -1,4 +1,10 @@
-"""The serial layer every driver uses: one port, one lock, timeouts, framing, a TX/RX log.
+"""The serial layer every driver uses: one port, timeouts, framing, a TX/RX log.
+
+Two locks, public through `transaction()` and `write()`: one reader at a time owns the replies
+(a driver holds `transaction()` for a command and its reply), while any thread may write a
+real-time byte (GRBL's `!`, 0x18) under the short write lock without waiting for that reader and
+without stealing its replies. Input is read in chunks into a buffer (never a byte per call), and
+the log file is opened once per connection.
 
 Ports are opened with `serial.serial_for_url`, so the same driver talks to `/dev/ttyUSB0`,
 `socket://host:port`, a pseudo-terminal, or an in-process simulator (`sim://grbl`, registered by
@@ -8,6 +14,7 @@ Arduino-based boards (GRBL on an Uno), which would throw away the controller's s
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from dataclasses import dataclass, field
@@ -51,7 +58,10 @@ class SerialLink:
     log_path: Path | None = None
     log: list = field(default_factory=list)
     _port: serial.SerialBase | None = field(default=None, repr=False)
-    _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
+    _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)  # the reader's
+    _wlock: threading.Lock = field(default_factory=threading.Lock, repr=False)  # writes only
+    _rx: bytearray = field(default_factory=bytearray, repr=False)
+    _logf: object = field(default=None, repr=False)
 
     # ------------------------------------------------------------ open / close
     def open(self) -> "SerialLink":
@@ -64,9 +74,15 @@ class SerialLink:
         except (serial.SerialException, ValueError, OSError) as exc:
             raise DeviceError(f"{self.name}: cannot open {self.url} ({exc})") from None
         self._port = port
+        self._rx.clear()
+        if self.log_path and self._logf is None:
+            self._logf = open(self.log_path, "a", buffering=1)  # line-buffered: one flush per entry
         return self
 
     def close(self) -> None:
+        if self._logf is not None:
+            self._logf.close()
+            self._logf = None
         if self._port is not None:
             try:
                 self._port.close()
@@ -97,12 +113,34 @@ class SerialLink:
         self.close()
 
     # ------------------------------------------------------------ I/O
+    @contextlib.contextmanager
+    def transaction(self):
+        """Hold the reader's lock: a command and its replies are not interleaved with another's."""
+        with self._lock:
+            yield self
+
+    def try_transaction(self) -> bool:
+        """Take the reader's lock if nobody holds it (release with `end_transaction`)."""
+        return self._lock.acquire(blocking=False)
+
+    def end_transaction(self) -> None:
+        self._lock.release()
+
     def _record(self, direction: str, data: bytes) -> None:
         entry = LogEntry(time.time(), direction, data)
         self.log.append(entry)
-        if self.log_path:
-            with open(self.log_path, "a") as f:
-                f.write(f"{entry.t:.6f} {self.name} {direction} {data!r}\n")
+        if self._logf is not None:
+            self._logf.write(f"{entry.t:.6f} {self.name} {direction} {data!r}\n")
+
+    def _fill(self, port) -> bool:
+        """Move what the port has (or one byte within the 50 ms port timeout) into the buffer."""
+        try:
+            n = port.in_waiting
+            chunk = port.read(n if n else 1)
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceError(f"{self.name}: connection lost on {self.url} ({exc})") from None
+        self._rx += chunk
+        return bool(chunk)
 
     def _need_port(self) -> serial.SerialBase:
         if self._port is None:
@@ -110,8 +148,8 @@ class SerialLink:
         return self._port
 
     def write(self, data: bytes) -> None:
-        """Send bytes (no reply expected), e.g. a real-time command."""
-        with self._lock:
+        """Send bytes (no reply expected), e.g. a real-time command; safe from any thread."""
+        with self._wlock:
             port = self._need_port()
             try:
                 port.write(data)
@@ -127,54 +165,58 @@ class SerialLink:
         """
         with self._lock:
             port = self._need_port()
-            deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
-            buf = bytearray()
+            limit = self.timeout_s if timeout_s is None else timeout_s
+            deadline = time.monotonic() + limit
             while True:
-                try:
-                    chunk = port.read(1)  # blocks up to the port timeout (50 ms)
-                except (serial.SerialException, OSError) as exc:
-                    raise DeviceError(f"{self.name}: connection lost on {self.url} ({exc})") from None
-                if chunk:
-                    buf += chunk
-                    if buf.endswith(terminator):
-                        self._record("RX", bytes(buf))
-                        return bytes(buf[: -len(terminator)])
-                elif time.monotonic() > deadline:
-                    if buf:
-                        self._record("RX", bytes(buf))
-                        raise DeviceError(f"{self.name}: incomplete reply {bytes(buf)!r} (no {terminator!r} "
-                                          f"within {timeout_s or self.timeout_s} s)")
-                    raise DeviceError(f"{self.name}: no reply within {timeout_s or self.timeout_s} s")
+                i = self._rx.find(terminator)
+                if i >= 0:
+                    out = bytes(self._rx[: i + len(terminator)])
+                    del self._rx[: i + len(terminator)]
+                    self._record("RX", out)
+                    return out[: -len(terminator)]
+                got = self._fill(port)
+                if not got and time.monotonic() > deadline:
+                    if self._rx:
+                        buf = bytes(self._rx)
+                        self._rx.clear()
+                        self._record("RX", buf)
+                        raise DeviceError(f"{self.name}: incomplete reply {buf!r} (no {terminator!r} "
+                                          f"within {limit} s)")
+                    raise DeviceError(f"{self.name}: no reply within {limit} s")
 
     def read_exact(self, n: int, timeout_s: float | None = None) -> bytes:
         """Read exactly `n` bytes (length-framed protocols); fewer within the timeout is an error."""
         with self._lock:
             port = self._need_port()
-            deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
-            buf = bytearray()
-            while len(buf) < n:
-                try:
-                    buf += port.read(n - len(buf))
-                except (serial.SerialException, OSError) as exc:
-                    raise DeviceError(f"{self.name}: connection lost on {self.url} ({exc})") from None
-                if len(buf) < n and time.monotonic() > deadline:
+            limit = self.timeout_s if timeout_s is None else timeout_s
+            deadline = time.monotonic() + limit
+            while len(self._rx) < n:
+                got = self._fill(port)
+                if not got and len(self._rx) < n and time.monotonic() > deadline:
+                    buf = bytes(self._rx)
+                    self._rx.clear()
                     if buf:
-                        self._record("RX", bytes(buf))
-                    raise DeviceError(f"{self.name}: {len(buf)} of {n} bytes within "
-                                      f"{timeout_s or self.timeout_s} s ({bytes(buf)!r})")
-            self._record("RX", bytes(buf))
-            return bytes(buf)
+                        self._record("RX", buf)
+                    raise DeviceError(f"{self.name}: {len(buf)} of {n} bytes within {limit} s ({buf!r})")
+            out = bytes(self._rx[:n])
+            del self._rx[:n]
+            self._record("RX", out)
+            return out
 
     def read_available(self, wait_s: float = 0.0) -> bytes:
-        """Whatever the device has sent (after waiting `wait_s`)."""
+        """Whatever the device has sent (after waiting `wait_s`), buffered input included."""
         with self._lock:
             port = self._need_port()
             if wait_s:
                 time.sleep(wait_s)
             try:
-                data = port.read(port.in_waiting or 0) if port.in_waiting else b""
+                n = port.in_waiting
+                if n:
+                    self._rx += port.read(n)
             except (serial.SerialException, OSError) as exc:
                 raise DeviceError(f"{self.name}: connection lost on {self.url} ({exc})") from None
+            data = bytes(self._rx)
+            self._rx.clear()
             if data:
                 self._record("RX", data)
             return data
