@@ -206,7 +206,8 @@ def test_dispense_byte_exchange_and_volume():
     d.dispense(ul_per_mm * 0.1, 5.0)  # exactly 0.1 mm of plunger
     tx = _tx(type("L", (), {"log": d.link.log[n:]})())
     assert tx[0] == f"G1 Z0.1000 F{5.0 / ul_per_mm * 60:.3f}\n".encode()
-    assert set(tx[1:]) == {b"?"}  # then only status polls until Idle
+    # issue 15: completion is the ok of a G4 P0 dwell (the first `?` Idle is not trusted)
+    assert tx[1] == b"G4 P0\n" and set(tx[2:]) == {b"?"}  # then only status polls until its ok
     assert sim.pos[2] == pytest.approx(0.1)
     assert d.position_mm == pytest.approx(0.1)
 
