@@ -17,6 +17,7 @@ from labkit.hardware.grbl import GrblDispenser, GrblError, SyringeConfig
 from labkit.hardware.ne1000 import NE1000Pump
 from labkit.hardware.pulsegen import LedChannel, LedTrigger, PulseGenerator
 from labkit.hardware.serial_link import SerialLink
+from simulators.grbl import Syringe as _SimSyringe
 
 TRANSCRIPTS = Path(__file__).parent / "data" / "grbl-1.1h-transcripts.txt"
 _n = iter(range(10 ** 6))
@@ -25,6 +26,7 @@ _n = iter(range(10 ** 6))
 def _grbl(faults=(), **kw):
     name = f"g{next(_n)}"
     sim = simulators.instance("grbl", name, set(faults), **kw)
+    sim.clear_output()  # the power-up banner (the driver resets first anyway)
     return sim, GrblDispenser(SerialLink(f"sim://grbl/{name}", "dispenser", timeout_s=0.5), SyringeConfig())
 
 
@@ -469,3 +471,108 @@ def test_third_party_nesp_lib_drives_the_ne1000_simulator_on_a_pty():
         pump.safe_mode_timeout_s = 0
     finally:
         proc.kill()
+
+
+# ------------------------------------------------------------------ GRBL as the real firmware behaves (issue 15)
+def test_driver_with_wpos_reports_and_a_work_offset():
+    sim, d = _grbl(settings={10: 0})
+    sim.g92 = (0.0, 0.0, 5.0)  # WCO 5: WPos = MPos - 5
+    d.connect()
+    assert d.wco == (0.0, 0.0, 5.0)  # read from $# at connect
+    d.dispense(d.syringe.ul_per_mm * 0.1, 5.0)
+    assert d.status().z_mm == pytest.approx(0.1) and sim.pos[2] == pytest.approx(0.1)
+
+
+def test_early_idle_race_does_not_end_a_move():
+    """The planner starts 80 ms after `ok`: the first `?` says Idle; trusting it (the old driver)
+    returned with the plunger still to move; the G4 P0 dwell's ok does not."""
+    sim, d = _grbl(start_delay_s=0.08)
+    d.connect()
+    n = len(d.link.log)
+    d.command(f"G1 Z0.0500 F{5.0 / d.syringe.ul_per_mm * 60:.3f}")
+    assert d.status().state == "Idle" and sim.pos[2] == 0.0  # the race, reproduced
+    d.wait_idle()
+    assert sim.pos[2] == pytest.approx(0.05) and not sim.queue
+    d.dispense(d.syringe.ul_per_mm * 0.05, 5.0)
+    assert sim.pos[2] == pytest.approx(0.1) and not sim.queue  # done when dispense() returns
+    assert b"G4 P0\n" in _tx(type("L", (), {"log": d.link.log[n:]})())
+
+
+def test_homing_enabled_starts_in_alarm_and_is_reported():
+    sim, d = _grbl(settings={22: 1})
+    d.connect()
+    assert d.needs_homing and d.state == "Alarm" and sim.locked  # no silent $X
+    assert b"$X\n" not in _tx(d.link)
+    with pytest.raises(DeviceError, match=r"homing is enabled \(\$22=1\).*home it first"):
+        d.dispense(1.0, 5.0)
+    st = d.home()
+    assert not d.needs_homing and st.state == "Idle" and st.z_mm == pytest.approx(-1.0)
+
+
+def test_soft_limits_push_into_negative_machine_space_and_check_travel():
+    sim, d = _grbl(settings={22: 1, 20: 1, 132: 3.0}, syringe=_SimSyringe(push_sign=-1))
+    d.connect()
+    d.home()
+    assert d.push_sign == -1  # away from the home switch at the retracted end
+    d.dispense(d.syringe.ul_per_mm * 0.5, 10.0)
+    assert sim.pos[2] == pytest.approx(-1.5) and not sim.alarm_silent  # no ALARM:2
+    n = len(d.link.log)
+    with pytest.raises(SafetyLimitError, match=r"leaves GRBL's machine space \[-3, 0\] mm \(\$20=1, \$132=3\)"):
+        d.dispense(d.syringe.ul_per_mm * 2.0, 10.0)
+    assert b"G1" not in b"".join(_tx(type("L", (), {"log": d.link.log[n:]})()))  # nothing moved
+    assert sim.syringe.pendant_ul > 0 or sim.syringe.drops  # -Z really pushed liquid
+
+
+def test_inches_and_steps_disagreeing_with_the_rig_file_are_refused():
+    sim, d = _grbl(settings={13: 1})
+    with pytest.raises(DeviceError, match=r"\$13=1 makes GRBL report inches"):
+        d.connect()
+    sim, d = _grbl(settings={102: 400})
+    with pytest.raises(DeviceError, match=r"\$102 = 400 steps/mm disagrees with the rig file's "
+                                          r"dispenser.syringe.steps_per_mm = 250"):
+        d.connect()
+
+
+def test_alarm_recovery_waits_500ms_and_gets_the_banner():
+    sim, d = _grbl(["alarm"])
+    d.connect()
+    t0 = time.monotonic()
+    with pytest.raises(GrblError, match=r"ALARM:1 .*motion stopped and controller reset"):
+        d.dispense(1.0, 5.0)
+    assert time.monotonic() - t0 >= 0.5 and not sim.alarm_silent and not sim.locked
+    assert d.command("$I")
+
+
+def test_dispense_drop_refuses_a_blocked_light_barrier():
+    sim, d = _grbl()
+    d.connect()
+    sim.barrier_until = time.monotonic() + 5.0  # something sits in the light barrier
+    with pytest.raises(DeviceError, match=r"light barrier \(probe pin, Pn:P\) is blocked before the drop"):
+        d.dispense_drop(step_ul=0.25, rate_ul_s=10.0)
+    assert sim.syringe.pendant_ul == 0.0  # nothing pushed
+
+
+def test_stop_from_a_second_thread_does_not_race_the_move():
+    import threading
+
+    sim, d = _grbl()
+    d.connect()
+    errors = []
+
+    def move():
+        try:
+            d.dispense(d.syringe.ul_per_mm * 5.0, 10.0)  # 5 mm: several seconds
+        except DeviceError as exc:
+            errors.append(exc)
+    t = threading.Thread(target=move)
+    t.start()
+    time.sleep(0.3)
+    d.stop()  # from this thread, while the mover owns the replies
+    t.join(5)
+    assert not t.is_alive() and errors and "stopped on request" in str(errors[0])
+    assert not sim.queue and sim.state == "Idle"  # held, then reset in a completed hold: no ALARM:3
+    assert d.command("$I")  # the link is in step: no reply was stolen
+    z = sim.pos[2]
+    time.sleep(0.1)
+    sim.advance()
+    assert sim.pos[2] == z

@@ -91,7 +91,7 @@ ALARM_WINDOW_S = 0.5  # report_alarm_message's delay: a reset sent sooner is dis
 
 @dataclass
 class Status:
-    state: str  # Idle, Run, Hold, Jog, Alarm, Door, Check, Home, Sleep
+    state: str  # Idle, Run, Hold:0/Hold:1, Jog, Alarm, Door:n, Check, Home, Sleep
     z_mm: float  # machine Z (MPos), mm
     feed_mm_min: float = 0.0
     pins: str = ""
@@ -235,6 +235,8 @@ class GrblDispenser:
                                   "the controller may still be moving: switch its power off")
             rest = self.link.read_available(0.03).decode(errors="replace")
             locked = "'$X' to unlock" in rest or any(ln.startswith("ALARM") for ln in lines)
+            if locked and not self.settings:
+                self.settings = self._read_settings()  # is homing on? ($$ answers in Alarm too)
             if locked and self.homing:
                 self.needs_homing = True
                 self.state = "Alarm"
@@ -325,7 +327,8 @@ class GrblDispenser:
         if m.group(3) == "WPos":
             z += self.wco[2]
         fs = float(fields.get("FS", "0,0").split(",")[0])
-        return Status(m.group(1), z, fs, fields.get("Pn", ""), time.time())
+        state = m.group(1) + (f":{m.group(2)}" if m.group(2) else "")
+        return Status(state, z, fs, fields.get("Pn", ""), time.time())
 
     def status(self, timeout_s: float | None = None) -> Status:
         """Poll `?` and parse the report (no `ok` follows it)."""
