@@ -58,7 +58,8 @@ def run_demo(out: str | Path, case: str = "flat", alpha_deg: float = 0.0, frames
         log(f"simulated rig: forming a drop and recording its impact on {substrate} at {cfg.camera.fps:g} fps "
             f"({frames} frames, rendered) ...")
         runner = Runner(proto, rig, session, resume=True, confirm=lambda m: log(f"operator: {m} (auto-confirmed)"),
-                        log=log, progress=(lambda k, n, u: progress("protocol", k, n)) if progress else None)
+                        log=log, progress=(lambda k, n, u: progress("protocol", k, n)) if progress else None,
+                        resume_hint=f"Run `labkit demo` again with the same output folder ({out}) to continue.")
         try:
             runner.run()
         finally:

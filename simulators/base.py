@@ -5,7 +5,8 @@ the time it becomes readable (`read`), so slow replies can be simulated without 
 physical state advances with the monotonic clock whenever the host talks to it.
 
 Faults (`sim.faults`, a set; also from the URL query `?fault=a,b`):
-    no_reply         ignore every input
+    no_reply         answer nothing (a device with `obeys_when_silent`, the pulse generator,
+                     still carries out what it hears: its reply line is dead; the others hang)
     garbage          answer random bytes instead of replies
     lost_terminator  drop the line terminator of replies
     disconnect       the link breaks (reads and writes raise) once a move starts
@@ -31,6 +32,7 @@ class DeviceSim:
     """Base class: output queue with ready times, fault flags, a lock, the clock."""
 
     terminator = b"\r\n"
+    obeys_when_silent = False
 
     def __init__(self, faults: set[str] | None = None, slow_s: float = 0.5, seed: int = 0):
         unknown = set(faults or ()) - FAULTS
@@ -43,6 +45,7 @@ class DeviceSim:
         self._lock = threading.RLock()
         self._rng = random.Random(seed)
         self.rx_log: list[bytes] = []
+        self._mute = False
 
     # -- host side
     def feed(self, data: bytes) -> None:
@@ -52,6 +55,12 @@ class DeviceSim:
             self.rx_log.append(bytes(data))
             self.advance()
             if "no_reply" in self.faults:
+                if self.obeys_when_silent:
+                    self._mute = True
+                    try:
+                        self.handle(data)
+                    finally:
+                        self._mute = False
                 return
             self.handle(data)
 
@@ -80,6 +89,8 @@ class DeviceSim:
 
     # -- device side
     def reply(self, text: str | bytes, terminate: bool = True, delay: float = 0.0) -> None:
+        if self._mute:
+            return
         data = text.encode() if isinstance(text, str) else text
         if terminate:
             data += self.terminator

@@ -5,11 +5,17 @@ keyword, 4 missing parameter, 5 bad parameter, 6 query only, 7 no query form, 8 
 this state, 9 out of bounds); a query (ending in `?`) is answered with its value. Channel 0 is T0
 (STAT, MOD, PER, TRIG:MOD, TRIG:EDG, TRIG:LEV); channels 1..n have STAT, WIDT, DEL, SYNC, POL,
 OUTP:MODE. Configuration is refused (?8) while T0 is running.
+
+Faults (simulators.base): `no_reply` here means a dead reply line (commands are still carried
+out); `alarm`: the next arm trips an output alarm: T0 starts, the command is answered `?8` and
+the LEDs pulse until switched off; `stall`: the command processor hangs for `stall_s` (input is
+held, then carried out in order) and recovers.
 """
 
 from __future__ import annotations
 
 import re
+import time
 
 from .base import DeviceSim
 
@@ -22,8 +28,13 @@ BOUNDS = {"PER": (100e-9, 5000.0), "WIDT": (10e-9, 999.0), "DEL": (-999.0, 999.0
 
 
 class PulseGenSim(DeviceSim):
-    def __init__(self, faults=None, channels: int = 4, **kw):
+    obeys_when_silent = True
+
+    def __init__(self, faults=None, channels: int = 4, stall_s: float = 1.5, **kw):
         super().__init__(faults, **kw)
+        self.stall_s = stall_s
+        self.stall_until: float | None = None
+        self.held = b""
         self.t0 = dict(T0_KEYS)
         self.ch = {n: dict(CH_KEYS) for n in range(1, channels + 1)}
         self.buf = b""
@@ -37,7 +48,19 @@ class PulseGenSim(DeviceSim):
         """True if that channel pulses (T0 running and the channel enabled)."""
         return self.running and self.ch[channel]["STAT"] in ("1", "ON")
 
+    def advance(self) -> None:
+        if self.stall_until is not None and time.monotonic() >= self.stall_until:
+            self.stall_until = None
+            self.faults.discard("stall")  # recovered
+            held, self.held = self.held, b""
+            self.handle(held)
+
     def handle(self, data: bytes) -> None:
+        if "stall" in self.faults:
+            if self.stall_until is None:
+                self.stall_until = time.monotonic() + self.stall_s
+            self.held += data
+            return
         self.buf += data
         while b"\n" in self.buf:
             line, self.buf = self.buf.split(b"\n", 1)
@@ -73,6 +96,9 @@ class PulseGenSim(DeviceSim):
             if arg not in ("0", "1", "ON", "OFF"):
                 return "?5"
             table[key] = "1" if arg in ("1", "ON") else "0"
+            if n == 0 and table[key] == "1" and "alarm" in self.faults:
+                self.faults.discard("alarm")
+                return "?8"  # output alarm: running, and the arm answered as refused
             return "ok"
         if key in ENUMS:
             if arg not in ENUMS[key]:

@@ -130,7 +130,11 @@ def test_fault_stops_motion_leds_off_and_keeps_drops(tmp_path, fault):
     runner.progress = inject
     if fault == "slow":
         rig.dispenser.link.timeout_s = 0.4
-    with pytest.raises(LabkitError, match="Motion stopped, LEDs off"):
+    # issue 15: the message must be true; a controller that answers nothing (or only noise) cannot
+    # confirm its stop (the simulator's state below shows it did stop)
+    expect = ("Motion stop NOT confirmed, LEDs off" if fault in ("no_reply", "garbage")
+              else "Motion stopped, LEDs off")
+    with pytest.raises(LabkitError, match=expect):
         runner.run()
     del real_progress
     sim.grbl.faults.clear()

@@ -146,6 +146,7 @@ class GrblDispenser:
     _stop_req: threading.Event = field(default_factory=threading.Event, repr=False)
     _stop_done: threading.Event = field(default_factory=threading.Event, repr=False)
     _stop_error: str | None = field(default=None, repr=False)
+    _preamble_due: bool = field(default=False, repr=False)
 
     # ------------------------------------------------------------ connection
     def connect(self) -> "GrblDispenser":
@@ -205,7 +206,7 @@ class GrblDispenser:
                 tlo = float(m.group(1))
         self.wco = (g54[0] + g92[0], g54[1] + g92[1], g54[2] + g92[2] + tlo)
 
-    def reset(self, alarm_at: float | None = None) -> None:
+    def reset(self, alarm_at: float | None = None, preamble: bool = True) -> None:
         """Soft reset (0x18) and require the banner; re-send the preamble unless homing is needed.
 
         `alarm_at` (time.monotonic() when an ALARM line arrived): wait out the firmware's 500 ms
@@ -224,8 +225,11 @@ class GrblDispenser:
                 try:
                     line = self.link.read_until(b"\r\n", timeout_s=0.3).decode(errors="replace")
                 except DeviceError as exc:
-                    if "incomplete" in str(exc):
-                        lines.append(str(exc))
+                    partial = getattr(exc, "partial", b"")
+                    if partial:
+                        lines.append(partial.decode(errors="replace"))
+                        if b"Grbl " in partial:  # the banner arrived, only its line end is missing
+                            break
                     continue
                 lines.append(line)
                 if line.startswith("Grbl "):
@@ -241,10 +245,16 @@ class GrblDispenser:
                 self.needs_homing = True
                 self.state = "Alarm"
                 return
+            self.state = "Idle"
+            self._preamble_due = True
             if locked:
                 self.command("$X")
-            self.state = "Idle"
-            self.command("G21 G91")  # mm, relative: re-sent after every reset
+            if preamble:
+                self._preamble()
+
+    def _preamble(self) -> None:
+        self.command("G21 G91")  # mm, relative: re-sent after every reset
+        self._preamble_due = False
 
     def home(self, timeout_s: float | None = None) -> Status:
         """Run the homing cycle ($H) and wait for its ok; the plunger ends at MPos = -$27."""
@@ -256,7 +266,7 @@ class GrblDispenser:
         self.command("$H", timeout_s=timeout_s)
         self.needs_homing = False
         self.state = "Idle"
-        self.command("G21 G91")
+        self._preamble()
         self.position_mm = 0.0
         return self.status()
 
@@ -429,7 +439,7 @@ class GrblDispenser:
                 if st and st.state in ("Hold:0", "Idle", "Alarm", "Door:0", "Check"):
                     break
                 time.sleep(0.01)
-            self.reset()
+            self.reset(preamble=False)  # the banner confirms the stop; G21 G91 goes before the next move
 
     def abort(self) -> None:
         """Stop now: feed hold, jog cancel, soft reset (flushes the planner), preamble again.
@@ -508,6 +518,8 @@ class GrblDispenser:
     def _move(self, mm: float, rate_ul_s: float) -> Status:
         """Push (mm > 0) or pull (mm < 0) the plunger and wait for the dwell's ok."""
         self._ready()
+        if self._preamble_due:
+            self._preamble()
         dz = mm * self.push_sign
         self._check_travel(dz)
         feed = rate_ul_s / self.syringe.ul_per_mm * 60.0

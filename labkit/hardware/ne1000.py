@@ -53,6 +53,9 @@ class NE1000Pump:
     max_flow_ul_s: float = 20.0
     version: str = ""
     safe_mode: bool = False
+    drop_ul: float = 4.7  # volume pushed per drop when no detector tells detachment (uL)
+    detector: object = None  # optional callable -> bool: a light barrier read elsewhere
+    infused_ul: float = 0.0
 
     def connect(self) -> "NE1000Pump":
         if not self.link.is_open:
@@ -78,7 +81,7 @@ class NE1000Pump:
             if not raw.startswith(b"\x02") or len(raw) < 4:
                 raise DeviceError(f"{self.link.name}: malformed reply {raw!r} to {cmd!r}")
             return raw[1:]
-        with self.link._lock:
+        with self.link.transaction():
             unsolicited = self.link.read_available()  # safe mode's auto-alarm packets arrive unasked
             if b"A?" in unsolicited:
                 code = unsolicited[unsolicited.index(b"A?") + 2:][:1].decode(errors="replace")
@@ -138,18 +141,65 @@ class NE1000Pump:
             r = self.send("DIS")
             if r.status == "S":
                 return float(r.data.split("W")[0].lstrip("I"))
+            if r.status not in ("I", "W"):
+                raise DeviceError(f"{self.link.name}: pump {STATUS.get(r.status, r.status)!r} during a dispense")
             if time.monotonic() - t0 > timeout_s:
                 self.stop()
                 raise DeviceError(f"{self.link.name}: dispense did not finish in {timeout_s} s; stopped")
             time.sleep(0.02)
 
     def stop(self) -> None:
+        """Stop pumping and confirm it: raises DeviceError if the pump did not say it stopped."""
         try:
             self.send("STP")
-        except DeviceError:
-            pass
+            r = self.send("")  # a status query
+        except DeviceError as exc:
+            raise DeviceError(f"{self.link.name}: stop not confirmed ({exc}); the pump may still be infusing: "
+                              "press STOP on the pump") from None
+        if r.status not in ("S", "P"):
+            raise DeviceError(f"{self.link.name}: after STP the pump reports {STATUS.get(r.status, r.status)!r}, "
+                              "not stopped; press STOP on the pump")
 
     abort = stop
+
+    def prime(self, volume_ul: float = 5.0, rate_ul_s: float = 5.0) -> float:
+        """Push liquid through the tubing and cannula (the drops formed are discarded)."""
+        return self.dispense(volume_ul, rate_ul_s)
+
+    def dispense_drop(self, step_ul: float = 0.1, rate_ul_s: float = 2.0, max_ul: float = 15.0,
+                      detached=None) -> float:
+        """Form one drop; returns the volume pushed (uL).
+
+        With a detector (`detached` or the pump's `detector`: a callable returning True once the
+        drop fell) the pump advances `step_ul` at a time until it reports; without one it pushes
+        the rig's nominal `drop_ul` (the NE-1000 has no input the driver can poll for it).
+        """
+        det = detached or self.detector
+        if det is None:
+            if self.drop_ul > max_ul:
+                raise SafetyLimitError(f"{self.link.name}: nominal drop {self.drop_ul} uL exceeds max_ul {max_ul}")
+            self.dispense(self.drop_ul, rate_ul_s)
+            return self.drop_ul
+        pushed = 0.0
+        while pushed < max_ul:
+            self.dispense(step_ul, rate_ul_s)
+            pushed += step_ul
+            if det():
+                return pushed
+        self.stop()
+        raise DeviceError(f"{self.link.name}: no drop detached after {max_ul} uL; check the cannula and the detector")
+
+    def read(self) -> dict:
+        """Named values with timestamps (time.time()): pump status and volume infused (uL)."""
+        r = self.send("DIS")
+        t = time.time()
+        infused = float(r.data.split("W")[0].lstrip("I") or 0.0) if r.data.startswith("I") else float("nan")
+        return {"status": {"value": STATUS.get(r.status, r.status), "timestamp": t},
+                "infused_ul": {"value": infused, "timestamp": t}}
+
+    def describe(self) -> dict:
+        return {"backend": "ne1000", "port": self.link.url, "firmware": self.version,
+                "diameter_mm": self.diameter_mm, "max_flow_ul_s": self.max_flow_ul_s}
 
     def close(self) -> None:
         self.link.close()

@@ -8,6 +8,7 @@ public datasheet for them) are checked before anything is sent: duty = width x f
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 from ..errors import DeviceError, SafetyLimitError
@@ -118,8 +119,54 @@ class LedTrigger:
     def disarm(self) -> None:
         self.gen.set(":PULSE0:STAT", "0")
 
-    def all_off(self) -> None:
-        """Stop T0 and disable every LED channel; used on every fault and on exit."""
-        self.disarm()
-        for led in self.leds.values():
-            self.gen.set(f":PULSE{led.channel}:STAT", "0")
+    def all_off(self, confirm_s: float = 3.0) -> None:
+        """Stop T0 and disable every LED channel; used on every fault and on exit.
+
+        Every off command is sent even when an earlier reply is bad (a garbled `ok` must not
+        leave a channel on), then the states are read back until all are off or `confirm_s`
+        has passed. Raises DeviceError if it cannot confirm the LEDs are off.
+        """
+        g, link = self.gen, self.gen.link
+        cmds = [":PULSE0:STAT 0"] + [f":PULSE{led.channel}:STAT 0" for led in self.leds.values()]
+        with link.transaction():
+            for c in cmds:
+                link.write(c.encode() + b"\r\n")  # all first: replies are checked by the read-back
+        t_end = time.monotonic() + confirm_s
+        last = ""
+        while True:
+            try:
+                link.read_available(0.02)  # the off commands' replies
+                states = {0: g.query(":PULSE0:STAT")}
+                states.update({led.channel: g.query(f":PULSE{led.channel}:STAT") for led in self.leds.values()})
+                on = [n for n, v in states.items() if v not in ("0", "OFF")]
+                if not on:
+                    return
+                last = f"channel(s) {on} still on"
+                with link.transaction():
+                    for n in on:
+                        link.write(f":PULSE{n}:STAT 0\r\n".encode())
+            except DeviceError as exc:
+                last = str(exc)
+            if time.monotonic() > t_end:
+                raise DeviceError(f"{link.name}: LEDs not confirmed off within {confirm_s:g} s ({last}); "
+                                  "switch the pulse generator's outputs off by hand")
+            time.sleep(0.05)
+
+    def read(self) -> dict:
+        """Named values with timestamps (time.time()): T0 running and each LED's width (s), enabled."""
+        g = self.gen
+        t = time.time()
+        out = {"running": {"value": g.query(":PULSE0:STAT") in ("1", "ON"), "timestamp": t}}
+        for name, led in self.leds.items():
+            out[f"{name}_width_s"] = {"value": float(g.query(f":PULSE{led.channel}:WIDT")), "timestamp": time.time()}
+            out[f"{name}_enabled"] = {"value": g.query(f":PULSE{led.channel}:STAT") in ("1", "ON"),
+                                      "timestamp": time.time()}
+        return out
+
+    def describe(self) -> dict:
+        return {"backend": "scpi pulse generator", "port": self.gen.link.url, "idn": self.gen.idn, "fps": self.fps,
+                "master": self.master, "leds": {n: {"channel": c.channel, "max_width_s": c.max_width_s,
+                                                    "max_duty": c.max_duty} for n, c in self.leds.items()}}
+
+    def stop(self) -> None:
+        self.all_off()

@@ -21,6 +21,25 @@ from .pulsegen import LedChannel, LedTrigger, PulseGenerator
 from .serial_link import SerialLink
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+@dataclass
+class StopReport:
+    """What a safe stop confirmed."""
+
+    motion_stopped: bool = False
+    leds_off: bool = False
+    problems: list = field(default_factory=list)
+
+    def summary(self) -> str:
+        """'Motion stopped, LEDs off' when both are confirmed; otherwise says what is not."""
+        motion = "Motion stopped" if self.motion_stopped else "Motion stop NOT confirmed"
+        leds = "LEDs off" if self.leds_off else "LEDs NOT confirmed off"
+        return f"{motion}, {leds}" + (f" ({'; '.join(self.problems)})" if self.problems else "")
+
+
 @dataclass
 class Rig:
     config: RigConfig
@@ -38,29 +57,36 @@ class Rig:
         self.connected = True
         return self
 
-    def safe_stop(self) -> list[str]:
-        """Stop motion and switch the LEDs off, whatever state the devices are in; returns problems."""
-        problems = []
+    def safe_stop(self) -> "StopReport":
+        """Stop motion and switch the LEDs off, whatever state the devices are in.
+
+        Each device gets a second try on a reopened link. The report says what was confirmed:
+        a stop is only called done when the device answered that it stopped.
+        """
+        rep = StopReport()
         try:
             self.dispenser.abort()
-        except Exception:
-            try:  # the link died (unplugged?): reopen it and stop again
+            rep.motion_stopped = True
+        except Exception as first:
+            try:  # the link died (unplugged?) or the reply was garbled: reopen it and stop again
                 self.dispenser.link.reconnect(attempts=2, wait_s=0.1)
                 self.dispenser.abort()
-                problems.append("dispenser link was lost; reconnected and stopped")
+                rep.motion_stopped = True
+                rep.problems.append(f"dispenser: first stop failed ({_one_line(first)}); stopped after reconnecting")
             except Exception as exc:  # keep going: the LEDs must still go off
-                problems.append(f"dispenser stop failed: {exc}")
+                rep.problems.append(f"dispenser stop not confirmed: {_one_line(exc)}")
         try:
             self.leds.all_off()
-        except Exception as exc:
-            problems.append(f"LEDs off failed: {exc}")
+            rep.leds_off = True
+        except Exception as first:
             try:  # a second try on a fresh link
                 self.leds.gen.link.reconnect(attempts=2, wait_s=0.1)
                 self.leds.all_off()
-                problems[-1] += " (switched off after reconnecting)"
-            except Exception:
-                pass
-        return problems
+                rep.leds_off = True
+                rep.problems.append(f"LEDs: first switch-off failed ({_one_line(first)}); off after reconnecting")
+            except Exception as exc:
+                rep.problems.append(f"LEDs not confirmed off: {_one_line(exc)}")
+        return rep
 
     def check(self) -> dict:
         """Connect to every device and report what was found."""
@@ -68,7 +94,9 @@ class Rig:
         d = self.dispenser
         if isinstance(d, GrblDispenser):
             st = d.status()
-            out["dispenser"] = {"backend": "grbl", "port": d.link.url, "firmware": d.firmware, "state": st.state,
+            state = st.state + (" (needs homing: $22=1)" if d.needs_homing else "")
+            out["dispenser"] = {"backend": "grbl", "port": d.link.url, "firmware": d.firmware, "state": state,
+                                "needs_homing": d.needs_homing,
                                 "z_mm": st.z_mm, "max_rate_mm_min": d.settings.get(112),
                                 "max_travel_mm": d.settings.get(132), "steps_per_mm": d.settings.get(102),
                                 "syringe_ul_per_mm": round(d.syringe.ul_per_mm, 4),

@@ -180,8 +180,10 @@ class SerialLink:
                         buf = bytes(self._rx)
                         self._rx.clear()
                         self._record("RX", buf)
-                        raise DeviceError(f"{self.name}: incomplete reply {buf!r} (no {terminator!r} "
+                        err = DeviceError(f"{self.name}: incomplete reply {buf!r} (no {terminator!r} "
                                           f"within {limit} s)")
+                        err.partial = buf  # the bytes that did arrive
+                        raise err
                     raise DeviceError(f"{self.name}: no reply within {limit} s")
 
     def read_exact(self, n: int, timeout_s: float | None = None) -> bytes:

@@ -8,17 +8,23 @@ whose journal entry did not (a fault at the wrong moment) is recognised by the u
 metadata and counts as done.
 
 Any fault or Ctrl-C: motion stopped, LEDs off, complete exports registered, the fault journaled,
-then a clear DeviceError/LabkitError for the CLI.
+then a clear one-line LabkitError for the CLI. Only expected faults (LabkitError, Ctrl-C, serial
+errors) become that one line; anything else is a bug and is re-raised as it is, after the same
+safe stop.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+import serial
+
 from .. import capture
 from ..errors import LabkitError, SafetyLimitError
+from ..hardware.grbl import SyringeConfig
 from ..hardware.rig import Rig
 from ..io.session import Session
 from .schema import Protocol
@@ -88,6 +94,18 @@ def expand(protocol: Protocol) -> list[Unit]:
     return units
 
 
+def _ask_operator(message: str) -> None:
+    """Wait for the operator's Enter; a closed stdin (no terminal) is a clear error."""
+    if sys.stdin is None or not sys.stdin.isatty() and sys.stdin.closed:
+        raise LabkitError(f"operator prompt {message!r} but stdin is closed; pass --yes to confirm prompts "
+                          "automatically")
+    try:
+        input(f"{message}  [Enter to continue] ")
+    except EOFError:
+        raise LabkitError(f"operator prompt {message!r} but stdin is closed (no terminal); pass --yes to confirm "
+                          "prompts automatically") from None
+
+
 @dataclass
 class RunReport:
     units: int
@@ -102,10 +120,12 @@ class Runner:
 
     def __init__(self, protocol: Protocol, rig: Rig, session: Session, resume: bool = False,
                  confirm: Callable[[str], None] | None = None, log: Callable[[str], None] = print,
-                 progress: Callable[[int, int, str], None] | None = None):
+                 progress: Callable[[int, int, str], None] | None = None,
+                 resume_hint: str = "Resume with --resume."):
         self.protocol, self.rig, self.session = protocol, rig, session
         self.resume = resume
-        self.confirm = confirm or (lambda msg: input(f"{msg}  [Enter to continue] "))
+        self.confirm = confirm or _ask_operator
+        self.resume_hint = resume_hint
         self.log = log
         self.progress = progress
         self.units = expand(protocol)
@@ -135,7 +155,7 @@ class Runner:
                                            f"max_flow_ul_s {cap.max_flow_ul_s}")
         drops = sum(u.kind == "drop" for u in self.units)
         sy = self.rig.config.dispenser.syringe
-        cap_ul = sy.travel_mm * 3.14159265 * sy.inner_diameter_mm ** 2 / 4
+        cap_ul = SyringeConfig(sy.inner_diameter_mm, sy.travel_mm).capacity_ul
         need = drops * 5.0 + sum(u.params.get("volume_ul", 0.0) for u in self.units if u.kind == "prime")
         if need > cap_ul:
             raise SafetyLimitError(f"the protocol needs about {need:.0f} uL ({drops} drops of ~5 uL) but the syringe "
@@ -174,14 +194,23 @@ class Runner:
             if self.progress:
                 self.progress(len(plan), len(plan), "done")
         except BaseException as exc:
-            problems = self.rig.safe_stop()
+            expected = isinstance(exc, (LabkitError, KeyboardInterrupt, serial.SerialException, OSError))
+            stop = self.rig.safe_stop()  # first, whatever the fault: motion stopped, LEDs off
             rescued = self._register_leftovers()
-            what = "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else f"fault: {exc}"
+            if isinstance(exc, KeyboardInterrupt):
+                what = "interrupted (Ctrl-C)"
+            elif expected:
+                what = "fault: " + " ".join(str(exc).split())
+            else:
+                what = f"internal error {type(exc).__name__}: {exc}"
             self.session.journal_append({"event": "fault", "unit": current.id if current else None,
-                                         "message": what, "stop_problems": problems, "registered_after": rescued})
-            msg = (f"run stopped at {current.id if current else 'start'}: {what}. Motion stopped, LEDs off"
-                   + (f" ({'; '.join(problems)})" if problems else "")
-                   + f"; {len(rescued)} complete export(s) registered. Resume with --resume.")
+                                         "message": what, "stop_problems": stop.problems,
+                                         "motion_stopped": stop.motion_stopped, "leds_off": stop.leds_off,
+                                         "registered_after": rescued})
+            if not expected:
+                raise  # a bug: its traceback is the report (the hardware is already safe)
+            msg = (f"run stopped at {current.id if current else 'start'}: {what}. {stop.summary()}"
+                   f"; {len(rescued)} complete export(s) registered. {self.resume_hint}")
             raise LabkitError(msg) from (None if isinstance(exc, KeyboardInterrupt) else exc)
         finally:
             try:
