@@ -3,8 +3,14 @@
 `ingest(session, folder)` registers every complete export in a folder (offline, idempotent);
 `watch(session, folder)` polls a camera's export folder and registers each export once it is
 complete: header and frames present, the frames' size matching the header, and no file changed
-for `settle_s` seconds. Each newly registered export takes the oldest metadata queued by the
-protocol runner (`Session.expect`), else the defaults given.
+for `settle_s` seconds. Each newly registered export takes the oldest metadata queued by
+`Session.expect`, else the defaults given.
+
+`await_export(...)` is what the protocol runner uses for one drop: it registers the first
+complete export that appeared after that drop's trigger and fits the armed camera settings
+(size, frame rate, frame count), with the drop's own metadata in the same transaction (so the
+registration is also the drop's "done" mark); anything else in the folder is reported and left
+alone. No queue is involved, so metadata of an interrupted drop cannot reach another export.
 """
 
 from __future__ import annotations
@@ -105,3 +111,78 @@ def watch(session: Session, folder: str | Path, defaults: dict[str, Any] | None 
         if timeout_s is not None and time.monotonic() - t0 > timeout_s:
             return added
         time.sleep(poll_s)
+
+
+@dataclass
+class Armed:
+    """The camera settings an export must fit: pixels, frames per second, frames (None: not checked)."""
+
+    width: int
+    height: int
+    fps: float
+    frames: int | None = None
+
+    def mismatch(self, header) -> str:
+        """Why an export's header does not fit these settings ('' if it fits)."""
+        why = []
+        if (header.width, header.height) != (self.width, self.height):
+            why.append(f"{header.width}x{header.height} px, armed {self.width}x{self.height}")
+        if abs(float(header.fps) - self.fps) > 1e-6 * self.fps:
+            why.append(f"{header.fps:g} fps, armed {self.fps:g}")
+        if self.frames is not None and int(header.frames) != self.frames:
+            why.append(f"{header.frames} frames, armed {self.frames}")
+        return "; ".join(why)
+
+
+def await_export(session: Session, folder: str | Path, armed: Armed | None, after_t: float,
+                 metadata: dict[str, Any], settle_s: float = 0.3, timeout_s: float = 60.0, poll_s: float = 0.05,
+                 on_ignored: Callable[[Path, str], None] | None = None, ignored: set | None = None) -> str | None:
+    """Register the first export for one trigger; returns its recording id, or None on timeout.
+
+    Accepted: complete, unchanged for `settle_s`, every file written at or after `after_t`
+    (time.time() of the trigger) and fitting `armed`. Every other unregistered export is passed
+    once to `on_ignored(header, reason)` (remembered in `ignored`) and left alone.
+    """
+    t0 = time.monotonic()
+    ignored = set() if ignored is None else ignored
+    known = {str(session.export_path(r).resolve()) for r in session.recordings()}
+    while True:
+        for h in find_headers(folder):
+            key = str(h.resolve())
+            if key in known or key in ignored:
+                continue
+            ok, why, mtime = export_state(h)
+            if not ok:
+                continue  # still being written (or broken: reported once it stays so)
+            try:
+                rec = photron.open(h)
+                first = min(p.stat().st_mtime for p in rec.files)
+            except (LabkitError, OSError) as exc:
+                ignored.add(key)
+                on_ignored and on_ignored(h, str(exc))
+                continue
+            if first < after_t - 0.05:
+                ignored.add(key)
+                on_ignored and on_ignored(h, "written before this drop's trigger (stale)")
+                continue
+            bad = armed.mismatch(rec.header) if armed else ""
+            if bad:
+                ignored.add(key)
+                on_ignored and on_ignored(h, f"does not fit the armed camera ({bad})")
+                continue
+            if time.time() - mtime < settle_s:
+                continue
+            rec_id, _ = session.add_recording(h, metadata)
+            return rec_id
+        if time.monotonic() - t0 > timeout_s:
+            return None
+        time.sleep(poll_s)
+
+
+def unregistered(session: Session, folder: str | Path) -> list[Path]:
+    """Headers in `folder` that no recording of the session points to."""
+    known = {str(session.export_path(r).resolve()) for r in session.recordings()}
+    try:
+        return [h for h in find_headers(folder) if str(h.resolve()) not in known]
+    except LabkitError:
+        return []

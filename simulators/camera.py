@@ -37,6 +37,13 @@ class SimulatedCamera:
     threads: list = field(default_factory=list)
     errors: list = field(default_factory=list)
 
+    def __post_init__(self):
+        # a camera killed mid-download (kill -9 of the host) leaves its own partial files; it
+        # discards them when it starts again, as it would restart an interrupted download
+        if Path(self.folder).is_dir():
+            for part in Path(self.folder).glob(f"{self.prefix}_*.part"):
+                part.unlink(missing_ok=True)
+
     def next_name(self) -> Path:
         """The next free export name (a camera never overwrites an earlier recording)."""
         used = [int(p.stem.rsplit("_", 1)[1]) for p in self.folder.glob(f"{self.prefix}_*.*")

@@ -47,6 +47,7 @@ class Rig:
     leds: LedTrigger
     export_folder: Path
     simulation: object | None = None
+    camera_frames: int | None = None  # frames per export when known (an export must have them)
     connected: bool = False
     notes: list = field(default_factory=list)
 
@@ -162,5 +163,5 @@ def open_rig(config: RigConfig, log_dir: Path | None = None) -> Rig:
                                                 log_path=log("leds"))),
                       {n: LedChannel(c.channel, c.width_us * 1e-6, c.delay_us * 1e-6, c.max_width_us * 1e-6, c.max_duty)
                        for n, c in ls.channels.items()}, fps=ls.fps, master=ls.master)
-    return Rig(config, dispenser, leds, folder, sim)
+    return Rig(config, dispenser, leds, folder, sim, camera_frames=config.simulation.frames if sim else None)
 

@@ -130,6 +130,9 @@ class Runner:
         self.progress = progress
         self.units = expand(protocol)
         self._led_state: dict | None = None
+        self._inflight: list[tuple[Unit, float]] = []  # triggered units whose export is not registered yet
+        self._ignored: set = set()
+        self.ignored_exports: list[str] = []
 
     # ------------------------------------------------------------ planning
     def done_units(self) -> set[str]:
@@ -191,6 +194,7 @@ class Runner:
                 if rid:
                     recs.append(rid)
                 self.session.journal_append({"event": "unit_done", "unit": u.id, "recording": rid})
+            self._flush_inflight()
             if self.progress:
                 self.progress(len(plan), len(plan), "done")
         except BaseException as exc:
@@ -222,12 +226,39 @@ class Runner:
         return RunReport(len(plan), len(todo), len(plan) - len(todo), recs, time.monotonic() - t0)
 
     def _register_leftovers(self) -> list[str]:
+        """After a fault: the export of a drop already triggered, if it arrives and fits."""
+        out = []
         try:
-            self.rig.simulation and self.rig.simulation.camera.wait(10.0)
-            rep = capture.ingest(self.session, self.rig.export_folder)
-            return rep.added
+            if self.rig.simulation is not None:
+                self.rig.simulation.camera.wait(10.0)
+            while self._inflight:
+                u, t = self._inflight.pop(0)
+                rid = self._await(u, t, timeout_s=min(5.0, self.rig.config.camera.export_timeout_s))
+                if rid:
+                    out.append(rid)
         except Exception:
-            return []
+            pass
+        return out
+
+    def _note_ignored(self, header, reason: str) -> None:
+        msg = f"{header.name}: not registered ({reason}); left in place"
+        self.ignored_exports.append(msg)
+        self.log(msg)
+        try:
+            self.session.journal_append({"event": "export_ignored", "export": header.name, "reason": reason})
+        except Exception:
+            pass
+
+    def _armed(self, u: Unit):
+        cam = self.rig.config.camera
+        frames = self.rig.camera_frames if u.kind == "drop" else None
+        return capture.Armed(cam.width, cam.height, cam.fps, frames)
+
+    def _await(self, u: Unit, t_trigger: float, timeout_s: float | None = None) -> str | None:
+        cam = self.rig.config.camera
+        return capture.await_export(self.session, self.rig.export_folder, self._armed(u), t_trigger, u.meta,
+                                    settle_s=cam.settle_s, timeout_s=cam.export_timeout_s if timeout_s is None
+                                    else timeout_s, on_ignored=self._note_ignored, ignored=self._ignored)
 
     def _leds(self, settings: dict) -> None:
         if settings != self._led_state:
@@ -249,33 +280,44 @@ class Runner:
         if u.kind == "light":
             settings = {name: {"enabled": bool(u.params["lights"].get(name))} for name in self.rig.leds.leds}
             self._leds(settings)
-            self.session.expect(u.meta)
+            t = time.time()
+            self._inflight.append((u, t))
             self.rig.leds.arm()
             if self.rig.simulation is not None:
                 self.rig.simulation.record_lights(self.rig.simulation.lights(self.rig.simulation.channels))
             else:
                 self.confirm(f"Record a calibration clip with {u.meta['light']} light(s) on the card")
-            rid = self._wait_export(u)
+            rid = self._wait_export(u, t)
             self.rig.leds.disarm()
             return rid
         # a drop
         self._leds(u.params["leds"])
-        self.session.expect(u.meta)
+        self._flush_inflight()
+        t = time.time()
+        self._inflight.append((u, t))
         self.rig.leds.arm()
         cfg = self.rig.config.dispenser.drop
         self.rig.dispenser.dispense_drop(cfg.step_ul, cfg.rate_ul_s, cfg.max_ul)
-        rid = self._wait_export(u) if u.params.get("wait_export", True) else None
+        rid = self._wait_export(u, t) if u.params.get("wait_export", True) else None
         if u.params.get("pause_s"):
             time.sleep(u.params["pause_s"])
         return rid
 
-    def _wait_export(self, u: Unit) -> str:
+    def _flush_inflight(self) -> None:
+        """Register the exports of earlier drops that did not wait for theirs (wait_export: false)."""
+        while self._inflight:
+            u, t = self._inflight[0]
+            self._wait_export(u, t)
+
+    def _wait_export(self, u: Unit, t_trigger: float) -> str:
         cam = self.rig.config.camera
-        ids = capture.watch(self.session, self.rig.export_folder, poll_s=0.05, settle_s=cam.settle_s,
-                            timeout_s=cam.export_timeout_s, max_exports=1)
+        rid = self._await(u, t_trigger)
+        if self._inflight and self._inflight[0][0] is u:
+            self._inflight.pop(0)
         if self.rig.simulation is not None and self.rig.simulation.camera.errors:
             raise LabkitError(f"simulated camera failed: {self.rig.simulation.camera.errors[-1]}")
-        if not ids:
-            raise LabkitError(f"{u.id}: no export arrived in {self.rig.export_folder} within "
-                              f"{cam.export_timeout_s} s (camera not triggered? export not downloaded?)")
-        return ids[0]
+        if not rid:
+            raise LabkitError(f"{u.id}: no export fitting the armed camera ({cam.width}x{cam.height} px, "
+                              f"{cam.fps:g} fps) arrived in {self.rig.export_folder} within {cam.export_timeout_s} s "
+                              "after the trigger (camera not triggered? export not downloaded?)")
+        return rid
