@@ -9,7 +9,8 @@ OUTP:MODE. Configuration is refused (?8) while T0 is running.
 Faults (simulators.base): `no_reply` here means a dead reply line (commands are still carried
 out); `alarm`: the next arm trips an output alarm: T0 starts, the command is answered `?8` and
 the LEDs pulse until switched off; `stall`: the command processor hangs for `stall_s` (input is
-held, then carried out in order) and recovers.
+held, then carried out in order) and recovers; `disconnect`: the link breaks as the next command
+is sent (that command is lost; reopening the port plugs it back in).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ BOUNDS = {"PER": (100e-9, 5000.0), "WIDT": (10e-9, 999.0), "DEL": (-999.0, 999.0
 class PulseGenSim(DeviceSim):
     obeys_when_silent = True
 
-    def __init__(self, faults=None, channels: int = 4, stall_s: float = 1.5, **kw):
+    def __init__(self, faults=None, channels: int = 4, stall_s: float = 2.5, **kw):
         super().__init__(faults, **kw)
         self.stall_s = stall_s
         self.stall_until: float | None = None
@@ -56,6 +57,10 @@ class PulseGenSim(DeviceSim):
             self.handle(held)
 
     def handle(self, data: bytes) -> None:
+        if "disconnect" in self.faults:  # the cable comes out as this command is sent (it is lost)
+            self.faults.discard("disconnect")
+            self.broken = True
+            return
         if "stall" in self.faults:
             if self.stall_until is None:
                 self.stall_until = time.monotonic() + self.stall_s

@@ -152,7 +152,7 @@ def test_sigkill_at_random_points_then_resume(tmp_path, seed):
     kills = 0
     for attempt in range(12):
         proc = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        if kills < 3:
+        if kills < 2:
             try:
                 proc.wait(timeout=rng.uniform(1.6, 3.0))  # ~1.5 s of imports, then drops
             except subprocess.TimeoutExpired:

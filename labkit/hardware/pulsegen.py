@@ -126,31 +126,45 @@ class LedTrigger:
         leave a channel on), then the states are read back until all are off or `confirm_s`
         has passed. Raises DeviceError if it cannot confirm the LEDs are off.
         """
-        g, link = self.gen, self.gen.link
-        cmds = [":PULSE0:STAT 0"] + [f":PULSE{led.channel}:STAT 0" for led in self.leds.values()]
-        with link.transaction():
-            for c in cmds:
-                link.write(c.encode() + b"\r\n")  # all first: replies are checked by the read-back
+        link = self.gen.link
+        chans = [0] + [led.channel for led in self.leds.values()]
         t_end = time.monotonic() + confirm_s
         last = ""
-        while True:
-            try:
-                link.read_available(0.02)  # the off commands' replies
-                states = {0: g.query(":PULSE0:STAT")}
-                states.update({led.channel: g.query(f":PULSE{led.channel}:STAT") for led in self.leds.values()})
-                on = [n for n, v in states.items() if v not in ("0", "OFF")]
-                if not on:
-                    return
-                last = f"channel(s) {on} still on"
-                with link.transaction():
+        with link.transaction():
+            for n in chans:  # all first: a bad reply must not keep a later channel on
+                link.write(f":PULSE{n}:STAT 0\r\n".encode())
+            while True:
+                try:
+                    states = self._read_states(chans, t_end)
+                    on = [n for n, v in states.items() if v not in ("0", "OFF")]
+                    if not on:
+                        return
+                    last = f"read back as on: channel(s) {on} ({states})"
                     for n in on:
                         link.write(f":PULSE{n}:STAT 0\r\n".encode())
-            except DeviceError as exc:
-                last = str(exc)
-            if time.monotonic() > t_end:
-                raise DeviceError(f"{link.name}: LEDs not confirmed off within {confirm_s:g} s ({last}); "
-                                  "switch the pulse generator's outputs off by hand")
-            time.sleep(0.05)
+                except DeviceError as exc:
+                    last = str(exc)
+                if time.monotonic() > t_end:
+                    raise DeviceError(f"{link.name}: LEDs not confirmed off within {confirm_s:g} s ({last}); "
+                                      "switch the pulse generator's outputs off by hand")
+                time.sleep(0.05)
+
+    def _read_states(self, chans: list[int], t_end: float) -> dict:
+        """Query every channel's STAT at once (pipelined) and read the answers in order, skipping
+        the `ok`/`?n` replies of earlier commands that may still be on their way."""
+        link = self.gen.link
+        for n in chans:
+            link.write(f":PULSE{n}:STAT?\r\n".encode())
+        values = []
+        while len(values) < len(chans):
+            left = t_end - time.monotonic()
+            if left <= 0:
+                raise DeviceError(f"{link.name}: {len(values)} of {len(chans)} state queries answered")
+            line = link.read_until(b"\r\n", timeout_s=min(left, 2 * link.timeout_s)).decode(errors="replace").strip()
+            if line == "ok" or line.startswith("?"):
+                continue
+            values.append(line)
+        return dict(zip(chans, values))
 
     def read(self) -> dict:
         """Named values with timestamps (time.time()): T0 running and each LED's width (s), enabled."""

@@ -21,6 +21,12 @@ from .pulsegen import LedChannel, LedTrigger, PulseGenerator
 from .serial_link import SerialLink
 
 
+def _link_lost(exc: BaseException) -> bool:
+    """Did the link itself fail (worth reopening), rather than the device's answers?"""
+    text = str(exc)
+    return "connection lost" in text or "write to" in text or "not open" in text or "cannot open" in text
+
+
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
@@ -69,7 +75,9 @@ class Rig:
             self.dispenser.abort()
             rep.motion_stopped = True
         except Exception as first:
-            try:  # the link died (unplugged?) or the reply was garbled: reopen it and stop again
+            try:  # the link died (unplugged?): reopen it and stop again
+                if not _link_lost(first):
+                    raise first
                 self.dispenser.link.reconnect(attempts=2, wait_s=0.1)
                 self.dispenser.abort()
                 rep.motion_stopped = True
@@ -81,6 +89,8 @@ class Rig:
             rep.leds_off = True
         except Exception as first:
             try:  # a second try on a fresh link
+                if not _link_lost(first):
+                    raise first
                 self.leds.gen.link.reconnect(attempts=2, wait_s=0.1)
                 self.leds.all_off()
                 rep.leds_off = True

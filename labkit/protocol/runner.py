@@ -183,6 +183,7 @@ class Runner:
                                      "todo": len(todo), "resume": self.resume})
         recs: list[str] = []
         current = None
+        stopped = False
         try:
             if todo:
                 self.rig.connect()
@@ -200,6 +201,7 @@ class Runner:
         except BaseException as exc:
             expected = isinstance(exc, (LabkitError, KeyboardInterrupt, serial.SerialException, OSError))
             stop = self.rig.safe_stop()  # first, whatever the fault: motion stopped, LEDs off
+            stopped = True
             rescued = self._register_leftovers()
             if isinstance(exc, KeyboardInterrupt):
                 what = "interrupted (Ctrl-C)"
@@ -218,7 +220,7 @@ class Runner:
             raise LabkitError(msg) from (None if isinstance(exc, KeyboardInterrupt) else exc)
         finally:
             try:
-                if self.rig.connected:
+                if self.rig.connected and not stopped:
                     self.rig.leds.all_off()
             except Exception:
                 pass
@@ -233,7 +235,9 @@ class Runner:
                 self.rig.simulation.camera.wait(10.0)
             while self._inflight:
                 u, t = self._inflight.pop(0)
-                rid = self._await(u, t, timeout_s=min(5.0, self.rig.config.camera.export_timeout_s))
+                # a short grace: an export that arrives later is stale on resume (that drop is redone)
+                rid = self._await(u, t, timeout_s=min(self.rig.config.camera.settle_s + 1.0,
+                                                      self.rig.config.camera.export_timeout_s))
                 if rid:
                     out.append(rid)
         except Exception:

@@ -1,0 +1,19 @@
+"""The rig's fault matrix (issue 15 checks): every fault kind x every serial device of the simulated
+rig, each followed by a resumed run (simulators.fault_matrix; the table: benchmarks/rig_faults.py)."""
+
+import pytest
+
+from simulators.fault_matrix import DEVICES, DROPS, FAULTS, run_case
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("fault", FAULTS)
+def test_fault_then_resume(tmp_path, device, fault):
+    r = run_case(tmp_path, device, fault)
+    assert r["stopped_by"] == "LabkitError" and r["one_line"], r
+    assert r["motion_stopped"] and r["leds_off"], r  # in the simulators' own state
+    assert r["message_true"], r["message"]  # it claims nothing it did not confirm
+    assert r["recordings_before_resume"] >= 1  # the drop done before the fault is kept
+    assert not r["resume_error"], r["resume_error"]
+    assert r["each_drop_once"] and r["labels_ok"], r
+    assert len(r['message']) < 600
