@@ -54,7 +54,7 @@ def run_demo(out: str | Path, case: str = "flat", alpha_deg: float = 0.0, frames
     proto = demo_protocol(substrate, alpha_deg)
     if not session.recordings():
         rig = open_rig(cfg)
-        rig.simulation.stage(substrate, alpha_deg)
+        rig.stage.set(substrate, alpha_deg).wait()
         log(f"simulated rig: forming a drop and recording its impact on {substrate} at {cfg.camera.fps:g} fps "
             f"({frames} frames, rendered) ...")
         runner = Runner(proto, rig, session, resume=True, confirm=lambda m: log(f"operator: {m} (auto-confirmed)"),

@@ -119,7 +119,7 @@ class GrblSim(DeviceSim):
     """See the module docstring. `on_drop(volume_ul)` is called when a drop detaches."""
 
     def __init__(self, faults=None, syringe: Syringe | None = None, on_drop=None, settings: dict | None = None,
-                 start_delay_s: float = 0.0, barrier_s: float = 0.1, **kw):
+                 start_delay_s: float = 0.0, barrier_s: float = 0.25, **kw):
         super().__init__(faults, **kw)
         self.settings = dict(DEFAULT_SETTINGS)
         for k, v in (settings or {}).items():  # as stored in EEPROM before power-up

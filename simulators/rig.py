@@ -14,6 +14,7 @@ from pathlib import Path
 import simulators
 from simulators.camera import SimulatedCamera
 
+from labkit.hardware.devices import Status, reading
 from labkit.synth.camera import CameraSettings
 
 _ids = itertools.count(1)
@@ -39,6 +40,8 @@ class SimulatedRig:
         self.camera = SimulatedCamera(Path(self.export_folder), self.camera_settings, self.camera_mode,
                                       self.fall_height_mm)
         self.triggers = 0
+        self.camera_device = SimulatedCameraDevice(self)
+        self.stage_device = SimulatedStageDevice(self)
 
     @property
     def dispenser_url(self) -> str:
@@ -70,3 +73,76 @@ class SimulatedRig:
         self.camera.wait()
         simulators.forget("grbl", f"{self.name}-dispenser")
         simulators.forget("pulsegen", f"{self.name}-leds")
+
+
+class SimulatedCameraDevice:
+    """The simulated camera as a labkit.hardware.devices.Camera."""
+
+    def __init__(self, rig: SimulatedRig):
+        self.rig = rig
+        self.export_folder = Path(rig.export_folder)
+
+    @property
+    def errors(self) -> list:
+        return self.rig.camera.errors
+
+    def connect(self):
+        return self
+
+    def close(self) -> None:
+        pass
+
+    def trigger(self, lights, operator=None) -> Status:
+        """A calibration clip with the lights the pulse generator has on (no operator needed)."""
+        return Status.run(lambda: self.rig.record_lights(self.rig.lights(self.rig.channels)))
+
+    def settle(self, timeout_s: float = 10.0) -> None:
+        self.rig.camera.wait(timeout_s)
+
+    def read(self):
+        return reading(recordings=self.rig.camera.count, triggers=self.rig.triggers)
+
+    def describe(self) -> dict:
+        st = self.rig.camera_settings
+        return {"backend": "simulated camera", "mode": self.rig.camera_mode, "width": st.width, "height": st.height,
+                "fps": st.fps, "frames": st.frames, "export_folder": str(self.export_folder)}
+
+    def stop(self) -> None:
+        self.rig.camera.wait(10.0)
+
+
+class SimulatedStageDevice:
+    """The simulated substrate stage as a labkit.hardware.devices.Stage."""
+
+    def __init__(self, rig: SimulatedRig):
+        self.rig = rig
+
+    def connect(self):
+        return self
+
+    def close(self) -> None:
+        pass
+
+    def set(self, substrate: str, alpha_deg: float) -> Status:
+        return Status.run(lambda: self.rig.stage(substrate, alpha_deg))
+
+    def read(self):
+        return reading(substrate=self.rig.substrate, alpha_deg=self.rig.alpha_deg)
+
+    def describe(self) -> dict:
+        return {"backend": "simulated stage"}
+
+    def stop(self) -> None:
+        pass
+
+
+def build(config, folder: Path) -> SimulatedRig:
+    """The simulated rig of a rig file (`simulated: true`), its ports ready to open."""
+    simulators.register()
+    s, cam = config.simulation, config.camera
+    st = CameraSettings(width=cam.width, height=cam.height, mm_per_px=cam.mm_per_px,
+                        substrate_row=round(cam.height * 0.875), fps=cam.fps, frames=s.frames,
+                        pre_trigger_frames=s.pre_trigger_frames, color=cam.color)
+    sim = SimulatedRig(folder, s.camera_mode, st, s.fall_height_mm, s.faults)
+    sim.channels = {n: c.channel for n, c in config.leds.channels.items()}
+    return sim

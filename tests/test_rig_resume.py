@@ -93,7 +93,11 @@ def test_export_that_does_not_fit_the_armed_camera_is_not_taken(tmp_path):
     real = sim.camera.trigger
 
     def foreign_first(*a, **kw):  # another camera writes into the folder right after the trigger
-        _foreign_export(tmp_path / "exports", f"other_{time.monotonic_ns()}")
+        import threading
+
+        t = threading.Thread(target=_foreign_export, args=(tmp_path / "exports", f"other_{time.monotonic_ns()}"))
+        t.start()
+        sim.camera.threads.append(t)
         return real(*a, **kw)
     sim.camera.trigger = foreign_first
     logged = []

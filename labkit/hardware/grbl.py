@@ -584,6 +584,12 @@ class GrblDispenser:
         raise DeviceError(f"{self.link.name}: no drop detached after {max_ul} uL; check the cannula and the "
                           "light barrier")
 
+    def set(self, volume_ul: float, rate_ul_s: float | None = None):
+        """Dispense `volume_ul` (at `rate_ul_s`, default the maximum flow); returns a done Status."""
+        from .devices import Status
+
+        return Status.run(lambda: self.dispense(volume_ul, rate_ul_s or self.syringe.max_flow_ul_s))
+
     def read(self) -> dict:
         """Named values with timestamps (time.time()): plunger MPos, state, volume pushed."""
         st = self.status()

@@ -71,6 +71,19 @@ class LedTrigger:
     fps: float = 7500.0
     master: bool = False  # True: T0 runs at fps; False: T0 triggered by the camera's sync
 
+    def connect(self) -> "LedTrigger":
+        self.gen.connect()
+        return self
+
+    def close(self) -> None:
+        self.gen.close()
+
+    def trigger(self):
+        """Arm T0 (the LEDs pulse on each frame sync); returns a done Status."""
+        from .devices import Status
+
+        return Status.run(self.arm)
+
     def check(self, settings: dict | None = None) -> None:
         """Refuse widths or duties beyond each LED's limits (nothing is sent)."""
         for name, led in self.leds.items():

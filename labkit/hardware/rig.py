@@ -1,11 +1,12 @@
-"""The rig as one object: dispenser, LED trigger and camera export folder, from a rig file.
+"""The rig as one object: dispenser, LED trigger, camera and stage (labkit.hardware.devices), from a rig file.
 
     rig = open_rig(load_rig("protocols/rig_simulated.yaml"))
     rig.connect(); ...; rig.safe_stop(); rig.close()
 
-`open_rig` is the one place labkit builds simulated devices: with `simulated: true` it starts
-the simulators package's rig and points every driver at its `sim://` ports, so the same driver
-code runs against simulation and hardware.
+`open_rig` is the one place that knows about simulation: with `simulated: true` it imports the
+`simulators` package (only then; labkit never imports it otherwise), which starts its simulated
+devices and hands back the `sim://` ports and its camera and stage objects. The serial drivers
+are the production ones either way, and the runner and demo see the same device protocols.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 from ..config import RigConfig
 from ..errors import LabkitError
 from .grbl import GrblDispenser, SyringeConfig
+from .manual import ExportFolderCamera, ManualStage
 from .ne1000 import NE1000Pump
 from .pulsegen import LedChannel, LedTrigger, PulseGenerator
 from .serial_link import SerialLink
@@ -54,8 +56,27 @@ class Rig:
     export_folder: Path
     simulation: object | None = None
     camera_frames: int | None = None  # frames per export when known (an export must have them)
+    camera: object = None  # a devices.Camera (default: the export folder, triggered by hand)
+    stage: object = None  # a devices.Stage (default: the operator mounts the substrate)
     connected: bool = False
     notes: list = field(default_factory=list)
+
+    def __post_init__(self):
+        self.camera = self.camera or ExportFolderCamera(self.export_folder)
+        self.stage = self.stage or ManualStage()
+
+    def devices(self) -> dict:
+        return {"dispenser": self.dispenser, "leds": self.leds, "camera": self.camera, "stage": self.stage}
+
+    def read(self) -> dict:
+        """Every device's `read()` (a failing device gives its error instead of values)."""
+        out = {}
+        for name, dev in self.devices().items():
+            try:
+                out[name] = dev.read()
+            except Exception as exc:
+                out[name] = {"error": {"value": _one_line(exc), "timestamp": __import__("time").time()}}
+        return out
 
     def connect(self) -> "Rig":
         self.dispenser.connect()
@@ -124,7 +145,7 @@ class Rig:
         return out
 
     def close(self) -> None:
-        for closer in (self.dispenser.close, self.leds.gen.close):
+        for closer in (self.dispenser.close, self.leds.close, self.camera.close, self.stage.close):
             try:
                 closer()
             except Exception:
@@ -140,25 +161,17 @@ def open_rig(config: RigConfig, log_dir: Path | None = None) -> Rig:
     folder = folder if folder.is_absolute() else base / folder
     sim = None
     d_url, l_url = config.dispenser.port, config.leds.port
+    camera = stage = None
     if config.simulated:
         try:
-            import simulators
-            from simulators.rig import SimulatedRig
+            import simulators.rig
         except ImportError as exc:  # pragma: no cover - the package ships with labkit
             raise LabkitError(f"simulated rig requested but the simulators package is missing ({exc})") from None
-        from ..synth.camera import CameraSettings
-
-        simulators.register()
-        s = config.simulation
-        cam = config.camera
-        st = CameraSettings(width=cam.width, height=cam.height, mm_per_px=cam.mm_per_px,
-                            substrate_row=round(cam.height * 0.875), fps=cam.fps, frames=s.frames,
-                            pre_trigger_frames=s.pre_trigger_frames, color=cam.color)
-        sim = SimulatedRig(folder, s.camera_mode, st, s.fall_height_mm, s.faults)
-        sim.channels = {n: c.channel for n, c in config.leds.channels.items()}
-        d_url, l_url = sim.dispenser_url, sim.leds_url
         if config.dispenser.backend != "grbl":
             raise LabkitError("the simulated rig drives a GRBL dispenser; set dispenser.backend: grbl")
+        sim = simulators.rig.build(config, folder)
+        d_url, l_url = sim.dispenser_url, sim.leds_url
+        camera, stage = sim.camera_device, sim.stage_device
     log = (lambda n: (log_dir / f"{n}.log")) if log_dir else (lambda n: None)
     ds = config.dispenser
     if ds.backend == "grbl":
@@ -173,5 +186,6 @@ def open_rig(config: RigConfig, log_dir: Path | None = None) -> Rig:
                                                 log_path=log("leds"))),
                       {n: LedChannel(c.channel, c.width_us * 1e-6, c.delay_us * 1e-6, c.max_width_us * 1e-6, c.max_duty)
                        for n, c in ls.channels.items()}, fps=ls.fps, master=ls.master)
-    return Rig(config, dispenser, leds, folder, sim, camera_frames=config.simulation.frames if sim else None)
+    return Rig(config, dispenser, leds, folder, sim, camera_frames=config.simulation.frames if sim else None,
+               camera=camera, stage=stage)
 

@@ -231,8 +231,7 @@ class Runner:
         """After a fault: the export of a drop already triggered, if it arrives and fits."""
         out = []
         try:
-            if self.rig.simulation is not None:
-                self.rig.simulation.camera.wait(10.0)
+            self.rig.camera.settle(10.0)
             while self._inflight:
                 u, t = self._inflight.pop(0)
                 # a short grace: an export that arrives later is stale on resume (that drop is redone)
@@ -274,8 +273,8 @@ class Runner:
             self.rig.leds.all_off()
             self._led_state = None
             self.confirm(u.params["message"])
-            if "stage" in u.params and self.rig.simulation is not None:
-                self.rig.simulation.stage(*u.params["stage"])
+            if "stage" in u.params:
+                self.rig.stage.set(*u.params["stage"]).wait()
             return None
         if u.kind == "prime":
             self.rig.leds.disarm()
@@ -287,10 +286,7 @@ class Runner:
             t = time.time()
             self._inflight.append((u, t))
             self.rig.leds.arm()
-            if self.rig.simulation is not None:
-                self.rig.simulation.record_lights(self.rig.simulation.lights(self.rig.simulation.channels))
-            else:
-                self.confirm(f"Record a calibration clip with {u.meta['light']} light(s) on the card")
+            self.rig.camera.trigger(u.params["lights"], operator=self.confirm).wait()
             rid = self._wait_export(u, t)
             self.rig.leds.disarm()
             return rid
@@ -301,7 +297,9 @@ class Runner:
         self._inflight.append((u, t))
         self.rig.leds.arm()
         cfg = self.rig.config.dispenser.drop
-        self.rig.dispenser.dispense_drop(cfg.step_ul, cfg.rate_ul_s, cfg.max_ul)
+        pushed = self.rig.dispenser.dispense_drop(cfg.step_ul, cfg.rate_ul_s, cfg.max_ul)
+        # what every device said at this drop goes with its recording
+        u.meta = {**u.meta, "pushed_ul": pushed, "devices": self.rig.read()}
         rid = self._wait_export(u, t) if u.params.get("wait_export", True) else None
         if u.params.get("pause_s"):
             time.sleep(u.params["pause_s"])
@@ -318,8 +316,8 @@ class Runner:
         rid = self._await(u, t_trigger)
         if self._inflight and self._inflight[0][0] is u:
             self._inflight.pop(0)
-        if self.rig.simulation is not None and self.rig.simulation.camera.errors:
-            raise LabkitError(f"simulated camera failed: {self.rig.simulation.camera.errors[-1]}")
+        if self.rig.camera.errors:
+            raise LabkitError(f"camera failed: {self.rig.camera.errors[-1]}")
         if not rid:
             raise LabkitError(f"{u.id}: no export fitting the armed camera ({cam.width}x{cam.height} px, "
                               f"{cam.fps:g} fps) arrived in {self.rig.export_folder} within {cam.export_timeout_s} s "

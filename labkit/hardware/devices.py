@@ -1,0 +1,124 @@
+"""What a rig's devices are: the protocols every backend (real or simulated) implements.
+
+A dispenser, a trigger (the LEDs' pulse generator), a camera and a stage each have
+`connect()`/`close()`, `read()` -> {name: {"value": v, "timestamp": time.time()}}, `describe()`
+-> a dict of static facts, and `stop()`, which raises DeviceError when the device did not
+confirm it stopped. Actions return a `Status` that can be waited on (`status.wait()` re-raises
+the action's error), the shape ophyd/Bluesky expect. The runner and the demo use only these
+methods, so a simulated rig (built by the `simulators` package out of the same protocols) and a
+real one run the same code.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Callable, Protocol, runtime_checkable
+
+Reading = dict[str, dict[str, Any]]  # name -> {"value": ..., "timestamp": time.time()}
+
+
+class Status:
+    """The outcome of an action, done now or later; `wait()` blocks and re-raises its error."""
+
+    def __init__(self):
+        self._done = threading.Event()
+        self.error: BaseException | None = None
+        self.value: Any = None
+        self._callbacks: list[Callable[["Status"], None]] = []
+
+    @classmethod
+    def run(cls, fn: Callable[[], Any], background: bool = False) -> "Status":
+        """Run `fn` now (or in a thread) and return its status."""
+        st = cls()
+
+        def work():
+            try:
+                st.value = fn()
+            except BaseException as exc:  # carried to whoever waits
+                st.error = exc
+            st._finish()
+        if background:
+            threading.Thread(target=work, daemon=True).start()
+        else:
+            work()
+        return st
+
+    def _finish(self) -> None:
+        self._done.set()
+        for cb in list(self._callbacks):
+            cb(self)
+
+    @property
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    @property
+    def success(self) -> bool:
+        return self.done and self.error is None
+
+    def add_callback(self, cb: Callable[["Status"], None]) -> None:
+        self._callbacks.append(cb)
+        if self.done:
+            cb(self)
+
+    def wait(self, timeout: float | None = None) -> Any:
+        if not self._done.wait(timeout):
+            raise TimeoutError(f"action not finished within {timeout} s")
+        if self.error is not None:
+            raise self.error
+        return self.value
+
+
+def reading(**values) -> Reading:
+    """A `read()` result with one timestamp for all values."""
+    t = time.time()
+    return {k: {"value": v, "timestamp": t} for k, v in values.items()}
+
+
+@runtime_checkable
+class Device(Protocol):
+    def connect(self) -> Any: ...
+    def close(self) -> None: ...
+    def read(self) -> Reading: ...
+    def describe(self) -> dict: ...
+    def stop(self) -> None: ...
+
+
+@runtime_checkable
+class Dispenser(Device, Protocol):
+    """Pushes liquid: volumes in uL, rates in uL/s."""
+
+    def prime(self, volume_ul: float, rate_ul_s: float) -> Any: ...
+    def dispense(self, volume_ul: float, rate_ul_s: float) -> Any: ...
+    def dispense_drop(self, step_ul: float, rate_ul_s: float, max_ul: float) -> float: ...
+    def set(self, volume_ul: float, rate_ul_s: float | None = None) -> Status: ...
+
+
+@runtime_checkable
+class Trigger(Device, Protocol):
+    """Lights the drop: per-LED widths/delays (s), armed to pulse on each frame."""
+
+    def configure(self, settings: dict | None = None) -> dict: ...
+    def arm(self) -> None: ...
+    def disarm(self) -> None: ...
+    def all_off(self) -> None: ...
+    def trigger(self) -> Status: ...
+
+
+@runtime_checkable
+class Camera(Device, Protocol):
+    """Records into an export folder; `trigger` asks for one recording (a calibration clip)."""
+
+    export_folder: Any
+    errors: list
+
+    def trigger(self, lights: dict[str, bool], operator: Callable[[str], None] | None = None) -> Status: ...
+    def settle(self, timeout_s: float = 10.0) -> None: ...
+
+
+@runtime_checkable
+class Stage(Device, Protocol):
+    """Holds the substrate: which one, at which groove angle alpha (deg)."""
+
+    def set(self, substrate: str, alpha_deg: float) -> Status: ...

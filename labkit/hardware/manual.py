@@ -1,0 +1,70 @@
+"""The camera and stage of a real rig, as far as labkit drives them: both by hand.
+
+The high-speed camera is triggered by the rig itself (its frame sync drives the LEDs' pulse
+generator) and downloads exports into a folder; `ExportFolderCamera.trigger` asks the operator
+for a calibration clip. The substrate stage is set by the operator at each mount prompt;
+`ManualStage` keeps what was confirmed so that each drop records it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from .devices import Reading, Status, reading
+
+
+@dataclass
+class ExportFolderCamera:
+    export_folder: Path
+    errors: list = field(default_factory=list)
+
+    def connect(self):
+        return self
+
+    def close(self) -> None:
+        pass
+
+    def trigger(self, lights: dict[str, bool], operator: Callable[[str], None] | None = None) -> Status:
+        on = ", ".join(k for k, v in lights.items() if v) or "no"
+        return Status.run(lambda: operator and operator(f"Record a calibration clip with {on} light(s) on the card"))
+
+    def settle(self, timeout_s: float = 10.0) -> None:
+        pass  # the camera downloads on its own; capture.await_export waits for complete files
+
+    def read(self) -> Reading:
+        n = len(list(Path(self.export_folder).glob("*.cih*"))) if Path(self.export_folder).is_dir() else 0
+        return reading(exports_in_folder=n)
+
+    def describe(self) -> dict:
+        return {"backend": "export folder", "export_folder": str(self.export_folder)}
+
+    def stop(self) -> None:
+        pass  # nothing labkit started can keep running
+
+
+@dataclass
+class ManualStage:
+    substrate: str = ""
+    alpha_deg: float = float("nan")
+
+    def connect(self):
+        return self
+
+    def close(self) -> None:
+        pass
+
+    def set(self, substrate: str, alpha_deg: float) -> Status:
+        def apply():
+            self.substrate, self.alpha_deg = substrate, float(alpha_deg)
+        return Status.run(apply)
+
+    def read(self) -> Reading:
+        return reading(substrate=self.substrate, alpha_deg=self.alpha_deg)
+
+    def describe(self) -> dict:
+        return {"backend": "manual (operator mounts the substrate)"}
+
+    def stop(self) -> None:
+        pass
