@@ -37,7 +37,7 @@ def main():
              "preprocessing and training history; load with `labkit.recon.infer.load_model`).", ""]
     for run in args.runs:
         card = json.loads((run / "model.json").read_text())
-        obj = torch.load(run / "model.pt", map_location="cpu", weights_only=False)
+        obj = torch.load(run / "model.pt", map_location="cpu", weights_only=True)
         cfg, tc, pre = obj["config"], card["train_config"], obj["preprocess"]
         v = tc["variant"]
         h = card["history"][-1]
@@ -46,6 +46,12 @@ def main():
                   f"hourglass depth {cfg.get('hg_depth', 2)}), MLP {cfg['mlp']}, {cfg['in_channels']} input channels, "
                   f"feature maps at 1/{cfg.get('feature_stride', 4)} of the input, "
                   f"{sum(t.numel() for t in obj['state_dict'].values()) / 1e6:.2f} M parameters",
+                  "- differences from the original PIFu's rules (fields of `PIFuConfig`; the full-size default "
+                  "has none): " + (", ".join(d for d in (
+                      "GroupNorm groups capped at C/4" if cfg.get("norm_rule", "capped") == "capped" else "",
+                      "no `al` feedback convs between stacks" if not cfg.get("feedback_convs", False) else "",
+                      f"depth fed x{cfg.get('depth_scale', 1.0):g} (PIFu x1.28)" if cfg.get("depth_scale", 1.0) != 1.28 else "",
+                      "no out-of-image rule" if not cfg.get("outside_zero", False) else "") if d) or "none"),
                   f"- view: {obj['view']['fov_mm']} mm square, bottom {obj['view']['z_bottom_mm']} mm below the substrate, "
                   f"{obj['view']['size_px']} px",
                   f"- training: {tc['epochs']} epochs, RMSprop lr {tc['lr']} x0.1 after epochs {tc['milestones']}, batch "

@@ -19,10 +19,80 @@ def test_full_size_network_shape():
     m = PIFu(cfg)
     assert cfg.mlp == [257, 1024, 512, 256, 128, 1] and cfg.stacks == 4
     n = count_parameters(m)
-    assert 14e6 < n < 16e6  # the paper's 14.4 M, with our merge/tail layers
+    assert n == 15_591_234  # the original PIFu's filter and MLP with 4 input channels
     x = torch.rand(1, 4, 64, 64)
     feats = m.features(x)
     assert len(feats) == 4 and feats[0].shape == (1, 256, 16, 16)  # features at 1/4 resolution
+
+
+def test_full_size_network_is_the_original_pifu():
+    """The default config pins PIFu's structure (Saito et al. 2019, their HGFilter/HGPIFuNet code):
+    parameter count, 32 GroupNorm groups at every width, the `al` feedback convs, depth x1.28 and
+    occupancy 0 outside the image."""
+    cfg = PIFuConfig()
+    m = PIFu(cfg).eval()
+    assert count_parameters(m) == 15_591_234  # 4 input channels
+    assert count_parameters(PIFu(PIFuConfig(in_channels=3))) == 15_591_234 - 7 * 7 * 64  # PIFu's RGB input
+    norms = [mod for mod in m.modules() if isinstance(mod, torch.nn.GroupNorm)]
+    assert len(norms) == 112 and {n.num_groups for n in norms} == {32}
+    fb = [mod for mod in m.filter.feedbacks if isinstance(mod, torch.nn.Conv2d)]
+    assert len(fb) == 3 and all(c.weight.shape == (256, 256, 1, 1) and c.bias is not None for c in fb)
+    # the older rules differ exactly where the issue found them: 40 of the 112 norms and the `al` layers
+    leg = PIFu(PIFuConfig(**{**cfg.to_dict(), "norm_rule": "capped", "feedback_convs": False}))
+    assert count_parameters(m) - count_parameters(leg) == 3 * (256 * 256 + 256)
+    leg_norms = [mod for mod in leg.modules() if isinstance(mod, torch.nn.GroupNorm)]
+    assert sum(a.num_groups != b.num_groups for a, b in zip(norms, leg_norms)) == 40
+    # the feedback conv is used: changing it changes the last stack's features
+    x = torch.rand(1, 4, 32, 32)
+    with torch.no_grad():
+        before = m.features(x)[-1].clone()
+        fb[0].weight.add_(0.1)
+        assert not torch.allclose(before, m.features(x)[-1])
+    # depth channel: the MLP's first layer sees z * 1.28 (captured with a forward hook)
+    seen = {}
+    h = m.mlp.layers[0].register_forward_hook(lambda mod, inp, out: seen.update(x=inp[0]))  # returns None
+    feats = torch.rand(1, 256, 8, 8)
+    with torch.no_grad():
+        m.query(feats, torch.tensor([[[0.1, 0.5, 0.2]]]))
+    h.remove()
+    assert cfg.depth_scale == 1.28 and seen["x"][0, 256, 0].item() == pytest.approx(0.5 * 1.28)
+    # out-of-image rule: points projecting outside [-1, 1]^2 get occupancy 0, inside ones do not
+    with torch.no_grad():
+        occ = m.query(feats, torch.tensor([[[1.5, 0.0, 0.0], [0.0, 0.0, -1.01], [0.3, 0.0, 0.3]]]))
+    assert occ[0, 0] == 0 and occ[0, 1] == 0 and occ[0, 2] > 0
+
+
+def test_old_model_files_load_with_their_own_rules():
+    """Config dicts written before the fidelity fields mean labkit's older choices (the bundled models)."""
+    from labkit.recon.model import LEGACY
+
+    old = PIFuConfig.small("C").to_dict()
+    for k in LEGACY:
+        del old[k]
+    cfg = PIFuConfig.from_dict(old)
+    assert {k: getattr(cfg, k) for k in LEGACY} == LEGACY
+    with pytest.raises(ValueError, match="unknown"):
+        PIFuConfig.from_dict({**old, "bogus": 1})
+    m = infer.load_model(None, "C")
+    assert m.net.cfg.norm_rule == "capped" and not m.net.cfg.feedback_convs
+
+
+def test_crafted_model_file_runs_no_code(tmp_path):
+    """A model file whose pickle would run code on load is refused, and the code does not run."""
+    import pickle
+
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    bad = tmp_path / "evil.pt"
+    torch.save({"format": "labkit-pifu", "config": Payload()}, bad, pickle_protocol=pickle.DEFAULT_PROTOCOL)
+    marker.unlink(missing_ok=True)  # torch.save itself pickled (and so ran nothing); start clean
+    with pytest.raises(ModelError, match="never pickled code"):
+        infer.load_model(bad)
+    assert not marker.exists()
 
 
 def test_query_is_pixel_aligned():

@@ -64,14 +64,21 @@ def load_model(name: str | Path | None = None, variant: str = "C", device: torch
     flush_denormals()
     device = device or pick_device()
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=False)
+        # weights_only: tensors and plain containers only, so a crafted file cannot run code on load.
+        obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise ModelError(f"{path}: cannot be read as a model ({exc})") from None
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelError(f"{path}: cannot be read as a labkit model (only tensors and plain data are "
+                         f"loaded, never pickled code): {first}") from None
     if not isinstance(obj, dict) or obj.get("format") != "labkit-pifu":
         raise ModelError(f"{path}: not a labkit PIFu model file")
-    cfg = PIFuConfig(**obj["config"])
-    net = PIFu(cfg)
-    net.load_state_dict(obj["state_dict"])
+    try:
+        cfg = PIFuConfig.from_dict(obj["config"])
+        net = PIFu(cfg)
+        net.load_state_dict(obj["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise ModelError(f"{path}: the network in this model file does not match its config: {first}") from None
     net.to(device).eval()
     v = obj["view"]
     return LoadedModel(net, View(v["fov_mm"], v["z_bottom_mm"], v["size_px"]), obj["variant"],

@@ -1,14 +1,18 @@
 """PIFu (Saito et al. 2019): stacked-hourglass image filter + pixel-aligned implicit MLP.
 
-One code path for the full-size network of the paper (4 stacks x 256 channels, MLP
-[257, 1024, 512, 256, 128, 1]; 15.4 M parameters here with 4 input channels, against the 14.4 M
-reported for PIFu) and small CPU variants (`PIFuConfig.small()`).
+One code path for the full-size network of the paper and small CPU variants (`PIFuConfig.small()`).
+The default `PIFuConfig()` is the original PIFu filter and MLP exactly (checked structure: 4 stacks
+x 256 channels, GroupNorm with 32 groups at every width, the `al` 1x1 convolutions that feed each
+stack's output back into the next stack, MLP [257, 1024, 512, 256, 128, 1], depth fed as
+z * (loadSize/2) / z_size = 1.28 z, occupancy 0 for points that project outside the image): 15.59 M
+parameters with 4 input channels. The small variant keeps four older choices of its own, each a
+config field of the same code path (see `PIFuConfig.small` and `LEGACY`).
 
 Query convention (orthographic camera): points are given in normalised view coordinates
 (x_n, y_n, z_n) in [-1, 1]: x_n = image column direction, z_n = up (image rows grow downwards, so
 the sampling grid's vertical coordinate is -z_n), y_n = depth along the camera axis, scaled like
 x_n. Features are sampled bilinearly with align_corners=True and the depth is appended as one
-channel, as in PIFu.
+channel (times `depth_scale`), as in PIFu.
 """
 
 from __future__ import annotations
@@ -44,6 +48,15 @@ class PIFuConfig:
     # With a global code: a head predicting the footprint's principal-axis direction from it
     # (an auxiliary target in training, see train.footprint_axes; unused in inference).
     turn_head: bool = False
+    # GroupNorm groups: "fixed" = norm_groups at every width (PIFu: GroupNorm(32, C) even for C = 32);
+    # "capped" = min(norm_groups, C // 4), what labkit's small variant was trained with.
+    norm_rule: str = "fixed"
+    # PIFu's `al` layers: previous + bl(ll) + al(tmp_out) between stacks (False: previous + bl(ll) + tmp_out).
+    feedback_convs: bool = True
+    # The depth channel is z_n * depth_scale: PIFu's DepthNormalizer gives (loadSize / 2) / z_size = 256 / 200.
+    depth_scale: float = 1.28
+    # PIFu multiplies the occupancy of points projecting outside [-1, 1]^2 of the image by 0.
+    outside_zero: bool = True
 
     @classmethod
     def small(cls, variant: str = "C", in_channels: int | None = None, feature_stride: int = 2,
@@ -55,27 +68,46 @@ class PIFuConfig:
         return cls(in_channels=in_channels or (4 if variant == "C" else 2), stem_channels=32,
                    hg_channels=64, stacks=2, hg_depth=hg_depth, mlp=[65 + global_channels, 256, 128, 64, 1],
                    norm_groups=8, variant=variant, feature_stride=feature_stride, global_channels=global_channels,
-                   turn_head=turn_head)
+                   turn_head=turn_head, **LEGACY)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PIFuConfig":
+        """The config stored in a model file. Files written before the four PIFu-fidelity fields
+        existed were all trained with labkit's older choices (`LEGACY`), so a missing field means that."""
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown PIFu config fields {sorted(unknown)}")
+        return cls(**{**LEGACY, **d})
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def _norm(ch: int, groups: int) -> nn.GroupNorm:
-    return nn.GroupNorm(min(groups, ch // 4) if ch >= 8 else 1, ch)
+# labkit's small variant (and every model file written before these fields existed): GroupNorm
+# groups capped at C/4, the stack output added back without PIFu's `al` conv, depth fed unscaled,
+# no out-of-image rule. The bundled small models were trained so; PIFuConfig() is the original.
+LEGACY = {"norm_rule": "capped", "feedback_convs": False, "depth_scale": 1.0, "outside_zero": False}
+
+
+def _norm(ch: int, groups: int, rule: str) -> nn.GroupNorm:
+    if rule == "fixed":
+        return nn.GroupNorm(groups, ch)
+    if rule == "capped":
+        return nn.GroupNorm(min(groups, ch // 4) if ch >= 8 else 1, ch)
+    raise ValueError(f"norm_rule must be 'fixed' or 'capped', got {rule!r}")
 
 
 class ConvBlock(nn.Module):
     """PIFu's residual block: three 3x3 convs of out/2, out/4, out/4 channels, concatenated."""
 
-    def __init__(self, cin: int, cout: int, groups: int):
+    def __init__(self, cin: int, cout: int, norm: tuple[int, str]):
         super().__init__()
         c2, c4 = cout // 2, cout // 4
-        self.n1, self.c1 = _norm(cin, groups), nn.Conv2d(cin, c2, 3, 1, 1, bias=False)
-        self.n2, self.c2 = _norm(c2, groups), nn.Conv2d(c2, c4, 3, 1, 1, bias=False)
-        self.n3, self.c3 = _norm(c4, groups), nn.Conv2d(c4, cout - c2 - c4, 3, 1, 1, bias=False)
+        self.n1, self.c1 = _norm(cin, *norm), nn.Conv2d(cin, c2, 3, 1, 1, bias=False)
+        self.n2, self.c2 = _norm(c2, *norm), nn.Conv2d(c2, c4, 3, 1, 1, bias=False)
+        self.n3, self.c3 = _norm(c4, *norm), nn.Conv2d(c4, cout - c2 - c4, 3, 1, 1, bias=False)
         self.skip = None if cin == cout else nn.Sequential(
-            _norm(cin, groups), nn.ReLU(True), nn.Conv2d(cin, cout, 1, bias=False))
+            _norm(cin, *norm), nn.ReLU(True), nn.Conv2d(cin, cout, 1, bias=False))
 
     def forward(self, x):
         o1 = self.c1(F.relu(self.n1(x)))
@@ -88,12 +120,12 @@ class ConvBlock(nn.Module):
 class HourGlass(nn.Module):
     """Recursive hourglass: average-pool down, bicubic up, a ConvBlock skip at each level."""
 
-    def __init__(self, depth: int, ch: int, groups: int):
+    def __init__(self, depth: int, ch: int, norm: tuple[int, str]):
         super().__init__()
-        self.up1 = ConvBlock(ch, ch, groups)
-        self.low1 = ConvBlock(ch, ch, groups)
-        self.low2 = HourGlass(depth - 1, ch, groups) if depth > 1 else ConvBlock(ch, ch, groups)
-        self.low3 = ConvBlock(ch, ch, groups)
+        self.up1 = ConvBlock(ch, ch, norm)
+        self.low1 = ConvBlock(ch, ch, norm)
+        self.low2 = HourGlass(depth - 1, ch, norm) if depth > 1 else ConvBlock(ch, ch, norm)
+        self.low3 = ConvBlock(ch, ch, norm)
 
     def forward(self, x):
         up1 = self.up1(x)
@@ -105,36 +137,42 @@ class HGFilter(nn.Module):
     """Stacked-hourglass filter: 7x7 stride-2 stem, pool to 1/4 resolution, `stacks` hourglasses.
 
     Returns the list of every stack's feature map (B, hg_channels, H/s, W/s), s = feature_stride
-    (4 as in PIFu; 2 leaves out the pool).
+    (4 as in PIFu; 2 leaves out the pool). Between stacks the next input is, as in PIFu,
+    previous + bl(ll) + al(tmp_out), with ll the stack's last activation (`merges` = PIFu's `bl`),
+    tmp_out its output feature map (`tails` = `l`) and `al` a 1x1 conv (`feedbacks`; identity when
+    `feedback_convs` is off).
     """
 
     def __init__(self, cfg: PIFuConfig):
         super().__init__()
         if cfg.feature_stride not in (2, 4):
             raise ValueError(f"feature_stride must be 2 or 4, got {cfg.feature_stride}")
-        g, s, c = cfg.norm_groups, cfg.stem_channels, cfg.hg_channels
-        self.stem = nn.Sequential(nn.Conv2d(cfg.in_channels, s, 7, 2, 3), _norm(s, g), nn.ReLU(True))
+        g, s, c = (cfg.norm_groups, cfg.norm_rule), cfg.stem_channels, cfg.hg_channels
+        self.stem = nn.Sequential(nn.Conv2d(cfg.in_channels, s, 7, 2, 3), _norm(s, *g), nn.ReLU(True))
         pool = nn.AvgPool2d(2, 2) if cfg.feature_stride == 4 else nn.Identity()
         self.pre = nn.Sequential(ConvBlock(s, 2 * s, g), pool, ConvBlock(2 * s, 2 * s, g),
                                  ConvBlock(2 * s, c, g))
         self.hgs = nn.ModuleList()
         self.tails = nn.ModuleList()
         self.merges = nn.ModuleList()
+        self.feedbacks = nn.ModuleList()
         for i in range(cfg.stacks):
+            last = i == cfg.stacks - 1
             self.hgs.append(nn.Sequential(HourGlass(cfg.hg_depth, c, g), ConvBlock(c, c, g),
-                                          nn.Conv2d(c, c, 1), _norm(c, g), nn.ReLU(True)))
+                                          nn.Conv2d(c, c, 1), _norm(c, *g), nn.ReLU(True)))
             self.tails.append(nn.Conv2d(c, c, 1))
-            self.merges.append(nn.Conv2d(c, c, 1) if i < cfg.stacks - 1 else nn.Identity())
+            self.merges.append(nn.Identity() if last else nn.Conv2d(c, c, 1))
+            self.feedbacks.append(nn.Conv2d(c, c, 1) if cfg.feedback_convs and not last else nn.Identity())
 
     def forward(self, img):
         x = self.pre(self.stem(img))
         feats = []
-        for i, (hg, tail, merge) in enumerate(zip(self.hgs, self.tails, self.merges)):
+        for i, (hg, tail, merge, feedback) in enumerate(zip(self.hgs, self.tails, self.merges, self.feedbacks)):
             y = hg(x)
             f = tail(y)
             feats.append(f)
             if i < len(self.hgs) - 1:
-                x = x + merge(y) + f
+                x = x + merge(y) + feedback(f)
         return feats
 
 
@@ -183,12 +221,16 @@ class PIFu(nn.Module):
         """Occupancy in [0, 1] of (B, P, 3) normalised points from one stack's features -> (B, P)."""
         grid = torch.stack([points[..., 0], -points[..., 2]], -1).unsqueeze(2)  # (B, P, 1, 2)
         sampled = F.grid_sample(feats, grid, mode="bilinear", align_corners=True).squeeze(-1)  # (B, C, P)
-        z = points[..., 1].unsqueeze(1)  # depth channel, scaled like xy
+        z = points[..., 1].unsqueeze(1) * self.cfg.depth_scale
         parts = [sampled, z]
         if self.global_code is not None:
             code = self.global_code(feats.mean((2, 3)))  # (B, G)
             parts.append(code.unsqueeze(-1).expand(-1, -1, sampled.shape[-1]))
-        return self.mlp(torch.cat(parts, 1)).squeeze(1)
+        occ = self.mlp(torch.cat(parts, 1)).squeeze(1)
+        if self.cfg.outside_zero:
+            xz = grid.squeeze(2)
+            occ = occ * ((xz >= -1) & (xz <= 1)).all(-1).to(occ.dtype)
+        return occ
 
     def turn(self, feats: torch.Tensor) -> torch.Tensor:
         """The turn head's (B, 2) estimate of the footprint axis (train.footprint_axes) from one stack's features."""

@@ -248,7 +248,11 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=cfg.milestones, gamma=0.1)
     state = {"epoch": 0, "pos": 0, "perm": None, "history": [], "elapsed_s": 0.0}
     if resume and ckpt_path.exists():
-        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        try:  # plain data only: a checkpoint cannot run code on load
+            ck = torch.load(ckpt_path, map_location=device, weights_only=True)
+        except Exception as exc:
+            raise ModelError(f"{ckpt_path}: cannot resume from this checkpoint ({str(exc).splitlines()[0]}); "
+                             "delete it to start over") from None
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
