@@ -48,8 +48,9 @@ def ious(model, data, view, pts, pick, blank_glare: bool, grid: int) -> list[tup
             x = torch.from_numpy(data.inputs[i:i + 1].astype(np.float32)).to(dev)
             if blank_glare:
                 x[:, :2] = 0.0
-            feats = model.net.features(x)[-1]
-            occ = torch.cat([model.net.query(feats, pts[s:s + 65536][None]) for s in range(0, len(pts), 65536)], 1)
+            feats, logit = model.net.features(x)[-1], model.net.turn_logit(x)
+            occ = torch.cat([model.net.query_turned(feats, pts[s:s + 65536][None], logit)
+                             for s in range(0, len(pts), 65536)], 1)
             pred = (occ[0] > 0.5).cpu().numpy()
             gt = np.unpackbits(data.grid[i])[: len(pred)].astype(bool)
             P, G = pred.reshape(grid, grid, grid), gt.reshape(grid, grid, grid)  # axes x, y (depth), z

@@ -64,8 +64,9 @@ def mirror_pairs(dataset: Path, split: str, angles: list[int]) -> list[dict]:
 def predict(model, x: np.ndarray, pts: torch.Tensor) -> np.ndarray:
     with torch.no_grad():
         img = torch.from_numpy(x[None].astype(np.float32)).to(model.device)
-        feats = model.net.features(img)[-1]
-        occ = torch.cat([model.net.query(feats, pts[s:s + 65536][None]) for s in range(0, len(pts), 65536)], 1)
+        feats, logit = model.net.features(img)[-1], model.net.turn_logit(img)
+        occ = torch.cat([model.net.query_turned(feats, pts[s:s + 65536][None], logit)
+                         for s in range(0, len(pts), 65536)], 1)
     return (occ[0] > 0.5).cpu().numpy()
 
 

@@ -385,3 +385,41 @@ def test_glare_options_travel_with_the_model(tiny_dataset, tmp_path):
     np.testing.assert_array_equal(grown.inputs[:, 2:], plain.inputs[:, 2:])
     with pytest.raises(ModelError, match="variant C only"):
         train(tiny_dataset, tmp_path / "e", TrainConfig(**{**cfg.__dict__, "variant": "E"}), log=lambda m: None)
+
+
+def test_query_turned_mirrors_views_judged_the_other_way():
+    """Canonical-turn models answer a view judged turned (logit < 0) with the depth mirror (y -> -y)
+    of their canonical prediction; without a classifier the query is PIFu's own."""
+    torch.manual_seed(0)
+    m = PIFu(PIFuConfig.small("C", canonical_turn=True)).eval()
+    assert PIFu(PIFuConfig.small("C")).turn_logit(torch.rand(1, 4, 32, 32)) is None
+    feats = m.features(torch.rand(2, 4, 32, 32))[-1]
+    pts = torch.rand(2, 50, 3) * 2 - 1
+    mirrored = pts * torch.tensor([1.0, -1.0, 1.0])
+    with torch.no_grad():
+        out = m.query_turned(feats, pts, torch.tensor([2.0, -3.0]))
+        assert torch.allclose(out[0], m.query(feats, pts)[0])
+        assert torch.allclose(out[1], m.query(feats, mirrored)[1])
+        assert not torch.allclose(out[1], m.query(feats, pts)[1])
+        assert torch.allclose(m.query_turned(feats, pts, None), m.query(feats, pts))
+
+
+def test_canonical_turn_training_mirrors_the_turned_views(tmp_path):
+    """On a grooved case seen at +-45 deg, the views turned the other way are trained mirrored, the
+    turn classifier is part of the saved model, and inference reports its decision."""
+    ds = tmp_path / "ds"
+    build_dataset(ds, DatasetConfig(cases=[{"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 45.0}], time_steps=8,
+                                    rotations=4, size_px=64, points=512, grid=32), workers=1)
+    logs = []
+    model_path = train(ds, tmp_path / "run", TrainConfig(epochs=1, milestones=[1], batch=4, points_per_sample=256,
+                                                          eval_samples=2, threads=1, canonical_turn=True),
+                       log=logs.append)
+    line = next(m for m in logs if "canonical turn" in m)
+    import re
+
+    mirrored, total, labelled = (int(v) for v in re.search(r"(\d+) of (\d+) .* (\d+) labelled", line).groups())
+    assert 0 < mirrored < total and labelled >= mirrored  # +45 and -45 deg views: some turned each way
+    m = infer.load_model(model_path)
+    assert m.net.cfg.canonical_turn and m.net.turn_classifier is not None
+    x = np.zeros((4, 64, 64), np.float32)
+    assert isinstance(infer.network_field(m, x).turn_logit, float)

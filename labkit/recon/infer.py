@@ -90,15 +90,19 @@ def network_field(model: LoadedModel, net_input: np.ndarray, chunk: int | None =
     dev = model.device
     chunk = chunk or (1 << 18 if dev.type == "cuda" else 1 << 16)
     with torch.no_grad():
-        feats = model.net.features(torch.from_numpy(np.ascontiguousarray(net_input))[None].float().to(dev))[-1]
+        img = torch.from_numpy(np.ascontiguousarray(net_input))[None].float().to(dev)
+        feats = model.net.features(img)[-1]
+        logit = model.net.turn_logit(img)
 
     def f(points: np.ndarray) -> np.ndarray:
         out = np.empty(len(points), np.float32)
         with torch.no_grad():
             for s in range(0, len(points), chunk):
                 p = torch.from_numpy(np.ascontiguousarray(points[s:s + chunk], np.float32)).to(dev)[None]
-                out[s:s + chunk] = model.net.query(feats, p)[0].float().cpu().numpy()
+                out[s:s + chunk] = model.net.query_turned(feats, p, logit)[0].float().cpu().numpy()
         return out
+    # canonical-turn models: the classifier's logit (> 0: shown in the canonical turn), else None
+    f.turn_logit = None if logit is None else float(logit[0])
     return f
 
 

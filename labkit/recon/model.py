@@ -57,10 +57,17 @@ class PIFuConfig:
     depth_scale: float = 1.28
     # PIFu multiplies the occupancy of points projecting outside [-1, 1]^2 of the image by 0.
     outside_zero: bool = True
+    # Optional (not in PIFu): the network predicts each drop in one canonical turn (views whose
+    # footprint axis has e sin 2 theta < 0 are trained with their targets mirrored in depth), and a
+    # small strided CNN over the input image (position-aware, unlike the global code) tells which
+    # way the drop is turned; queries of a view judged the other way are mirrored in depth (y -> -y).
+    # The +phi / -phi views share one silhouette, so without it PIFu can only hedge between them.
+    canonical_turn: bool = False
 
     @classmethod
     def small(cls, variant: str = "C", in_channels: int | None = None, feature_stride: int = 2,
-              hg_depth: int = 2, global_channels: int = 0, turn_head: bool = False) -> "PIFuConfig":
+              hg_depth: int = 2, global_channels: int = 0, turn_head: bool = False,
+              canonical_turn: bool = False) -> "PIFuConfig":
         """The CPU-friendly variant bundled with labkit: 2 stacks x 64 channels, MLP [65, 256, 128, 64, 1],
         feature maps at 1/2 of the input. Each extra level of `hg_depth` halves the hourglass's
         coarsest map (2: 1/8 of the input, 16 px for 128 px images; 4: 4 px, a receptive field
@@ -68,7 +75,7 @@ class PIFuConfig:
         return cls(in_channels=in_channels or (4 if variant == "C" else 2), stem_channels=32,
                    hg_channels=64, stacks=2, hg_depth=hg_depth, mlp=[65 + global_channels, 256, 128, 64, 1],
                    norm_groups=8, variant=variant, feature_stride=feature_stride, global_channels=global_channels,
-                   turn_head=turn_head, **LEGACY)
+                   turn_head=turn_head, canonical_turn=canonical_turn, **LEGACY)
 
     @classmethod
     def from_dict(cls, d: dict) -> "PIFuConfig":
@@ -212,6 +219,7 @@ class PIFu(nn.Module):
         if cfg.turn_head and not cfg.global_channels:
             raise ValueError("turn_head needs global_channels > 0")
         self.turn_head = nn.Linear(cfg.global_channels, 2) if cfg.turn_head else None
+        self.turn_classifier = TurnClassifier(cfg.in_channels) if cfg.canonical_turn else None
 
     def features(self, images: torch.Tensor) -> list[torch.Tensor]:
         """Run the image filter once: (B, C, H, W) -> per-stack feature maps."""
@@ -236,11 +244,38 @@ class PIFu(nn.Module):
         """The turn head's (B, 2) estimate of the footprint axis (train.footprint_axes) from one stack's features."""
         return self.turn_head(self.global_code(feats.mean((2, 3))))
 
+    def turn_logit(self, images: torch.Tensor) -> torch.Tensor | None:
+        """(B,) logit that each input shows the drop in the canonical turn (None without a classifier)."""
+        return None if self.turn_classifier is None else self.turn_classifier(images)
+
+    def query_turned(self, feats: torch.Tensor, points: torch.Tensor, logit: torch.Tensor | None) -> torch.Tensor:
+        """`query` for the drop as seen: points of views judged turned the other way (logit < 0)
+        are mirrored in depth before querying the canonical prediction. (B, P, 3) -> (B, P)."""
+        if logit is None:
+            return self.query(feats, points)
+        flip = torch.where(logit < 0, -1.0, 1.0).to(points.dtype)[:, None]
+        return self.query(feats, torch.stack([points[..., 0], points[..., 1] * flip, points[..., 2]], -1))
+
     def forward(self, images: torch.Tensor, points: torch.Tensor, all_stacks: bool = True) -> list[torch.Tensor]:
         """Occupancy predictions of every stack (training) or of the last one only."""
         feats = self.features(images)
         use = feats if all_stacks else feats[-1:]
         return [self.query(f, points) for f in use]
+
+
+class TurnClassifier(nn.Module):
+    """Which way is the drop turned? Strided convolutions over the whole input, so the positions of
+    the glare points relative to the silhouette count (a CNN of this shape told the turn from C
+    inputs 96 % of the time in benchmarks/mirror_views.py --probe). (B, C, H, W) -> (B,) logits."""
+
+    def __init__(self, in_channels: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(in_channels, 16, 5, 2, 2), nn.ReLU(), nn.Conv2d(16, 32, 3, 2, 1), nn.ReLU(),
+                                 nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(), nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(),
+                                 nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(64, 1))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.net(images)[:, 0]
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -40,6 +40,9 @@ class TrainConfig:
     hg_depth: int = 2  # small network only: levels of each hourglass (PIFu's 2)
     global_channels: int = 0  # small network only: image-wide code appended to each query (model.PIFuConfig)
     turn_weight: float = 0.0  # > 0: also fit the footprint axis from the global code (footprint_axes), this weight
+    canonical_turn: bool = False  # targets in one canonical turn + a turn classifier (model.PIFuConfig)
+    turn_cls_weight: float = 0.1  # weight of the classifier's cross-entropy in the loss
+    turn_min_axis: float = 0.02  # |e sin 2 theta| below this: the turn does not matter (no mirror, no label)
     rotation_stride: int = 1  # train on every n-th view of a time step
     turn_views: bool = False  # start that stride at view (time index mod n): every angle seen
     glare_gain: float = 1.0  # C only: scale of the glare channels (preprocess.network_input)
@@ -127,9 +130,10 @@ def evaluate_iou(model: PIFu, data: SplitData, view: View, grid_idx: np.ndarray,
         if blank_glare:
             img[:, :2] = 0.0
         feats = model.features(img)[-1]
+        logit = model.turn_logit(img)  # canonical-turn models mirror the views they judge turned
         occ = []
         for s in range(0, len(pts), 65536):
-            occ.append(model.query(feats, pts[s:s + 65536].expand(len(idx), -1, -1)))
+            occ.append(model.query_turned(feats, pts[s:s + 65536].expand(len(idx), -1, -1), logit))
         pred = (torch.cat(occ, 1) > 0.5).cpu().numpy()
         for j, i in enumerate(idx):
             gt = np.unpackbits(data.grid[i])[grid_idx].astype(bool)
@@ -238,11 +242,10 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
                                             turn_views=cfg.turn_views, glare=glare)
     val_data, _, _ = load_split(dataset, "val", cfg.variant, glare=glare)
     log(f"  {len(train_data)} train / {len(val_data)} val samples in {time.time() - t_load:.0f} s")
-    net_cfg = PIFuConfig.small(cfg.variant, feature_stride=cfg.feature_stride,
-                                                             hg_depth=cfg.hg_depth,
-                                                             global_channels=cfg.global_channels,
-                                                             turn_head=cfg.turn_weight > 0) if cfg.size == "small" else PIFuConfig(
-        in_channels=train_data.inputs.shape[1], variant=cfg.variant)
+    net_cfg = PIFuConfig.small(cfg.variant, feature_stride=cfg.feature_stride, hg_depth=cfg.hg_depth,
+                               global_channels=cfg.global_channels, turn_head=cfg.turn_weight > 0,
+                               canonical_turn=cfg.canonical_turn) if cfg.size == "small" else PIFuConfig(
+        in_channels=train_data.inputs.shape[1], variant=cfg.variant, canonical_turn=cfg.canonical_turn)
     model = PIFu(net_cfg).to(device)
     opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=cfg.milestones, gamma=0.1)
@@ -275,8 +278,18 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
 
     P = cfg.points_per_sample
     n_avail = train_data.points.shape[1]
-    turn_targets = (torch.from_numpy(footprint_axes(train_data.grid, manifest["config"]["grid"]))
-                    if cfg.turn_weight > 0 else None)
+    axes = (footprint_axes(train_data.grid, manifest["config"]["grid"])
+            if cfg.turn_weight > 0 or cfg.canonical_turn else None)
+    turn_targets = torch.from_numpy(axes) if cfg.turn_weight > 0 else None
+    if cfg.canonical_turn:
+        # e sin 2 theta < 0: this view shows the drop turned the other way; train on its depth mirror
+        # and teach the classifier the turn (only where the footprint is elongated enough to matter).
+        turn_s = axes[:, 1]
+        flip_all = torch.from_numpy(np.where(turn_s < -cfg.turn_min_axis, -1.0, 1.0).astype(np.float32))
+        cls_all = torch.from_numpy((turn_s > 0).astype(np.float32))
+        cls_mask_all = torch.from_numpy((np.abs(turn_s) > cfg.turn_min_axis).astype(np.float32))
+        log(f"  canonical turn: {int((flip_all < 0).sum())} of {len(turn_s)} training views mirrored in depth, "
+            f"{int(cls_mask_all.sum())} labelled for the turn classifier")
     while state["epoch"] < cfg.epochs:
         if state["perm"] is None:
             state["perm"] = np.random.default_rng(cfg.seed + state["epoch"]).permutation(len(train_data)).tolist()
@@ -290,6 +303,9 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
             img = torch.from_numpy(train_data.inputs[idx].astype(np.float32)).to(device)
             pts = torch.from_numpy(train_data.points[idx][:, sub]).to(device)
             lab = torch.from_numpy(train_data.labels[idx][:, sub].astype(np.float32)).to(device)
+            if cfg.canonical_turn:
+                pts = pts.clone()
+                pts[..., 1] *= flip_all[idx].to(device)[:, None]
             if turn_targets is None:
                 preds = model(img, pts, all_stacks=True)
                 loss = torch.stack([((p - lab) ** 2).mean() for p in preds]).mean()
@@ -298,6 +314,12 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
                 loss = torch.stack([((model.query(f, pts) - lab) ** 2).mean() for f in feats]).mean()
                 tgt = turn_targets[idx].to(device)
                 loss = loss + cfg.turn_weight * torch.stack([((model.turn(f) - tgt) ** 2).mean() for f in feats]).mean()
+            if cfg.canonical_turn:
+                w = cls_mask_all[idx].to(device)
+                if w.sum() > 0:
+                    bce = torch.nn.functional.binary_cross_entropy_with_logits(
+                        model.turn_logit(img), cls_all[idx].to(device), weight=w, reduction="sum") / w.sum()
+                    loss = loss + cfg.turn_cls_weight * bce
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
