@@ -287,6 +287,9 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
               help="Small network: an image-wide code of this many channels appended to every query (0: PIFu).")
 @click.option("--turn-weight", default=0.0, show_default=True,
               help="With --global-channels: also fit the footprint's principal axis from the global code, with this loss weight.")
+@click.option("--canonical-turn", is_flag=True,
+              help="Train on one canonical turn of the drop (views turned the other way mirrored in depth) with a "
+                   "turn classifier that mirrors the answer back at inference.")
 @click.option("--glare-gain", default=1.0, show_default=True,
               help="Variant C: multiply the glare (red, green) channels by this.")
 @click.option("--glare-dilate", default=0, show_default=True,
@@ -296,7 +299,8 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
 @click.option("--max-minutes", type=float, help="Stop (resumably) after this long.")
 @click.option("--threads", type=int, help="CPU threads for torch.")
 def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, feature_stride, rotation_stride, turn_views,
-          hg_depth, global_channels, turn_weight, glare_gain, glare_dilate, seed, resume, max_minutes, threads):
+          hg_depth, global_channels, turn_weight, canonical_turn, glare_gain, glare_dilate, seed, resume, max_minutes,
+          threads):
     """Train a PIFu model on a synthetic DATASET (the paper's schedule by default)."""
     from .recon.train import TrainConfig
     from .recon.train import train as run_training
@@ -305,7 +309,7 @@ def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, fe
                       milestones=[int(m) for m in milestones.split(",") if m], lr=lr, batch=batch,
                       points_per_sample=points, feature_stride=int(feature_stride), hg_depth=hg_depth,
                       global_channels=global_channels, turn_weight=turn_weight, rotation_stride=rotation_stride, turn_views=turn_views,
-                      glare_gain=glare_gain, glare_dilate_px=glare_dilate, seed=seed, max_minutes=max_minutes, threads=threads)
+                      canonical_turn=canonical_turn, glare_gain=glare_gain, glare_dilate_px=glare_dilate, seed=seed, max_minutes=max_minutes, threads=threads)
     run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(m, highlight=False))
 
 
