@@ -88,7 +88,7 @@ def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: i
 def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tuple | None = None) -> list[dict]:
     """Simulated recordings at U0 = 0.7 m/s: flat, PLA and PDMS at alpha 0/45/90 with the contact-angle
     anisotropy, and with `aspects` = (aspect_eq, aspect_spread) the grooved ones once more at that."""
-    from labkit import workflows
+    from labkit.analysis.reconstruct import reconstruct
     from labkit.io.session import Session
     from labkit.synth.camera import CameraSettings, record_impact
     from labkit.synth.impact import sequence_for
@@ -123,7 +123,7 @@ def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tu
         s.write_group("calibration/scale", {}, {"mm_per_px": 0.02, "source": "simulated camera"})
         rid, _ = s.add_recording(header, {"substrate": case, "alpha_deg": alpha})
         for variant, model in models.items():
-            summ = workflows.reconstruct(s, [rid], model, variant, resolution)[rid]
+            summ = reconstruct(s, [rid], model, variant, resolution)[rid]
             rows.append({"case": case, **extra, "alpha_deg": alpha, "variant": variant, "delta_V": summ["delta_V"],
                          "sigma_V": summ["sigma_V"], "mean_iou": summ["mean_iou"],
                          "frames": summ["reconstructed"], "seconds_per_frame": summ["seconds_per_frame"]})

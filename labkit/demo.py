@@ -43,7 +43,9 @@ def run_demo(out: str | Path, case: str = "flat", alpha_deg: float = 0.0, frames
              resolution: int = 128, variant: str = "C", model=None, log: Callable[[str], None] = print,
              progress: Callable[[str, int, int], None] | None = None) -> dict:
     """Run the demo into folder `out`; returns the reconstruction summary of the recording."""
-    from . import workflows
+    from .analysis.measure import measure
+    from .analysis.reconstruct import reconstruct
+    from .plotting import volume_plot
 
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -65,7 +67,7 @@ def run_demo(out: str | Path, case: str = "flat", alpha_deg: float = 0.0, frames
             rig.close()
     rid = session.recordings()[0]["id"]
     log(f"session {session.path}: {rid} registered")
-    meas = workflows.measure(session, [rid])[rid]
+    meas = measure(session, [rid])[rid]
     log(f"measured: V_GT {meas['V_GT_mm3']:.3f} uL, D0 {meas['D0_mm']:.3f} mm, U0 {meas['U0_m_s']:.3f} m/s, "
         f"We {meas['We']:.1f}, contact at frame {meas['contact_frame']}")
 
@@ -73,9 +75,10 @@ def run_demo(out: str | Path, case: str = "flat", alpha_deg: float = 0.0, frames
         if progress:
             progress("reconstruct", fr.index + 1, frames)
 
-    summ = workflows.reconstruct(session, [rid], model, variant, resolution, out_dir=out / "meshes",
-                                 on_frame=on_frame)[rid]
-    summ["plot"] = str(workflows.volume_plot(session, rid, summ["run"], out / "volume.png"))
+    summ = reconstruct(session, [rid], model, variant, resolution, out_dir=out / "meshes",
+                       on_frame=on_frame)[rid]
+    summ["plot"] = str(volume_plot(session, rid, summ["run"], out / "volume.png"))
+    summ["recording"] = rid
     summ["session"] = str(session.path)
     summ["measurement"] = meas
     return summ

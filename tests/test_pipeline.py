@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from labkit import workflows
+from labkit.analysis.reconstruct import reconstruct
 from labkit.calib.substrate import fit_substrate_line
 from labkit.errors import LabkitError
 from labkit.io import photron
@@ -53,7 +53,7 @@ def test_reconstruct_flags_rows_and_resume(export, tiny_model, tmp_path):
     s = Session.create(tmp_path / "s.h5")
     s.write_group("calibration/scale", {}, {"mm_per_px": st.mm_per_px})
     rid, _ = s.add_recording(hp)
-    summ = workflows.reconstruct(s, [rid], tiny_model, "C", 32, frames=(0, 58), out_dir=tmp_path / "m")[rid]
+    summ = reconstruct(s, [rid], tiny_model, "C", 32, frames=(0, 58), out_dir=tmp_path / "m")[rid]
     arrays, attrs = s.read_group(f"reconstruction/{rid}/{summ['run']}")
     assert len(arrays["frame"]) == 58 and sorted(arrays["frame"]) == list(range(58))
     # the drop is above the view in the first frames and enters through its top border
@@ -62,7 +62,7 @@ def test_reconstruct_flags_rows_and_resume(export, tiny_model, tmp_path):
     assert attrs["model_sha256"] and attrs["labkit_version"] and attrs["resolution"] == 32
     assert np.isfinite(arrays["true_volume_mm3"][arrays["ok"] == 1]).all()  # evaluation read the sidecar
     assert summ["V_GT_mm3"] == pytest.approx(sequence_for("flat").volume_mm3, rel=0.01)
-    again = workflows.reconstruct(s, [rid], tiny_model, "C", 32, frames=(0, 58))[rid]
+    again = reconstruct(s, [rid], tiny_model, "C", 32, frames=(0, 58))[rid]
     arrays2, _ = s.read_group(f"reconstruction/{rid}/{summ['run']}")
     assert len(arrays2["frame"]) == 58  # resumed: nothing redone
     assert again["delta_V"] == pytest.approx(summ["delta_V"], nan_ok=True)
@@ -93,7 +93,7 @@ def test_report_groups_by_substrate_and_alpha(export, tiny_model, tmp_path):
     s = Session.create(tmp_path / "s.h5")
     s.write_group("calibration/scale", {}, {"mm_per_px": st.mm_per_px})
     rid, _ = s.add_recording(hp, {"substrate": "SiOx", "alpha_deg": 0.0})
-    workflows.reconstruct(s, [rid], tiny_model, "C", 32, frames=(40, 58))
+    reconstruct(s, [rid], tiny_model, "C", 32, frames=(40, 58))
     groups, csv_path, png = write_report(s, tmp_path / "rep")
     assert len(groups) == 1 and groups[0]["substrate"] == "SiOx" and groups[0]["recordings"] == 1
     assert csv_path.read_text().startswith("variant,substrate,alpha_deg") and png.exists()

@@ -1,0 +1,63 @@
+"""`labkit reconstruct`: every frame of a session's recordings in 3D, metrics into the session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from rich.table import Table
+
+from ._common import console, print_json, progress_bar
+from .params import FRAME_RANGE
+
+
+def recon_table(rid: str, d: dict) -> Table:
+    """One recording's reconstruction summary (as `labkit.analysis.reconstruct` returns it) as a table."""
+    t = Table(title=f"{rid}: reconstruction ({d['run']})")
+    t.add_column("metric")
+    t.add_column("value")
+    rows = [("frames reconstructed", f"{d['reconstructed']} of {d['frames']} ({d['flagged']} flagged)"),
+            ("V_GT", f"{d['V_GT_mm3']:.4f} uL"), ("bias delta_V", f"{100 * d['delta_V']:.2f} %"),
+            ("uncertainty sigma_V", f"{100 * d['sigma_V']:.2f} %"),
+            ("3D-IoU vs ground truth", f"{d['mean_iou']:.4f}" if d['mean_iou'] == d['mean_iou'] else "n/a"),
+            ("time per frame", f"{d['seconds_per_frame']:.2f} s"),
+            ("network queries per frame", f"{d['queries_per_frame']:.0f}")]
+    for k, v in rows:
+        t.add_row(k, v)
+    return t
+
+
+@click.command("reconstruct")
+@click.argument("target", type=click.Path(exists=True, path_type=Path))
+@click.option("--model", "model", help="Model file, or bundled-C / bundled-E (default: bundled of --variant).")
+@click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)
+@click.option("--resolution", default=128, show_default=True, help="Grid resolution (32 x a power of two).")
+@click.option("--frames", type=FRAME_RANGE, help="A:B, frames A to B-1 (default: all).")
+@click.option("--out", type=click.Path(path_type=Path), help="Folder for the meshes.")
+@click.option("--mm-per-px", type=float, help="Pixel scale (default: from the session).")
+@click.option("--recording", "recording", help="Only this recording id of a session.")
+@click.option("--format", "mesh_format", type=click.Choice(["ply", "stl", "obj", "glb"]), default="ply",
+              show_default=True, help="Mesh file format.")
+@click.option("--json", "as_json", is_flag=True)
+def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, recording, mesh_format, as_json):
+    """Reconstruct every frame of a SESSION or EXPORT in 3D; metrics go to the session file."""
+    from ..analysis.reconstruct import count_frames, reconstruct
+    from ..analysis.session_ops import session_for
+    from ..plotting import reconstruction_plots
+
+    s, ids = session_for(target, out)
+    if recording:
+        ids = [s.recording(recording)["id"]]
+    total = count_frames(s, ids, frames)
+    with progress_bar() as bar:
+        task = bar.add_task("reconstruct", total=total)
+        res = reconstruct(s, ids, model, variant, resolution, frames, out,
+                          mm_per_px, on_frame=lambda rid, fr: bar.advance(task), mesh_format=mesh_format)
+    plots = reconstruction_plots(s, res, out) if out else {}
+    if as_json:
+        print_json(res)
+        return
+    for rid, d in res.items():
+        console.print(recon_table(rid, d))
+        for p in plots.get(rid, []):
+            console.print(f"plot: {p}")

@@ -1,0 +1,105 @@
+"""`labkit session new|ingest|watch|list`: session files and the exports registered in them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from rich.table import Table
+
+from ._common import console, print_json, progress_bar
+
+
+@click.group()
+def session():
+    """Create session files and register Photron exports in them."""
+
+
+@session.command("new")
+@click.argument("path", type=click.Path(path_type=Path))
+@click.option("--name", help="Session name (default: the file name).")
+@click.option("--rig", type=click.Path(exists=True, path_type=Path), help="Rig YAML to store in the session.")
+def session_new(path: Path, name: str | None, rig: Path | None):
+    """Create a new, empty session file."""
+    from ..io.session import Session
+
+    s = Session.create(path, name=name, rig_yaml=rig.read_text() if rig else "")
+    console.print(f"created session [bold]{s.path}[/] (format_version {s.info['format_version']})")
+
+
+def _defaults(substrate, alpha):
+    d = {}
+    if substrate:
+        d["substrate"] = substrate
+    if alpha is not None:
+        d["alpha_deg"] = alpha
+    return d
+
+
+@session.command("ingest")
+@click.argument("session_path", type=click.Path(path_type=Path))
+@click.argument("folder", type=click.Path(path_type=Path))
+@click.option("--substrate", help="Substrate name for exports without queued metadata.")
+@click.option("--alpha", type=float, help="Orientation angle alpha in deg for such exports.")
+@click.option("--copy-frames", is_flag=True, help="Also copy the frames into the session (external HDF5).")
+def session_ingest(session_path, folder, substrate, alpha, copy_frames):
+    """Register every complete export in FOLDER (idempotent)."""
+    from .. import capture
+    from ..io.session import Session
+
+    s = Session(session_path)
+    with progress_bar() as bar:
+        task = bar.add_task("ingest", total=None)
+        rep = capture.ingest(s, folder, _defaults(substrate, alpha), copy_frames,
+                             progress=lambda k, n: bar.update(task, completed=k, total=n))
+    console.print(f"added {len(rep.added)}, already registered {len(rep.known)}, incomplete {len(rep.incomplete)}")
+    for name, why in rep.incomplete.items():
+        console.print(f"  [yellow]skipped[/] {name}: {why}")
+
+
+@session.command("watch")
+@click.argument("session_path", type=click.Path(path_type=Path))
+@click.argument("folder", type=click.Path(path_type=Path))
+@click.option("--poll", default=0.5, show_default=True, help="Seconds between folder scans.")
+@click.option("--settle", default=1.0, show_default=True, help="Seconds an export must stay unchanged.")
+@click.option("--timeout", type=float, help="Stop after this many seconds (default: run until Ctrl-C).")
+@click.option("--count", type=int, help="Stop after this many new exports.")
+@click.option("--substrate", help="Substrate name for exports without queued metadata.")
+@click.option("--alpha", type=float, help="Orientation angle alpha in deg for such exports.")
+def session_watch(session_path, folder, poll, settle, timeout, count, substrate, alpha):
+    """Watch an export folder and register each export once it is complete."""
+    from .. import capture
+    from ..io.session import Session
+
+    s = Session(session_path)
+    console.print(f"watching {folder} (Ctrl-C to stop)")
+    try:
+        ids = capture.watch(s, folder, _defaults(substrate, alpha), poll_s=poll, settle_s=settle,
+                            timeout_s=timeout, max_exports=count,
+                            on_added=lambda rid, h: console.print(f"registered {rid} <- {h.name}"))
+    except KeyboardInterrupt:
+        ids = []
+        console.print("stopped")
+    console.print(f"{len(ids)} new export(s) registered")
+
+
+@session.command("list")
+@click.argument("session_path", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the recordings as JSON.")
+def session_list(session_path, as_json):
+    """List the recordings of a session."""
+    from ..io.session import Session
+
+    recs = Session(session_path).recordings()
+    if as_json:
+        print_json(recs)
+        return
+    t = Table(title=str(session_path))
+    for col in ("id", "export", "frames", "size", "fps", "substrate", "alpha", "drop", "step"):
+        t.add_column(col)
+    for r in recs:
+        h = r["header"]
+        t.add_row(r["id"], Path(r["header_path"]).name, str(h["frames"]), f"{h['width']}x{h['height']}",
+                  f"{h['fps']:g}", r["substrate"], f"{r['alpha_deg']:g}", str(r["drop_index"]),
+                  r["protocol_step"])
+    console.print(t)

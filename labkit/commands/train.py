@@ -1,0 +1,53 @@
+"""`labkit train`: train a PIFu model on a synthetic dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ._common import err_console
+
+
+@click.command()
+@click.argument("dataset", type=click.Path(exists=True, path_type=Path))
+@click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True,
+              help="C: glare points (RGB); E: shadowgraph only.")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder (checkpoints, logs, model).")
+@click.option("--size", type=click.Choice(["small", "full"]), default="small", show_default=True)
+@click.option("--epochs", default=8, show_default=True)
+@click.option("--milestones", default="4,6", show_default=True, help="Epochs after which lr drops x0.1.")
+@click.option("--lr", default=1e-3, show_default=True)
+@click.option("--batch", default=12, show_default=True)
+@click.option("--points", default=2048, show_default=True, help="Query points per image and step.")
+@click.option("--feature-stride", type=click.Choice(["2", "4"]), default="2", show_default=True,
+              help="Small network: feature maps at 1/2 of the input (the bundled models) or 1/4 (PIFu's; ~2.5x "
+                   "faster, less accurate on thin lamellae).")
+@click.option("--rotation-stride", default=1, show_default=True, help="Train on every n-th view of a time step.")
+@click.option("--turn-views", is_flag=True, help="Start that stride at view (time index mod n), so every angle is seen.")
+@click.option("--hg-depth", default=2, show_default=True,
+              help="Small network: levels of each hourglass (2 as in PIFu; 4 reaches across the whole drop).")
+@click.option("--global-channels", default=0, show_default=True,
+              help="Small network: an image-wide code of this many channels appended to every query (0: PIFu).")
+@click.option("--turn-weight", default=0.0, show_default=True,
+              help="With --global-channels: also fit the footprint's principal axis from the global code, with this loss weight.")
+@click.option("--glare-gain", default=1.0, show_default=True,
+              help="Variant C: multiply the glare (red, green) channels by this.")
+@click.option("--glare-dilate", default=0, show_default=True,
+              help="Variant C: grow each glare point by a disk of this radius, px.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt.")
+@click.option("--max-minutes", type=float, help="Stop (resumably) after this long.")
+@click.option("--threads", type=int, help="CPU threads for torch.")
+def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, feature_stride, rotation_stride, turn_views,
+          hg_depth, global_channels, turn_weight, glare_gain, glare_dilate, seed, resume, max_minutes, threads):
+    """Train a PIFu model on a synthetic DATASET (the paper's schedule by default)."""
+    from ..recon.train import TrainConfig
+    from ..recon.train import train as run_training
+
+    cfg = TrainConfig(variant=variant, size=size, epochs=epochs,
+                      milestones=[int(m) for m in milestones.split(",") if m], lr=lr, batch=batch,
+                      points_per_sample=points, feature_stride=int(feature_stride), hg_depth=hg_depth,
+                      global_channels=global_channels, turn_weight=turn_weight, rotation_stride=rotation_stride, turn_views=turn_views,
+                      glare_gain=glare_gain, glare_dilate_px=glare_dilate, seed=seed, max_minutes=max_minutes, threads=threads)
+    run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(m, highlight=False))
