@@ -16,6 +16,8 @@ from .errors import ConfigError
 
 
 class Strict(BaseModel):
+    """Base of every rig-file and protocol model: unknown keys are errors (a typo is never ignored)."""
+
     model_config = ConfigDict(extra="forbid")
 
 

@@ -4,9 +4,8 @@
 little-endian uint16; 12-bit packs two values in three bytes MSB-first
 (`p0 = b0<<4 | b1>>4`, `p1 = (b1&15)<<8 | b2`) and 10-bit four values in five bytes, MSB-first.
 
-The 10/12-bit kernels are numba-compiled and parallel: a pure-numpy unpack measured 0.10 GB/s on
-this project's 2-core machine against 3.1 GB/s for the compiled loop, and pyMRAW (the reference
-reader) also needs the compiled loop to reach 1.36 GB/s.
+The 10/12-bit kernels are numba-compiled and parallel: a pure-numpy unpack is an order of
+magnitude slower (benchmarks/bench_photron.py, figures in BENCHMARKS.md).
 """
 
 from __future__ import annotations

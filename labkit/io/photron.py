@@ -42,8 +42,8 @@ CFA_CODES = {
     "GBRG": cv2.COLOR_BayerGR2RGB,
 }
 
-# 8 MiB of decoded frames per block: measured fastest on this 2-core machine (cache-sized blocks,
-# 3.6-4.2 GB/s against 1.9-3.6 GB/s with 64 MiB blocks)
+# 8 MiB of decoded frames per block: cache-sized blocks read fastest (benchmarks/bench_photron.py,
+# figures in BENCHMARKS.md)
 DEFAULT_CHUNK_BYTES = 8 * 2**20
 
 

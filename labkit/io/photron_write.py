@@ -17,17 +17,11 @@ import cv2
 import numpy as np
 
 from ..errors import PhotronFormatError
+from ..fileutil import atomic_path, atomic_write_bytes
 from . import mraw_codec
 from .cih import PhotronHeader, header_to_cih, header_to_cihx
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".part")
-    with tmp.open("wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _stem(path: str | Path) -> Path:
@@ -119,7 +113,7 @@ class MrawWriter:
         header = dataclasses.replace(self._template, frames=self.frames)
         hpath = self.stem.with_suffix("." + self.header_kind)
         data = header_to_cihx(header) if self.header_kind == "cihx" else header_to_cih(header).encode("utf-8")
-        _atomic_write_bytes(hpath, data)
+        atomic_write_bytes(hpath, data)
         return header
 
     def abort(self) -> None:
@@ -192,10 +186,9 @@ def write_sequence(path, frames: np.ndarray, *, fps: float, fmt: str = "tiff", b
         if rgb:
             img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
         target = stem.with_name(f"{stem.name}{i + 1:06d}{ext}")
-        tmp = target.with_name("tmp_" + target.name)
-        if not cv2.imwrite(str(tmp), img):
-            raise PhotronFormatError(f"{target}: OpenCV could not write this image")
-        os.replace(tmp, target)
+        with atomic_path(target) as tmp:
+            if not cv2.imwrite(str(tmp), img):
+                raise PhotronFormatError(f"{target}: OpenCV could not write this image")
     now = _dt.datetime.now()
     header = PhotronHeader(
         width=frames.shape[2], height=frames.shape[1], frames=len(frames),
@@ -204,5 +197,5 @@ def write_sequence(path, frames: np.ndarray, *, fps: float, fmt: str = "tiff", b
         trigger_frame=trigger_frame, file_format={"tif": "Tiff", "tiff": "Tiff"}.get(fmt, fmt.capitalize()),
         camera=camera, date=now.strftime("%Y/%m/%d"), time=now.strftime("%H:%M:%S"))
     hpath = stem.with_suffix(".cih")
-    _atomic_write_bytes(hpath, header_to_cih(header).encode("utf-8"))
+    atomic_write_bytes(hpath, header_to_cih(header).encode("utf-8"))
     return hpath

@@ -16,15 +16,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
-from ..config import format_validation_error, load_yaml
+from ..config import Strict, format_validation_error, load_yaml
 from ..errors import ConfigError
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
 
 class LedSetting(Strict):
     width_us: float | None = Field(None, gt=0)

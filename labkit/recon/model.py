@@ -39,7 +39,7 @@ class PIFuConfig:
     # Optional (not in PIFu): a global code of this many channels, the stack's feature map
     # averaged over the image and passed through a linear layer, appended to every query's MLP
     # input, so that the MLP can know image-wide facts such as which way the drop is turned
-    # (the +phi / -phi views share one silhouette; see benchmarks/mirror_views.py). 0: off.
+    # (the +phi / -phi views share one silhouette; see experiments/mirror_views.py). 0: off.
     global_channels: int = 0
     # With a global code: a head predicting the footprint's principal-axis direction from it
     # (an auxiliary target in training, see train.footprint_axes; unused in inference).

@@ -9,9 +9,7 @@ OUT/train_log.h5 and OUT/training.png. The result is OUT/model.pt (see `save_mod
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -22,6 +20,7 @@ import torch
 
 from .. import __version__
 from ..errors import ModelError
+from ..fileutil import atomic_path, file_sha256  # file_sha256: also imported from here by infer
 from ..synth.optics import Sensor
 from .data import SplitData, View, load_split
 from .model import PIFu, PIFuConfig, count_parameters
@@ -88,10 +87,8 @@ def flush_denormals() -> None:
 
     Training on from trained weights produces many values below float32's normal range (in the
     gradients and activations, not the weights themselves), and x86 cores compute on those in
-    microcode: one training step of the small model on one core took 1.86 s from the first
-    bundled weights against 0.57 s from fresh ones, and 0.57 s from both with this switch
-    (`benchmarks/bench_denormal.py`; inference was not measurably affected). The values lost are
-    below 1.2e-38.
+    microcode, several times slower (measured by `benchmarks/bench_denormal.py`, figures in
+    BENCHMARKS.md). The values lost are below 1.2e-38.
     """
     torch.set_flush_denormal(True)
 
@@ -140,17 +137,8 @@ def evaluate_iou(model: PIFu, data: SplitData, view: View, grid_idx: np.ndarray,
 
 
 def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".part")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def _glare(cfg: TrainConfig) -> dict:
@@ -201,18 +189,15 @@ def _plot(history: list, path: Path) -> None:
     ax[1].set_ylabel("3D-IoU")
     ax[1].legend()
     fig.tight_layout()
-    tmp = path.with_name("tmp_" + path.name)
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def _write_log(history: list, path: Path) -> None:
-    tmp = path.with_name(path.name + ".part")
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         for key in dict.fromkeys(k for h in history for k in h):  # a resumed run may add keys
             f.create_dataset(key, data=np.array([h.get(key, np.nan) for h in history], float))
-    os.replace(tmp, path)
 
 
 def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool = False, log=print) -> Path:

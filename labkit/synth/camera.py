@@ -10,12 +10,12 @@ the sidecar; reconstruction never does.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..fileutil import atomic_write_text
 from ..io.photron_write import MrawWriter
 from .impact import ImpactSequence
 from .optics import Camera, RigOptics, Sensor
@@ -92,9 +92,7 @@ def record_impact(path: str | Path, seq: ImpactSequence, settings: CameraSetting
             if progress:
                 progress(i + 1, st.frames)
     tp = _truth_path(stem)
-    tmp = tp.with_name(tp.name + ".part")
-    tmp.write_text(json.dumps(truth, indent=1))
-    os.replace(tmp, tp)
+    atomic_write_text(tp, json.dumps(truth, indent=1))
     return stem.with_suffix(".cihx")
 
 

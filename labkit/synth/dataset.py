@@ -18,8 +18,8 @@ Each shard holds, for R rotations of one shape at S x S pixels:
 
 Sampling follows PIFu: surface points plus isotropic Gaussian noise (`sigmas`: 0.05 of the view's
 half-width, 0.12 mm here), and 1/16 as many uniform points, balanced between inside and outside.
-Several sigmas spread the surface points over several noise scales; a finer second scale (0.015)
-was tried and trained worse (more false-inside voxels away from the surface), see the model card. The split is
+Several sigmas spread the surface points over several noise scales (the scales tried: see the
+model card). The split is
 by time step (every rotation of one time step in one split). Shards are written atomically, so
 an interrupted build resumes by skipping the shards that exist.
 """
@@ -30,7 +30,6 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
-import socket
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -40,6 +39,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ModelError
+from ..fileutil import atomic_path, atomic_write_text
 from .impact import ImpactSequence, sequence_for
 from .optics import Camera, RigOptics
 from .render import render, sensor_counts
@@ -202,15 +202,13 @@ def build_shard(job: dict, cfg: DatasetConfig, out: Path) -> str:
         pts, lab = sample_points(shape, rng, P, [f * h for f in cfg.sigmas], lo, hi)
         arr["points"][r], arr["labels"][r] = pts, lab
         arr["grid"][r] = np.packbits(shape.contains(gpts))
-    tmp = target.with_name(name + ".part")
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(target) as tmp, h5py.File(tmp, "w") as f:
         for k, v in arr.items():
             f.create_dataset(k, data=v, compression="lzf" if v.dtype != np.float32 else None)
         meta = {**job, "rotations_deg": angles.tolist(), "volume_mm3": base.volume_mm3,
                 "camera": asdict(cam), "We": seq.We, "Re": seq.Re, "seed": seed}
         for k, v in meta.items():
             f.attrs[k] = json.dumps(v) if isinstance(v, (dict, list)) else v
-    os.replace(tmp, target)
     return name
 
 
@@ -274,10 +272,8 @@ def _write_manifest(path: Path, cfg_dict, jobs, out: Path, **times) -> None:
             "config": cfg_dict, "shards": [{"file": f"shard_{j['shard']:05d}.h5", "split": j["split"],
                                             "case": j["case"], "t_s": j["t_s"]} for j in jobs],
             **{k: v for k, v in old.items() if k in ("started", "finished")}, **times}
-    # a name of our own: with --part, several machines may rewrite the manifest at once
-    tmp = path.with_name(f"{path.name}.{socket.gethostname()}.{os.getpid()}.part")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    # atomic_path's temporary name is our own: with --part, several machines may rewrite the manifest at once
+    atomic_write_text(path, json.dumps(data, indent=1))
 
 
 def load_manifest(folder: str | Path) -> dict:

@@ -12,7 +12,7 @@ Then the camera: defocus by depth (pentagon aperture), crosstalk between channel
 noise, bit depth and saturation. Surface normals are interpolated from vertex normals, so glare
 points do not jump between facets.
 
-Measured cost (2 cores, this project's machine): see BENCHMARKS.md.
+Measured cost: benchmarks/bench_synth.py, figures in BENCHMARKS.md.
 """
 
 from __future__ import annotations

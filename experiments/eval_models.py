@@ -7,8 +7,8 @@
    bias delta_V and uncertainty sigma_V against V_GT measured from the falling drop, and mean
    3D-IoU against the true shape. Laid out per orientation like the paper's appendix tables.
 
-    python benchmarks/eval_models.py --dataset DATASET [--resolution 128] [--limit N] [--variants C E]
-    python benchmarks/eval_models.py --merge C/eval_models.json E/eval_models.json --out DIR
+    python experiments/eval_models.py --dataset DATASET [--resolution 128] [--limit N] [--variants C E]
+    python experiments/eval_models.py --merge C/eval_models.json E/eval_models.json --out DIR
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ comparison (they are evaluated once, on their own input). Each row also gives th
 (occupancy projected along the camera axis) and the share of wrong voxels inside both
 silhouettes: errors in depth, which the silhouette cannot show.
 
-    python benchmarks/glare_ablation.py --dataset DATASET --model-C F [--model-C F2 ...] [--model-E F]
+    python experiments/glare_ablation.py --dataset DATASET --model-C F [--model-C F2 ...] [--model-E F]
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Write labkit/recon/models/MODEL_CARD.md from the training records and the evaluation results.
 
-    python benchmarks/model_card.py --runs runs/train_C runs/train_E --eval benchmarks/results/eval_models.json \
+    python experiments/model_card.py --runs runs/train_C runs/train_E --eval experiments/results/eval_models.json \
         --dataset runs/ds_v2 --dataset-commit COMMIT
 """
 
@@ -79,7 +79,7 @@ def main():
               f"samples per view (near-surface noise {dcfg['sigmas']} of the half-width), seed {dcfg['seed']}; split "
               f"by time step (k % {dcfg['val_every']} == 3: test, == 7: val)."
               + (f" Rendered at commit {args.dataset_commit}." if args.dataset_commit else ""),
-              "", "## Accuracy (benchmarks/eval_models.py)", ""]
+              "", "## Accuracy (experiments/eval_models.py)", ""]
     c, e = ev["test_C"], ev["test_E"]
     lines += [f"Held-out test split (time steps never seen in training, every view), 3D-IoU at {ev['resolution']}^3 "
               "against the exact shape:", "", "| case | C | E |", "|---|---|---|"]
@@ -121,14 +121,14 @@ def main():
             gap = rows["as trained"] - rows["without glare points"]
             verdict = ("**This C model does not use its glare points**; its lead over E is not theirs." if gap < 0.002
                        else f"Blanking them costs it {gap:.4f}: this C model uses its glare points.")
-            lines += [f"Glare-point ablation (`benchmarks/glare_ablation.py`, {ab['n']} {ab['split']} images of "
+            lines += [f"Glare-point ablation (`experiments/glare_ablation.py`, {ab['n']} {ab['split']} images of "
                       f"{Path(ab['dataset']).name}, 64^3 truth): C {rows['as trained']:.4f} with its glare points, "
                       f"{rows['without glare points']:.4f} with them blanked. {verdict}", ""]
     for path in args.mirror or []:
         mv = json.loads(path.read_text())
         rows = [r for r in mv["models"] if r["sha256"] in (ev["models"]["C"]["sha256"][:12], ev["models"]["E"]["sha256"][:12])]
         if rows:
-            lines += [f"Mirror views (`benchmarks/mirror_views.py`, {mv['pairs']} pairs of {mv['split']} views at +-phi, "
+            lines += [f"Mirror views (`experiments/mirror_views.py`, {mv['pairs']} pairs of {mv['split']} views at +-phi, "
                       f"phi = {mv['angles_deg']} deg, of {Path(mv['dataset']).name}: the same silhouette, 3D-IoU "
                       f"{mv['gt_pair_iou']:.3f} between the two drops). A model that tells the two apart scores higher "
                       "against its own view's truth than against the mirror view's:", "",

@@ -3,7 +3,7 @@
 #   default: aspect from the contact angles (1.10 at rest, 1.16 while spreading)
 #   pinned:  aspect_eq 1.4 / aspect_spread 1.5, drops pinned on the ridges (1.2-2 is reported
 #            for grooved surfaces)
-# Build with:  labkit synth dataset runs/ds_pinned --cases benchmarks/configs/cases_pinned.yaml
+# Build with:  labkit synth dataset runs/ds_pinned --cases experiments/configs/cases_pinned.yaml
 - {case: flat, U0_m_s: 0.7}
 - {case: flat, U0_m_s: 0.5}
 - {case: PLA, U0_m_s: 0.7}

@@ -18,7 +18,7 @@ trained on the train split to tell from one input which way the drop is turned (
 sin 2 phi), for the C input, the C input with the glare channels blanked and the E input, and its
 accuracy on the test split printed: how much of the answer each input holds.
 
-    python benchmarks/mirror_views.py --dataset DATASET --model-C F [F2 ...] --model-E F [...] [--probe]
+    python experiments/mirror_views.py --dataset DATASET --model-C F [F2 ...] --model-E F [...] [--probe]
 """
 
 from __future__ import annotations
