@@ -12,7 +12,7 @@ import click
 
 from . import __version__
 from .commands import calibrate, demo, inspect, measure, reconstruct, report, rig, session, synth, train
-from .commands._common import console, err_console, print_json, progress_bar
+from .commands._common import console, err_console, plain, print_json, progress_bar
 from .errors import LabkitError
 
 __all__ = ["cli", "main", "console", "err_console", "progress_bar", "print_json"]
@@ -48,7 +48,7 @@ def main(argv=None):
         exc.show()
         sys.exit(exc.exit_code)
     except LabkitError as exc:
-        err_console.print(f"[red]error:[/] {exc}", highlight=False)
+        err_console.print(f"[red]error:[/] {plain(exc)}", highlight=False, soft_wrap=True)
         sys.exit(1)
 
 

@@ -1,7 +1,9 @@
 """Store a session's calibrations: the pixel scale and the 3x3 crosstalk matrix.
 
     /calibration/scale        attrs: mm_per_px, source (and recording, frame when measured)
-    /calibration/crosstalk    arrays: matrix (3, 3), gains (3,); attrs: condition, sources
+    /calibration/crosstalk    arrays: matrix (3, 3), gains (3,); attrs: condition, sources, dark_counts
+                              (mean count of the dark recording, 0 without one: what the matrix
+                              was estimated against), source ("measured" or "synthetic sensor")
 """
 
 from __future__ import annotations
@@ -48,5 +50,21 @@ def calibrate_crosstalk(session: Session, red: str, green: str, blue: str, dark:
     ct = estimate_crosstalk({"red": frames(red), "green": frames(green), "blue": frames(blue)}, dark=dk)
     session.write_group("calibration/crosstalk", {"matrix": ct.matrix, "gains": ct.gains},
                         {"condition": ct.condition, "sources": {"red": red, "green": green, "blue": blue,
-                                                                "dark": dark}})
+                                                                "dark": dark},
+                         "dark_counts": float(np.mean(dk)), "source": "measured"})
+    return ct
+
+
+def store_synthetic_crosstalk(session: Session):
+    """Store the synthetic sensor's crosstalk matrix and dark level as the session's calibration, on
+    purpose (recorded as "synthetic sensor (assumed, not measured)"). Returns the Crosstalk."""
+    from ..calib.crosstalk import Crosstalk
+    from ..synth.optics import Sensor
+
+    sensor = Sensor()
+    m = np.asarray(sensor.crosstalk, float)
+    ct = Crosstalk(m, np.ones(3), float(np.linalg.cond(m)), np.zeros(3, int))  # no gains: nothing was lit
+    session.write_group("calibration/crosstalk", {"matrix": ct.matrix, "gains": ct.gains},
+                        {"condition": ct.condition, "dark_counts": float(sensor.dark_counts),
+                         "source": "synthetic sensor (assumed, not measured)"})
     return ct

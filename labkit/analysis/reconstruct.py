@@ -15,17 +15,44 @@ import json
 from pathlib import Path
 from typing import Callable
 
-from ..errors import SessionError
+from ..errors import LabkitError, SessionError
 from ..io import photron
 from ..io.session import Session
-from .session_ops import crosstalk_of, scale_of
+from .session_ops import calibration_for, named
+
+MAX_RESOLUTION = 1024
+
+
+def check_resolution(resolution: int) -> int:
+    """`resolution` if it is a grid the narrow-band extraction can refine to (32 times a power of
+    two, at most MAX_RESOLUTION voxels per side); LabkitError otherwise."""
+    r = int(resolution)
+    if r < 32 or r > MAX_RESOLUTION or r & (r - 1):
+        allowed = ", ".join(str(32 << k) for k in range((MAX_RESOLUTION // 32).bit_length()))
+        raise LabkitError(f"resolution {resolution}: expected 32 x a power of two ({allowed})")
+    return r
+
+
+def check_frames(frames: tuple[int, int] | None, n_frames: int, where: str) -> None:
+    """LabkitError unless `frames` (A, B) is a non-empty, forward range starting inside a
+    recording of `n_frames` frames (B may run past the end: the recording's end is taken)."""
+    if frames is None:
+        return
+    a, b = frames
+    if b <= a:
+        raise LabkitError(f"{where}: frames {a}:{b}: the range is {'empty' if a == b else 'reversed'}; "
+                          "B must be greater than A")
+    if not 0 <= a < n_frames:
+        raise LabkitError(f"{where}: frames {a}:{b} are outside the recording's {n_frames} frames")
 
 
 def count_frames(session: Session, rec_ids: list[str], frames: tuple[int, int] | None = None) -> int:
-    """How many frames `reconstruct` will visit: all of each recording, or those of `frames` (A, B) in it."""
+    """How many frames `reconstruct` will visit: all of each recording, or those of `frames` (A, B)
+    in it; a LabkitError naming the recording if `frames` does not fit one."""
     total = 0
     for rid in rec_ids:
         n = len(photron.open(session.export_path(session.recording(rid))))
+        check_frames(frames, n, rid)
         total += len(range(frames[0], min(frames[1], n))) if frames else n
     return total
 
@@ -45,52 +72,96 @@ def reconstruct(session: Session, rec_ids: list[str], model_name=None, variant: 
     from ..recon.pipeline import FrameResult, finish_metrics, provenance, reconstruct_recording
     from ..synth.camera import load_truth
 
+    check_resolution(resolution)
+    count_frames(session, rec_ids, frames)  # every recording's range checked before anything runs
+    cals = {rid: calibration_for(session, rid, mm_per_px) for rid in rec_ids}
     model = load_model(model_name, variant)
-    scale = scale_of(session, mm_per_px)
     run = f"{model.variant}_{model.sha256[:10]}_r{resolution}"
     summaries = {}
     for rid in rec_ids:
-        header = session.export_path(session.recording(rid))
-        where = f"reconstruction/{rid}/{run}"
-        done: set[int] = set()
         try:
-            arrays, _ = session.read_group(where)
-            done = set(int(i) for i in arrays.get("frame", []))
-        except SessionError:
-            pass
-        truth = load_truth(header) if evaluate else None
-        mesh_dir = Path(out_dir) / rid if out_dir else None
-
-        def store(fr, rid=rid, where=where):
-            row = {"frame": fr.index, "t_s": fr.t_s, "ok": int(fr.ok), "volume_mm3": fr.volume_mm3,
-                   "area_mm2": fr.area_mm2, "iou": fr.iou, "true_volume_mm3": fr.true_volume_mm3,
-                   "queries": fr.queries, "seconds": fr.seconds}
-            session.append_rows(where, row, provenance(model, resolution))
-            if fr.ok:
-                session.write_group(f"{where}_contours/frame_{fr.index:05d}",
-                                    {k: v for k, v in fr.contours.items()}, {"mesh": fr.mesh_path, "reason": fr.reason})
-            if on_frame:
-                on_frame(rid, fr)
-
-        res = reconstruct_recording(header, model, scale, resolution, frames, mesh_dir, crosstalk_of(session),
-                                    truth=truth, done=done, on_frame=store, mesh_format=mesh_format)
-        # metrics over every frame of the run, including those from an earlier, interrupted call
-        arrays, _ = session.read_group(where)
-        all_frames = [FrameResult(int(i), float(t), bool(ok), volume_mm3=float(v), iou=float(u), queries=int(q),
-                                  seconds=float(sec))
-                      for i, t, ok, v, u, q, sec in zip(arrays["frame"], arrays["t_s"], arrays["ok"],
-                                                        arrays["volume_mm3"], arrays["iou"], arrays["queries"],
-                                                        arrays["seconds"])]
-        finish_metrics(res, all_frames)
-        this_call = res.frames
-        res.frames = sorted(all_frames, key=lambda f: f.index)  # the summary covers the whole run
-        summary = res.summary()
-        summary["run"] = run
-        summary["flag_reasons"] = {f.index: f.reason for f in this_call if not f.ok}
-        with session.transaction() as f:
-            g = f[where]
-            for k in ("delta_V", "sigma_V", "mean_iou", "V_GT_mm3"):
-                g.attrs[k] = summary[k]
-            g.attrs["summary"] = json.dumps(summary, default=str)
-        summaries[rid] = summary
+            summaries[rid] = _reconstruct_one(session, rid, model, run, cals[rid], resolution, frames, out_dir,
+                                              evaluate, on_frame, mesh_format)
+        except LabkitError as exc:
+            raise named(exc, rid) from None
     return summaries
+
+
+def _reconstruct_one(session, rid, model, run, cal, resolution, frames, out_dir, evaluate, on_frame,
+                     mesh_format) -> dict:
+    from ..recon.pipeline import FrameResult, finish_metrics, provenance, reconstruct_recording
+    from ..synth.camera import load_truth
+
+    header = session.export_path(session.recording(rid))
+    where = f"reconstruction/{rid}/{run}"
+    done: set[int] = set()
+    try:
+        arrays, _ = session.read_group(where)
+        done = set(int(i) for i in arrays.get("frame", []))
+    except SessionError:
+        pass
+    truth = load_truth(header) if evaluate else None
+    mesh_dir = Path(out_dir) / rid if out_dir else None
+
+    def store(fr, rid=rid, where=where):
+        row = {"frame": fr.index, "t_s": fr.t_s, "ok": int(fr.ok), "volume_mm3": fr.volume_mm3,
+               "area_mm2": fr.area_mm2, "iou": fr.iou, "true_volume_mm3": fr.true_volume_mm3,
+               "queries": fr.queries, "seconds": fr.seconds}
+        session.append_rows(where, row, {**provenance(model, resolution), **cal.to_dict()})
+        if fr.ok:
+            session.write_group(f"{where}_contours/frame_{fr.index:05d}",
+                                {k: v for k, v in fr.contours.items()}, {"mesh": fr.mesh_path, "reason": fr.reason})
+        if on_frame:
+            on_frame(rid, fr)
+
+    res = reconstruct_recording(header, model, cal.mm_per_px, resolution, frames, mesh_dir, cal.crosstalk,
+                                cal.dark_counts, truth=truth, done=done, on_frame=store, mesh_format=mesh_format)
+    # metrics over every frame of the run, including those from an earlier, interrupted call
+    arrays, _ = session.read_group(where)
+    all_frames = [FrameResult(int(i), float(t), bool(ok), volume_mm3=float(v), iou=float(u), queries=int(q),
+                              seconds=float(sec))
+                  for i, t, ok, v, u, q, sec in zip(arrays["frame"], arrays["t_s"], arrays["ok"],
+                                                    arrays["volume_mm3"], arrays["iou"], arrays["queries"],
+                                                    arrays["seconds"])]
+    finish_metrics(res, all_frames)
+    this_call = res.frames
+    res.frames = sorted(all_frames, key=lambda f: f.index)  # the summary covers the whole run
+    summary = res.summary()
+    summary["run"] = run
+    summary.update(cal.to_dict())
+    summary["meshes"] = str(mesh_dir) if mesh_dir else None
+    summary["session"] = str(session.path)
+    summary["where"] = where
+    summary["flag_reasons"] = {f.index: f.reason for f in this_call if not f.ok}
+    with session.transaction() as f:
+        g = f[where]
+        for k in ("delta_V", "sigma_V", "mean_iou", "V_GT_mm3"):
+            g.attrs[k] = summary[k]
+        g.attrs["summary"] = json.dumps(summary, default=str)
+    return summary
+
+
+def runs_of(session: Session, rec_id: str) -> list[str]:
+    """The reconstruction runs stored for a recording, sorted by name."""
+    with session.read() as f:
+        g = f.get(f"reconstruction/{rec_id}")
+        return sorted(k for k in g if not k.endswith("_contours")) if g is not None else []
+
+
+def read_reconstruction(session: Session, rec_id: str, run: str | None = None) -> tuple[dict, dict]:
+    """(rows, summary) of a recording's reconstruction run (default: the only run there is).
+
+    rows: {column: (n,) array}, one entry per frame in the order stored: frame, t_s, ok,
+    volume_mm3, area_mm2, iou, true_volume_mm3, queries, seconds. summary: as `reconstruct` returned it.
+    """
+    runs = runs_of(session, rec_id)
+    if run is None:
+        if len(runs) != 1:
+            raise SessionError(f"{session.path}: {rec_id} has {len(runs)} reconstruction runs "
+                               f"({', '.join(runs) or 'none'}); name one")
+        run = runs[0]
+    elif run not in runs:
+        raise SessionError(f"{session.path}: {rec_id} has no reconstruction run {run!r} "
+                           f"(stored: {', '.join(runs) or 'none'})")
+    rows, attrs = session.read_group(f"reconstruction/{rec_id}/{run}")
+    return rows, json.loads(attrs.get("summary", "{}"))

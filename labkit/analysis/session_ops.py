@@ -1,52 +1,139 @@
 """Reading a session's calibration and opening what a command was pointed at.
 
-    s, ids = session_for("run1.h5")          # or a bare export, wrapped in OUT/session.h5
-    mm_per_px = scale_of(s)
-    T = crosstalk_of(s)
+    s, ids = session_for("run1.h5")              # or a bare export, wrapped in OUT/session.h5
+    cal = calibration_for(s, ids[0])             # scale, crosstalk, dark level, and where each came from
+    cal.mm_per_px, cal.scale_source, cal.crosstalk, cal.dark_counts, cal.crosstalk_source
+
+No silent fallbacks: a value that is not calibrated is either refused with the command that
+fixes it, or (only where it is the truth) taken from the simulation and recorded as such.
+
+- Pixel scale: the given override, else /calibration/scale, else the rig file's
+  camera.mm_per_px as stored in the session (by `labkit run` only where the rig file sets it, or
+  the rig is simulated: the simulated camera renders at that scale). Otherwise CalibrationError.
+- Crosstalk matrix and dark level: /calibration/crosstalk; else, for a recording made by labkit's
+  simulated camera (header camera "labkit simulated ...") or in a session of a simulated rig, the
+  synthetic sensor's, which is what rendered it; a mono recording needs no matrix and, without a
+  dark calibration, is taken with a dark level of 0 counts (recorded so). Otherwise
+  CalibrationError: real colour frames unmixed with the renderer's matrix would look plausible
+  and be wrong, and nothing downstream could tell.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from ..errors import CalibrationError, SessionError
+from ..errors import CalibrationError, LabkitError, SessionError
 from ..io import photron
 from ..io.session import Session
 
+SIMULATED_CAMERA_PREFIX = "labkit simulated"
 
-def scale_of(session: Session, override: float | None = None) -> float:
-    """mm per pixel: the override, else /calibration/scale, else the rig YAML's camera.mm_per_px."""
+
+@dataclass
+class Calibration:
+    """What a recording is measured and reconstructed with, and where each value came from."""
+
+    mm_per_px: float
+    scale_source: str
+    crosstalk: np.ndarray  # (3, 3): column k = the camera's RGB response to light k
+    dark_counts: float  # counts, subtracted before unmixing
+    crosstalk_source: str
+
+    def to_dict(self) -> dict:
+        """The provenance as stored with each result (no arrays)."""
+        return {"mm_per_px": self.mm_per_px, "mm_per_px_source": self.scale_source,
+                "dark_counts": self.dark_counts, "crosstalk_source": self.crosstalk_source}
+
+
+def _rig(session: Session) -> dict:
+    return yaml.safe_load(session.info.get("rig_yaml") or "") or {}
+
+
+def is_simulated(session: Session, rec_id: str) -> bool:
+    """Whether a recording comes from labkit's simulated camera (its header says so, or the
+    session's rig file is a simulated rig)."""
+    camera = str(session.recording(rec_id).get("header", {}).get("camera", ""))
+    return camera.startswith(SIMULATED_CAMERA_PREFIX) or bool(_rig(session).get("simulated"))
+
+
+def scale_with_source(session: Session, override: float | None = None) -> tuple[float, str]:
+    """(mm per pixel, where it came from): the override, else /calibration/scale, else the rig
+    file's camera.mm_per_px stored in the session. CalibrationError naming the fixes otherwise."""
     if override:
-        return float(override)
+        if override <= 0:
+            raise CalibrationError(f"--mm-per-px must be positive, got {override}")
+        return float(override), "given (--mm-per-px)"
     try:
         _, attrs = session.read_group("calibration/scale")
-        return float(attrs["mm_per_px"])
+        return float(attrs["mm_per_px"]), f"calibration/scale ({attrs.get('source', 'unknown')})"
     except SessionError:
         pass
-    rig = yaml.safe_load(session.info.get("rig_yaml") or "") or {}
+    rig = _rig(session)
     v = (rig.get("camera") or {}).get("mm_per_px")
     if v:
-        return float(v)
-    raise CalibrationError(f"{session.path}: no pixel scale: give --mm-per-px, run 'labkit calibrate scale', "
+        return float(v), "rig file camera.mm_per_px" + (" (simulated camera)" if rig.get("simulated") else "")
+    raise CalibrationError(f"{session.path}: no pixel scale: run 'labkit calibrate scale {session.path} "
+                           "--mm-per-px X' (or --cannula-od-mm D --recording ID), give --mm-per-px, "
                            "or set camera.mm_per_px in the rig file")
 
 
-def crosstalk_of(session: Session) -> np.ndarray:
-    """The session's 3x3 crosstalk matrix (/calibration/crosstalk), else the synthetic sensor's."""
-    try:
-        arrays, _ = session.read_group("calibration/crosstalk")
-        return arrays["matrix"]
-    except SessionError:
-        from ..synth.optics import Sensor
+def scale_of(session: Session, override: float | None = None) -> float:
+    """mm per pixel (see `scale_with_source`)."""
+    return scale_with_source(session, override)[0]
 
-        return np.asarray(Sensor().crosstalk)
+
+def crosstalk_with_source(session: Session, rec_id: str) -> tuple[np.ndarray, float, str]:
+    """(crosstalk (3, 3), dark level in counts, where they came from) for a recording (module docstring)."""
+    try:
+        arrays, attrs = session.read_group("calibration/crosstalk")
+        dark = float(attrs.get("dark_counts", 0.0))
+        return np.asarray(arrays["matrix"], float), dark, "calibration/crosstalk"
+    except SessionError:
+        pass
+    from ..synth.optics import Sensor
+
+    if is_simulated(session, rec_id):
+        sensor = Sensor()
+        return np.asarray(sensor.crosstalk, float), float(sensor.dark_counts), "synthetic sensor (simulated camera)"
+    rec = session.recording(rec_id)
+    if rec.get("header", {}).get("color") == "Mono":
+        return np.eye(3), 0.0, "none needed (mono); dark level 0 counts (default, not calibrated)"
+    raise CalibrationError(
+        f"{session.path}: {rec_id} is a colour recording and the session has no crosstalk calibration: "
+        f"record the red LED, green LED and blue backlight alone and run 'labkit calibrate crosstalk "
+        f"{session.path} --red ID --green ID --blue ID [--dark ID]', or store the synthetic sensor's "
+        f"matrix on purpose with 'labkit calibrate crosstalk {session.path} --synthetic'")
+
+
+def crosstalk_of(session: Session, rec_id: str) -> np.ndarray:
+    """The crosstalk matrix (3, 3) a recording is unmixed with (see `crosstalk_with_source`)."""
+    return crosstalk_with_source(session, rec_id)[0]
+
+
+def calibration_for(session: Session, rec_id: str, mm_per_px: float | None = None) -> Calibration:
+    """Everything a recording is measured and reconstructed with, and its provenance."""
+    scale, scale_src = scale_with_source(session, mm_per_px)
+    ct, dark, ct_src = crosstalk_with_source(session, rec_id)
+    return Calibration(scale, scale_src, ct, dark, ct_src)
+
+
+def named(exc: LabkitError, rec_id: str) -> LabkitError:
+    """The same error (same class where it can be) with its message prefixed by the recording id."""
+    if str(exc).startswith(f"{rec_id}: ") or f": {rec_id} " in str(exc):
+        return exc
+    try:
+        return type(exc)(f"{rec_id}: {exc}")
+    except TypeError:  # a subclass with a constructor of its own
+        return LabkitError(f"{rec_id}: {exc}")
 
 
 def session_for(target: str | Path, out: str | Path | None = None) -> tuple[Session, list[str]]:
-    """Open a session file, or wrap a bare export in a session OUT/session.h5. Returns (session, rec ids)."""
+    """Open a session file, or wrap a bare export in a session OUT/session.h5 (default OUT: the
+    folder `labkit_out` beside the export). Returns (session, recording ids)."""
     target = Path(target)
     if target.suffix.lower() in (".h5", ".hdf5"):
         s = Session(target)

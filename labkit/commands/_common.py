@@ -6,6 +6,7 @@ import json
 
 import click
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 console = Console()
@@ -21,3 +22,14 @@ def progress_bar() -> Progress:
 def print_json(obj) -> None:
     """Print `obj` as indented JSON on stdout (values JSON does not know as their str())."""
     click.echo(json.dumps(obj, indent=2, default=str))
+
+
+# C0 controls except tab and newline, DEL and C1 controls: shown as \xNN, never sent to the terminal
+_CONTROL = {c: f"\\x{c:02x}" for c in [*range(0x00, 0x09), *range(0x0b, 0x20), *range(0x7f, 0xa0)]}
+
+
+def plain(value) -> str:
+    """`value` as text that is safe to print through rich: control characters (ESC, ...) shown as
+    \\xNN and square brackets escaped, so that user-supplied text (file names, header fields,
+    substrate names, protocol prompts, error messages) is printed as it is and never read as markup."""
+    return escape(str(value).translate(_CONTROL))

@@ -6,9 +6,13 @@ from pathlib import Path
 
 import click
 
-from ._common import console, progress_bar
+from ._common import console, plain, progress_bar
 from .measure import measure_table
+from .params import RESOLUTION
 from .reconstruct import recon_table
+
+# the simulated camera records 50 frames before contact; measuring the impact needs some after it
+MIN_FRAMES = 60
 
 
 @click.command("demo")
@@ -16,8 +20,10 @@ from .reconstruct import recon_table
 @click.option("--case", type=click.Choice(["flat", "PLA", "PDMS"]), default="flat", show_default=True,
               help="Substrate: flat SiOx, grooved PLA or grooved PDMS.")
 @click.option("--alpha", default=0.0, show_default=True, help="Orientation angle alpha of the grooves, deg.")
-@click.option("--frames", default=110, show_default=True, help="Frames to record (50 before contact).")
-@click.option("--resolution", default=128, show_default=True, help="Reconstruction grid (32 x a power of 2).")
+@click.option("--frames", type=click.IntRange(min=MIN_FRAMES), default=110, show_default=True,
+              help=f"Frames to record: 50 before contact and the rest after (at least {MIN_FRAMES}).")
+@click.option("--resolution", type=RESOLUTION, default=128, show_default=True,
+              help="Reconstruction grid: 32 x a power of two (32 ... 1024).")
 @click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)
 @click.option("--model", help="Model file instead of the bundled one.")
 def demo_cmd(out, case, alpha, frames, resolution, variant, model):
@@ -33,7 +39,7 @@ def demo_cmd(out, case, alpha, frames, resolution, variant, model):
             bar.update(tasks[name], completed=k, total=n)
 
         summ = run_demo(out, case, alpha, frames, resolution, variant, model,
-                        log=lambda m: bar.console.print(m, highlight=False), progress=progress)
+                        log=lambda m: bar.console.print(plain(m), highlight=False), progress=progress)
     console.print(measure_table("measurement", summ["measurement"]))
     console.print(recon_table(summ["recording"], summ))
-    console.print(f"session: {summ['session']}\nplot:    {summ['plot']}\nmeshes:  {Path(out) / 'meshes'}")
+    console.print(f"session: {summ['session']}\nplot:    {summ['plot']}\nmeshes:  {Path(out) / 'meshes'}", markup=False)

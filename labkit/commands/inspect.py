@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ._common import console, print_json
+from ._common import console, plain, print_json
 
 
 @click.command()
@@ -22,9 +22,9 @@ def inspect(path: Path, as_json: bool):
     if as_json:
         print_json(info)
         return
-    t = Table(title=f"{rec.header_path.name}", show_header=False)
+    t = Table(title=plain(rec.header_path.name), show_header=False)
     units = {"fps": "frames/s", "shutter_s": "s"}
     for k, v in info.items():
-        t.add_row(k, f"{v} {units.get(k, '')}".strip())
+        t.add_row(plain(k), plain(f"{v} {units.get(k, '')}".strip()))
     t.add_row("duration", f"{len(rec) / info['fps']:.6g} s" if info["fps"] else "?")
     console.print(t)

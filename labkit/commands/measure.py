@@ -7,12 +7,12 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ._common import console, print_json
+from ._common import console, err_console, plain, print_json
 
 
 def measure_table(rid: str, d: dict) -> Table:
     """One recording's measurement (as `labkit.analysis.measure` returns it) as a table."""
-    t = Table(title=f"{rid}")
+    t = Table(title=plain(rid))
     t.add_column("quantity")
     t.add_column("value")
     line = d["substrate_line"]
@@ -21,27 +21,42 @@ def measure_table(rid: str, d: dict) -> Table:
             ("contact time", f"{d['contact_time_s'] * 1e3:.3f} ms (lift-off at frame {d['liftoff_frame']})"
              if d.get("liftoff_frame", -1) >= 0 else "no lift-off in the clip"),
             ("We / Re / Oh / Bo", f"{d['We']:.2f} / {d['Re']:.0f} / {d['Oh']:.5f} / {d['Bo']:.3f}"),
+            ("calibration", f"{d['mm_per_px']:.5g} mm/px ({d.get('mm_per_px_source', '?')}); crosstalk: "
+                            f"{d.get('crosstalk_source', '?')}"),
             ("substrate line", f"row {line['intercept']:.2f} + {line['slope']:.5f} col, residual "
                                f"{line['residual_px']:.3f} px, confidence {line['confidence']:.2f}")]
     for k, v in rows:
-        t.add_row(k, v)
+        t.add_row(k, plain(v))
     return t
 
 
 @click.command("measure")
 @click.argument("target", type=click.Path(exists=True, path_type=Path))
 @click.option("--mm-per-px", type=float, help="Pixel scale (default: from the session).")
-@click.option("--out", type=click.Path(path_type=Path), help="For a bare export: folder of its session.")
+@click.option("--out", type=click.Path(path_type=Path), help="For a bare export: folder of its session "
+              "(default: labkit_out/ beside the export).")
+@click.option("--recording", "recordings", multiple=True, help="Only this recording id of a session (repeatable).")
 @click.option("--json", "as_json", is_flag=True)
-def measure_cmd(target, mm_per_px, out, as_json):
-    """Measure drops (V_GT, D0, U0, contact, We/Re/Oh, substrate line) of a SESSION or EXPORT."""
-    from ..analysis.measure import measure
+def measure_cmd(target, mm_per_px, out, recordings, as_json):
+    """Measure drops (V_GT, D0, U0, contact, We/Re/Oh, substrate line) of a SESSION or EXPORT.
+
+    A recording that cannot be measured is named with the reason; the others are still measured
+    and stored, and the command then exits with status 1."""
+    from ..analysis.measure import measure_each
     from ..analysis.session_ops import session_for
+    from ..errors import LabkitError
 
     s, ids = session_for(target, out)
-    res = measure(s, ids, mm_per_px)
+    if recordings:
+        ids = [s.recording(r)["id"] for r in recordings]
+    res, failed = measure_each(s, ids, mm_per_px)
     if as_json:
         print_json(res)
-        return
-    for rid, d in res.items():
-        console.print(measure_table(rid, d))
+    else:
+        for rid, d in res.items():
+            console.print(measure_table(rid, d))
+        console.print(f"stored in {plain(s.path)} under /measurements/", soft_wrap=True)
+    if failed:
+        for rid, why in failed.items():
+            err_console.print(f"[red]not measured:[/] {plain(rid)}: {plain(why)}", highlight=False, soft_wrap=True)
+        raise LabkitError(f"{len(failed)} of {len(ids)} recording(s) not measured: {', '.join(failed)}")

@@ -1,4 +1,7 @@
-"""click parameter types for labkit's option syntaxes: `A:B` frame ranges and `K/N` parts."""
+"""click parameter types for labkit's option syntaxes: `A:B` ranges, `K/N` parts, grid resolutions.
+
+A value that does not fit is a usage error naming the option and what was expected (exit 2).
+"""
 
 from __future__ import annotations
 
@@ -15,9 +18,14 @@ class FrameRange(click.ParamType):
             return value
         try:
             a, b = str(value).split(":")
-            return int(a or 0), int(b)
+            a, b = int(a or 0), int(b)
         except ValueError:
-            self.fail(f"{value!r}: expected A:B (first frame, one past the last)", param, ctx)
+            self.fail(f"{value!r}: expected A:B (first, then one past the last)", param, ctx)
+        if a < 0:
+            self.fail(f"{value}: A must be 0 or more", param, ctx)
+        if b <= a:
+            self.fail(f"{value}: the range is {'empty' if a == b else 'reversed'}; B must be greater than A", param, ctx)
+        return a, b
 
 
 class Part(click.ParamType):
@@ -37,5 +45,23 @@ class Part(click.ParamType):
         return k, n
 
 
+class Resolution(click.ParamType):
+    """A reconstruction grid resolution: 32 times a power of two, at most 1024 (voxels per side)."""
+
+    name = "N"
+
+    def convert(self, value, param, ctx):
+        from ..analysis.reconstruct import check_resolution
+        from ..errors import LabkitError
+
+        try:
+            return check_resolution(int(value))
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a whole number", param, ctx)
+        except LabkitError as exc:
+            self.fail(str(exc), param, ctx)
+
+
 FRAME_RANGE = FrameRange()
+RESOLUTION = Resolution()
 PART = Part()

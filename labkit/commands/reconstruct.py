@@ -7,13 +7,13 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ._common import console, print_json, progress_bar
-from .params import FRAME_RANGE
+from ._common import console, plain, print_json, progress_bar
+from .params import FRAME_RANGE, RESOLUTION
 
 
 def recon_table(rid: str, d: dict) -> Table:
     """One recording's reconstruction summary (as `labkit.analysis.reconstruct` returns it) as a table."""
-    t = Table(title=f"{rid}: reconstruction ({d['run']})")
+    t = Table(title=plain(f"{rid}: reconstruction ({d['run']})"))
     t.add_column("metric")
     t.add_column("value")
     rows = [("frames reconstructed", f"{d['reconstructed']} of {d['frames']} ({d['flagged']} flagged)"),
@@ -21,9 +21,11 @@ def recon_table(rid: str, d: dict) -> Table:
             ("uncertainty sigma_V", f"{100 * d['sigma_V']:.2f} %"),
             ("3D-IoU vs ground truth", f"{d['mean_iou']:.4f}" if d['mean_iou'] == d['mean_iou'] else "n/a"),
             ("time per frame", f"{d['seconds_per_frame']:.2f} s"),
-            ("network queries per frame", f"{d['queries_per_frame']:.0f}")]
+            ("network queries per frame", f"{d['queries_per_frame']:.0f}"),
+            ("calibration", f"{d['mm_per_px']:.5g} mm/px ({d.get('mm_per_px_source', '?')}); crosstalk: "
+                            f"{d.get('crosstalk_source', '?')}")]
     for k, v in rows:
-        t.add_row(k, v)
+        t.add_row(k, plain(v))
     return t
 
 
@@ -31,9 +33,11 @@ def recon_table(rid: str, d: dict) -> Table:
 @click.argument("target", type=click.Path(exists=True, path_type=Path))
 @click.option("--model", "model", help="Model file, or bundled-C / bundled-E (default: bundled of --variant).")
 @click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)
-@click.option("--resolution", default=128, show_default=True, help="Grid resolution (32 x a power of two).")
+@click.option("--resolution", type=RESOLUTION, default=128, show_default=True,
+              help="Grid resolution: 32 x a power of two (32 ... 1024).")
 @click.option("--frames", type=FRAME_RANGE, help="A:B, frames A to B-1 (default: all).")
-@click.option("--out", type=click.Path(path_type=Path), help="Folder for the meshes.")
+@click.option("--out", type=click.Path(path_type=Path), help="Folder for the meshes and plots (without it: "
+              "metrics into the session only; for a bare export the session goes to labkit_out/ beside it).")
 @click.option("--mm-per-px", type=float, help="Pixel scale (default: from the session).")
 @click.option("--recording", "recording", help="Only this recording id of a session.")
 @click.option("--format", "mesh_format", type=click.Choice(["ply", "stl", "obj", "glb"]), default="ply",
@@ -60,4 +64,7 @@ def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, 
     for rid, d in res.items():
         console.print(recon_table(rid, d))
         for p in plots.get(rid, []):
-            console.print(f"plot: {p}")
+            console.print(f"plot: {plain(p)}", soft_wrap=True)
+        console.print(f"metrics: {plain(s.path)} under /{plain(d['where'])}", soft_wrap=True)
+        console.print(f"meshes:  {plain(d['meshes'])}" if d["meshes"] else
+                      "meshes:  none written (give --out DIR for meshes and plots)", soft_wrap=True)

@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ._common import console
+from ._common import console, plain
 
 
 @click.command("report")
@@ -21,12 +21,12 @@ def report_cmd(session_path, out, run):
     from ..report import write_report
 
     groups, csv_path, png = write_report(Session(session_path), out or session_path.parent / "report", run)
-    t = Table(title=f"reconstruction per substrate and orientation ({session_path.name})")
+    t = Table(title=f"reconstruction per substrate and orientation ({plain(session_path.name)})")
     for col in ("model", "substrate", "alpha", "recordings", "delta_V %", "sigma_V %", "3D-IoU"):
         t.add_column(col)
     for g in groups:
-        t.add_row(g["variant"], g["substrate"], f"{g['alpha_deg']:g}", str(g["recordings"]),
+        t.add_row(plain(g["variant"]), plain(g["substrate"]), f"{g['alpha_deg']:g}", str(g["recordings"]),
                   f"{100 * g['delta_V']:.2f}", f"{100 * g['sigma_V']:.2f}",
                   f"{g['mean_iou']:.4f}" if g["mean_iou"] == g["mean_iou"] else "n/a")
     console.print(t)
-    console.print(f"{csv_path}\n{png}")
+    console.print(f"{csv_path}\n{png}", markup=False)

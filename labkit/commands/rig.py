@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ._common import console, print_json, progress_bar
+from ._common import console, plain, print_json, progress_bar
 
 
 @click.group()
@@ -36,9 +36,9 @@ def rig_check(rig_file, simulate, as_json):
         print_json(info)
         return
     for dev, fields in info.items():
-        t = Table(title=dev, show_header=False)
+        t = Table(title=plain(dev), show_header=False)
         for k, v in fields.items():
-            t.add_row(k, json.dumps(v) if isinstance(v, dict) else str(v))
+            t.add_row(plain(k), plain(json.dumps(v) if isinstance(v, dict) else v))
         console.print(t)
 
 
@@ -46,49 +46,53 @@ def rig_check(rig_file, simulate, as_json):
 @click.argument("protocol_file", type=click.Path(path_type=Path))
 @click.option("--rig", "rig_file", type=click.Path(path_type=Path), required=True, help="Rig YAML.")
 @click.option("--session", "session_path", type=click.Path(path_type=Path), help="Session file (default: "
-              "SESSION.h5 beside the export folder, named after the protocol).")
+              "<protocol name>.h5 in the rig's camera export folder).")
 @click.option("--simulate", is_flag=True, help="Run on the simulated rig.")
 @click.option("--dry-run", is_flag=True, help="Validate and print the plan; touch no device.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run at its first incomplete unit.")
 @click.option("--yes", is_flag=True, help="Confirm operator prompts automatically (simulation, CI).")
 def run_cmd(protocol_file, rig_file, session_path, simulate, dry_run, resume, yes):
     """Run PROTOCOL_FILE on the rig: drops, LED triggers, exports registered in the session."""
-    import yaml
-
+    from ..analysis.session_ops import scale_with_source
     from ..config import load_rig
+    from ..errors import CalibrationError
     from ..hardware.rig import open_rig
     from ..io.session import Session
-    from ..protocol.plan import plan
+    from ..protocol.plan import default_session_path, plan, session_rig_yaml
     from ..protocol.runner import Runner
     from ..protocol.schema import load_protocol
 
     proto = load_protocol(protocol_file)
     cfg = load_rig(rig_file, simulate)
     r = open_rig(cfg)
-    folder = r.export_folder
-    session_path = session_path or folder.parent / f"{proto.name.replace(' ', '_')}.h5"
+    session_path = session_path or default_session_path(proto, r)
     if dry_run:
         units = plan(proto, r)
-        t = Table(title=f"plan of {proto.name!r} ({len(units)} units)")
+        t = Table(title=f"plan of {plain(repr(proto.name))} ({len(units)} units)")
         for col in ("unit", "kind", "substrate", "alpha"):
             t.add_column(col)
         for u in units:
-            t.add_row(u.id, u.kind, str(u.meta.get("substrate", "")), str(u.meta.get("alpha_deg", "")))
+            t.add_row(*map(plain, (u.id, u.kind, u.meta.get("substrate", ""), u.meta.get("alpha_deg", ""))))
         console.print(t)
         console.print("dry run: limits checked, no device touched")
         r.close()
         return
-    s = Session.create(session_path, name=proto.name, rig_yaml=yaml.safe_dump(cfg.model_dump()), exist_ok=True)
+    s = Session.create(session_path, name=proto.name, rig_yaml=session_rig_yaml(cfg), exist_ok=True)
     with progress_bar() as bar:
         task = bar.add_task("units", total=None)
         runner = Runner(proto, r, s, resume=resume,
-                        confirm=(lambda m: bar.console.print(f"[bold]operator:[/] {m} (auto-confirmed)")) if yes
+                        confirm=(lambda m: bar.console.print(f"[bold]operator:[/] {plain(m)} (auto-confirmed)")) if yes
                         else None,
-                        log=lambda m: bar.console.print(m),
-                        progress=lambda k, n, uid: bar.update(task, completed=k, total=n, description=uid[-40:]))
+                        log=lambda m: bar.console.print(plain(m)),
+                        progress=lambda k, n, uid: bar.update(task, completed=k, total=n, description=plain(uid[-40:])))
         try:
             rep = runner.run()
         finally:
             r.close()
     console.print(f"{rep.done} unit(s) run, {rep.skipped} already done; {len(rep.recordings)} export(s) registered "
-                  f"in {s.path} ({rep.seconds:.1f} s)")
+                  f"in {plain(s.path)} ({rep.seconds:.1f} s)", soft_wrap=True)
+    try:
+        scale, source = scale_with_source(s)
+        console.print(f"pixel scale: {scale:g} mm/px ({plain(source)})", soft_wrap=True)
+    except CalibrationError as exc:
+        console.print(f"[yellow]pixel scale: none yet[/] ({plain(exc)})", soft_wrap=True)

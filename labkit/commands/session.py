@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ._common import console, print_json, progress_bar
+from ._common import console, plain, print_json, progress_bar
 
 
 @click.group()
@@ -20,11 +20,14 @@ def session():
 @click.option("--name", help="Session name (default: the file name).")
 @click.option("--rig", type=click.Path(exists=True, path_type=Path), help="Rig YAML to store in the session.")
 def session_new(path: Path, name: str | None, rig: Path | None):
-    """Create a new, empty session file."""
+    """Create a new, empty session file (its folder must exist)."""
+    from ..errors import SessionError
     from ..io.session import Session
 
+    if not path.parent.is_dir():
+        raise SessionError(f"{path}: folder {path.parent} does not exist; create it first (mkdir -p {path.parent})")
     s = Session.create(path, name=name, rig_yaml=rig.read_text() if rig else "")
-    console.print(f"created session [bold]{s.path}[/] (format_version {s.info['format_version']})")
+    console.print(f"created session [bold]{plain(s.path)}[/] (format_version {s.info['format_version']})")
 
 
 def _defaults(substrate, alpha):
@@ -54,7 +57,7 @@ def session_ingest(session_path, folder, substrate, alpha, copy_frames):
                              progress=lambda k, n: bar.update(task, completed=k, total=n))
     console.print(f"added {len(rep.added)}, already registered {len(rep.known)}, incomplete {len(rep.incomplete)}")
     for name, why in rep.incomplete.items():
-        console.print(f"  [yellow]skipped[/] {name}: {why}")
+        console.print(f"  [yellow]skipped[/] {plain(name)}: {plain(why)}")
 
 
 @session.command("watch")
@@ -72,11 +75,11 @@ def session_watch(session_path, folder, poll, settle, timeout, count, substrate,
     from ..io.session import Session
 
     s = Session(session_path)
-    console.print(f"watching {folder} (Ctrl-C to stop)")
+    console.print(f"watching {plain(folder)} (Ctrl-C to stop)")
     try:
         ids = capture.watch(s, folder, _defaults(substrate, alpha), poll_s=poll, settle_s=settle,
                             timeout_s=timeout, max_exports=count,
-                            on_added=lambda rid, h: console.print(f"registered {rid} <- {h.name}"))
+                            on_added=lambda rid, h: console.print(f"registered {plain(rid)} <- {plain(h.name)}"))
     except KeyboardInterrupt:
         ids = []
         console.print("stopped")
@@ -94,12 +97,12 @@ def session_list(session_path, as_json):
     if as_json:
         print_json(recs)
         return
-    t = Table(title=str(session_path))
+    t = Table(title=plain(session_path))
     for col in ("id", "export", "frames", "size", "fps", "substrate", "alpha", "drop", "step"):
         t.add_column(col)
     for r in recs:
         h = r["header"]
-        t.add_row(r["id"], Path(r["header_path"]).name, str(h["frames"]), f"{h['width']}x{h['height']}",
-                  f"{h['fps']:g}", r["substrate"], f"{r['alpha_deg']:g}", str(r["drop_index"]),
-                  r["protocol_step"])
+        t.add_row(*map(plain, (r["id"], Path(r["header_path"]).name, h["frames"], f"{h['width']}x{h['height']}",
+                               f"{h['fps']:g}", r["substrate"], f"{r['alpha_deg']:g}", r["drop_index"],
+                               r["protocol_step"])))
     console.print(t)

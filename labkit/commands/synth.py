@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from ._common import console, progress_bar
+from ._common import console, plain, progress_bar
 from .params import PART
 
 
@@ -40,7 +40,7 @@ def synth_render(shape, size, fov, out, no_lateral, spp, scattering, elevation, 
     if as_json:
         side = out.with_suffix(".json")
         side.write_text(json.dumps({"shape": shape, "volume_mm3": sh.volume_mm3, **optics.describe()}, indent=1))
-    console.print(f"wrote {out} ({size}x{size}, volume {sh.volume_mm3:.4f} uL)")
+    console.print(f"wrote {plain(out)} ({size}x{size}, volume {sh.volume_mm3:.4f} uL)")
 
 
 @synth.command("dataset")
@@ -70,4 +70,4 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
     with progress_bar() as bar:
         task = bar.add_task("render", total=None)
         build_dataset(out, cfg, workers, progress=lambda d, n: bar.update(task, completed=d, total=n), part=part)
-    console.print(f"dataset ready in {out}")
+    console.print(f"dataset ready in {plain(out)}")

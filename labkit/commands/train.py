@@ -6,7 +6,18 @@ from pathlib import Path
 
 import click
 
-from ._common import err_console
+from ._common import err_console, plain
+
+
+def _check_points(dataset: Path, points: int) -> None:
+    """Refuse --points beyond the occupancy samples each image of the dataset holds."""
+    from ..errors import LabkitError
+    from ..synth.dataset import load_manifest
+
+    have = int(load_manifest(dataset)["config"]["points"])
+    if not 0 < points <= have:
+        raise LabkitError(f"--points {points}: {dataset} holds {have} occupancy samples per image; "
+                          f"give --points {have} or fewer (or build the dataset with --points {points})")
 
 
 @click.command()
@@ -45,9 +56,10 @@ def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, fe
     from ..recon.train import TrainConfig
     from ..recon.train import train as run_training
 
+    _check_points(dataset, points)
     cfg = TrainConfig(variant=variant, size=size, epochs=epochs,
                       milestones=[int(m) for m in milestones.split(",") if m], lr=lr, batch=batch,
                       points_per_sample=points, feature_stride=int(feature_stride), hg_depth=hg_depth,
                       global_channels=global_channels, turn_weight=turn_weight, rotation_stride=rotation_stride, turn_views=turn_views,
                       glare_gain=glare_gain, glare_dilate_px=glare_dilate, seed=seed, max_minutes=max_minutes, threads=threads)
-    run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(m, highlight=False))
+    run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(plain(m), highlight=False))
