@@ -1,0 +1,15 @@
+"""The rig's devices over pyserial: GRBL syringe dispenser, NE-1000 pump, BNC 575-style pulse
+generator for the LEDs, and the rig that opens them from a rig file."""
+
+from .._lazy import lazy_names
+
+__getattr__, __dir__, __all__ = lazy_names(__name__, {
+    "Rig": ".rig:Rig",
+    "open_rig": ".rig:open_rig",
+    "SerialLink": ".serial_link:SerialLink",
+    "GrblDispenser": ".grbl:GrblDispenser",
+    "SyringeConfig": ".grbl:SyringeConfig",
+    "NE1000Pump": ".ne1000:NE1000Pump",
+    "PulseGenerator": ".pulsegen:PulseGenerator",
+    "LedTrigger": ".pulsegen:LedTrigger",
+})
