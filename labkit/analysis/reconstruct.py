@@ -2,8 +2,10 @@
 
     /reconstruction/<rec_id>/<run>            per frame (appended, resumable): frame, t_s, ok, volume_mm3,
                                               area_mm2, iou, true_volume_mm3, queries, seconds; attrs:
-                                              provenance and the sequence metrics (delta_V, sigma_V,
-                                              mean_iou, V_GT_mm3, summary as JSON)
+                                              provenance (model, resolution, labkit version), the
+                                              calibration and its sources (mm_per_px, mm_per_px_source,
+                                              crosstalk_source, dark_counts) and the sequence metrics
+                                              (delta_V, sigma_V, mean_iou, V_GT_mm3, summary as JSON)
     /reconstruction/<rec_id>/<run>_contours/frame_NNNNN   the frame's in-plane and out-of-plane sections
 
 `run` is `<variant>_<first 10 hex of the model's SHA-256>_r<resolution>`.
@@ -60,13 +62,17 @@ def count_frames(session: Session, rec_ids: list[str], frames: tuple[int, int] |
 def reconstruct(session: Session, rec_ids: list[str], model_name=None, variant: str = "C", resolution: int = 128,
                 frames: tuple[int, int] | None = None, out_dir: str | Path | None = None,
                 mm_per_px: float | None = None, evaluate: bool = True,
-                on_frame: Callable | None = None, mesh_format: str = "ply") -> dict[str, dict]:
+                on_frame: Callable | None = None, mesh_format: str = "ply", plots: bool = False) -> dict[str, dict]:
     """Reconstruct recordings frame by frame; resumable (frames already in the run are skipped).
 
     `model_name`: a model file, "bundled-C"/"bundled-E", a LoadedModel, or None (bundled of
     `variant`); `frames`: (A, B), frames A to B-1, or None for all; `out_dir`: meshes go to
-    out_dir/<rec_id>/ (none written without it); `on_frame(rec_id, FrameResult)` after each frame.
-    Returns {rec_id: summary} (the summary covers every frame of the run, this call's and earlier).
+    out_dir/<rec_id>/ (none written without it); `on_frame(rec_id, FrameResult)` after each frame;
+    `plots`: with out_dir, also the volume and contour plots out_dir/<rec_id>_{volume,contours}.png
+    (listed under "plots" in the summary). Every recording's frame range, the resolution and the
+    calibration are checked before anything is computed; an error names the recording.
+    Returns {rec_id: summary} (the summary covers every frame of the run, this call's and earlier;
+    it names the calibration's sources, the session, the group `where` and the mesh folder).
     """
     from ..recon.infer import load_model
     from ..recon.pipeline import FrameResult, finish_metrics, provenance, reconstruct_recording
@@ -84,6 +90,10 @@ def reconstruct(session: Session, rec_ids: list[str], model_name=None, variant: 
                                               evaluate, on_frame, mesh_format)
         except LabkitError as exc:
             raise named(exc, rid) from None
+    if plots and out_dir:
+        from ..plotting import reconstruction_plots
+
+        reconstruction_plots(session, summaries, out_dir)
     return summaries
 
 

@@ -47,7 +47,6 @@ def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, 
     """Reconstruct every frame of a SESSION or EXPORT in 3D; metrics go to the session file."""
     from ..analysis.reconstruct import count_frames, reconstruct
     from ..analysis.session_ops import session_for
-    from ..plotting import reconstruction_plots
 
     s, ids = session_for(target, out)
     if recording:
@@ -56,14 +55,14 @@ def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, 
     with progress_bar() as bar:
         task = bar.add_task("reconstruct", total=total)
         res = reconstruct(s, ids, model, variant, resolution, frames, out,
-                          mm_per_px, on_frame=lambda rid, fr: bar.advance(task), mesh_format=mesh_format)
-    plots = reconstruction_plots(s, res, out) if out else {}
+                          mm_per_px, on_frame=lambda rid, fr: bar.advance(task), mesh_format=mesh_format,
+                          plots=True)
     if as_json:
         print_json(res)
         return
     for rid, d in res.items():
         console.print(recon_table(rid, d))
-        for p in plots.get(rid, []):
+        for p in d.get("plots", []):
             console.print(f"plot: {plain(p)}", soft_wrap=True)
         console.print(f"metrics: {plain(s.path)} under /{plain(d['where'])}", soft_wrap=True)
         console.print(f"meshes:  {plain(d['meshes'])}" if d["meshes"] else
