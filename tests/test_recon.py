@@ -423,3 +423,8 @@ def test_canonical_turn_training_mirrors_the_turned_views(tmp_path):
     assert m.net.cfg.canonical_turn and m.net.turn_classifier is not None
     x = np.zeros((4, 64, 64), np.float32)
     assert isinstance(infer.network_field(m, x).turn_logit, float)
+
+
+def test_training_refuses_more_points_than_the_dataset_holds(tiny_dataset, tmp_path):
+    with pytest.raises(ModelError, match="holds 512 occupancy samples"):
+        train(tiny_dataset, tmp_path / "run", TrainConfig(epochs=1, points_per_sample=4096, threads=1), log=lambda m: None)

@@ -263,6 +263,9 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
 
     P = cfg.points_per_sample
     n_avail = train_data.points.shape[1]
+    if not 0 < P <= n_avail:
+        raise ModelError(f"points_per_sample {P}: {dataset} holds {n_avail} occupancy samples per image; "
+                         f"use {n_avail} or fewer (or build the dataset with more points)")
     axes = (footprint_axes(train_data.grid, manifest["config"]["grid"])
             if cfg.turn_weight > 0 or cfg.canonical_turn else None)
     turn_targets = torch.from_numpy(axes) if cfg.turn_weight > 0 else None
