@@ -11,7 +11,7 @@ comparison (they are evaluated once, on their own input). Each row also gives th
 (occupancy projected along the camera axis) and the share of wrong voxels inside both
 silhouettes: errors in depth, which the silhouette cannot show.
 
-    python benchmarks/glare_ablation.py --dataset DATASET --model-C F [--model-C F2 ...] [--model-E F]
+    python experiments/glare_ablation.py --dataset DATASET --model-C F [--model-C F2 ...] [--model-E F]
 """
 
 from __future__ import annotations
@@ -48,8 +48,9 @@ def ious(model, data, view, pts, pick, blank_glare: bool, grid: int) -> list[tup
             x = torch.from_numpy(data.inputs[i:i + 1].astype(np.float32)).to(dev)
             if blank_glare:
                 x[:, :2] = 0.0
-            feats = model.net.features(x)[-1]
-            occ = torch.cat([model.net.query(feats, pts[s:s + 65536][None]) for s in range(0, len(pts), 65536)], 1)
+            feats, logit = model.net.features(x)[-1], model.net.turn_logit(x)
+            occ = torch.cat([model.net.query_turned(feats, pts[s:s + 65536][None], logit)
+                             for s in range(0, len(pts), 65536)], 1)
             pred = (occ[0] > 0.5).cpu().numpy()
             gt = np.unpackbits(data.grid[i])[: len(pred)].astype(bool)
             P, G = pred.reshape(grid, grid, grid), gt.reshape(grid, grid, grid)  # axes x, y (depth), z

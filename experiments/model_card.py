@@ -1,6 +1,6 @@
 """Write labkit/recon/models/MODEL_CARD.md from the training records and the evaluation results.
 
-    python benchmarks/model_card.py --runs runs/train_C runs/train_E --eval benchmarks/results/eval_models.json \
+    python experiments/model_card.py --runs runs/train_C runs/train_E --eval experiments/results/eval_models.json \
         --dataset runs/ds_v2 --dataset-commit COMMIT
 """
 
@@ -37,7 +37,7 @@ def main():
              "preprocessing and training history; load with `labkit.recon.infer.load_model`).", ""]
     for run in args.runs:
         card = json.loads((run / "model.json").read_text())
-        obj = torch.load(run / "model.pt", map_location="cpu", weights_only=False)
+        obj = torch.load(run / "model.pt", map_location="cpu", weights_only=True)
         cfg, tc, pre = obj["config"], card["train_config"], obj["preprocess"]
         v = tc["variant"]
         h = card["history"][-1]
@@ -46,6 +46,12 @@ def main():
                   f"hourglass depth {cfg.get('hg_depth', 2)}), MLP {cfg['mlp']}, {cfg['in_channels']} input channels, "
                   f"feature maps at 1/{cfg.get('feature_stride', 4)} of the input, "
                   f"{sum(t.numel() for t in obj['state_dict'].values()) / 1e6:.2f} M parameters",
+                  "- differences from the original PIFu's rules (fields of `PIFuConfig`; the full-size default "
+                  "has none): " + (", ".join(d for d in (
+                      "GroupNorm groups capped at C/4" if cfg.get("norm_rule", "capped") == "capped" else "",
+                      "no `al` feedback convs between stacks" if not cfg.get("feedback_convs", False) else "",
+                      f"depth fed x{cfg.get('depth_scale', 1.0):g} (PIFu x1.28)" if cfg.get("depth_scale", 1.0) != 1.28 else "",
+                      "no out-of-image rule" if not cfg.get("outside_zero", False) else "") if d) or "none"),
                   f"- view: {obj['view']['fov_mm']} mm square, bottom {obj['view']['z_bottom_mm']} mm below the substrate, "
                   f"{obj['view']['size_px']} px",
                   f"- training: {tc['epochs']} epochs, RMSprop lr {tc['lr']} x0.1 after epochs {tc['milestones']}, batch "
@@ -79,7 +85,7 @@ def main():
               f"samples per view (near-surface noise {dcfg['sigmas']} of the half-width), seed {dcfg['seed']}; split "
               f"by time step (k % {dcfg['val_every']} == 3: test, == 7: val)."
               + (f" Rendered at commit {args.dataset_commit}." if args.dataset_commit else ""),
-              "", "## Accuracy (benchmarks/eval_models.py)", ""]
+              "", "## Accuracy (experiments/eval_models.py)", ""]
     c, e = ev["test_C"], ev["test_E"]
     lines += [f"Held-out test split (time steps never seen in training, every view), 3D-IoU at {ev['resolution']}^3 "
               "against the exact shape:", "", "| case | C | E |", "|---|---|---|"]
@@ -121,14 +127,14 @@ def main():
             gap = rows["as trained"] - rows["without glare points"]
             verdict = ("**This C model does not use its glare points**; its lead over E is not theirs." if gap < 0.002
                        else f"Blanking them costs it {gap:.4f}: this C model uses its glare points.")
-            lines += [f"Glare-point ablation (`benchmarks/glare_ablation.py`, {ab['n']} {ab['split']} images of "
+            lines += [f"Glare-point ablation (`experiments/glare_ablation.py`, {ab['n']} {ab['split']} images of "
                       f"{Path(ab['dataset']).name}, 64^3 truth): C {rows['as trained']:.4f} with its glare points, "
                       f"{rows['without glare points']:.4f} with them blanked. {verdict}", ""]
     for path in args.mirror or []:
         mv = json.loads(path.read_text())
         rows = [r for r in mv["models"] if r["sha256"] in (ev["models"]["C"]["sha256"][:12], ev["models"]["E"]["sha256"][:12])]
         if rows:
-            lines += [f"Mirror views (`benchmarks/mirror_views.py`, {mv['pairs']} pairs of {mv['split']} views at +-phi, "
+            lines += [f"Mirror views (`experiments/mirror_views.py`, {mv['pairs']} pairs of {mv['split']} views at +-phi, "
                       f"phi = {mv['angles_deg']} deg, of {Path(mv['dataset']).name}: the same silhouette, 3D-IoU "
                       f"{mv['gt_pair_iou']:.3f} between the two drops). A model that tells the two apart scores higher "
                       "against its own view's truth than against the mirror view's:", "",

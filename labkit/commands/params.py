@@ -1,0 +1,67 @@
+"""click parameter types for labkit's option syntaxes: `A:B` ranges, `K/N` parts, grid resolutions.
+
+A value that does not fit is a usage error naming the option and what was expected (exit 2).
+"""
+
+from __future__ import annotations
+
+import click
+
+
+class FrameRange(click.ParamType):
+    """`A:B`: frames A to B-1 (A may be left out: 0). Converts to the tuple (A, B)."""
+
+    name = "A:B"
+
+    def convert(self, value, param, ctx):
+        if value is None or isinstance(value, tuple):
+            return value
+        try:
+            a, b = str(value).split(":")
+            a, b = int(a or 0), int(b)
+        except ValueError:
+            self.fail(f"{value!r}: expected A:B (first, then one past the last)", param, ctx)
+        if a < 0:
+            self.fail(f"{value}: A must be 0 or more", param, ctx)
+        if b <= a:
+            self.fail(f"{value}: the range is {'empty' if a == b else 'reversed'}; B must be greater than A", param, ctx)
+        return a, b
+
+
+class Part(click.ParamType):
+    """`K/N`: part K of N (0 <= K < N). Converts to the tuple (K, N)."""
+
+    name = "K/N"
+
+    def convert(self, value, param, ctx):
+        if value is None or isinstance(value, tuple):
+            return value
+        try:
+            k, n = (int(v) for v in str(value).split("/"))
+        except ValueError:
+            self.fail(f"must look like K/N (e.g. 0/4), got {value!r}", param, ctx)
+        if not (n >= 1 and 0 <= k < n):
+            self.fail(f"{value}: need 0 <= K < N", param, ctx)
+        return k, n
+
+
+class Resolution(click.ParamType):
+    """A reconstruction grid resolution: 32 times a power of two, at most 1024 (voxels per side)."""
+
+    name = "N"
+
+    def convert(self, value, param, ctx):
+        from ..analysis.reconstruct import check_resolution
+        from ..errors import LabkitError
+
+        try:
+            return check_resolution(int(value))
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a whole number", param, ctx)
+        except LabkitError as exc:
+            self.fail(str(exc), param, ctx)
+
+
+FRAME_RANGE = FrameRange()
+RESOLUTION = Resolution()
+PART = Part()
