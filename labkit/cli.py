@@ -11,7 +11,7 @@ import sys
 import click
 
 from . import __version__
-from .commands import calibrate, demo, inspect, measure, reconstruct, report, rig, session, synth, train
+from .commands import calib_admin, calibrate, demo, inspect, measure, reconstruct, report, rig, session, synth, train
 from .commands._common import console, err_console, plain, print_json, progress_bar
 from .errors import LabkitError
 
@@ -35,6 +35,7 @@ cli.add_command(demo.demo_cmd)
 cli.add_command(report.report_cmd)
 cli.add_command(rig.rig)
 cli.add_command(rig.run_cmd)
+cli.add_command(calib_admin.calibrations)
 
 
 def main(argv=None):

@@ -91,6 +91,9 @@ def crosstalk_with_source(session: Session, rec_id: str) -> tuple[np.ndarray, fl
     try:
         arrays, attrs = session.read_group("calibration/crosstalk")
         dark = float(attrs.get("dark_counts", 0.0))
+        from ..calib.crosstalk import check_conditioning  # a bad stored matrix: a clear error, not LinAlgError
+
+        check_conditioning(arrays["matrix"], f"{session.path}: calibration/crosstalk")
         return np.asarray(arrays["matrix"], float), dark, "calibration/crosstalk"
     except SessionError:
         pass

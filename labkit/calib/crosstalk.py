@@ -16,6 +16,25 @@ import numpy as np
 from ..errors import CalibrationError
 
 LIGHTS = ("red", "green", "blue")
+MAX_CONDITION = 100.0  # the published rig's 8-13 % crosstalk gives about 1.3; 100 amplifies noise 100x
+
+
+def check_conditioning(matrix, where: str = "crosstalk matrix", max_condition: float = MAX_CONDITION) -> float:
+    """The condition number of T; CalibrationError if T is singular or worse than `max_condition`.
+
+    Unmixing multiplies by T^-1, which amplifies noise by up to the condition number: a singular
+    matrix (two lights seen alike) cannot be unmixed at all.
+    """
+    T = np.asarray(matrix, float)
+    if T.shape != (3, 3) or not np.isfinite(T).all():
+        raise CalibrationError(f"{where}: expected a finite 3x3 matrix, got shape {T.shape}")
+    cond = float(np.linalg.cond(T))
+    if not np.isfinite(cond) or cond > max_condition:
+        raise CalibrationError(f"{where}: {'singular' if not np.isfinite(cond) or cond > 1e12 else 'ill-conditioned'} "
+                               f"(condition number {cond:.3g} > {max_condition:g}): two lights look alike to the "
+                               "camera; re-record each light alone (check the LED filters and that only one light "
+                               "was on)")
+    return cond
 
 
 @dataclass
@@ -74,5 +93,5 @@ def estimate_crosstalk(single: dict[str, np.ndarray], dark: np.ndarray | float =
     if np.any(gains <= 0):
         raise CalibrationError("a light gives no signal in its own channel; check the LED wiring and filters")
     Tn = T / gains[None, :]
-    cond = float(np.linalg.cond(Tn))
+    cond = check_conditioning(Tn, "estimated crosstalk matrix")
     return Crosstalk(Tn, gains, cond, npx)
