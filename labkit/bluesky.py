@@ -1,0 +1,123 @@
+"""labkit's devices as ophyd-style devices for Bluesky plans (optional extra `labkit[bluesky]`).
+
+    from bluesky import RunEngine, plans as bp, plan_stubs as bps
+    from labkit.bluesky import as_bluesky
+    devs = as_bluesky(rig)                      # {"dispenser": ..., "leds": ..., "camera": ..., "stage": ...}
+    RE = RunEngine({})
+    RE(bp.count([devs["camera"]], num=3))       # each trigger records one export
+    RE(bps.mv(devs["dispenser"], 2.0))          # set(2.0): dispense 2 uL
+
+Each wrapper follows Bluesky's device protocol (name, read/describe with `<name>_<key>` keys,
+read_configuration/describe_configuration, trigger/set returning `ophyd.status.Status`, stop)
+on top of a labkit.hardware.devices object; the labkit device does the work, so limits, safe
+stops and error messages are labkit's.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+try:
+    from ophyd.status import Status as _OphydStatus
+except ImportError as exc:  # pragma: no cover - the extra is not installed
+    raise ImportError("labkit.bluesky needs the optional extra: pip install 'labkit[bluesky]' "
+                      f"(ophyd, bluesky) ({exc})") from None
+
+
+def _dtype(v: Any) -> str:
+    if isinstance(v, bool):
+        return "boolean"
+    if isinstance(v, (int, float)):
+        return "number"
+    if isinstance(v, str):
+        return "string"
+    return "array"
+
+
+def _in_thread(fn, obj) -> _OphydStatus:
+    st = _OphydStatus(obj=obj)
+
+    def work():
+        try:
+            fn()
+        except Exception as exc:  # the RunEngine re-raises it from the status
+            st.set_exception(exc)
+        else:
+            st.set_finished()
+    threading.Thread(target=work, daemon=True).start()
+    return st
+
+
+class BlueskyDevice:
+    """A labkit device (labkit.hardware.devices protocol) in Bluesky's readable/movable shape."""
+
+    def __init__(self, device, name: str, source: str = "labkit"):
+        self.device, self.name, self.parent = device, name, None
+        self._source = source
+        self.hints = {"fields": []}
+
+    def _key(self, k: str) -> str:
+        return f"{self.name}_{k}"
+
+    def read(self) -> dict:
+        return {self._key(k): dict(v) for k, v in self.device.read().items()}
+
+    def describe(self) -> dict:
+        out = {}
+        for k, v in self.device.read().items():
+            val = v["value"]
+            out[self._key(k)] = {"source": f"{self._source}:{self.name}.{k}", "dtype": _dtype(val),
+                                 "shape": [len(val)] if _dtype(val) == "array" and hasattr(val, "__len__") else []}
+        return out
+
+    def read_configuration(self) -> dict:
+        return {}
+
+    def describe_configuration(self) -> dict:
+        return {}
+
+    def stop(self, success: bool = False) -> None:
+        self.device.stop()
+
+
+class BlueskyDispenser(BlueskyDevice):
+    """`set(volume_ul)` dispenses that volume (at the rig's maximum flow, or `rate_ul_s`)."""
+
+    def __init__(self, device, name: str = "dispenser", rate_ul_s: float | None = None):
+        super().__init__(device, name)
+        self.rate_ul_s = rate_ul_s
+        self.hints = {"fields": [self._key("dispensed_ul")]}
+
+    def set(self, volume_ul: float) -> _OphydStatus:
+        return _in_thread(lambda: self.device.set(float(volume_ul), self.rate_ul_s).wait(), self)
+
+
+class BlueskyCamera(BlueskyDevice):
+    """`trigger()` records one export and completes once the camera has written it."""
+
+    def __init__(self, device, name: str = "camera", lights: dict | None = None):
+        super().__init__(device, name)
+        self.lights = lights or {}
+
+    def trigger(self) -> _OphydStatus:
+        def record():
+            self.device.trigger(self.lights).wait()
+            self.device.settle(60.0)
+            if self.device.errors:
+                raise RuntimeError(f"camera failed: {self.device.errors[-1]}")
+        return _in_thread(record, self)
+
+
+class BlueskyStage(BlueskyDevice):
+    """`set((substrate, alpha_deg))` records the mounted substrate."""
+
+    def set(self, value) -> _OphydStatus:
+        substrate, alpha = value
+        return _in_thread(lambda: self.device.set(substrate, alpha).wait(), self)
+
+
+def as_bluesky(rig) -> dict[str, BlueskyDevice]:
+    """Bluesky devices for a connected labkit rig (labkit.hardware.rig.Rig)."""
+    return {"dispenser": BlueskyDispenser(rig.dispenser), "leds": BlueskyDevice(rig.leds, "leds"),
+            "camera": BlueskyCamera(rig.camera), "stage": BlueskyStage(rig.stage, "stage")}

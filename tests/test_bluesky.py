@@ -1,0 +1,53 @@
+"""Bluesky (issue 15.5): labkit's devices in a real RunEngine on the simulated rig - a count with
+the camera (each trigger records an export) and a dispense as a `set`."""
+
+import pytest
+import yaml
+
+bluesky = pytest.importorskip("bluesky", reason="the optional extra labkit[bluesky] (ophyd, bluesky) is not installed")
+pytest.importorskip("ophyd", reason="the optional extra labkit[bluesky] (ophyd, bluesky) is not installed")
+
+from bluesky import RunEngine  # noqa: E402
+from bluesky import plan_stubs as bps  # noqa: E402
+from bluesky import plans as bp  # noqa: E402
+
+from labkit import capture  # noqa: E402
+from labkit.bluesky import as_bluesky  # noqa: E402
+from labkit.config import load_rig  # noqa: E402
+from labkit.hardware.rig import open_rig  # noqa: E402
+
+
+def test_count_with_the_camera_and_a_dispense_as_a_set(tmp_path):
+    p = tmp_path / "rig.yaml"
+    p.write_text(yaml.safe_dump({
+        "name": "bluesky rig", "simulated": True, "dispenser": {"timeout_s": 0.5},
+        "camera": {"export_folder": "exports", "width": 48, "height": 40, "mm_per_px": 0.1},
+        "simulation": {"camera_mode": "fast", "frames": 8, "pre_trigger_frames": 4}}))
+    rig = open_rig(load_rig(p)).connect()
+    sim = rig.simulation
+    devs = as_bluesky(rig)
+    docs = []
+    RE = RunEngine({})
+    RE.subscribe(lambda name, doc: docs.append((name, doc)))
+    try:
+        RE(bp.count([devs["camera"], devs["dispenser"]], num=2))
+        z0 = sim.grbl.pos[2]
+
+        def dispense_plan():
+            yield from bps.open_run()
+            yield from bps.mv(devs["dispenser"], 1.5)  # a set: dispense 1.5 uL
+            yield from bps.trigger_and_read([devs["dispenser"]])
+            yield from bps.close_run()
+        RE(dispense_plan())
+    finally:
+        rig.safe_stop()
+        rig.close()
+    events = [d for n, d in docs if n == "event"]
+    assert len(events) == 3
+    assert [e["data"]["camera_recordings"] for e in events[:2]] == [1, 2]  # one export per trigger
+    assert len(capture.find_headers(tmp_path / "exports")) == 2
+    assert events[2]["data"]["dispenser_dispensed_ul"] == pytest.approx(1.5)
+    assert sim.grbl.pos[2] - z0 == pytest.approx(1.5 / rig.dispenser.syringe.ul_per_mm, rel=1e-3)
+    desc = [d for n, d in docs if n == "descriptor"][0]
+    assert desc["data_keys"]["dispenser_z_mm"]["dtype"] == "number"
+    assert [d["exit_status"] for n, d in docs if n == "stop"] == ["success", "success"]
