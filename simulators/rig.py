@@ -33,7 +33,10 @@ class SimulatedRig:
 
     def __post_init__(self):
         self.name = self.name or f"rig{next(_ids)}"
-        self.grbl = simulators.make("grbl", set(self.faults.get("dispenser", [])), on_drop=self._on_drop)
+        # the planner starts each move 5 ms after its ok (as the real firmware can): a `?` right after
+        # `ok` may say Idle, so every run on the simulated rig exercises the early-Idle race
+        self.grbl = simulators.make("grbl", set(self.faults.get("dispenser", [])), on_drop=self._on_drop,
+                                    start_delay_s=0.005)
         self.pulsegen = simulators.make("pulsegen", set(self.faults.get("leds", [])))
         simulators.put("grbl", f"{self.name}-dispenser", self.grbl)
         simulators.put("pulsegen", f"{self.name}-leds", self.pulsegen)

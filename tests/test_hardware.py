@@ -576,3 +576,55 @@ def test_stop_from_a_second_thread_does_not_race_the_move():
     time.sleep(0.1)
     sim.advance()
     assert sim.pos[2] == z
+
+
+def test_rig_check_reports_alarm_and_needs_homing(tmp_path):
+    import yaml
+
+    from labkit.config import load_rig
+    from labkit.hardware.rig import open_rig
+    from simulators.grbl import GrblSim
+
+    p = tmp_path / "rig.yaml"
+    p.write_text(yaml.safe_dump({"simulated": True, "camera": {"export_folder": "exports"},
+                                 "simulation": {"camera_mode": "fast"}}))
+    rig = open_rig(load_rig(p))
+    homed = GrblSim(settings={22: 1})  # this controller has homing enabled: power-up in Alarm
+    simulators.put("grbl", f"{rig.simulation.name}-dispenser", homed)
+    rig.connect()
+    info = rig.check()
+    rig.close()
+    assert info["dispenser"]["state"] == "Alarm (needs homing: $22=1)" and info["dispenser"]["needs_homing"]
+    assert homed.locked  # not unlocked behind the operator's back
+
+
+class _CountingPort:
+    """A stand-in pyserial port that counts read calls (checks SerialLink reads in chunks)."""
+
+    def __init__(self, data: bytes):
+        self.data, self.reads = bytearray(data), 0
+
+    @property
+    def in_waiting(self):
+        return len(self.data)
+
+    def read(self, n=1):
+        self.reads += 1
+        out = bytes(self.data[:n])
+        del self.data[:n]
+        return out
+
+
+def test_serial_link_reads_in_chunks_and_keeps_its_log_file_open(tmp_path):
+    link = SerialLink("sim://grbl", "x", log_path=tmp_path / "x.log")
+    link.open()
+    logf = link._logf
+    reply = b"$0=10\r\n" * 40 + b"ok\r\n"
+    port = _CountingPort(reply)
+    link._port = port
+    lines = [link.read_until(b"\r\n") for _ in range(41)]
+    assert lines[-1] == b"ok" and port.reads <= 2  # one chunk, not 284 one-byte reads
+    link._port = None
+    assert link._logf is logf  # one open file for the whole connection
+    link.close()
+    assert (tmp_path / "x.log").read_text().count(" RX ") == 41

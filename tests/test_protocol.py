@@ -215,3 +215,42 @@ def test_cli_run_and_rig_check(tmp_path):
     r = CliRunner().invoke(cli, ["run", str(proto), "--rig", str(rig), "--yes", "--session", str(tmp_path / "c.h5")])
     assert r.exit_code == 0, r.output
     assert len(Session(tmp_path / "c.h5").recordings()) == 2
+
+
+def test_a_bug_is_reraised_as_itself_after_the_safe_stop(tmp_path):
+    """Issue 16: only expected faults become one line; anything else is the bug it is (hardware first)."""
+    proto = _protocol(tmp_path, """
+        name: buggy
+        steps:
+          - drop_series: {drops: 3}
+    """)
+    runner, rig, s = _runner(tmp_path, proto)
+
+    def bug(k, n, uid):
+        if k == 1:
+            raise ZeroDivisionError("a bug in a callback")
+    runner.progress = bug
+    with pytest.raises(ZeroDivisionError, match="a bug in a callback"):
+        runner.run()
+    sim = rig.simulation
+    assert not sim.pulsegen.running and all(ch["STAT"] == "0" for ch in sim.pulsegen.ch.values())
+    assert not sim.grbl.queue
+    fault = s.journal()[-1]
+    assert fault["event"] == "fault" and fault["message"].startswith("internal error ZeroDivisionError")
+    assert fault["motion_stopped"] and fault["leds_off"]
+    rig.close()
+
+
+def test_syringe_capacity_comes_from_the_syringe_config(tmp_path):
+    from labkit.hardware.grbl import SyringeConfig
+
+    proto = _protocol(tmp_path, """
+        name: too many
+        steps:
+          - drop_series: {drops: 300}
+    """)
+    runner, rig, s = _runner(tmp_path, proto)
+    cap = SyringeConfig(4.61, 60.0).capacity_ul
+    with pytest.raises(SafetyLimitError, match=f"the syringe holds {cap:.0f} uL"):
+        runner.check_limits()
+    rig.close()
