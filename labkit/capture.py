@@ -136,16 +136,19 @@ class Armed:
 
 def await_export(session: Session, folder: str | Path, armed: Armed | None, after_t: float,
                  metadata: dict[str, Any], settle_s: float = 0.3, timeout_s: float = 60.0, poll_s: float = 0.05,
-                 on_ignored: Callable[[Path, str], None] | None = None, ignored: set | None = None) -> str | None:
+                 on_ignored: Callable[[Path, str], None] | None = None, ignored: set | None = None,
+                 known: set | None = None) -> str | None:
     """Register the first export for one trigger; returns its recording id, or None on timeout.
 
     Accepted: complete, unchanged for `settle_s`, every file written at or after `after_t`
     (time.time() of the trigger) and fitting `armed`. Every other unregistered export is passed
-    once to `on_ignored(header, reason)` (remembered in `ignored`) and left alone.
+    once to `on_ignored(header, reason)` (remembered in `ignored`) and left alone. `known`: the
+    resolved header paths already registered (read from the session if not given; updated).
     """
     t0 = time.monotonic()
     ignored = set() if ignored is None else ignored
-    known = {str(session.export_path(r).resolve()) for r in session.recordings()}
+    if known is None:
+        known = {str(session.export_path(r).resolve()) for r in session.recordings()}
     while True:
         for h in find_headers(folder):
             key = str(h.resolve())
@@ -173,6 +176,7 @@ def await_export(session: Session, folder: str | Path, armed: Armed | None, afte
             if time.time() - mtime < settle_s:
                 continue
             rec_id, _ = session.add_recording(h, metadata)
+            known.add(key)
             return rec_id
         if time.monotonic() - t0 > timeout_s:
             return None

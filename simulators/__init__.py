@@ -7,9 +7,14 @@ In-process, a simulator is reached through a pyserial URL once `register()` has 
     sim://grbl/dispenser1       a named instance (shared by every port that opens that name)
     sim://grbl?fault=stall,slow with faults (see simulators.base)
 
+`replay://NAME` plays back a recorded (sent, answered) exchange installed with
+`simulators.replay.install(NAME, pairs)` (real-firmware transcripts, manuals' examples).
+`simulators.fault_matrix` runs the rig's fault matrix (tests and benchmarks/rig_faults.py).
+
 As a separate process: `python -m simulators grbl --pty` (prints the pseudo-terminal path) or
 `--tcp PORT` (then use `socket://localhost:PORT`). labkit itself never imports this package
-except to build a rig whose file says `simulated: true`.
+except to build a rig whose file says `simulated: true` (labkit.hardware.rig.open_rig imports
+`simulators.rig` then, and only then).
 """
 
 from __future__ import annotations

@@ -132,6 +132,7 @@ class Runner:
         self._led_state: dict | None = None
         self._inflight: list[tuple[Unit, float]] = []  # triggered units whose export is not registered yet
         self._ignored: set = set()
+        self._known: set | None = None  # resolved header paths registered in the session
         self.ignored_exports: list[str] = []
 
     # ------------------------------------------------------------ planning
@@ -179,6 +180,7 @@ class Runner:
                               "use --resume to continue it, or a new session")
         plan = self.plan()
         todo = [u for u, done in plan if not done]
+        self._known = {str(self.session.export_path(r).resolve()) for r in self.session.recordings()}
         self.session.journal_append({"event": "run_start", "protocol": self.protocol.name, "units": len(plan),
                                      "todo": len(todo), "resume": self.resume})
         recs: list[str] = []
@@ -261,7 +263,8 @@ class Runner:
         cam = self.rig.config.camera
         return capture.await_export(self.session, self.rig.export_folder, self._armed(u), t_trigger, u.meta,
                                     settle_s=cam.settle_s, timeout_s=cam.export_timeout_s if timeout_s is None
-                                    else timeout_s, on_ignored=self._note_ignored, ignored=self._ignored)
+                                    else timeout_s, on_ignored=self._note_ignored, ignored=self._ignored,
+                                    known=self._known)
 
     def _leds(self, settings: dict) -> None:
         if settings != self._led_state:
