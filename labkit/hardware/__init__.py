@@ -1,5 +1,6 @@
 """The rig's devices over pyserial: GRBL syringe dispenser, NE-1000 pump, BNC 575-style pulse
-generator for the LEDs, and the rig that opens them from a rig file."""
+generator for the LEDs, the device protocols they implement (devices.py), and the rig that opens
+them from a rig file."""
 
 from .._lazy import lazy_names
 
@@ -12,4 +13,9 @@ __getattr__, __dir__, __all__ = lazy_names(__name__, {
     "NE1000Pump": ".ne1000:NE1000Pump",
     "PulseGenerator": ".pulsegen:PulseGenerator",
     "LedTrigger": ".pulsegen:LedTrigger",
+    "Status": ".devices:Status",
+    "Dispenser": ".devices:Dispenser",
+    "Trigger": ".devices:Trigger",
+    "Camera": ".devices:Camera",
+    "Stage": ".devices:Stage",
 })
