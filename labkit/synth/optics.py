@@ -98,7 +98,14 @@ class Sensor:
 
 @dataclass
 class RigOptics:
-    """The whole optical setup: camera, lateral lights, backlight, sensor, substrate."""
+    """The whole optical setup: camera, lateral lights, backlight, sensor, substrate.
+
+    The substrate (when `substrate` is set) is an opaque solid below z = 0 that hides the
+    backlight there; its top face, and the wetted base of a drop sitting on it, reflect
+    specularly a share `substrate_reflectance` of the light that meets them (0: black, absorbing;
+    the rest is absorbed) over |y| <= `substrate_half_length_mm`. `max_bounces` bounds the
+    internal reflections traced inside the drop.
+    """
 
     camera: Camera = field(default_factory=Camera)
     lights: list = field(default_factory=list)
@@ -109,6 +116,9 @@ class RigOptics:
     groove_pitch_mm: float = 0.0
     groove_depth_mm: float = 0.0
     alpha_deg: float = 0.0
+    substrate_reflectance: float = 0.0
+    substrate_half_length_mm: float = 10.0
+    max_bounces: int = 10
 
     @classmethod
     def paper(cls, camera: Camera | None = None, lateral: bool = True, scattering_deg: float = 95.6,
@@ -133,5 +143,7 @@ class RigOptics:
                        "crosstalk": np.asarray(self.sensor.crosstalk).tolist()},
             "substrate": self.substrate, "groove_pitch_mm": self.groove_pitch_mm,
             "groove_depth_mm": self.groove_depth_mm, "alpha_deg": self.alpha_deg,
+            "substrate_reflectance": self.substrate_reflectance,
+            "substrate_half_length_mm": self.substrate_half_length_mm, "max_bounces": self.max_bounces,
             "frame": "x right, z up, y away from the camera; rows grow downwards",
         }

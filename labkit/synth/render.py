@@ -1,16 +1,21 @@
 """Deterministic geometric-optics renderer of the rig (trimesh + embreex ray casting).
 
-For each camera ray (orthographic, along +y):
-- blue backlight (p=1): the ray is refracted into the drop, out through its far side (Fresnel
-  transmission at both, total internal reflection ends it); the pixel is lit if the exit
-  direction lies within the lens's acceptance angle of the axis. A ray that misses the drop sees
-  the backlight, unless the substrate is in the way: the dark silhouette with a bright centre.
+For each camera ray (orthographic, along +y; light paths are traced backwards from the camera):
+- blue backlight (p=1 and higher orders): the reflection at the first surface, and the refracted
+  ray inside the drop, split by Fresnel at every further hit into a ray that leaves the drop and
+  one reflected back in (total internal reflection keeps all of it), for a bounded number of
+  internal hits. A leaving ray collects the backlight with a Gaussian fall-off in its angle to the
+  lens axis (the lens's acceptance); a ray heading down meets the substrate first. At the wetted
+  base (the water-substrate interface) the substrate reflects or absorbs, as `RigOptics` says. A
+  ray that misses the drop sees the backlight, unless the substrate is in the way: the dark
+  silhouette with a bright centre and, over a flat base, the glow of the internally reflected rays.
 - lateral LEDs (p=0): the LED's light is reflected at the first surface point (Fresnel
   reflectance); the pixel is lit with a smooth fall-off in the angle between the reflected ray
   and the direction to the camera, over the LED's divergence.
 Then the camera: defocus by depth (pentagon aperture), crosstalk between channels, shot and read
-noise, bit depth and saturation. Surface normals are interpolated from vertex normals, so glare
-points do not jump between facets.
+noise, bit depth and saturation. Shading normals are interpolated from per-corner normals that are
+smooth across the free surface (so glare points do not jump between facets) but creased at the
+contact line: the wetted base keeps its exact normal -z (`crease_normals`).
 
 Measured cost (2 cores, this project's machine): see BENCHMARKS.md.
 """
@@ -31,8 +36,9 @@ try:  # embreex is the fast path; trimesh falls back to its pure-Python intersec
 except ImportError:  # pragma: no cover
     from trimesh.ray.ray_triangle import RayMeshIntersector
 
-#: Stratified sub-pixel offsets for spp = 1 and 4 (deterministic).
-_SPP = {1: [(0.0, 0.0)], 4: [(-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)]}
+#: Stratified sub-pixel offsets (deterministic): a k x k grid for spp = k^2 (1, 4, 16, 64).
+_SPP = {k * k: [(((i + 0.5) / k - 0.5), ((j + 0.5) / k - 0.5)) for j in range(k) for i in range(k)]
+        for k in (1, 2, 4, 8)}
 
 
 @dataclass
@@ -76,23 +82,82 @@ def _refract(d: np.ndarray, n: np.ndarray, eta: float, cos_t: np.ndarray) -> np.
     return eta * d + (eta * cos_i - cos_t[:, None]) * n
 
 
+#: Vertical tolerance (mm) for a face to count as lying on the substrate plane z = 0.
+_WET_TOL_MM = 1e-6
+
+
+def crease_normals(mesh: trimesh.Trimesh, crease_deg: float = 180.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per-corner shading normals with creases; and which faces are the wetted base.
+
+    A face whose three vertices lie on the substrate plane (|z| <= 1e-6 mm) and whose normal
+    points down is part of the wetted base: its corners get its exact face normal (-z), and no
+    other face averages it in, so the contact line is a crease. Every other corner gets the
+    angle-weighted mean of the normals of the faces around its vertex that are not wetted and turn
+    less than `crease_deg` from its own face (sharp edges of imported meshes stay sharp too).
+
+    Returns
+    -------
+    normals : (F, 3, 3) float64
+        Unit normal at each face's corners, in the order of `mesh.faces`.
+    wetted : (F,) bool
+        Faces of the wetted base.
+    """
+    faces = mesh.faces
+    fn = mesh.face_normals
+    F = len(faces)
+    z = mesh.vertices[:, 2][faces]
+    wetted = (np.abs(z) <= _WET_TOL_MM).all(1) & (fn[:, 2] < -0.999)
+    corner_v = faces.ravel()
+    corner_f = np.repeat(np.arange(F), 3)
+    weight = mesh.face_angles.ravel() * ~wetted[corner_f]
+    order = np.argsort(corner_v, kind="stable")
+    counts = np.bincount(corner_v, minlength=len(mesh.vertices))
+    starts = np.cumsum(counts) - counts
+    # every (corner, neighbouring corner at the same vertex) pair, for the corners to smooth
+    mine = np.flatnonzero(~wetted[corner_f])
+    k = counts[corner_v[mine]]
+    owner = np.repeat(mine, k)
+    within = np.arange(k.sum()) - np.repeat(np.cumsum(k) - k, k)
+    other = order[np.repeat(starts[corner_v[mine]], k) + within]
+    fa, fb = corner_f[owner], corner_f[other]
+    keep = ((fn[fa] * fn[fb]).sum(1) > math.cos(math.radians(crease_deg))) & (weight[other] > 0)
+    owner, fb = owner[keep], fb[keep]
+    w = weight[other[keep]]
+    acc = np.zeros((3 * F, 3))
+    for c in range(3):
+        acc[:, c] = np.bincount(owner, w * fn[fb, c], minlength=3 * F)
+    acc = acc.reshape(F, 3, 3)
+    acc[wetted] = fn[wetted][:, None, :]
+    norm = np.linalg.norm(acc, axis=2, keepdims=True)
+    bad = norm[..., 0] < 1e-12  # degenerate faces: fall back to the face normal
+    acc[bad] = np.broadcast_to(fn[:, None, :], acc.shape)[bad]
+    norm[bad] = 1.0
+    return acc / norm, wetted
+
+
 class _Scene:
-    """A mesh ready for ray queries with smooth normals."""
+    """A mesh ready for ray queries, with creased shading normals (see `crease_normals`)."""
 
     def __init__(self, mesh: trimesh.Trimesh):
         self.mesh = mesh
         self.rt = RayMeshIntersector(mesh)
-        self.vn = mesh.vertex_normals.copy()
+        self.cn, self.wetted = crease_normals(mesh)
 
     def first_hit(self, origins: np.ndarray, dirs: np.ndarray):
-        """(ray index, location, smooth normal) of each ray's first hit."""
+        """(ray index, location, shading normal, face index) of each ray's first hit."""
         tri, ray, loc = self.rt.intersects_id(origins, dirs, multiple_hits=False, return_locations=True)
         if len(tri) == 0:
-            return ray, loc, np.zeros((0, 3))
+            return ray, loc, np.zeros((0, 3)), tri
         bary = trimesh.triangles.points_to_barycentric(self.mesh.triangles[tri], loc)
-        n = (self.vn[self.mesh.faces[tri]] * bary[:, :, None]).sum(1)
+        n = (self.cn[tri] * bary[:, :, None]).sum(1)
         n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
-        return ray, loc, n
+        return ray, loc, n, tri
+
+    def blocked(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """(n,) bool: the ray from each origin hits the mesh again."""
+        if len(origins) == 0:
+            return np.zeros(0, bool)
+        return self.rt.intersects_any(origins, dirs)
 
 
 def pentagon_kernel(radius_px: float) -> np.ndarray:
@@ -121,6 +186,101 @@ def _substrate_blocks(optics: RigOptics, x: np.ndarray, z: np.ndarray) -> np.nda
     return z < top
 
 
+def _reflect(d: np.ndarray, n: np.ndarray) -> np.ndarray:
+    return d - 2.0 * (d * n).sum(1, keepdims=True) * n
+
+
+def _collect(optics: RigOptics, p: np.ndarray, d: np.ndarray, leds: bool = True) -> np.ndarray:
+    """(n, 3) light [red LED, green LED, backlight] that a ray leaving the drop at p (mm) in
+    direction d collects (traced backwards: d points towards where the light comes from).
+
+    The backlight is parallel and lies far along +y; the lens accepts it with a Gaussian fall-off
+    of `acceptance_deg` about the axis. An LED is seen with a Gaussian fall-off over its
+    divergence about the direction to its source (as its p=0 glare points). A ray heading down
+    meets the substrate's top (z = 0, over |y| <= substrate_half_length_mm) first: it collects,
+    times `substrate_reflectance`, what its mirror image (z flipped) collects. `leds=False`
+    leaves out the LEDs seen directly (the mirrored ones stay).
+    """
+    out = np.zeros((len(d), 3))
+    down = np.zeros(len(d), bool)
+    if optics.substrate:
+        t = np.where(d[:, 2] < 0, np.clip(p[:, 2], 0.0, None) / np.maximum(-d[:, 2], 1e-12), np.inf)
+        down = (d[:, 2] < 0) & (np.abs(p[:, 1] + t * d[:, 1]) <= optics.substrate_half_length_mm)
+    ang = np.degrees(np.arccos(np.clip(d[:, 1], -1.0, 1.0)))  # the same for the mirror image
+    out[:, 2] = optics.backlight * np.exp(-0.5 * (ang / optics.camera.acceptance_deg) ** 2)
+    if optics.lights and (leds or down.any()):
+        dm = d.copy()
+        dm[down, 2] *= -1.0
+        for k, light in enumerate(optics.lights[:2]):
+            src = -np.asarray(light.direction, float)
+            ang = np.degrees(np.arccos(np.clip(dm @ src, -1.0, 1.0)))
+            out[:, k] = light.intensity * 60.0 * np.exp(-0.5 * (ang / max(light.divergence_deg / 2, 1e-3)) ** 2)
+            if not leds:
+                out[~down, k] = 0.0
+    out[down] *= optics.substrate_reflectance
+    return out
+
+
+def _through_drop(scene: "_Scene", loc: np.ndarray, n: np.ndarray, d: np.ndarray,
+                  optics: RigOptics) -> np.ndarray:
+    """(n_hits, 3) light seen along each camera ray that hits the drop, but for the LEDs' p=0.
+
+    Traced backwards from the camera: the reflection at the first surface (of the backlight, and
+    of the LEDs' mirror images in the substrate); the
+    refracted ray inside the drop, which at every further hit splits by Fresnel into a ray leaving
+    the drop (collecting backlight and LEDs, `_collect`) and one reflected back in (all of it under
+    total internal reflection), for at most `optics.max_bounces` internal hits. At the wetted base
+    (the water-substrate interface) the ray is reflected with `substrate_reflectance` and the rest
+    absorbed. Paths that carry less than 1e-3 of the ray, or leave towards the drop again, end.
+    """
+    m = optics.refractive_index
+    out = np.zeros((len(loc), 3))
+    if len(loc) == 0:
+        return out
+    cos1 = -(d * n).sum(1)
+    R1, cos_t1 = _fresnel_unpolarised(cos1, 1.0, m)
+    # the first surface's reflection of the backlight (at grazing incidence near the silhouette)
+    r = _reflect(d, n)
+    got = R1[:, None] * _collect(optics, loc, r, leds=False)  # the LEDs' direct p=0: in render()
+    out += got * ~_leaves_into_drop(scene, loc, r, got.max(1))[:, None]
+    ok = ~np.isnan(cos_t1)
+    idx = np.flatnonzero(ok)
+    dirs = _refract(d[ok], n[ok], 1.0 / m, cos_t1[ok])
+    pos = loc[ok]
+    weight = 1.0 - R1[ok]
+    for _ in range(max(int(optics.max_bounces), 1)):
+        if len(idx) == 0:
+            break
+        hit, p2, n2, tri = scene.first_hit(pos + dirs * 1e-5, dirs)
+        idx, dv, weight = idx[hit], dirs[hit], weight[hit]
+        wet = scene.wetted[tri] & optics.substrate
+        n_in = -n2
+        cos2 = -(dv * n_in).sum(1)
+        R2, cos_t2 = _fresnel_unpolarised(cos2, m, 1.0)
+        leave = ~np.isnan(cos_t2) & ~wet
+        if leave.any():
+            d_out = _refract(dv[leave], n_in[leave], m, cos_t2[leave])
+            got = (weight[leave] * (1.0 - R2[leave]))[:, None] * _collect(optics, p2[leave], d_out)
+            got *= ~_leaves_into_drop(scene, p2[leave], d_out, got.max(1))[:, None]
+            np.add.at(out, idx[leave], got)
+        # what stays inside: Fresnel (or total) reflection, or the substrate's at the wetted base
+        keep_w = np.where(wet, weight * optics.substrate_reflectance, weight * R2)
+        n_ref = np.where(wet[:, None], np.array([0.0, 0.0, 1.0]), n_in)
+        dirs = _reflect(dv, n_ref)
+        alive = keep_w > 1e-3
+        idx, pos, dirs, weight = idx[alive], p2[alive], dirs[alive], keep_w[alive]
+    return out
+
+
+def _leaves_into_drop(scene: "_Scene", p: np.ndarray, d: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(n,) bool: the ray meets the drop again (only checked where it would carry light)."""
+    res = np.zeros(len(p), bool)
+    sel = np.flatnonzero(w > 1e-4)
+    if len(sel):
+        res[sel] = scene.blocked(p[sel] + d[sel] * 1e-5, d[sel])
+    return res
+
+
 def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, seed: int = 0) -> Render:
     """Render one frame of a droplet shape (or trimesh) with the rig's optics.
 
@@ -130,7 +290,7 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
         The drop in world mm (see labkit.synth.shapes).
     optics : RigOptics
         Camera, lights, sensor and substrate.
-    spp : {1, 4}
+    spp : {1, 4, 16, 64}
         Samples per pixel (stratified, deterministic).
     noise : bool
         Add shot and read noise (seeded by `seed`).
@@ -153,7 +313,7 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
         origins = np.stack([x, np.full_like(x, y0), z], 1)
         dirs = np.tile([0.0, 1.0, 0.0], (len(x), 1))
         sample = np.zeros((H * W, 3))
-        ray, loc, n = scene.first_hit(origins, dirs)
+        ray, loc, n, _ = scene.first_hit(origins, dirs)
         if spp == 1:
             depth[ray] = loc[:, 1]
             mask[ray] = True
@@ -168,35 +328,20 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
             w = np.exp(-0.5 * (ang / max(light.divergence_deg / 2, 1e-3)) ** 2)
             # LEDs are bright: R ~ 0.05 at these incidences gives a glare point that clips the sensor,
             # and its fall-off tail makes the spot a few pixels wide, as in the rig's images
-            sample[ray, k] += np.where(lit, light.intensity * 60.0 * R * w, 0.0)
-        # --- p=1: backlight through two refractions
-        d = dirs[ray]
-        cos1 = -(d * n).sum(1)
-        R1, cos_t1 = _fresnel_unpolarised(cos1, 1.0, m)
-        ok = ~np.isnan(cos_t1)
-        d_in = _refract(d[ok], n[ok], 1.0 / m, cos_t1[ok])
-        trans = np.zeros(len(ray))
-        if ok.any():
-            r2, loc2, n2 = scene.first_hit(loc[ok] + d_in * 1e-4, d_in)
-            d2 = d_in[r2]
-            n_in = -n2  # inside, the normal faces the ray
-            cos2 = -(d2 * n_in).sum(1)
-            R2, cos_t2 = _fresnel_unpolarised(cos2, m, 1.0)
-            ok2 = ~np.isnan(cos_t2)
-            d_out = _refract(d2[ok2], n_in[ok2], m, cos_t2[ok2])
-            # the backlight is seen if the exit ray (traced back) heads into the lens's acceptance cone
-            ang = np.degrees(np.arccos(np.clip(d_out[:, 1], -1.0, 1.0)))
-            accepted = np.exp(-0.5 * (ang / optics.camera.acceptance_deg) ** 2)
-            idx_ok = np.flatnonzero(ok)[r2][ok2]
-            trans[idx_ok] = (1 - R1[idx_ok]) * (1 - R2[ok2]) * accepted
+            got = np.where(lit, light.intensity * 60.0 * R * w, 0.0)
+            # the LED must reach the point: not through the drop itself (e.g. a rim's shadow)
+            got *= ~_leaves_into_drop(scene, loc, np.broadcast_to(-L, loc.shape), got)
+            sample[ray, k] += got
+        # --- p=1 of the backlight, and every light's internally reflected paths
+        through = _through_drop(scene, loc, n, dirs[ray], optics)
         blocked = _substrate_blocks(optics, x, z)
-        back = np.where(blocked, 0.0, optics.backlight)
-        sample[:, 2] = back
-        sample[ray, 2] = np.where(blocked[ray], 0.0, optics.backlight * trans)
+        sample[:, 2] = np.where(blocked, 0.0, optics.backlight)
+        sample[ray, :2] += through[:, :2]
+        sample[ray, 2] = np.where(blocked[ray], 0.0, through[:, 2])
         radiance += sample / len(_SPP[spp])
     if spp > 1:  # silhouette and depth from the pixel centres
         x, z = cam.world_of(cols.ravel(), rows.ravel())
-        ray, loc, _ = scene.first_hit(np.stack([x, np.full_like(x, y0), z], 1),
+        ray, loc, _, _ = scene.first_hit(np.stack([x, np.full_like(x, y0), z], 1),
                                       np.tile([0.0, 1.0, 0.0], (len(x), 1)))
         depth[ray] = loc[:, 1]
         mask[ray] = True

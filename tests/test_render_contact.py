@@ -1,0 +1,108 @@
+"""The renderer at the contact line: creased normals, the substrate, internally reflected light."""
+
+import math
+
+import numpy as np
+import pytest
+
+from labkit.synth import impact, shapes
+from labkit.synth.glare import glare_points, match
+from labkit.synth.optics import Camera, RigOptics
+from labkit.synth.render import _collect, crease_normals, render
+
+
+@pytest.fixture(scope="module")
+def cap():
+    """A 45 deg sessile cap: the free surface meets the flat base at a known angle."""
+    return shapes.truncated_sphere(4.85, 45.0)
+
+
+def test_base_normal_is_exactly_down(cap):
+    mesh = cap.mesh()
+    cn, wet = crease_normals(mesh)
+    assert wet.sum() >= 100  # the base fan
+    assert np.all(cn[wet] == np.array([0.0, 0.0, -1.0]))
+    # only faces on z = 0 with a downward normal are wetted
+    assert np.all(np.abs(mesh.vertices[mesh.faces[wet]][..., 2]) <= 1e-6)
+    spread = impact.sequence_for("flat").shape_at(1.5e-3).mesh()
+    cn, wet = crease_normals(spread)
+    assert wet.any() and np.all(cn[wet] == np.array([0.0, 0.0, -1.0]))
+
+
+def test_no_normal_is_smoothed_across_the_contact_line(cap):
+    mesh = cap.mesh()
+    cn, wet = crease_normals(mesh)
+    on_line = np.intersect1d(mesh.faces[wet].ravel(), mesh.faces[~wet].ravel())
+    assert len(on_line) == cap.n_theta  # the contact-line ring
+    free_corners = np.isin(mesh.faces, on_line) & ~wet[:, None]
+    n = cn[free_corners]
+    # the free surface at the contact line of a 45 deg cap: normal 45 deg from +z, pointing out
+    tilt = np.degrees(np.arccos(n[:, 2]))
+    assert np.all(np.abs(tilt - 45.0) < 3.0), (tilt.min(), tilt.max())
+    # trimesh's plain vertex normals (what the renderer used before) tilt them towards -z
+    old = mesh.vertex_normals[on_line]
+    assert np.degrees(np.arccos(old[:, 2])).min() > 60.0
+
+
+def test_downward_rays_meet_the_substrate():
+    opt = RigOptics.paper(camera=Camera.square(32), substrate_reflectance=0.25)
+    p = np.array([[0.0, 0.0, 0.05], [0.0, 0.0, 0.05]])
+    d = np.array([[0.0, math.cos(0.01), -math.sin(0.01)], [0.0, math.cos(0.01), math.sin(0.01)]])
+    got = _collect(opt, p, d)
+    assert got[1, 2] == pytest.approx(opt.backlight * math.exp(-0.5 * (math.degrees(0.01) / 2.0) ** 2))
+    assert got[0, 2] == pytest.approx(0.25 * got[1, 2])  # the substrate's mirror image, its reflectance
+    opt.substrate = False
+    assert _collect(opt, p, d)[0, 2] == pytest.approx(got[1, 2])
+
+
+def test_rays_into_the_substrate_end_there():
+    """Light through the wetted base: absorbed (black substrate) < reflected < TIR (drop in air)."""
+    shape = impact.sequence_for("flat").shape_at(1.8e-3)  # a spreading lamella
+    cam = Camera.square(96)
+    z = cam.world_of(np.zeros(96), np.arange(96))[1]
+    energy = {}
+    for key, kw in (("black", dict(substrate_reflectance=0.0)), ("mirror", dict(substrate_reflectance=0.6)),
+                    ("air", dict(substrate=False))):
+        r = render(shape, RigOptics.paper(camera=cam, lateral=False, **kw), noise=False)
+        near = r.mask & (z[:, None] < 0.3)
+        energy[key] = float(r.radiance[..., 2][near].sum())
+    # a black substrate takes (nearly) all the light that the base's TIR sends back up in air
+    assert energy["black"] < 0.01 * energy["air"]
+    assert energy["black"] < energy["mirror"] < energy["air"]
+
+
+def test_internal_reflections_add_light_and_bounces_are_bounded():
+    shape = impact.sequence_for("flat").shape_at(1.8e-3)
+    cam = Camera.square(64)
+    one = render(shape, RigOptics.paper(camera=cam, lateral=False, substrate_reflectance=0.3, max_bounces=1),
+                 noise=False)
+    many = render(shape, RigOptics.paper(camera=cam, lateral=False, substrate_reflectance=0.3), noise=False)
+    m = one.mask
+    assert many.radiance[..., 2][m].sum() > 1.3 * one.radiance[..., 2][m].sum()
+    assert np.all(many.radiance[..., 2][m] <= 1.05 * RigOptics().backlight)  # no energy made up
+
+
+def test_sphere_on_the_rig_keeps_the_glare_point_geometry():
+    """DESIGN.md: the p=0 point at R cos(theta/2) from the centre, the p=1 point at the centre."""
+    cam = Camera.square(256, fov_mm=4.8, z_bottom_mm=-0.3)
+    r = render(shapes.Sphere(1.0, (0.0, 0.0, 1.5)), RigOptics.paper(camera=cam), noise=False)
+    want = math.cos(math.radians(95.6) / 2)
+    for k in (0, 1):
+        g = glare_points(r.radiance[..., k], rel=0.5)[0]
+        x, z = cam.world_of(g.col, g.row)
+        assert abs(math.hypot(x, z - 1.5) - want) / cam.mm_per_px < 1.0
+    g = glare_points(r.radiance[..., 2], region=r.mask, rel=0.5)[0]
+    x, z = cam.world_of(g.col, g.row)
+    assert math.hypot(x, z - 1.5) / cam.mm_per_px < 1.0
+
+
+def test_glare_point_detection_and_matching():
+    yy, xx = np.mgrid[0:40, 0:50]
+    img = np.exp(-((xx - 12.3) ** 2 + (yy - 20.0) ** 2) / 4.0) + 0.5 * np.exp(-((xx - 35.0) ** 2 + (yy - 8.6) ** 2) / 4.0)
+    pts = glare_points(img, rel=0.1)
+    assert len(pts) == 2 and pts[0].peak > pts[1].peak
+    assert pts[0].col == pytest.approx(12.3, abs=0.05) and pts[1].row == pytest.approx(8.6, abs=0.1)
+    shifted = glare_points(np.roll(img, 1, axis=1), rel=0.1)
+    pairs = match(shifted, pts)
+    assert [round(p["distance_px"], 2) for p in pairs] == [1.0, 1.0]
+    assert match([], pts)[0]["distance_px"] is None
