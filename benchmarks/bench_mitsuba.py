@@ -21,7 +21,8 @@ is paired with labkit's nearest, and each of labkit's with Mitsuba's nearest. Pr
 labkit / Mitsuba inside the silhouette near the base (z < 0.25 mm) and over the whole silhouette.
 Side-by-side PNGs go to benchmarks/results/mitsuba/, the table to benchmarks/results/mitsuba.json.
 
-    python benchmarks/bench_mitsuba.py [--size 160] [--spp 64] [--scenes spheroid,...] [--reflectance 0.0]
+    python benchmarks/bench_mitsuba.py [--size 160] [--spp 512] [--labkit-spp 16] [--scenes spheroid,...]
+        [--reflectance 0.0,0.3] [--baseline 8150e3a]
 """
 
 from __future__ import annotations
@@ -174,18 +175,41 @@ def _side_by_side(ours: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> np.nda
     return cv2.resize(out, None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST)
 
 
+def baseline_renderer(rev: str):
+    """labkit's `render` as of git revision `rev` (e.g. the renderer before the contact-line fixes)."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    src = subprocess.run(["git", "show", f"{rev}:labkit/synth/render.py"], capture_output=True, text=True,
+                         check=True, cwd=HERE.parent).stdout
+    path = Path(tempfile.mkdtemp(prefix="labkit_baseline_")) / "render.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("labkit.synth._render_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod.render
+
+
 def compare(name: str, shape, desc: str, size: int, spp: int, reflectance: float, outdir: Path,
-            labkit_spp: int = 4) -> dict:
+            labkit_spp: int = 4, renderer=render, tag_suffix: str = "", ref_cache: dict | None = None) -> dict:
     cam = Camera.square(size, fov_mm=4.8, z_bottom_mm=-0.3)
     optics = RigOptics.paper(camera=cam, substrate_reflectance=reflectance)
     mesh = shape.mesh()
     t = time.perf_counter()
-    ours = render(shape, optics, spp=labkit_spp, noise=False)
+    ours = renderer(shape, optics, spp=labkit_spp, noise=False)
     t_ours = time.perf_counter() - t
-    with tempfile.TemporaryDirectory() as tmp:
-        t = time.perf_counter()
-        ref = mitsuba_render(mesh, optics, spp, Path(tmp))
-        t_ref = time.perf_counter() - t
+    key = (name, reflectance, size, spp)
+    if ref_cache is not None and key in ref_cache:
+        ref, t_ref = ref_cache[key]
+    else:
+        with tempfile.TemporaryDirectory() as tmp:
+            t = time.perf_counter()
+            ref = mitsuba_render(mesh, optics, spp, Path(tmp))
+            t_ref = time.perf_counter() - t
+        if ref_cache is not None:
+            ref_cache[key] = (ref, t_ref)
     mask = ours.mask
     inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # no edge pixels
     rows = {}
@@ -221,7 +245,7 @@ def compare(name: str, shape, desc: str, size: int, spp: int, reflectance: float
     # side by side, labkit | Mitsuba: the drop's box, each channel scaled to its peak on the drop
     both = _side_by_side(ours.radiance, ref, mask)
     outdir.mkdir(parents=True, exist_ok=True)
-    tag = f"{name}_R{reflectance:g}"
+    tag = f"{name}_R{reflectance:g}{tag_suffix}"
     cv2.imwrite(str(outdir / f"{tag}.png"), both)
     return {"scene": name, "description": desc, "substrate_reflectance": reflectance, "size_px": size,
             "labkit_spp": labkit_spp,
@@ -235,9 +259,11 @@ def compare(name: str, shape, desc: str, size: int, spp: int, reflectance: float
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=int, default=160)
-    ap.add_argument("--spp", type=int, default=64)
+    ap.add_argument("--spp", type=int, default=512, help="Mitsuba's samples per pixel")
     ap.add_argument("--scenes", default=",".join(scenes()))
-    ap.add_argument("--labkit-spp", type=int, default=4, help="labkit's samples per pixel (1, 4, 16, 64)")
+    ap.add_argument("--labkit-spp", type=int, default=16, help="labkit's samples per pixel (1, 4, 16, 64)")
+    ap.add_argument("--baseline", default=None,
+                    help="also compare labkit's renderer at this git revision (e.g. 8150e3a, before the fixes)")
     ap.add_argument("--reflectance", default="0.0,0.3", help="substrate reflectances to run, comma-separated")
     ap.add_argument("--out", default=str(HERE / "results" / "mitsuba.json"))
     args = ap.parse_args()
@@ -245,23 +271,37 @@ def main():
     results = []
     print(f"{'scene':14s} {'R_sub':>5s} {'red px':>7s} {'green px':>8s} {'blue px':>7s} {'unpaired':>8s} "
           f"{'E_base':>7s} {'E_sil':>6s} {'labkit s':>8s} {'mitsuba s':>9s}")
+    # (label, renderer, its spp, file tag): this renderer at --labkit-spp and at the dataset's 4 or
+    # fewer, and the baseline revision (which has 1 and 4 spp only)
+    renderers = [("labkit", render, args.labkit_spp, "")]
+    if args.labkit_spp != 4:
+        renderers.append(("labkit 4spp", render, 4, "_4spp"))
+    if args.baseline:
+        renderers.append((f"labkit@{args.baseline}", baseline_renderer(args.baseline), 4, f"_{args.baseline}"))
+    cache: dict = {}
     for refl in [float(v) for v in args.reflectance.split(",")]:
         for name in args.scenes.split(","):
             shape, desc = all_scenes[name]
-            r = compare(name, shape, desc, args.size, args.spp, refl, Path(args.out).parent / "mitsuba",
-                        args.labkit_spp)
-            results.append(r)
-            c = r["colours"]
-            fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
-            unp = sum(c[k]["unpaired_mitsuba"] + c[k]["unpaired_labkit"] for k in c)
-            print(f"{name:14s} {refl:5.2f} {fmt(c['red']['max_distance_px']):>7s} {fmt(c['green']['max_distance_px']):>8s} "
-                  f"{fmt(c['blue']['max_distance_px']):>7s} {unp:8d} {fmt(r['blue_energy_ratio_near_base']):>7s} "
-                  f"{fmt(r['blue_energy_ratio_silhouette']):>6s} {r['labkit_s']:8.2f} {r['mitsuba_s']:9.1f}")
-    worst = max(r["max_distance_px"] for r in results)
+            for who, fn, lspp, suffix in renderers:
+                r = compare(name, shape, desc, args.size, args.spp, refl, Path(args.out).parent / "mitsuba",
+                            lspp, fn, suffix, cache)
+                r["renderer"] = who
+                results.append(r)
+                c = r["colours"]
+                fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+                unp = sum(c[k]["unpaired_mitsuba"] + c[k]["unpaired_labkit"] for k in c)
+                label = name if who == "labkit" else f"  {who}"
+                print(f"{label:14s} {refl:5.2f} {fmt(c['red']['max_distance_px']):>7s} "
+                      f"{fmt(c['green']['max_distance_px']):>8s} {fmt(c['blue']['max_distance_px']):>7s} {unp:8d} "
+                      f"{fmt(r['blue_energy_ratio_near_base']):>7s} {fmt(r['blue_energy_ratio_silhouette']):>6s} "
+                      f"{r['labkit_s']:8.2f} {r['mitsuba_s']:9.1f}")
+    results_new = [r for r in results if r["renderer"] == "labkit"]
+    worst = max(r["max_distance_px"] for r in results_new)
     unpaired = sum(r["colours"][k]["unpaired_mitsuba"] + r["colours"][k]["unpaired_labkit"]
-                   for r in results for k in r["colours"])
+                   for r in results_new for k in r["colours"])
     summary = {"target_px": 1.0, "worst_distance_px": worst, "unpaired_points": unpaired,
-               "met": bool(worst <= 1.0 and unpaired == 0)}
+               "met": bool(worst <= 1.0 and unpaired == 0), "command": "python benchmarks/bench_mitsuba.py "
+               + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k != "out")}
     print(f"worst distance {worst:.2f} px (target <= 1 px), {unpaired} unpaired glare points: "
           f"{'met' if summary['met'] else 'NOT met'}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

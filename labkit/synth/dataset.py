@@ -14,7 +14,16 @@ Each shard holds, for R rotations of one shape at S x S pixels:
     points   (R, P, 3)   float32   occupancy sample points, world mm (of that rotation)
     labels   (R, P)      uint8     1 inside, from the shape's exact inside test
     grid     (R, G^3/8)  uint8     packed exact occupancy on a G^3 grid over the view (for 3D-IoU)
-    attrs: case, U0_m_s, alpha_deg, t_s, time_index, rotations_deg, volume_mm3, split, camera JSON
+    attrs: case, U0_m_s, alpha_deg, t_s, time_index, rotations_deg, volume_mm3, split, camera JSON,
+           view_scale, volume_world_mm3, augment (JSON: each rotation's drawn augmentation)
+
+Augmentation (labkit.synth.augment, `DatasetConfig.augment`, recorded in the manifest): backlight
+level and profile, blur, noise, bit depth (stored on the 12-bit reference scale with its own
+quantisation), diffuse-backlight drops, substrate reflectance, mono cameras, and drop sizes D0.
+With a D0 range the view follows the drop as labkit.recon.pipeline's scale-free view does (side
+fov_mm x D0 / D0_ref, D0_ref = `DatasetConfig.D0_mm`): each shard stores its drop rendered and
+sampled in the reference view, i.e. scaled by D0_ref / D0; `view_scale` = D0 / D0_ref converts
+its points, grid and volume_mm3 (view mm) into world mm. The default (`Augment()`) changes nothing.
 
 Sampling follows PIFu: surface points plus isotropic Gaussian noise (`sigmas`: 0.05 of the view's
 half-width, 0.12 mm here), and 1/16 as many uniform points, balanced between inside and outside.
@@ -37,9 +46,12 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import trimesh
 
 from .. import __version__
 from ..errors import ModelError
+from . import augment as aug_mod
+from .augment import Augment
 from .impact import ImpactSequence, sequence_for
 from .optics import Camera, RigOptics
 from .render import render, sensor_counts
@@ -73,6 +85,8 @@ class DatasetConfig:
     seed: int = 0
     blur_mm_per_mm: float = 0.044  # defocus blur radius per mm off focus: 10.6 mm pentagon at ~120 mm
     val_every: int = 10  # time step k is val if k % val_every == 7 and test if == 3
+    D0_mm: float = 2.1  # the reference drop diameter: the view (fov_mm, z_bottom_mm) is for this D0
+    augment: dict = field(default_factory=lambda: Augment().to_dict())  # see labkit.synth.augment
 
     def split_of(self, k: int) -> str:
         r = k % self.val_every
@@ -82,23 +96,44 @@ class DatasetConfig:
         px = self.fov_mm / self.size_px
         return Camera.square(self.size_px, self.fov_mm, self.z_bottom_mm, blur_px_per_mm=self.blur_mm_per_mm / px)
 
+    def augmentation(self) -> Augment:
+        return Augment.from_dict(self.augment, "dataset config augment")
+
     def jobs(self) -> list[dict]:
+        """One job per shard; a drop-size augmentation draws each shard's D0 from the seed."""
         out = []
         times = np.linspace(self.t_min_s, self.t_max_s, self.time_steps)
+        aug = self.augmentation()
         for ci, case in enumerate(self.cases):
             for k, t in enumerate(times):
-                out.append({"shard": len(out), "case_index": ci, **case, "t_s": float(t), "time_index": k,
-                            "split": self.split_of(k)})
+                job = {"shard": len(out), "case_index": ci, **case, "t_s": float(t), "time_index": k,
+                       "split": self.split_of(k)}
+                if aug.D0_mm is not None and "D0_mm" not in case:
+                    rng = np.random.default_rng(_seed_of(self.seed, f"D0:{ci}:{k}"))
+                    job["D0_mm"] = aug.draw_D0(rng, self.D0_mm)
+                out.append(job)
         return out
 
 
-CASE_KEYS = ("case", "U0_m_s", "alpha_deg", "aspect_eq", "aspect_spread")
+def _seed_of(seed: int, key) -> int:
+    return int(hashlib.sha256(f"{seed}:{key}".encode()).hexdigest()[:8], 16)
+
+
+CASE_KEYS = ("case", "U0_m_s", "alpha_deg", "aspect_eq", "aspect_spread", "D0_mm")
 
 
 def sequence_of(job: dict) -> ImpactSequence:
-    """The impact sequence of a dataset case (a job, a shard's attrs or a sample's meta)."""
-    extra = {k: float(job[k]) for k in ("aspect_eq", "aspect_spread") if k in job}
+    """The impact sequence of a dataset case (a job, a shard's attrs or a sample's meta), in world mm.
+
+    A shard with its own D0_mm stores that drop scaled into the reference view (see `view_scale`).
+    """
+    extra = {k: float(job[k]) for k in ("aspect_eq", "aspect_spread", "D0_mm") if k in job}
     return sequence_for(job["case"], U0_m_s=float(job["U0_m_s"]), alpha_deg=float(job["alpha_deg"]), **extra)
+
+
+def view_scale(job: dict, D0_ref_mm: float) -> float:
+    """World mm per view mm of a shard: D0 / D0_ref (1 without a drop-size augmentation)."""
+    return float(job["D0_mm"]) / D0_ref_mm if "D0_mm" in job else 1.0
 
 
 def check_cases(cases: list) -> list:
@@ -145,7 +180,8 @@ def sample_points(shape, rng: np.random.Generator, n: int, sigma_mm, lo: np.ndar
     sigma_mm: one noise scale (mm) or several, spread evenly over the surface points.
     """
     mesh = shape.mesh()
-    surf = np.asarray(mesh.sample(4 * n))
+    # from `rng` (trimesh's own default draws from the global state: datasets were not reproducible)
+    surf = np.asarray(trimesh.sample.sample_surface(mesh, 4 * n, seed=rng)[0])
     sig = np.atleast_1d(np.asarray(sigma_mm, float))
     scale = sig[np.arange(len(surf)) % len(sig)][:, None]
     near = surf + rng.normal(0.0, 1.0, surf.shape) * scale
@@ -172,11 +208,16 @@ def build_shard(job: dict, cfg: DatasetConfig, out: Path) -> str:
     if target.exists():
         return name
     seq = sequence_of(job)
-    base = seq.shape_at(job["t_s"])
+    world = seq.shape_at(job["t_s"])
+    scale = view_scale(job, cfg.D0_mm)
+    # the view follows the drop: a drop of D0 in a view of fov x D0/D0_ref is the reference view's
+    # image of the drop scaled by D0_ref/D0 (geometric optics has no length scale)
+    base = world.scaled(1.0 / scale) if scale != 1.0 else world
+    aug = cfg.augmentation()
     cam = cfg.camera()
     nrot = cfg.rotations if seq.substrate.grooved else cfg.rotations_axisymmetric
     angles = np.arange(nrot) * (360.0 / nrot)
-    seed = int(hashlib.sha256(f"{cfg.seed}:{job['shard']}".encode()).hexdigest()[:8], 16)
+    seed = _seed_of(cfg.seed, job["shard"])
     rng = np.random.default_rng(seed)
     S, P = cfg.size_px, cfg.points
     gpts = grid_points(cfg)
@@ -188,26 +229,39 @@ def build_shard(job: dict, cfg: DatasetConfig, out: Path) -> str:
         "mask": np.zeros((nrot, S, S), bool), "points": np.zeros((nrot, P, 3), np.float32),
         "labels": np.zeros((nrot, P), np.uint8), "grid": np.zeros((nrot, cfg.grid ** 3 // 8), np.uint8),
     }
+    drawn = []
     for r, a in enumerate(angles):
         shape = base.rotated(float(a)) if a else base
         # rotating the grooves with the drop: the substrate's alpha turns too
         opt = optics_for(seq, cam, lateral=True)
         opt.alpha_deg = (seq.alpha_deg + a) % 180.0
-        ren = render(shape, opt, spp=1, noise=True, seed=seed + r)
-        arr["counts_C"][r] = ren.counts
-        rad_e = ren.radiance.copy()
-        rad_e[..., :2] = 0.0
-        arr["counts_E"][r] = sensor_counts(rad_e, opt, noise=True, seed=seed + r + 1000)
+        p = aug.draw(np.random.default_rng(_seed_of(seed, f"aug:{r}")))
+        aug_mod.apply_optics(opt, p)
+        ren = render(shape, opt, spp=1, noise=False)
+        rad = aug_mod.radiance_for(ren.radiance, p)
+        opt.sensor = aug_mod.sensor_for(p)
+        arr["counts_C"][r] = aug_mod.to_reference_counts(sensor_counts(rad, opt, noise=True, seed=seed + r),
+                                                         opt.sensor)
+        if p["mono"]:  # a mono camera's one plane holds every light
+            rad_e = aug_mod.mono_radiance(rad)
+        else:
+            rad_e = rad.copy()
+            rad_e[..., :2] = 0.0
+        arr["counts_E"][r] = aug_mod.to_reference_counts(sensor_counts(rad_e, opt, noise=True, seed=seed + r + 1000),
+                                                         opt.sensor)
         arr["mask"][r] = ren.mask
         pts, lab = sample_points(shape, rng, P, [f * h for f in cfg.sigmas], lo, hi)
         arr["points"][r], arr["labels"][r] = pts, lab
         arr["grid"][r] = np.packbits(shape.contains(gpts))
+        drawn.append(p)
     tmp = target.with_name(name + ".part")
     with h5py.File(tmp, "w") as f:
         for k, v in arr.items():
             f.create_dataset(k, data=v, compression="lzf" if v.dtype != np.float32 else None)
         meta = {**job, "rotations_deg": angles.tolist(), "volume_mm3": base.volume_mm3,
-                "camera": asdict(cam), "We": seq.We, "Re": seq.Re, "seed": seed}
+                "camera": asdict(cam), "We": seq.We, "Re": seq.Re, "seed": seed,
+                # points, grid and volume_mm3 are in view mm; world mm = view mm x view_scale
+                "view_scale": scale, "volume_world_mm3": world.volume_mm3, "augment": drawn}
         for k, v in meta.items():
             f.attrs[k] = json.dumps(v) if isinstance(v, (dict, list)) else v
     os.replace(tmp, target)
@@ -286,6 +340,8 @@ def load_manifest(folder: str | Path) -> dict:
         raise ModelError(f"{folder}: no manifest.json; not a labkit synthetic dataset")
     man = json.loads(p.read_text())
     man["config"].setdefault("sigmas", [0.05])  # datasets from before the two-scale sampling
+    man["config"].setdefault("D0_mm", 2.1)  # datasets from before the augmentation options
+    man["config"].setdefault("augment", Augment().to_dict())
     return man
 
 

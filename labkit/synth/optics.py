@@ -104,7 +104,9 @@ class RigOptics:
     backlight there; its top face, and the wetted base of a drop sitting on it, reflect
     specularly a share `substrate_reflectance` of the light that meets them (0: black, absorbing;
     the rest is absorbed) over |y| <= `substrate_half_length_mm`. `max_bounces` bounds the
-    internal reflections traced inside the drop.
+    internal reflections traced inside the drop. `backlight_through` scales the backlight seen
+    through the drop (1: a parallel backlight's bright centre and glow; 0: a diffuse backlight's
+    uniformly dark silhouette).
     """
 
     camera: Camera = field(default_factory=Camera)
@@ -119,6 +121,7 @@ class RigOptics:
     substrate_reflectance: float = 0.0
     substrate_half_length_mm: float = 10.0
     max_bounces: int = 10
+    backlight_through: float = 1.0
 
     @classmethod
     def paper(cls, camera: Camera | None = None, lateral: bool = True, scattering_deg: float = 95.6,
@@ -145,5 +148,6 @@ class RigOptics:
             "groove_depth_mm": self.groove_depth_mm, "alpha_deg": self.alpha_deg,
             "substrate_reflectance": self.substrate_reflectance,
             "substrate_half_length_mm": self.substrate_half_length_mm, "max_bounces": self.max_bounces,
+            "backlight_through": self.backlight_through,
             "frame": "x right, z up, y away from the camera; rows grow downwards",
         }

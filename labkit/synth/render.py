@@ -337,7 +337,7 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
         blocked = _substrate_blocks(optics, x, z)
         sample[:, 2] = np.where(blocked, 0.0, optics.backlight)
         sample[ray, :2] += through[:, :2]
-        sample[ray, 2] = np.where(blocked[ray], 0.0, through[:, 2])
+        sample[ray, 2] = np.where(blocked[ray], 0.0, through[:, 2] * optics.backlight_through)
         radiance += sample / len(_SPP[spp])
     if spp > 1:  # silhouette and depth from the pixel centres
         x, z = cam.world_of(cols.ravel(), rows.ravel())
