@@ -19,10 +19,80 @@ def test_full_size_network_shape():
     m = PIFu(cfg)
     assert cfg.mlp == [257, 1024, 512, 256, 128, 1] and cfg.stacks == 4
     n = count_parameters(m)
-    assert 14e6 < n < 16e6  # the paper's 14.4 M, with our merge/tail layers
+    assert n == 15_591_234  # the original PIFu's filter and MLP with 4 input channels
     x = torch.rand(1, 4, 64, 64)
     feats = m.features(x)
     assert len(feats) == 4 and feats[0].shape == (1, 256, 16, 16)  # features at 1/4 resolution
+
+
+def test_full_size_network_is_the_original_pifu():
+    """The default config pins PIFu's structure (Saito et al. 2019, their HGFilter/HGPIFuNet code):
+    parameter count, 32 GroupNorm groups at every width, the `al` feedback convs, depth x1.28 and
+    occupancy 0 outside the image."""
+    cfg = PIFuConfig()
+    m = PIFu(cfg).eval()
+    assert count_parameters(m) == 15_591_234  # 4 input channels
+    assert count_parameters(PIFu(PIFuConfig(in_channels=3))) == 15_591_234 - 7 * 7 * 64  # PIFu's RGB input
+    norms = [mod for mod in m.modules() if isinstance(mod, torch.nn.GroupNorm)]
+    assert len(norms) == 112 and {n.num_groups for n in norms} == {32}
+    fb = [mod for mod in m.filter.feedbacks if isinstance(mod, torch.nn.Conv2d)]
+    assert len(fb) == 3 and all(c.weight.shape == (256, 256, 1, 1) and c.bias is not None for c in fb)
+    # the older rules differ exactly where the issue found them: 40 of the 112 norms and the `al` layers
+    leg = PIFu(PIFuConfig(**{**cfg.to_dict(), "norm_rule": "capped", "feedback_convs": False}))
+    assert count_parameters(m) - count_parameters(leg) == 3 * (256 * 256 + 256)
+    leg_norms = [mod for mod in leg.modules() if isinstance(mod, torch.nn.GroupNorm)]
+    assert sum(a.num_groups != b.num_groups for a, b in zip(norms, leg_norms)) == 40
+    # the feedback conv is used: changing it changes the last stack's features
+    x = torch.rand(1, 4, 32, 32)
+    with torch.no_grad():
+        before = m.features(x)[-1].clone()
+        fb[0].weight.add_(0.1)
+        assert not torch.allclose(before, m.features(x)[-1])
+    # depth channel: the MLP's first layer sees z * 1.28 (captured with a forward hook)
+    seen = {}
+    h = m.mlp.layers[0].register_forward_hook(lambda mod, inp, out: seen.update(x=inp[0]))  # returns None
+    feats = torch.rand(1, 256, 8, 8)
+    with torch.no_grad():
+        m.query(feats, torch.tensor([[[0.1, 0.5, 0.2]]]))
+    h.remove()
+    assert cfg.depth_scale == 1.28 and seen["x"][0, 256, 0].item() == pytest.approx(0.5 * 1.28)
+    # out-of-image rule: points projecting outside [-1, 1]^2 get occupancy 0, inside ones do not
+    with torch.no_grad():
+        occ = m.query(feats, torch.tensor([[[1.5, 0.0, 0.0], [0.0, 0.0, -1.01], [0.3, 0.0, 0.3]]]))
+    assert occ[0, 0] == 0 and occ[0, 1] == 0 and occ[0, 2] > 0
+
+
+def test_old_model_files_load_with_their_own_rules():
+    """Config dicts written before the fidelity fields mean labkit's older choices (the bundled models)."""
+    from labkit.recon.model import LEGACY
+
+    old = PIFuConfig.small("C").to_dict()
+    for k in LEGACY:
+        del old[k]
+    cfg = PIFuConfig.from_dict(old)
+    assert {k: getattr(cfg, k) for k in LEGACY} == LEGACY
+    with pytest.raises(ValueError, match="unknown"):
+        PIFuConfig.from_dict({**old, "bogus": 1})
+    m = infer.load_model(None, "C")
+    assert m.net.cfg.norm_rule == "capped" and not m.net.cfg.feedback_convs
+
+
+def test_crafted_model_file_runs_no_code(tmp_path):
+    """A model file whose pickle would run code on load is refused, and the code does not run."""
+    import pickle
+
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    bad = tmp_path / "evil.pt"
+    torch.save({"format": "labkit-pifu", "config": Payload()}, bad, pickle_protocol=pickle.DEFAULT_PROTOCOL)
+    marker.unlink(missing_ok=True)  # torch.save itself pickled (and so ran nothing); start clean
+    with pytest.raises(ModelError, match="never pickled code"):
+        infer.load_model(bad)
+    assert not marker.exists()
 
 
 def test_query_is_pixel_aligned():
@@ -315,3 +385,41 @@ def test_glare_options_travel_with_the_model(tiny_dataset, tmp_path):
     np.testing.assert_array_equal(grown.inputs[:, 2:], plain.inputs[:, 2:])
     with pytest.raises(ModelError, match="variant C only"):
         train(tiny_dataset, tmp_path / "e", TrainConfig(**{**cfg.__dict__, "variant": "E"}), log=lambda m: None)
+
+
+def test_query_turned_mirrors_views_judged_the_other_way():
+    """Canonical-turn models answer a view judged turned (logit < 0) with the depth mirror (y -> -y)
+    of their canonical prediction; without a classifier the query is PIFu's own."""
+    torch.manual_seed(0)
+    m = PIFu(PIFuConfig.small("C", canonical_turn=True)).eval()
+    assert PIFu(PIFuConfig.small("C")).turn_logit(torch.rand(1, 4, 32, 32)) is None
+    feats = m.features(torch.rand(2, 4, 32, 32))[-1]
+    pts = torch.rand(2, 50, 3) * 2 - 1
+    mirrored = pts * torch.tensor([1.0, -1.0, 1.0])
+    with torch.no_grad():
+        out = m.query_turned(feats, pts, torch.tensor([2.0, -3.0]))
+        assert torch.allclose(out[0], m.query(feats, pts)[0])
+        assert torch.allclose(out[1], m.query(feats, mirrored)[1])
+        assert not torch.allclose(out[1], m.query(feats, pts)[1])
+        assert torch.allclose(m.query_turned(feats, pts, None), m.query(feats, pts))
+
+
+def test_canonical_turn_training_mirrors_the_turned_views(tmp_path):
+    """On a grooved case seen at +-45 deg, the views turned the other way are trained mirrored, the
+    turn classifier is part of the saved model, and inference reports its decision."""
+    ds = tmp_path / "ds"
+    build_dataset(ds, DatasetConfig(cases=[{"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 45.0}], time_steps=8,
+                                    rotations=4, size_px=64, points=512, grid=32), workers=1)
+    logs = []
+    model_path = train(ds, tmp_path / "run", TrainConfig(epochs=1, milestones=[1], batch=4, points_per_sample=256,
+                                                          eval_samples=2, threads=1, canonical_turn=True),
+                       log=logs.append)
+    line = next(m for m in logs if "canonical turn" in m)
+    import re
+
+    mirrored, total, labelled = (int(v) for v in re.search(r"(\d+) of (\d+) .* (\d+) labelled", line).groups())
+    assert 0 < mirrored < total and labelled >= mirrored  # +45 and -45 deg views: some turned each way
+    m = infer.load_model(model_path)
+    assert m.net.cfg.canonical_turn and m.net.turn_classifier is not None
+    x = np.zeros((4, 64, 64), np.float32)
+    assert isinstance(infer.network_field(m, x).turn_logit, float)
