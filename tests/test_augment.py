@@ -116,3 +116,25 @@ def test_diffuse_backlight_gives_a_dark_drop_and_mono_holds_every_light(tmp_path
     # the mono plane adds the LEDs' glare points to the backlight's
     assert lights["mono"][m].sum() > 1.05 * lights["parallel"][m].sum()
     assert all(b.shape == (48, 48) for b in blue.values())
+
+
+def test_synth_dataset_cli_augmentation(tmp_path):
+    from click.testing import CliRunner
+
+    from labkit.cli import cli
+
+    cases = tmp_path / "cases.yaml"
+    cases.write_text("- {case: flat}\n")
+    args = ["synth", "dataset", str(tmp_path / "ds"), "--size", "32", "--time-steps", "1", "--rotations", "2",
+            "--points", "64", "--workers", "1", "--cases", str(cases)]
+    r = CliRunner().invoke(cli, args + ["--augment", "real", "--bits", "8,16", "--D0-range", "1:1.5"])
+    assert r.exit_code == 0, r.output
+    aug = load_manifest(tmp_path / "ds")["config"]["augment"]
+    assert aug["bits"] == [8, 16] and aug["D0_mm"] == [1.0, 1.5] and aug["mono_fraction"] == 0.25
+    bad = tmp_path / "aug.yaml"
+    bad.write_text("blur_px: [0, 1]\nbitz: [8]\n")
+    r = CliRunner().invoke(cli, args[:2] + [str(tmp_path / "ds2")] + args[3:] + ["--augment", str(bad)])
+    assert r.exit_code == 1 and "aug.yaml" in str(r.exception) and "bitz" in str(r.exception)
+    r = CliRunner().invoke(cli, args[:2] + [str(tmp_path / "ds3")] + args[3:] + ["--bits", "9"])
+    assert r.exit_code == 1 and "bits = [9]" in str(r.exception)
+    assert not (tmp_path / "ds2" / "manifest.json").exists()
