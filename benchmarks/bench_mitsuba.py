@@ -171,7 +171,7 @@ def _side_by_side(ours: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> np.nda
     peak = np.maximum(np.where(mask[..., None], ours, 0).max((0, 1)), np.where(mask[..., None], ref, 0).max((0, 1)))
     a, b = _png(ours[box], np.maximum(peak, 1e-6)), _png(ref[box], np.maximum(peak, 1e-6))
     out = np.concatenate([a, np.full((a.shape[0], 2, 3), 255, np.uint8), b], 1)
-    f = max(1, int(600 // out.shape[1]))
+    f = max(1, int(1000 // out.shape[1]))
     return cv2.resize(out, None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST)
 
 

@@ -237,7 +237,7 @@ def build_shard(job: dict, cfg: DatasetConfig, out: Path) -> str:
         opt.alpha_deg = (seq.alpha_deg + a) % 180.0
         p = aug.draw(np.random.default_rng(_seed_of(seed, f"aug:{r}")))
         aug_mod.apply_optics(opt, p)
-        ren = render(shape, opt, spp=1, noise=False)
+        ren = render(shape, opt, spp=1, noise=False, counts=False)
         rad = aug_mod.radiance_for(ren.radiance, p)
         opt.sensor = aug_mod.sensor_for(p)
         arr["counts_C"][r] = aug_mod.to_reference_counts(sensor_counts(rad, opt, noise=True, seed=seed + r),

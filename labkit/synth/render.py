@@ -84,6 +84,7 @@ def _refract(d: np.ndarray, n: np.ndarray, eta: float, cos_t: np.ndarray) -> np.
 
 #: Vertical tolerance (mm) for a face to count as lying on the substrate plane z = 0.
 _WET_TOL_MM = 1e-6
+_DOWN = np.array([0.0, 0.0, -1.0])
 
 
 def crease_normals(mesh: trimesh.Trimesh, crease_deg: float = 180.0) -> tuple[np.ndarray, np.ndarray]:
@@ -109,7 +110,18 @@ def crease_normals(mesh: trimesh.Trimesh, crease_deg: float = 180.0) -> tuple[np
     wetted = (np.abs(z) <= _WET_TOL_MM).all(1) & (fn[:, 2] < -0.999)
     corner_v = faces.ravel()
     corner_f = np.repeat(np.arange(F), 3)
-    weight = mesh.face_angles.ravel() * ~wetted[corner_f]
+    weight = (_corner_angles(mesh.vertices[faces]) * ~wetted[:, None]).ravel()
+    if crease_deg >= 180.0:  # no crease but the contact line: one normal per vertex of the free surface
+        vn = np.stack([np.bincount(corner_v, weight * fn[corner_f, c], minlength=len(mesh.vertices))
+                       for c in range(3)], 1)
+        norm = np.linalg.norm(vn, axis=1, keepdims=True)
+        vn /= np.where(norm > 1e-12, norm, 1.0)
+        acc = vn[faces]
+        acc[wetted] = _DOWN  # the substrate plane's normal, exactly
+        bad = np.linalg.norm(acc, axis=2) < 0.5  # a vertex of degenerate faces only
+        if bad.any():
+            acc[bad] = np.broadcast_to(fn[:, None, :], acc.shape)[bad]
+        return acc, wetted
     order = np.argsort(corner_v, kind="stable")
     counts = np.bincount(corner_v, minlength=len(mesh.vertices))
     starts = np.cumsum(counts) - counts
@@ -127,12 +139,25 @@ def crease_normals(mesh: trimesh.Trimesh, crease_deg: float = 180.0) -> tuple[np
     for c in range(3):
         acc[:, c] = np.bincount(owner, w * fn[fb, c], minlength=3 * F)
     acc = acc.reshape(F, 3, 3)
-    acc[wetted] = fn[wetted][:, None, :]
+    acc[wetted] = _DOWN  # the substrate plane's normal, exactly
+    return _unit_or_face(acc, fn), wetted
+
+
+def _corner_angles(tri: np.ndarray) -> np.ndarray:
+    """(F, 3) interior angle (rad) at each corner of triangles (F, 3, 3)."""
+    e = [tri[:, (k + 1) % 3] - tri[:, k] for k in range(3)]  # edge k runs from corner k to k+1
+    e = [v / (np.linalg.norm(v, axis=1, keepdims=True) + 1e-300) for v in e]
+    # at corner k: between edge k (outgoing) and the reversed edge k-1 (incoming)
+    return np.stack([np.arccos(np.clip(-(e[k] * e[k - 1]).sum(1), -1.0, 1.0)) for k in range(3)], 1)
+
+
+def _unit_or_face(acc: np.ndarray, fn: np.ndarray) -> np.ndarray:
+    """Normalise (F, 3, 3) corner normals; degenerate ones fall back to their face's normal."""
     norm = np.linalg.norm(acc, axis=2, keepdims=True)
-    bad = norm[..., 0] < 1e-12  # degenerate faces: fall back to the face normal
+    bad = norm[..., 0] < 1e-12
     acc[bad] = np.broadcast_to(fn[:, None, :], acc.shape)[bad]
     norm[bad] = 1.0
-    return acc / norm, wetted
+    return acc / norm
 
 
 class _Scene:
@@ -281,7 +306,8 @@ def _leaves_into_drop(scene: "_Scene", p: np.ndarray, d: np.ndarray, w: np.ndarr
     return res
 
 
-def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, seed: int = 0) -> Render:
+def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, seed: int = 0,
+           counts: bool = True) -> Render:
     """Render one frame of a droplet shape (or trimesh) with the rig's optics.
 
     Parameters
@@ -294,6 +320,8 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
         Samples per pixel (stratified, deterministic).
     noise : bool
         Add shot and read noise (seeded by `seed`).
+    counts : bool
+        Also run the sensor (counts, image); False leaves them None (for callers with their own).
     """
     mesh = shape_or_mesh if isinstance(shape_or_mesh, trimesh.Trimesh) else shape_or_mesh.mesh()
     cam = optics.camera
@@ -347,9 +375,11 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
         mask[ray] = True
     radiance = radiance.reshape(H, W, 3).astype(np.float32)
     radiance = _defocus(radiance, depth.reshape(H, W), cam)
-    counts = sensor_counts(radiance, optics, noise=noise, seed=seed)
+    if not counts:
+        return Render(radiance, None, None, mask.reshape(H, W), depth.reshape(H, W).astype(np.float32))
+    cts = sensor_counts(radiance, optics, noise=noise, seed=seed)
     full = float(2 ** optics.sensor.bits - 1)
-    return Render(radiance, counts, counts.astype(np.float32) / full, mask.reshape(H, W),
+    return Render(radiance, cts, cts.astype(np.float32) / full, mask.reshape(H, W),
                   depth.reshape(H, W).astype(np.float32))
 
 
