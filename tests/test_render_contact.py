@@ -106,3 +106,14 @@ def test_glare_point_detection_and_matching():
     pairs = match(shifted, pts)
     assert [round(p["distance_px"], 2) for p in pairs] == [1.0, 1.0]
     assert match([], pts)[0]["distance_px"] is None
+
+
+def test_turned_mesh_carries_the_crease_normals():
+    from labkit.synth.render import turned_mesh
+
+    body = impact.sequence_for("PLA").shape_at(1.5e-3)
+    mesh, normals = turned_mesh(body.mesh(), 37.0)
+    want, wet = crease_normals(body.rotated(37.0).mesh())
+    got, got_wet = mesh.metadata["labkit_crease_normals"]
+    assert np.array_equal(got_wet, wet) and np.abs(got - want).max() < 1e-9
+    assert np.allclose(mesh.vertices, body.rotated(37.0).mesh().vertices, atol=1e-12)

@@ -54,7 +54,7 @@ from . import augment as aug_mod
 from .augment import Augment
 from .impact import ImpactSequence, sequence_for
 from .optics import Camera, RigOptics
-from .render import render, sensor_counts
+from .render import render, sensor_counts, turned_mesh
 
 SPLITS = ("train", "val", "test")
 
@@ -174,12 +174,13 @@ def grid_points(cfg: DatasetConfig) -> np.ndarray:
 
 
 def sample_points(shape, rng: np.random.Generator, n: int, sigma_mm, lo: np.ndarray,
-                  hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                  hi: np.ndarray, mesh=None) -> tuple[np.ndarray, np.ndarray]:
     """PIFu's sampling: surface + Gaussian noise, 1/16 uniform, balanced inside/outside.
 
-    sigma_mm: one noise scale (mm) or several, spread evenly over the surface points.
+    sigma_mm: one noise scale (mm) or several, spread evenly over the surface points. `mesh`: the
+    shape's mesh if at hand.
     """
-    mesh = shape.mesh()
+    mesh = shape.mesh() if mesh is None else mesh
     # from `rng` (trimesh's own default draws from the global state: datasets were not reproducible)
     surf = np.asarray(trimesh.sample.sample_surface(mesh, 4 * n, seed=rng)[0])
     sig = np.atleast_1d(np.asarray(sigma_mm, float))
@@ -230,14 +231,16 @@ def build_shard(job: dict, cfg: DatasetConfig, out: Path) -> str:
         "labels": np.zeros((nrot, P), np.uint8), "grid": np.zeros((nrot, cfg.grid ** 3 // 8), np.uint8),
     }
     drawn = []
+    base_mesh, normals = base.mesh(), None
     for r, a in enumerate(angles):
         shape = base.rotated(float(a)) if a else base
+        mesh, normals = turned_mesh(base_mesh, float(a), normals)  # one mesh and its normals, turned
         # rotating the grooves with the drop: the substrate's alpha turns too
         opt = optics_for(seq, cam, lateral=True)
         opt.alpha_deg = (seq.alpha_deg + a) % 180.0
         p = aug.draw(np.random.default_rng(_seed_of(seed, f"aug:{r}")))
         aug_mod.apply_optics(opt, p)
-        ren = render(shape, opt, spp=1, noise=False, counts=False)
+        ren = render(mesh, opt, spp=1, noise=False, counts=False)
         rad = aug_mod.radiance_for(ren.radiance, p)
         opt.sensor = aug_mod.sensor_for(p)
         arr["counts_C"][r] = aug_mod.to_reference_counts(sensor_counts(rad, opt, noise=True, seed=seed + r),
@@ -250,7 +253,7 @@ def build_shard(job: dict, cfg: DatasetConfig, out: Path) -> str:
         arr["counts_E"][r] = aug_mod.to_reference_counts(sensor_counts(rad_e, opt, noise=True, seed=seed + r + 1000),
                                                          opt.sensor)
         arr["mask"][r] = ren.mask
-        pts, lab = sample_points(shape, rng, P, [f * h for f in cfg.sigmas], lo, hi)
+        pts, lab = sample_points(shape, rng, P, [f * h for f in cfg.sigmas], lo, hi, mesh)
         arr["points"][r], arr["labels"][r] = pts, lab
         arr["grid"][r] = np.packbits(shape.contains(gpts))
         drawn.append(p)

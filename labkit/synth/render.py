@@ -166,7 +166,9 @@ class _Scene:
     def __init__(self, mesh: trimesh.Trimesh):
         self.mesh = mesh
         self.rt = RayMeshIntersector(mesh)
-        self.cn, self.wetted = crease_normals(mesh)
+        # a caller that turns one mesh many times may hand its normals along (see `turned_mesh`)
+        cached = mesh.metadata.get("labkit_crease_normals")
+        self.cn, self.wetted = cached if cached is not None else crease_normals(mesh)
 
     def first_hit(self, origins: np.ndarray, dirs: np.ndarray):
         """(ray index, location, shading normal, face index) of each ray's first hit."""
@@ -183,6 +185,21 @@ class _Scene:
         if len(origins) == 0:
             return np.zeros(0, bool)
         return self.rt.intersects_any(origins, dirs)
+
+
+def turned_mesh(mesh: trimesh.Trimesh, yaw_deg: float, normals=None) -> tuple[trimesh.Trimesh, tuple]:
+    """`mesh` turned by `yaw_deg` about the world z axis, its crease normals turned along.
+
+    For rendering many views of one drop: the turn keeps the wetted base on z = 0, so the normals
+    need no recomputation. `normals`: `crease_normals(mesh)` if already known. Returns the turned
+    mesh (its normals in `metadata`) and the normals of `mesh` for the next call.
+    """
+    normals = normals if normals is not None else crease_normals(mesh)
+    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    out = trimesh.Trimesh(mesh.vertices @ R.T, mesh.faces, process=False)
+    out.metadata["labkit_crease_normals"] = (normals[0] @ R.T, normals[1])
+    return out, normals
 
 
 def pentagon_kernel(radius_px: float) -> np.ndarray:
