@@ -96,7 +96,7 @@ def main():
     if base:
         best_b = max(b["images_per_s"] for b in base)
         best_bc = max(b["images_per_cpu_s"] for b in base)
-        out["baseline"] = {"rev": args.baseline, "runs": base, "current_runs": runs,
+        out["baseline"] = {"rev": args.baseline, "runs": base, "current_runs": [dict(r) for r in runs],
                            "ratio_images_per_s": out["images_per_s"] / best_b,
                            "ratio_images_per_cpu_s": max(r["images_per_cpu_s"] for r in runs) / best_bc}
         print(f"current / baseline {args.baseline}: {out['baseline']['ratio_images_per_s']:.2f}x images/s, "
