@@ -22,7 +22,8 @@ def synth():
 @click.option("--fov", default=4.8, show_default=True, help="Field of view in mm.")
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Output PNG.")
 @click.option("--no-lateral", is_flag=True, help="Shadowgraph only (no red/green glare-point LEDs).")
-@click.option("--spp", type=click.Choice(["1", "4"]), default="4", show_default=True, help="Samples per pixel.")
+@click.option("--spp", type=click.Choice(["1", "4", "16", "64"]), default="4", show_default=True,
+              help="Samples per pixel (stratified).")
 @click.option("--scattering", default=95.6, show_default=True, help="Scattering angle of the LEDs, deg.")
 @click.option("--elevation", default=45.0, show_default=True, help="Elevation of the LEDs, deg.")
 @click.option("--json", "as_json", is_flag=True, help="Write a sidecar OUT.json with the camera and lights.")
