@@ -17,7 +17,7 @@ noise, bit depth and saturation. Shading normals are interpolated from per-corne
 smooth across the free surface (so glare points do not jump between facets) but creased at the
 contact line: the wetted base keeps its exact normal -z (`crease_normals`).
 
-Measured cost (2 cores, this project's machine): see BENCHMARKS.md.
+Measured cost: benchmarks/bench_synth.py, figures in BENCHMARKS.md.
 """
 
 from __future__ import annotations
