@@ -1,25 +1,39 @@
-"""The HDF5 session store: one file per capture session.
+"""The HDF5 session store: one file per capture session, readable on its own in HDFView or h5web.
 
-Layout (format_version 1; documented in README.md, "The session file"):
+Layout (format_version 2; documented in notes/campaign.md and README.md, "The session file"):
 
-    /                       attrs: format_version, labkit_version, name, created, rig_yaml
+    /                       attrs: format_version, labkit_version, name, created (ISO 8601 with
+                            offset), rig_yaml, provenance (JSON: command line, versions of labkit,
+                            numpy, torch, h5py, python), about (one line saying what the file is)
     /recordings/rec_00001   one group per registered export; attrs hold the metadata (JSON for
-                            nested values), the export's file paths, sizes and SHA-256 checksums
-                            and the header summary; frames stay in the export unless copied,
-                            then /recordings/rec_00001/frames is an external link to
-                            NAME.frames/rec_00001.h5
+                            nested values), the export's paths relative to the session file, sizes
+                            and SHA-256 checksums and the header summary; frames stay in the
+                            export unless copied, then /recordings/rec_00001/frames is an external
+                            link to NAME.frames/rec_00001.h5
     /journal                (n,) JSON strings: protocol runner events, append-only
     /pending                (n,) JSON strings: metadata of protocol steps waiting for an export
-    /calibration/<name>     datasets + attrs (provenance: time, source recordings, labkit version)
+    /calibration/<name>     datasets + attrs (provenance: time, command line, versions)
     /measurements/<rec_id>  per-recording measurement datasets + attrs
-    /reconstruction/<rec_id>/<run>  per-frame metric datasets (resizable), attrs: provenance
+    /reconstruction/<rec_id>/<run>  one row per frame (resizable datasets of equal length): frame,
+                            t_s, ok (bool), reason (why a frame was flagged, '' when ok), ...
+    /reconstruction/<rec_id>/<run>_contours/frame_NNNNN  the frame's sections; attrs: mesh (path
+                            relative to the session file), reason
+
+Every dataset carries `units` (a string; for 2-D tables one string per column) and a
+`description`; 2-D tables carry `columns` (one name per column). A dimensionless quantity has
+units "1"; text datasets have units "".
 
 Crash safety: every change is a transaction. The file is copied to a hidden temporary beside it,
 changed there, flushed, fsynced and renamed over the original (`os.replace` is atomic), so the
 file at the session path is at every instant a complete, closed HDF5 file holding every completed
-record; a writer killed mid-transaction loses only that transaction. Session files hold metadata
-and metrics only (kilobytes to a few MB), so the copy is cheap; frame copies go to external files
-for that reason. A lock file keeps two writers from interleaving.
+record; a writer killed mid-transaction loses only that transaction. One reconstructed frame (its
+row, its contours and its mesh reference) is one transaction (`store_frame`), so a frame is either
+wholly stored or not at all; `frame_status`/`repair_run` find and drop the partial frames that
+format_version 1 files could hold (row without contours), so that a resume redoes them. Session
+files hold metadata and metrics only (kilobytes to a few MB), so the copy is cheap; frame copies
+go to external files for that reason. A lock file keeps two writers from interleaving.
+
+format_version 1 files (absolute `header_path_abs`, `ok` as int, no units) are read as before.
 """
 
 from __future__ import annotations
@@ -30,7 +44,10 @@ import fcntl
 import hashlib
 import json
 import os
+import shlex
 import shutil
+import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -38,15 +55,114 @@ import h5py
 import numpy as np
 
 from .. import __version__
+from .. import jsonutil
 from ..errors import SessionError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 _STR = h5py.string_dtype()
+
+ABOUT = ("labkit session file: Photron recordings of droplet impacts, their calibration, measurements "
+         "and per-frame 3D reconstructions; every dataset has 'units' and 'description' attributes")
+
+# units and meaning of the datasets labkit writes; names not listed fall back to their suffix
+# (volume_mm3 -> mm^3, t_s -> s, ...). For 2-D tables: (columns, units per column).
+_KNOWN: dict[str, tuple[str | list[str], str]] = {
+    "frame": ("1", "frame index in the export (0 = first stored frame)"),
+    "t_s": ("s", "time of the frame relative to the contact/trigger frame"),
+    "ok": ("1", "True: reconstructed; False: flagged, see 'reason'"),
+    "reason": ("", "why the frame was flagged ('' when ok)"),
+    "volume_mm3": ("mm^3", "volume of the reconstructed surface (1 mm^3 = 1 uL)"),
+    "area_mm2": ("mm^2", "area of the reconstructed surface"),
+    "iou": ("1", "3D intersection over union with the simulated ground truth (NaN: no truth)"),
+    "true_volume_mm3": ("mm^3", "volume of the simulated ground truth (NaN: no truth)"),
+    "queries": ("1", "network queries spent on the frame"),
+    "seconds": ("s", "wall time spent on the frame"),
+    "matrix": ("1", "crosstalk matrix: camera channel i = sum_j M[i, j] * light j"),
+    "gains": ("1", "per-light gain of the crosstalk calibration"),
+    "frames": ("DN", "camera frames, digital numbers (counts)"),
+    "journal": ("", "protocol runner events, one JSON object per entry"),
+    "pending": ("", "metadata of protocol steps waiting for an export, one JSON object per entry"),
+}
+_TABLES: dict[str, tuple[list[str], list[str], str]] = {
+    "beta": (["frame", "beta"], ["1", "1"], "spreading ratio beta = wetted diameter / D0 per frame after contact"),
+    "contact_angles_deg": (["frame", "left_deg", "right_deg"], ["1", "deg", "deg"],
+                           "apparent contact angles at the left and right contact points per frame"),
+    "in_plane_xz": (["x_mm", "z_mm"], ["mm", "mm"],
+                    "in-plane (x-z, image plane) section: segment end points, rows 2k and 2k+1 form segment k"),
+    "out_of_plane_yz": (["y_mm", "z_mm"], ["mm", "mm"],
+                        "out-of-plane (y-z, along the camera axis) section: rows 2k and 2k+1 form segment k"),
+}
+_SUFFIX_UNITS = (("_mm3", "mm^3"), ("_mm2", "mm^2"), ("_mm", "mm"), ("_ul", "uL"), ("_um", "um"), ("_m_s", "m/s"),
+                 ("_deg", "deg"), ("_px", "px"), ("_hz", "Hz"), ("_s", "s"))
+
+
+def units_for(name: str, ndim: int = 1, ncols: int | None = None) -> dict[str, Any]:
+    """The `units`, `description` (and for known 2-D tables `columns`) attributes of a dataset `name`."""
+    if name in _TABLES and ndim == 2 and ncols == len(_TABLES[name][0]):
+        cols, units, desc = _TABLES[name]
+        return {"columns": np.array(cols, dtype=object), "units": np.array(units, dtype=object), "description": desc}
+    if name in _KNOWN:
+        u, desc = _KNOWN[name]
+        return {"units": u, "description": desc}
+    low = name.lower()
+    for suffix, u in _SUFFIX_UNITS:
+        if low.endswith(suffix):
+            return {"units": u, "description": name}
+    return {"units": "unspecified", "description": name}
+
+
+def _label(ds: h5py.Dataset, units: dict[str, Any] | None = None) -> None:
+    """Set units/description/columns on a dataset (explicit `units` entries win)."""
+    name = ds.name.rsplit("/", 1)[-1]
+    attrs = units_for(name, ds.ndim, ds.shape[1] if ds.ndim == 2 else None)
+    if units:
+        attrs.update(units)
+    for k, v in attrs.items():
+        if isinstance(v, np.ndarray):
+            ds.attrs.create(k, v, dtype=_STR)
+        else:
+            ds.attrs[k] = v
 
 
 def now_iso() -> str:
     """Current local time, ISO 8601 with offset."""
     return _dt.datetime.now().astimezone().isoformat(timespec="milliseconds")
+
+
+def camera_time_iso(date: str, time: str) -> str:
+    """A Photron header's 'YYYY/M/D' + 'HH:MM:SS' as ISO 8601 with the offset of this machine's zone.
+
+    The camera's clock carries no zone; it is taken to be the zone of the computer that registers
+    the export (the camera PC), which is the best available. Unparseable values are kept verbatim.
+    """
+    text = f"{date} {time}".strip()
+    for fmt in ("%Y/%m/%d %H:%M:%S", "%Y/%m/%d %H:%M:%S.%f", "%Y-%m-%d %H:%M:%S", "%Y/%m/%d"):
+        try:
+            naive = _dt.datetime.strptime(text, fmt)
+        except ValueError:
+            continue
+        return naive.astimezone().isoformat()
+    return text
+
+
+def _version_of(dist: str) -> str:
+    mod = sys.modules.get(dist)
+    if mod is not None and getattr(mod, "__version__", None):
+        return str(mod.__version__)
+    try:
+        from importlib.metadata import version
+
+        return version(dist)
+    except Exception:  # not installed: say so rather than fail a write
+        return "not installed"
+
+
+def provenance() -> dict[str, Any]:
+    """Who wrote a record: time (with offset), command line, versions of labkit, numpy, torch, h5py."""
+    return {"written_at": now_iso(), "command_line": shlex.join(sys.argv), "labkit_version": __version__,
+            "numpy_version": np.__version__, "torch_version": _version_of("torch"), "h5py_version": h5py.__version__,
+            "python_version": sys.version.split()[0]}
 
 
 def sha256_file(path: str | Path, bufsize: int = 8 * 2**20) -> str:
@@ -60,7 +176,7 @@ def sha256_file(path: str | Path, bufsize: int = 8 * 2**20) -> str:
 
 def _to_attr(value: Any):
     if isinstance(value, (dict, list, tuple)) or value is None:
-        return "json:" + json.dumps(value)
+        return "json:" + jsonutil.dumps(value)
     if isinstance(value, Path):
         return str(value)
     return value
@@ -83,7 +199,7 @@ def attrs_dict(obj: h5py.HighLevelObject) -> dict[str, Any]:
 
 def _append_str(f: h5py.File, name: str, text: str) -> None:
     if name not in f:
-        f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=_STR, chunks=(256,))
+        _label(f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=_STR, chunks=(256,)))
     ds = f[name]
     ds.resize((ds.shape[0] + 1,))
     ds[-1] = text
@@ -109,7 +225,7 @@ class Session:
             raise SessionError(f"{self.path}: not a readable HDF5 file ({exc})") from None
         if version is None:
             raise SessionError(f"{self.path}: HDF5 file has no 'format_version'; not a labkit session")
-        if int(version) > FORMAT_VERSION:
+        if int(version) not in READABLE_VERSIONS and int(version) > FORMAT_VERSION:
             raise SessionError(f"{self.path}: format_version {int(version)} is newer than this labkit "
                                f"({__version__}) understands ({FORMAT_VERSION}); upgrade labkit")
 
@@ -131,6 +247,8 @@ class Session:
             f.attrs["name"] = name or path.stem
             f.attrs["created"] = now_iso()
             f.attrs["rig_yaml"] = rig_yaml
+            f.attrs["about"] = ABOUT
+            f.attrs["provenance"] = _to_attr(provenance())
             for g in ("recordings", "calibration", "measurements", "reconstruction"):
                 f.create_group(g)
         os.replace(tmp, path)
@@ -186,16 +304,30 @@ class Session:
 
     def find_recording(self, header_path: str | Path) -> str | None:
         """Id of the recording registered from this header file, or None."""
-        key = str(Path(header_path).resolve())
+        key = Path(header_path).resolve()
         for r in self.recordings():
-            if r.get("header_path_abs") == key:
+            if self.export_path(r).resolve() == key or r.get("header_path_abs") == str(key):
                 return r["id"]
         return None
 
-    def export_path(self, rec: dict[str, Any]) -> Path:
-        """Absolute path of a recording's header file (stored relative to the session when possible)."""
-        p = Path(rec["header_path"])
+    def relpath(self, path: str | Path) -> str:
+        """`path` relative to the session file's folder (as stored in the file)."""
+        try:
+            return os.path.relpath(Path(path).resolve(), self.path.parent.resolve())
+        except ValueError:  # another drive on Windows: nothing relative exists
+            return str(Path(path).resolve())
+
+    def resolve(self, stored: str | Path) -> Path:
+        """A path as stored in the file (relative to it, or absolute in older files) made absolute."""
+        p = Path(stored)
         return p if p.is_absolute() else (self.path.parent / p)
+
+    def export_path(self, rec: dict[str, Any]) -> Path:
+        """Absolute path of a recording's header file (stored relative to the session; old files: absolute)."""
+        p = self.resolve(rec["header_path"])
+        if not p.exists() and rec.get("header_path_abs") and Path(rec["header_path_abs"]).exists():
+            return Path(rec["header_path_abs"])  # format 1 file moved without its exports
+        return p
 
     def add_recording(self, header_path: str | Path, metadata: dict[str, Any] | None = None,
                       copy_frames: bool = False, take_pending: bool = False) -> tuple[str, bool]:
@@ -219,17 +351,13 @@ class Session:
                 raise SessionError(f"{header_path}: already registered as {existing}, but its files changed "
                                    "since (checksums differ); the recorded data was not replaced")
             return existing, False
-        try:
-            rel = os.path.relpath(Path(header_path).resolve(), self.path.parent.resolve())
-        except ValueError:
-            rel = str(Path(header_path).resolve())
+        rel = self.relpath(header_path)
         with self.transaction() as f:
             meta = dict(metadata or {})
             if take_pending:
                 meta.update(self.pop_expected(f) or {})
             attrs = {
                 "header_path": rel,
-                "header_path_abs": str(Path(header_path).resolve()),
                 "files": [p.name for p in files],
                 "sizes": {p.name: p.stat().st_size for p in files},
                 "sha256": sums,
@@ -240,7 +368,7 @@ class Session:
                 "drop_index": int(meta.pop("drop_index", -1)),
                 "protocol_step": str(meta.pop("protocol_step", "")),
                 "leds": meta.pop("leds", {}),
-                "recorded_at": str(meta.pop("recorded_at", f"{rec.header.date} {rec.header.time}".strip())),
+                "recorded_at": str(meta.pop("recorded_at", None) or camera_time_iso(rec.header.date, rec.header.time)),
                 "extra": meta,
             }
             n = len(f["recordings"])
@@ -253,6 +381,7 @@ class Session:
                 g.attrs[k] = _to_attr(v)
             if copy_frames:
                 ext = self._copy_frames(rec, rec_id)
+                g.attrs["frames_file"] = os.path.relpath(ext, self.path.parent)
                 g["frames"] = h5py.ExternalLink(os.path.relpath(ext, self.path.parent), "/frames")
         return rec_id, True
 
@@ -264,6 +393,7 @@ class Session:
         with h5py.File(tmp, "w") as f:
             ds = f.create_dataset("frames", shape=(len(rec),) + rec.frame_shape, dtype=np.uint16,
                                   chunks=(1,) + rec.frame_shape, compression="lzf")
+            _label(ds)
             for start, block in rec.iter_chunks():
                 ds[start:start + len(block)] = block
         os.replace(tmp, target)
@@ -291,16 +421,18 @@ class Session:
         items = list(f["pending"].asstr()[:])
         first = json.loads(items.pop(0))
         del f["pending"]
-        f.create_dataset("pending", data=np.array(items, dtype=object), maxshape=(None,), dtype=_STR,
-                         chunks=(256,))
+        _label(f.create_dataset("pending", data=np.array(items, dtype=object), maxshape=(None,), dtype=_STR,
+                                chunks=(256,)))
         return first
 
     # ------------------------------------------------------------- results
     def write_group(self, where: str, arrays: dict[str, Any], attrs: dict[str, Any] | None = None,
-                    replace: bool = True) -> None:
+                    replace: bool = True, units: dict[str, dict[str, Any]] | None = None) -> None:
         """Write a group of datasets and attributes (e.g. '/calibration/crosstalk') in one transaction.
 
-        Provenance (time, labkit version) is added to the attributes.
+        Provenance (time, command line, versions) is added to the attributes; every dataset gets
+        units/description (and columns for known tables) from `units_for`, overridden per dataset
+        by `units[name]` (e.g. {"T": {"units": "1", "description": "..."}}).
         """
         with self.transaction() as f:
             if where in f:
@@ -309,35 +441,166 @@ class Session:
                 del f[where]
             g = f.require_group(where)
             for k, v in arrays.items():
-                g.create_dataset(k, data=v)
-            for k, v in {"written_at": now_iso(), "labkit_version": __version__, **(attrs or {})}.items():
-                g.attrs[k] = _to_attr(v)
+                _label(g.create_dataset(k, data=v), (units or {}).get(k))
+            _set_attrs(g, attrs)
 
     def read_group(self, where: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Datasets and attributes of a group written by `write_group`."""
+        """Datasets (text as str) and attributes of a group written by `write_group`/`store_frame`."""
         with self.read() as f:
             if where not in f:
                 raise SessionError(f"{self.path}: nothing stored at {where}")
             g = f[where]
-            arrays = {k: v[()] for k, v in g.items() if isinstance(v, h5py.Dataset)}
+            arrays = {k: (v.asstr()[()] if h5py.check_string_dtype(v.dtype) else v[()])
+                      for k, v in g.items() if isinstance(v, h5py.Dataset)}
             return arrays, attrs_dict(g)
 
-    def append_rows(self, where: str, row: dict[str, float | int], attrs: dict[str, Any] | None = None) -> int:
+    def append_rows(self, where: str, row: dict[str, Any], attrs: dict[str, Any] | None = None) -> int:
         """Append one row of scalar metrics to the resizable datasets of group `where`.
 
-        Returns the number of rows after the append. Used for per-frame reconstruction metrics so
-        an interrupted run keeps every finished frame.
+        Returns the number of rows after the append. Prefer `store_frame` for reconstructed frames
+        (one transaction for the row and the frame's contours).
         """
         with self.transaction() as f:
             g = f.require_group(where)
             for k, v in (attrs or {}).items():
                 g.attrs[k] = _to_attr(v)
-            n = None
-            for k, v in row.items():
-                if k not in g:
-                    g.create_dataset(k, shape=(0,), maxshape=(None,), dtype=np.asarray(v).dtype, chunks=(1024,))
+            return _put_row(g, row, None)
+
+    def store_frame(self, where: str, row: dict[str, Any], contours: dict[str, np.ndarray] | None = None,
+                    mesh: str | Path | None = None, run_attrs: dict[str, Any] | None = None) -> int:
+        """Store one frame's results as one atomic unit; returns the number of frames in the run.
+
+        `row` holds the frame's scalars ('frame' required; 'reason' text; 'ok' bool); `contours`
+        its sections (name -> (k, 2) mm), written to `<where>_contours/frame_NNNNN` with the mesh
+        path (stored relative to the session file) and the reason. Idempotent: storing a frame
+        that the run holds already replaces its row and contours, so a frame is never stored twice.
+        """
+        if "frame" not in row:
+            raise SessionError(f"{self.path}: store_frame at {where}: the row has no 'frame'")
+        frame = int(row["frame"])
+        with self.transaction() as f:
+            g = f.require_group(where)
+            _set_attrs(g, run_attrs)
+            n = _put_row(g, row, frame)
+            cpath = f"{where}_contours/frame_{frame:05d}"
+            if cpath in f:
+                del f[cpath]
+            if contours is not None:
+                cg = f.require_group(cpath)
+                for k, v in contours.items():
+                    _label(cg.create_dataset(k, data=np.asarray(v, float)))
+                cg.attrs["mesh"] = self.relpath(mesh) if mesh else ""
+                cg.attrs["reason"] = str(row.get("reason", ""))
+            return n
+
+    def frame_status(self, where: str) -> "FrameStatus":
+        """Which frames of a run are complete, partial (ok row without contours) or stored twice."""
+        with self.read() as f:
+            return _frame_status(f, where)
+
+    def repair_run(self, where: str) -> list[int]:
+        """Drop the rows of partial frames (and all but the last row of a frame stored twice).
+
+        One transaction; returns the frame indices whose rows were dropped (to be redone). A run
+        written by this labkit never needs it (frames are atomic); format_version 1 files can.
+        """
+        with self.read() as f:
+            st = _frame_status(f, where)
+        if st.clean:
+            return []
+        with self.transaction() as f:
+            st = _frame_status(f, where)
+            g = f[where]
+            frames = g["frame"][()].astype(int)
+            last = {int(fr): i for i, fr in enumerate(frames)}
+            keep = np.array([int(fr) not in st.partial and last[int(fr)] == i for i, fr in enumerate(frames)], bool)
+            for k in list(g):
                 ds = g[k]
-                ds.resize((ds.shape[0] + 1,))
-                ds[-1] = v
-                n = ds.shape[0]
-            return n or 0
+                if not isinstance(ds, h5py.Dataset) or ds.ndim != 1 or ds.shape[0] != len(frames):
+                    continue
+                data = ds[()][keep]
+                ds.resize((int(keep.sum()),))
+                if len(data):
+                    ds[...] = data
+            return sorted(st.partial | set(st.duplicates))
+
+
+@dataclass
+class FrameStatus:
+    """Frames of a reconstruction run: `complete` (row and, when ok, contours), `partial`, `duplicates`."""
+
+    complete: set[int] = field(default_factory=set)
+    partial: set[int] = field(default_factory=set)
+    duplicates: list[int] = field(default_factory=list)
+
+    @property
+    def clean(self) -> bool:
+        return not self.partial and not self.duplicates
+
+
+def _frame_status(f: h5py.File, where: str) -> FrameStatus:
+    st = FrameStatus()
+    if where not in f or "frame" not in f[where]:
+        return st
+    g = f[where]
+    frames = g["frame"][()].astype(int)
+    ok = g["ok"][()].astype(bool) if "ok" in g else np.ones(len(frames), bool)
+    cg = f.get(f"{where}_contours")
+    seen: set[int] = set()
+    for fr, good in zip(frames, ok):
+        fr = int(fr)
+        if fr in seen:
+            st.duplicates.append(fr)
+        seen.add(fr)
+        if good and (cg is None or f"frame_{fr:05d}" not in cg):
+            st.partial.add(fr)
+    st.complete = seen - st.partial
+    return st
+
+
+def _set_attrs(g: h5py.Group, attrs: dict[str, Any] | None) -> None:
+    prov = provenance()
+    items = {"written_at": prov["written_at"], "labkit_version": __version__, **(attrs or {})}
+    for k, v in items.items():
+        g.attrs[k] = _to_attr(v)
+    g.attrs["provenance"] = _to_attr(prov)
+
+
+def _default_for(dtype: np.dtype):
+    if h5py.check_string_dtype(dtype):
+        return ""
+    if dtype.kind == "f":
+        return np.nan
+    if dtype.kind == "b":
+        return False
+    return 0
+
+
+def _put_row(g: h5py.Group, row: dict[str, Any], frame: int | None) -> int:
+    """Write `row` into the equal-length column datasets of `g`; returns the number of rows.
+
+    With `frame` given and already present, its row is overwritten; otherwise the row is appended.
+    Columns missing from `row` get a default (NaN, '', 0, False) so every column keeps one length.
+    """
+    cols = [d for d in g.values() if isinstance(d, h5py.Dataset) and d.ndim == 1]
+    n = g["frame"].shape[0] if "frame" in g else max((d.shape[0] for d in cols), default=0)
+    idx = None
+    if frame is not None and "frame" in g and n:
+        hits = np.flatnonzero(g["frame"][()].astype(int) == frame)
+        idx = int(hits[-1]) if len(hits) else None
+    for k, v in row.items():
+        if k not in g:
+            dtype = _STR if isinstance(v, str) else np.asarray(v).dtype
+            ds = g.create_dataset(k, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(1024,))
+            if n:
+                ds[...] = _default_for(ds.dtype)
+            _label(ds)
+    if idx is not None:
+        for k, v in row.items():
+            g[k][idx] = v
+        return n
+    for k, ds in g.items():
+        if isinstance(ds, h5py.Dataset) and ds.ndim == 1 and ds.shape[0] == n:
+            ds.resize((n + 1,))
+            ds[n] = row[k] if k in row else _default_for(ds.dtype)
+    return n + 1

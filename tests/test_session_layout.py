@@ -1,0 +1,163 @@
+"""Session file format 2: self-describing datasets, atomic per-frame results, repair of partial frames, strict JSON."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from labkit import jsonutil
+from labkit.io import photron
+from labkit.io.session import FORMAT_VERSION, Session
+
+
+def _export(folder, name, n=3):
+    return photron.write(folder / name, np.zeros((n, 8, 16), np.uint16), fps=7500, bit_depth=12)
+
+
+def _every_dataset(f):
+    out = []
+    f.visititems(lambda name, obj: out.append((name, obj)) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def test_every_dataset_has_units_and_tables_have_columns(tmp_path):
+    s = Session.create(tmp_path / "s.h5")
+    s.add_recording(_export(tmp_path, "a"), copy_frames=True)
+    s.journal_append({"event": "run_start"})
+    s.write_group("measurements/rec_00001", {"beta": np.ones((4, 2)), "contact_angles_deg": np.ones((4, 3))},
+                  {"V_GT_mm3": 4.7})
+    s.write_group("calibration/crosstalk", {"matrix": np.eye(3), "gains": np.ones(3)})
+    s.store_frame("reconstruction/rec_00001/run", {"frame": 0, "t_s": 0.0, "ok": True, "reason": "",
+                                                   "volume_mm3": 4.6},
+                  {"in_plane_xz": np.zeros((6, 2)), "out_of_plane_yz": np.zeros((4, 2))}, mesh=tmp_path / "m.ply")
+    with h5py.File(s.path, "r") as f:
+        assert f.attrs["format_version"] == FORMAT_VERSION == 2
+        prov = json.loads(f.attrs["provenance"][5:])
+        assert {"command_line", "labkit_version", "numpy_version", "torch_version"} <= set(prov)
+        assert f.attrs["created"][-6] in "+-" and f.attrs["created"][-3] == ":"  # ISO offset +HH:MM
+        names = []
+        for name, ds in _every_dataset(f):
+            names.append(name)
+            assert "units" in ds.attrs and "description" in ds.attrs, name
+        assert "journal" in names
+        assert f["recordings/rec_00001/frames"].attrs["units"] == "DN"  # the external frame copy
+        beta = f["measurements/rec_00001/beta"]
+        assert list(beta.attrs["columns"]) == ["frame", "beta"] and list(beta.attrs["units"]) == ["1", "1"]
+        ca = f["measurements/rec_00001/contact_angles_deg"]
+        assert list(ca.attrs["columns"]) == ["frame", "left_deg", "right_deg"]
+        assert f["reconstruction/rec_00001/run/volume_mm3"].attrs["units"] == "mm^3"
+        assert f["reconstruction/rec_00001/run/t_s"].attrs["units"] == "s"
+        assert f["reconstruction/rec_00001/run/ok"].dtype == bool
+        assert list(f["reconstruction/rec_00001/run_contours/frame_00000/in_plane_xz"].attrs["columns"]) == ["x_mm", "z_mm"]
+        assert f["reconstruction/rec_00001/run_contours/frame_00000"].attrs["mesh"] == "m.ply"  # relative
+        rec = f["recordings/rec_00001"].attrs
+        assert rec["header_path"] == "a.cihx" and "header_path_abs" not in rec
+        assert rec["frames_file"] == "s.frames/rec_00001.h5"
+
+
+def test_session_moves_with_its_exports(tmp_path):
+    """Paths are relative: a folder copied elsewhere still finds its exports."""
+    (tmp_path / "a").mkdir()
+    s = Session.create(tmp_path / "a" / "s.h5")
+    s.add_recording(_export(tmp_path / "a", "x"))
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    shutil.rmtree(tmp_path / "a")
+    s2 = Session(tmp_path / "b" / "s.h5")
+    assert s2.export_path(s2.recording("rec_00001")) == tmp_path / "b" / "x.cihx"
+    assert s2.find_recording(tmp_path / "b" / "x.cihx") == "rec_00001"
+
+
+def test_format_1_absolute_paths_still_read(tmp_path):
+    hp = _export(tmp_path, "x")
+    s = Session.create(tmp_path / "sub" / "s.h5")
+    s.add_recording(hp)
+    with h5py.File(s.path, "r+") as f:  # what format 1 wrote
+        f.attrs["format_version"] = 1
+        g = f["recordings/rec_00001"]
+        g.attrs["header_path"] = str(hp.resolve())
+        g.attrs["header_path_abs"] = str(hp.resolve())
+    s1 = Session(s.path)
+    assert s1.export_path(s1.recording("rec_00001")) == hp.resolve()
+    assert s1.find_recording(hp) == "rec_00001"
+    rid, new = s1.add_recording(hp)
+    assert (rid, new) == ("rec_00001", False)
+
+
+def test_store_frame_is_idempotent(tmp_path):
+    s = Session.create(tmp_path / "s.h5")
+    w = "reconstruction/rec_00001/run"
+    s.store_frame(w, {"frame": 3, "ok": False, "reason": "no drop in the view", "volume_mm3": np.nan})
+    s.store_frame(w, {"frame": 1, "ok": True, "reason": "", "volume_mm3": 2.0}, {"in_plane_xz": np.ones((2, 2))})
+    n = s.store_frame(w, {"frame": 1, "ok": True, "reason": "", "volume_mm3": 2.5}, {"in_plane_xz": np.ones((4, 2))})
+    assert n == 2
+    arrays, _ = s.read_group(w)
+    assert list(arrays["frame"]) == [3, 1] and list(arrays["volume_mm3"][1:]) == [2.5]
+    assert list(arrays["reason"]) == ["no drop in the view", ""]
+    assert s.read_group(w + "_contours/frame_00001")[0]["in_plane_xz"].shape == (4, 2)
+    st = s.frame_status(w)
+    assert st.complete == {1, 3} and st.clean
+
+
+def test_partial_frame_from_format_1_is_found_and_repaired(tmp_path):
+    """Format 1 wrote the row and the contours in two transactions; a kill between them left a partial frame."""
+    s = Session.create(tmp_path / "s.h5")
+    w = "reconstruction/rec_00001/run"
+    for i in range(3):
+        s.append_rows(w, {"frame": i, "ok": 1, "volume_mm3": 1.0 + i})
+        if i != 1:  # frame 1: killed before its contours
+            s.write_group(f"{w}_contours/frame_{i:05d}", {"in_plane_xz": np.ones((2, 2))})
+    s.append_rows(w, {"frame": 2, "ok": 1, "volume_mm3": 9.0})  # and one stored twice
+    st = s.frame_status(w)
+    assert st.partial == {1} and st.duplicates == [2] and st.complete == {0, 2}
+    assert s.repair_run(w) == [1, 2]
+    arrays, _ = s.read_group(w)
+    assert list(arrays["frame"]) == [0, 2] and list(arrays["volume_mm3"]) == [1.0, 9.0]
+    assert s.frame_status(w).clean and s.repair_run(w) == []
+
+
+def test_killed_between_frames_never_leaves_a_partial_frame(tmp_path):
+    """SIGKILL at random moments of a store_frame loop: every stored frame has its contours."""
+    path = tmp_path / "s.h5"
+    Session.create(path)
+    script = textwrap.dedent(f"""
+        import numpy as np
+        from labkit.io.session import Session
+        s = Session({str(path)!r})
+        i = 0
+        while True:
+            s.store_frame("reconstruction/r/run", {{"frame": i, "ok": True, "reason": "", "volume_mm3": 1.0}},
+                          {{"in_plane_xz": np.ones((8, 2)), "out_of_plane_yz": np.ones((8, 2))}})
+            print(i, flush=True)
+            i += 1
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    first = proc.stdout.readline()
+    time.sleep(0.3)
+    proc.kill()
+    out, _ = proc.communicate()
+    completed = len((first + out).split())
+    st = Session(path).frame_status("reconstruction/r/run")
+    assert completed > 0 and st.clean
+    assert st.complete in (set(range(completed)), set(range(completed + 1)))
+
+
+def test_json_is_strict():
+    text = jsonutil.dumps({"a": float("nan"), "b": [np.float32(1.5), np.inf], "c": np.arange(2), "d": np.int64(3)})
+    assert json.loads(text) == {"a": None, "b": [1.5, None], "c": [0, 1], "d": 3}
+    assert "NaN" not in text and "Infinity" not in text
+
+
+def test_json_attrs_hold_no_nan(tmp_path):
+    s = Session.create(tmp_path / "s.h5")
+    s.write_group("measurements/x", {}, {"line": {"residual": float("nan")}})
+    with h5py.File(s.path, "r") as f:
+        raw = f["measurements/x"].attrs["line"]
+    assert "NaN" not in raw and json.loads(raw[5:]) == {"residual": None}
