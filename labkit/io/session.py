@@ -291,22 +291,32 @@ class Session:
 
     # ------------------------------------------------------------- recordings
     def recordings(self) -> list[dict[str, Any]]:
-        """Every registered recording: its metadata dict with 'id' added, in registration order."""
+        """Every registered recording: its metadata dict with 'id' added, in registration order.
+
+        'header_path_abs' (the header's absolute path) is computed from the stored relative path;
+        format 1 files stored it.
+        """
         with self.read() as f:
-            return [{"id": k, **attrs_dict(g)} for k, g in sorted(f["recordings"].items())]
+            return [self._rec_dict(k, g) for k, g in sorted(f["recordings"].items())]
 
     def recording(self, rec_id: str) -> dict[str, Any]:
         with self.read() as f:
             if rec_id not in f["recordings"]:
                 known = ", ".join(sorted(f["recordings"])) or "none"
                 raise SessionError(f"{self.path}: no recording {rec_id!r} (registered: {known})")
-            return {"id": rec_id, **attrs_dict(f["recordings"][rec_id])}
+            return self._rec_dict(rec_id, f["recordings"][rec_id])
+
+    def _rec_dict(self, rec_id: str, g: h5py.Group) -> dict[str, Any]:
+        d = {"id": rec_id, **attrs_dict(g)}
+        if "header_path_abs" not in d and "header_path" in d:
+            d["header_path_abs"] = str(self.resolve(d["header_path"]).resolve())
+        return d
 
     def find_recording(self, header_path: str | Path) -> str | None:
         """Id of the recording registered from this header file, or None."""
         key = Path(header_path).resolve()
         for r in self.recordings():
-            if self.export_path(r).resolve() == key or r.get("header_path_abs") == str(key):
+            if self.export_path(r).resolve() == key or r["header_path_abs"] == str(key):
                 return r["id"]
         return None
 
