@@ -1,0 +1,130 @@
+"""Reprocessing sessions on dask.distributed: resumable, idempotent, one writer, a killed worker loses nothing."""
+
+import os
+import signal
+import threading
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+distributed = pytest.importorskip("distributed", reason="dask[distributed] is not installed (pip install labkit[dask])")
+
+from labkit.campaign.reprocess import estimate, plan, reprocess  # noqa: E402
+from labkit.io.session import Session  # noqa: E402
+from labkit.synth.camera import CameraSettings, record_impact  # noqa: E402
+from labkit.synth.impact import sequence_for  # noqa: E402
+
+FRAMES = (44, 58)  # the drop in view: some frames reconstructed, some flagged
+
+
+@pytest.fixture(scope="module")
+def export(tmp_path_factory):
+    d = tmp_path_factory.mktemp("exp")
+    st = CameraSettings(width=160, height=128, mm_per_px=0.04, substrate_row=112.0, frames=58, pre_trigger_frames=50)
+    return record_impact(d / "drop", sequence_for("flat"), st, seed=1), st
+
+
+@pytest.fixture(scope="module")
+def client():
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=50, env={"OMP_NUM_THREADS": "1"})
+    c = Client(cluster)
+    yield c
+    c.close()
+    cluster.close()
+
+
+def _session(tmp_path, export, name="s.h5"):
+    hp, st = export
+    s = Session.create(tmp_path / name)
+    s.write_group("calibration/scale", {}, {"mm_per_px": st.mm_per_px})
+    s.add_recording(hp, {"substrate": "SiOx", "alpha_deg": 0.0})
+    return s
+
+
+def _frames(s, where):
+    with h5py.File(s.path, "r") as f:
+        return sorted(f[where]["frame"][()].tolist())
+
+
+def test_reprocess_two_sessions_resumable_and_idempotent(export, tiny_model, tmp_path, client):
+    a, b = _session(tmp_path, export, "a.h5"), _session(tmp_path, export, "b.h5")
+    jobs, _ = plan([a.path, b.path], tiny_model, "C", 32, FRAMES)
+    assert [len(j.todo) for j in jobs] == [14, 14]
+    seen = []
+    res = reprocess([a.path, b.path], tiny_model, "C", 32, frames=FRAMES, chunk=4, client=client,
+                    progress=lambda d, n: seen.append((d, n)))
+    assert res.stored == 28 and seen[-1] == (28, 28)
+    for s in (a, b):
+        where = res.jobs[0].where
+        assert _frames(s, where) == list(range(*FRAMES))
+        st = s.frame_status(where)
+        assert st.clean and st.complete == set(range(*FRAMES))
+        arrays, attrs = s.read_group(where)
+        assert arrays["ok"].dtype == bool and arrays["ok"].any()
+        assert all(r == "" for r, ok in zip(arrays["reason"], arrays["ok"]) if ok)
+        assert all(r for r, ok in zip(arrays["reason"], arrays["ok"]) if not ok)
+        assert np.isfinite(attrs["delta_V"]) and attrs["resolution"] == 32
+        with h5py.File(s.path, "r") as f:  # every ok frame has its contours and an existing mesh
+            for fr in arrays["frame"][arrays["ok"]]:
+                cg = f[f"{where}_contours/frame_{fr:05d}"]
+                assert (s.path.parent / cg.attrs["mesh"]).exists()
+    # nothing left: a second call stores nothing and changes no row
+    before = a.read_group(res.jobs[0].where)[0]["volume_mm3"]
+    again = reprocess([a.path, b.path], tiny_model, "C", 32, frames=FRAMES, client=client)
+    assert again.stored == 0
+    np.testing.assert_array_equal(a.read_group(res.jobs[0].where)[0]["volume_mm3"], before)
+
+
+def test_partial_frame_is_redone_and_dry_run_counts_it(export, tiny_model, tmp_path, client):
+    s = _session(tmp_path, export)
+    res = reprocess([s.path], tiny_model, "C", 32, frames=FRAMES, client=client, mesh_root=None)
+    where = res.jobs[0].where
+    arrays, _ = s.read_group(where)
+    victim = int(arrays["frame"][arrays["ok"]][0])
+    with h5py.File(s.path, "r+") as f:  # what a kill between row and contours did to format 1 files
+        del f[f"{where}_contours/frame_{victim:05d}"]
+    jobs, _ = plan([s.path], tiny_model, "C", 32, FRAMES)
+    assert jobs[0].todo == [victim] and jobs[0].partial == [victim]
+    est = estimate(jobs, 32, 2)
+    assert est["frames"] == 1 and est["seconds"] > 0 and "earlier frames" in est["source"]
+    assert s.frame_status(where).partial == {victim}  # the dry run changed nothing
+    res2 = reprocess([s.path], tiny_model, "C", 32, frames=FRAMES, client=client, mesh_root=None)
+    assert res2.stored == 1
+    st = s.frame_status(where)
+    assert st.clean and st.complete == set(range(*FRAMES)) and _frames(s, where) == list(range(*FRAMES))
+
+
+def test_killed_worker_loses_nothing(export, tiny_model, tmp_path, client):
+    """SIGKILL a worker while it reconstructs: its frames are redone elsewhere, each stored exactly once."""
+    s = _session(tmp_path, export)
+    stored = []
+    out = {}
+
+    def run():
+        out["res"] = reprocess([s.path], tiny_model, "C", 32, frames=FRAMES, chunk=2, client=client,
+                               mesh_root=None, progress=lambda d, n: stored.append(d))
+
+    t = threading.Thread(target=run)
+    t.start()
+    killed = None
+    deadline = time.time() + 120
+    while killed is None and time.time() < deadline and t.is_alive():
+        busy = [w for w, keys in client.processing().items() if keys]
+        if stored and stored[-1] >= 2 and busy:
+            pid = client.run(os.getpid, workers=[busy[0]])[busy[0]]
+            os.kill(pid, signal.SIGKILL)
+            killed = pid
+        time.sleep(0.05)
+    t.join(timeout=300)
+    assert killed is not None, "no worker was busy to be killed (the run ended too soon)"
+    res = out["res"]
+    where = res.jobs[0].where
+    assert res.stored == len(range(*FRAMES))
+    assert _frames(s, where) == list(range(*FRAMES))  # every frame once, none twice
+    assert s.frame_status(where).clean
+    client.wait_for_workers(2, timeout=60)  # the nanny restarted the killed worker
