@@ -50,6 +50,7 @@ class Job:
     todo: list[int]                 # frame indices to (re)do
     partial: list[int] = field(default_factory=list)   # frames stored incompletely (to be redone)
     mesh_dir: Path | None = None
+    first: int = 0                  # first frame of the requested range
 
     @property
     def where(self) -> str:
@@ -121,7 +122,7 @@ def plan(sessions: list[str | Path], model: str | Path | None = None, variant: s
                 mesh_dir = s.path.with_suffix(".meshes") / r["id"] / run
             elif mesh_root is not None:
                 mesh_dir = Path(mesh_root) / s.path.stem / r["id"] / run
-            jobs.append(Job(s.path, r["id"], header, run, b - a, todo, partial, mesh_dir))
+            jobs.append(Job(s.path, r["id"], header, run, b - a, todo, partial, mesh_dir, a))
     return jobs, m
 
 
@@ -182,8 +183,27 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, resolution: in
     truth = load_truth(header) if evaluate else None
     res = reconstruct_recording(header, model, mm_per_px, resolution, (a, b), mesh_dir, crosstalk, truth=truth,
                                 done=skip, mesh_format=mesh_format)
-    return {"frames": res.frames, "V_GT_mm3": res.measurement.V_GT_mm3 if res.measurement else float("nan"),
-            "pid": os.getpid()}
+    meas = res.measurement.to_dict() if res.measurement else {}
+    return {"frames": res.frames, "V_GT_mm3": meas.get("V_GT_mm3", float("nan")), "measurement": meas,
+            "geometry": crop_geometry(res.crop) if res.crop is not None else {}, "pid": os.getpid()}
+
+
+def crop_geometry(crop) -> dict[str, float]:
+    """Where the model's world (x, z) in mm lies in a camera frame: the run attribute `geometry`.
+
+    frame (col, row) = (axis_col, row0) + [[cos t, sin t], [sin t, -cos t]] @ (x, z) / mm_per_px,
+    t = atan(slope) of the substrate line (x along it, z up from it).
+    """
+    return {"axis_col": float(crop.axis_col), "row0": float(crop.line.row_at(crop.axis_col)),
+            "slope": float(crop.line.slope), "mm_per_px": float(crop.mm_per_px)}
+
+
+def world_to_frame(geometry: dict[str, float], xz_mm: np.ndarray) -> np.ndarray:
+    """(k, 2) world (x, z) mm -> (k, 2) frame (col, row) px with a run's `geometry` attribute."""
+    t = math.atan(geometry["slope"])
+    c, si = math.cos(t), math.sin(t)
+    A = np.array([[c, si], [si, -c]]) / geometry["mm_per_px"]
+    return np.asarray(xz_mm, float) @ A.T + np.array([geometry["axis_col"], geometry["row0"]])
 
 
 # ------------------------------------------------------------------ client side
@@ -202,6 +222,23 @@ def frame_row(fr) -> dict[str, Any]:
     return {"frame": int(fr.index), "t_s": float(fr.t_s), "ok": bool(fr.ok), "reason": str(fr.reason),
             "volume_mm3": float(fr.volume_mm3), "area_mm2": float(fr.area_mm2), "iou": float(fr.iou),
             "true_volume_mm3": float(fr.true_volume_mm3), "queries": int(fr.queries), "seconds": float(fr.seconds)}
+
+
+def _store_measurement(session: Session, rec_id: str, meas: dict[str, Any], mm_per_px: float) -> None:
+    """Write /measurements/<rec_id> from a worker's calibration when `labkit measure` has not."""
+    if not meas:
+        return
+    try:
+        session.read_group(f"measurements/{rec_id}")
+        return
+    except SessionError:
+        pass
+    arrays = {"beta": np.array(meas.get("beta", []), float).reshape(-1, 2),
+              "contact_angles_deg": np.array(meas.get("contact_angles_deg", []), float).reshape(-1, 3)}
+    attrs = {k: v for k, v in meas.items() if k not in ("beta", "contact_angles_deg")}
+    attrs["mm_per_px"] = mm_per_px
+    attrs["source"] = "labkit reprocess (calibration of the reconstruction)"
+    session.write_group(f"measurements/{rec_id}", arrays, attrs)
 
 
 def finish_run(session: Session, where: str, V_GT_mm3: float) -> dict[str, Any]:
@@ -264,6 +301,7 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
     opened = []
     stored = 0
     v_gt: dict[tuple[Path, str], float] = {}
+    measured: set[tuple[Path, str]] = set()
     if progress:
         progress(0, total)
     if total:
@@ -291,9 +329,14 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
                 out = fut.result()
                 s = per_session[j.session]
                 v_gt[(j.session, j.rec_id)] = out["V_GT_mm3"]
+                if (j.session, j.rec_id) not in measured:
+                    measured.add((j.session, j.rec_id))
+                    _store_measurement(s, j.rec_id, out["measurement"], scale_ct[j.session][0])
+                attrs = {**prov, "V_GT_mm3": out["V_GT_mm3"], "geometry": out["geometry"],
+                         "frames_requested": [j.first, j.first + j.frames]}
                 for fr in out["frames"]:
                     s.store_frame(j.where, frame_row(fr), fr.contours if fr.ok else None,
-                                  mesh=fr.mesh_path or None, run_attrs={**prov, "V_GT_mm3": out["V_GT_mm3"]})
+                                  mesh=fr.mesh_path or None, run_attrs=attrs)
                     stored += 1
                     if progress:
                         progress(stored, total)

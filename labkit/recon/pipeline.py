@@ -98,6 +98,7 @@ class SequenceResult:
     delta_V: float = float("nan")
     sigma_V: float = float("nan")
     mean_iou: float = float("nan")
+    crop: Crop | None = None  # the sequence's view-to-frame map (for overlays of contours on frames)
 
     def summary(self) -> dict:
         ok = [f for f in self.frames if f.ok]
@@ -211,7 +212,7 @@ def reconstruct_recording(header: str | Path, model: LoadedModel, mm_per_px: flo
         results.append(fr)
         if on_frame:
             on_frame(fr)
-    result = SequenceResult(results, meas, line, model.sha256, resolution)
+    result = SequenceResult(results, meas, line, model.sha256, resolution, crop=crop)
     finish_metrics(result)
     return result
 

@@ -1,0 +1,346 @@
+"""The campaign report as one self-contained HTML page that works offline.
+
+    write_html([Session("a.h5"), Session("b.h5")], Path("campaign.html"))
+
+What is on the page:
+- per substrate x alpha: delta_V, sigma_V and 3D-IoU (when a ground truth existed), with the
+  number of recordings and whether every run is complete (an incomplete run says so);
+- per recording: the reconstructed volume over time (uL) with the V_GT +- std band, the contact
+  instant and the flagged frames marked with their reasons (hover); beta(t) and the contact
+  angles; a strip of camera frames with the reconstructed in-plane contour drawn over them; an
+  interactive 3D view of the reconstructed surface with a time slider.
+
+Plots are plotly figures. plotly.js (about 4.5 MB) is embedded once, inline
+(`include_plotlyjs=True` on the first figure), and every image is a data: URI, so the page needs
+no network when it is viewed; numpy arrays are written as plotly's base64 typed arrays, which
+keeps the meshes of the 3D view compact.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import html
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..errors import LabkitError, SessionError
+from ..io.session import Session, attrs_dict
+from .report import collect, group
+
+MAX_3D_FRAMES = 12      # meshes in the 3D view's slider (evenly spaced over the reconstructed frames)
+STRIP_FRAMES = 6        # camera frames in the contour strip
+MAX_FACES = 20000       # per mesh in the 3D view (larger meshes are subsampled by faces)
+
+
+def _plotly():
+    try:
+        import plotly.graph_objects as go
+    except ImportError:
+        raise LabkitError("labkit report --html needs plotly: pip install 'labkit[report]'") from None
+    return go
+
+
+def _fmt(v: Any, scale: float = 1.0, digits: int = 2) -> str:
+    try:
+        x = float(v) * scale
+    except (TypeError, ValueError):
+        return "n/a"
+    return f"{x:.{digits}f}" if math.isfinite(x) else "n/a"
+
+
+class _Figures:
+    """Turns figures into HTML divs; the first carries plotly.js inline, the rest reuse it."""
+
+    def __init__(self):
+        self.first = True
+
+    def div(self, fig) -> str:
+        text = fig.to_html(full_html=False, include_plotlyjs=self.first, config={"displaylogo": False}, auto_play=False,
+                           default_width="100%")
+        self.first = False
+        return text
+
+
+# ------------------------------------------------------------------ data of one recording
+def _run_data(s: Session, rid: str, run: str) -> dict[str, Any]:
+    arrays, attrs = s.read_group(f"reconstruction/{rid}/{run}")
+    order = np.argsort(arrays["frame"])
+    arrays = {k: v[order] for k, v in arrays.items() if np.ndim(v) == 1 and len(v) == len(order)}
+    if "reason" not in arrays:  # format 1 runs: reasons live in the contour groups or the summary
+        arrays["reason"] = np.array(["" if ok else "flagged" for ok in arrays["ok"]], dtype=object)
+    try:
+        _, meas = s.read_group(f"measurements/{rid}")
+        m_arrays, _ = s.read_group(f"measurements/{rid}")
+    except SessionError:
+        meas, m_arrays = {}, {}
+    return {"rows": arrays, "attrs": attrs, "meas": meas, "meas_arrays": m_arrays}
+
+
+def _time_of(rec: dict[str, Any], frames: np.ndarray, run_rows: dict[str, np.ndarray]) -> np.ndarray:
+    """Times (s) of frame indices: from the run's rows where known, else from the header's fps."""
+    known = dict(zip(run_rows["frame"].tolist(), run_rows["t_s"].tolist()))
+    fps = float((rec.get("header") or {}).get("fps") or 0)
+    if known and fps:
+        f0, t0 = next(iter(known.items()))
+        return np.array([known.get(int(f), t0 + (int(f) - f0) / fps) for f in frames], float)
+    return np.array([known.get(int(f), np.nan) for f in frames], float)
+
+
+def _volume_figure(go, rec, d):
+    rows, meas, attrs = d["rows"], d["meas"], d["attrs"]
+    ok = rows["ok"].astype(bool)
+    t_ms = rows["t_s"] * 1e3
+    fig = go.Figure()
+    V = float(meas.get("V_GT_mm3", attrs.get("V_GT_mm3", float("nan"))) or float("nan"))
+    Vs = float(meas.get("V_GT_std_mm3", float("nan")) or float("nan"))
+    if math.isfinite(V) and len(t_ms):
+        lo, hi = float(np.nanmin(t_ms)), float(np.nanmax(t_ms))
+        if math.isfinite(Vs):
+            fig.add_trace(go.Scatter(x=[lo, hi, hi, lo], y=[V - Vs, V - Vs, V + Vs, V + Vs], fill="toself", mode="lines",
+                                     fillcolor="rgba(120,120,120,0.25)", line={"width": 0}, hoverinfo="skip",
+                                     name="V_GT +- std"))
+        fig.add_trace(go.Scatter(x=[lo, hi], y=[V, V], mode="lines", line={"color": "grey", "dash": "dash"},
+                                 name=f"V_GT = {V:.3f} uL"))
+    fig.add_trace(go.Scatter(x=t_ms[ok], y=rows["volume_mm3"][ok], mode="lines+markers", marker={"size": 4},
+                             name="reconstructed V_R", hovertemplate="t = %{x:.3f} ms<br>V = %{y:.4f} uL"))
+    if "true_volume_mm3" in rows and np.isfinite(rows["true_volume_mm3"]).any():
+        fig.add_trace(go.Scatter(x=t_ms, y=rows["true_volume_mm3"], mode="lines", line={"color": "black", "width": 1},
+                                 name="true volume (simulation)"))
+    if (~ok).any():
+        base = float(np.nanmin(rows["volume_mm3"][ok])) * 0.97 if ok.any() else (V if math.isfinite(V) else 0.0)
+        fig.add_trace(go.Scatter(x=t_ms[~ok], y=np.full(int((~ok).sum()), base), mode="markers",
+                                 marker={"symbol": "x", "color": "crimson", "size": 7}, name="flagged frame",
+                                 text=[f"frame {f}: {r}" for f, r in zip(rows["frame"][~ok], rows["reason"][~ok])],
+                                 hovertemplate="%{text}<extra></extra>"))
+    cf = meas.get("contact_frame")
+    if cf is not None and int(cf) >= 0:
+        tc = _time_of(rec, np.array([int(cf)]), rows)[0] * 1e3
+        if math.isfinite(tc):
+            fig.add_vline(x=tc, line={"color": "teal", "dash": "dot"}, annotation_text="contact")
+    fig.update_layout(title="volume over time", xaxis_title="t (ms)", yaxis_title="volume (uL)", height=360,
+                      margin={"l": 60, "r": 20, "t": 40, "b": 40}, legend={"font": {"size": 10}})
+    return fig
+
+
+def _beta_figure(go, rec, d):
+    from plotly.subplots import make_subplots
+
+    beta = np.asarray(d["meas_arrays"].get("beta", np.zeros((0, 2))), float).reshape(-1, 2)
+    ang = np.asarray(d["meas_arrays"].get("contact_angles_deg", np.zeros((0, 3))), float).reshape(-1, 3)
+    if not len(beta) and not len(ang):
+        return None
+    fig = make_subplots(rows=1, cols=2, subplot_titles=("spreading ratio beta", "contact angles"))
+    if len(beta):
+        fig.add_trace(go.Scatter(x=_time_of(rec, beta[:, 0], d["rows"]) * 1e3, y=beta[:, 1], mode="lines+markers",
+                                 marker={"size": 3}, name="beta = D / D0"), 1, 1)
+    if len(ang):
+        t = _time_of(rec, ang[:, 0], d["rows"]) * 1e3
+        fig.add_trace(go.Scatter(x=t, y=ang[:, 1], mode="lines+markers", marker={"size": 3}, name="left"), 1, 2)
+        fig.add_trace(go.Scatter(x=t, y=ang[:, 2], mode="lines+markers", marker={"size": 3}, name="right"), 1, 2)
+    fig.update_xaxes(title_text="t (ms)")
+    fig.update_yaxes(title_text="beta (1)", row=1, col=1)
+    fig.update_yaxes(title_text="angle (deg)", row=1, col=2)
+    fig.update_layout(height=320, margin={"l": 60, "r": 20, "t": 40, "b": 40})
+    return fig
+
+
+def _pick(indices: np.ndarray, count: int) -> np.ndarray:
+    if len(indices) <= count:
+        return indices
+    return indices[np.unique(np.linspace(0, len(indices) - 1, count).round().astype(int))]
+
+
+def _png_data_uri(img: np.ndarray) -> str:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise LabkitError("cannot encode a frame as PNG")
+    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode()
+
+
+def _strip(s: Session, rec: dict, rid: str, run: str, d) -> str:
+    """Camera frames with the in-plane contour drawn over them, as <figure> elements."""
+    import cv2
+
+    from ..io import photron
+    from .reprocess import world_to_frame
+
+    geom = d["attrs"].get("geometry")
+    rows = d["rows"]
+    ok_idx = np.flatnonzero(rows["ok"].astype(bool))
+    if not len(ok_idx):
+        return "<p>No reconstructed frame to show.</p>"
+    if not geom:
+        return "<p>This run stored no crop geometry (written before format 2); run 'labkit reprocess' for overlays.</p>"
+    try:
+        export = photron.open(s.export_path(rec))
+    except LabkitError as exc:
+        return f"<p>Camera frames unavailable: {html.escape(str(exc))}</p>"
+    out = []
+    for k in _pick(ok_idx, STRIP_FRAMES):
+        fr = int(rows["frame"][k])
+        frame = np.asarray(export[fr], np.float32)
+        if frame.ndim == 2:
+            frame = np.repeat(frame[..., None], 3, -1)
+        top = float(np.percentile(frame, 99.5)) or 1.0
+        img = (frame / top * 255).clip(0, 255).astype(np.uint8)
+        try:
+            c, _ = s.read_group(f"reconstruction/{rid}/{run}_contours/frame_{fr:05d}")
+        except SessionError:
+            continue
+        seg = np.asarray(c.get("in_plane_xz", np.zeros((0, 2))), float).reshape(-1, 2, 2)
+        if len(seg):
+            px = world_to_frame(geom, seg.reshape(-1, 2)).reshape(-1, 2, 2)
+            sub = 8  # sub-pixel drawing (cv2 shift bits 3)
+            lines = [np.round(p * sub).astype(np.int32) for p in px]
+            cv2.polylines(img, lines, False, (255, 210, 0), 1, cv2.LINE_AA, shift=3)
+        out.append(f'<figure><img alt="frame {fr}" src="{_png_data_uri(img)}"><figcaption>frame {fr}, '
+                   f't = {rows["t_s"][k] * 1e3:.3f} ms</figcaption></figure>')
+    return '<div class="strip">' + "".join(out) + "</div>"
+
+
+def _mesh_arrays(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    import trimesh
+
+    try:
+        m = trimesh.load(path, force="mesh", process=False)
+    except Exception:  # an unreadable or missing mesh file: that frame is left out of the 3D view
+        return None
+    faces = np.asarray(m.faces)
+    if not len(faces):
+        return None
+    if len(faces) > MAX_FACES:
+        faces = faces[:: math.ceil(len(faces) / MAX_FACES)]
+    return np.asarray(m.vertices, np.float32), faces.astype(np.int32)
+
+
+def _surface_figure(go, s: Session, rid: str, run: str, d):
+    """Mesh3d of the reconstructed surface; a slider steps through time (plotly animation frames)."""
+    rows = d["rows"]
+    ok_idx = np.flatnonzero(rows["ok"].astype(bool))
+    meshes = []
+    with s.read() as f:
+        cg = f.get(f"reconstruction/{rid}/{run}_contours")
+        for k in ok_idx:
+            fr = int(rows["frame"][k])
+            g = cg.get(f"frame_{fr:05d}") if cg is not None else None
+            mesh = attrs_dict(g).get("mesh", "") if g is not None else ""
+            if mesh:
+                meshes.append((k, s.resolve(mesh)))
+    meshes = [meshes[i] for i in _pick(np.arange(len(meshes)), MAX_3D_FRAMES)] if meshes else []
+    data = [(k, arr) for k, p in meshes if (arr := _mesh_arrays(p)) is not None]
+    if not data:
+        return None
+    allv = np.concatenate([v for _, (v, _) in data])
+    lo, hi = allv.min(0), allv.max(0)
+
+    def trace(v, fa):
+        return go.Mesh3d(x=v[:, 0], y=v[:, 1], z=v[:, 2], i=fa[:, 0], j=fa[:, 1], k=fa[:, 2], color="#4a90d9",
+                         opacity=1.0, flatshading=False, lighting={"ambient": 0.45, "diffuse": 0.8, "specular": 0.3},
+                         name="surface")
+
+    names = [f"{rows['t_s'][k] * 1e3:.3f} ms" for k, _ in data]
+    frames = [go.Frame(data=[trace(v, fa)], name=n) for (k, (v, fa)), n in zip(data, names)]
+    steps = [{"method": "animate", "label": n,
+              "args": [[n], {"mode": "immediate", "frame": {"duration": 0, "redraw": True}, "transition": {"duration": 0}}]}
+             for n in names]
+    fig = go.Figure(data=[trace(*data[0][1])], frames=frames)
+    fig.update_layout(
+        title="reconstructed surface (mm; x right, y away from the camera, z up)", height=520,
+        margin={"l": 0, "r": 0, "t": 40, "b": 0},
+        scene={"xaxis": {"range": [float(lo[0]), float(hi[0])], "title": "x (mm)"},
+               "yaxis": {"range": [float(lo[1]), float(hi[1])], "title": "y (mm)"},
+               "zaxis": {"range": [0.0, float(hi[2])], "title": "z (mm)"}, "aspectmode": "data"},
+        sliders=[{"active": 0, "currentvalue": {"prefix": "t after trigger: "}, "steps": steps, "pad": {"t": 10}}])
+    return fig
+
+
+# ------------------------------------------------------------------ the page
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:1.5em auto;max-width:1200px;color:#222}
+h1{font-size:1.5em} h2{font-size:1.2em;margin-top:2em;border-bottom:1px solid #ccc} h3{font-size:1.05em}
+table{border-collapse:collapse;margin:0.5em 0} td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
+th{background:#f3f3f3} td.l,th.l{text-align:left} .bad{color:#b00;font-weight:bold} .good{color:#070}
+.strip{display:flex;flex-wrap:wrap;gap:8px} .strip figure{margin:0} .strip img{height:180px;image-rendering:pixelated}
+figcaption{font-size:0.8em;color:#555} .meta{color:#555;font-size:0.9em}
+"""
+
+
+def _status(r: dict) -> str:
+    if r.get("complete"):
+        return '<span class="good">complete</span>'
+    bits = [f"{r['frames_stored']} of {r['frames_expected']} frames stored"]
+    if r.get("partial_frames"):
+        bits.append(f"{len(r['partial_frames'])} partial")
+    return f'<span class="bad">incomplete: {", ".join(bits)}</span>'
+
+
+def _group_table(groups: list[dict]) -> str:
+    head = ("<tr><th class=l>model</th><th class=l>substrate</th><th>alpha (deg)</th><th>recordings</th>"
+            "<th>delta_V (%)</th><th>sigma_V (%)</th><th>3D-IoU</th><th class=l>status</th></tr>")
+    body = []
+    for g in groups:
+        st = ('<span class="good">complete</span>' if g["complete"]
+              else f'<span class="bad">{g["incomplete_recordings"]} incomplete</span>')
+        body.append(f"<tr><td class=l>{html.escape(str(g['variant']))}</td><td class=l>{html.escape(str(g['substrate']))}"
+                    f"</td><td>{_fmt(g['alpha_deg'], 1, 0)}</td><td>{g['recordings']}</td>"
+                    f"<td>{_fmt(g['delta_V'], 100)}</td><td>{_fmt(g['sigma_V'], 100)}</td>"
+                    f"<td>{_fmt(g['mean_iou'], 1, 4)}</td><td class=l>{st}</td></tr>")
+    return "<table>" + head + "".join(body) + "</table>"
+
+
+def write_html(sessions: list[Session] | Session, out: str | Path, run: str | None = None) -> Path:
+    """Write the campaign page for `sessions` to `out` (one file); returns its path."""
+    go = _plotly()
+    sessions = [sessions] if isinstance(sessions, Session) else list(sessions)
+    rows = [r for s in sessions for r in collect(s, run)]
+    if not rows:
+        names = ", ".join(str(s.path) for s in sessions)
+        raise SessionError(f"{names}: no reconstruction runs with sequence metrics; run 'labkit reprocess' "
+                           "or 'labkit reconstruct'")
+    groups = group(rows)
+    figs = _Figures()
+    parts = [f"<h1>Campaign report</h1><p class=meta>{len(sessions)} session(s), {len(rows)} reconstruction run(s); "
+             f"written {_dt.datetime.now().astimezone().isoformat(timespec='seconds')} by labkit {__version__}. "
+             "delta_V = |V_GT - mean V| / V_GT, sigma_V = std(V) / V_GT over the reconstructed frames.</p>",
+             "<h2>Per substrate and orientation</h2>", _group_table(groups)]
+    by_path = {str(s.path): s for s in sessions}
+    for r in rows:
+        s = by_path[r["session"]]
+        rec = s.recording(r["recording"])
+        d = _run_data(s, r["recording"], r["run"])
+        parts.append(f"<h2>{html.escape(s.path.name)} / {r['recording']} ({html.escape(str(r['substrate']) or 'substrate ?')}, "
+                     f"alpha {_fmt(r['alpha_deg'], 1, 0)} deg)</h2>"
+                     f"<p class=meta>run {html.escape(r['run'])}; {_status(r)}; {r['frames_ok']} frames reconstructed; "
+                     f"delta_V {_fmt(r['delta_V'], 100)} %, sigma_V {_fmt(r['sigma_V'], 100)} %, "
+                     f"3D-IoU {_fmt(r['mean_iou'], 1, 4)}; export {html.escape(rec.get('header_path', ''))}</p>")
+        parts.append(figs.div(_volume_figure(go, rec, d)))
+        flagged = [(int(f), str(x)) for f, x, ok in zip(d["rows"]["frame"], d["rows"]["reason"], d["rows"]["ok"]) if not ok]
+        if flagged:
+            reasons: dict[str, list[int]] = {}
+            for f, x in flagged:
+                reasons.setdefault(x, []).append(f)
+            parts.append("<p class=meta>flagged: " + "; ".join(
+                f"{html.escape(x)} ({len(v)} frames: {v[0]}-{v[-1]})" for x, v in reasons.items()) + "</p>")
+        bf = _beta_figure(go, rec, d)
+        parts.append(figs.div(bf) if bf is not None else "<p>No beta(t) or contact angles measured.</p>")
+        parts.append("<h3>in-plane contour over the camera frames</h3>" + _strip(s, rec, r["recording"], r["run"], d))
+        sf = _surface_figure(go, s, r["recording"], r["run"], d)
+        parts.append('<div class="surface3d">' + figs.div(sf) + "</div>" if sf is not None else
+                     "<p>No meshes stored for this run (reprocess with meshes for the 3D view).</p>")
+    page = ("<!DOCTYPE html><html lang=en><head><meta charset=utf-8><title>labkit campaign report</title>"
+            f"<style>{_CSS}</style></head><body>" + "\n".join(parts) + "</body></html>")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.part")
+    tmp.write_text(page, encoding="utf-8")
+    import os
+
+    os.replace(tmp, out)
+    return out
