@@ -4,65 +4,70 @@
 little-endian uint16; 12-bit packs two values in three bytes MSB-first
 (`p0 = b0<<4 | b1>>4`, `p1 = (b1&15)<<8 | b2`) and 10-bit four values in five bytes, MSB-first.
 
-The 10/12-bit kernels are numba-compiled and parallel: a pure-numpy unpack measured 0.10 GB/s on
-this project's 2-core machine against 3.1 GB/s for the compiled loop, and pyMRAW (the reference
-reader) also needs the compiled loop to reach 1.36 GB/s.
+Two decoders give the same values: numpy (big-endian 16-bit windows over the packed bytes, one
+shift/mask per value: no compiler, nothing to load) and numba-compiled parallel loops
+(`_mraw_kernels`, 2-3x numpy's throughput, but about 0.5-1 s to load in a fresh process). A
+process decodes with numpy until it has decoded COMPILED_AFTER_BYTES in all, or a single call
+asks for at least that much, then loads the compiled kernels and keeps them: a first frame or a
+one-off whole-file read in a new process (a worker, `labkit inspect`) pays no start-up, a
+long-running reader gets the compiled speed. `use_compiled(True/False)` forces either.
 """
 
 from __future__ import annotations
 
-import numba as nb
+import sys
+
 import numpy as np
 
 from ..errors import PhotronFormatError
 
+#: packed bytes a process decodes with numpy before it loads the compiled kernels: about the
+#: data numpy decodes in the time the kernels take to load (0.5-1 s), so neither choice loses much
+COMPILED_AFTER_BYTES = 512 * 2**20
 
-@nb.njit(parallel=True, cache=True, nogil=True)
-def _unpack12(src, out):
-    for i in nb.prange(src.shape[0] // 3):
-        b0 = np.uint16(src[3 * i])
-        b1 = np.uint16(src[3 * i + 1])
-        b2 = np.uint16(src[3 * i + 2])
-        out[2 * i] = (b0 << 4) | (b1 >> 4)
-        out[2 * i + 1] = ((b1 & 15) << 8) | b2
+_state = {"decoded": 0, "force": None}
 
 
-@nb.njit(parallel=True, cache=True, nogil=True)
-def _pack12(src, out):
-    for i in nb.prange(src.shape[0] // 2):
-        p0 = src[2 * i]
-        p1 = src[2 * i + 1]
-        out[3 * i] = np.uint8((p0 >> 4) & 255)
-        out[3 * i + 1] = np.uint8(((p0 & 15) << 4) | ((p1 >> 8) & 15))
-        out[3 * i + 2] = np.uint8(p1 & 255)
+def use_compiled(flag: bool | None) -> None:
+    """Force the compiled kernels on (True) or off (False); None: decide by volume (the default)."""
+    _state["force"] = flag
 
 
-@nb.njit(parallel=True, cache=True, nogil=True)
-def _unpack10(src, out):
-    for i in nb.prange(src.shape[0] // 5):
-        b0 = np.uint16(src[5 * i])
-        b1 = np.uint16(src[5 * i + 1])
-        b2 = np.uint16(src[5 * i + 2])
-        b3 = np.uint16(src[5 * i + 3])
-        b4 = np.uint16(src[5 * i + 4])
-        out[4 * i] = (b0 << 2) | (b1 >> 6)
-        out[4 * i + 1] = ((b1 & 63) << 4) | (b2 >> 4)
-        out[4 * i + 2] = ((b2 & 15) << 6) | (b3 >> 2)
-        out[4 * i + 3] = ((b3 & 3) << 8) | b4
+def _kernels(nbytes: int):
+    """The compiled kernel module if it should be used for a decode of `nbytes`, else None."""
+    force = _state["force"]
+    if force is False:
+        return None
+    mod = sys.modules.get("labkit.io._mraw_kernels")
+    if mod is None and (force or _state["decoded"] + nbytes >= COMPILED_AFTER_BYTES):
+        from . import _mraw_kernels as mod
+    return mod
 
 
-@nb.njit(parallel=True, cache=True, nogil=True)
-def _pack10(src, out):
-    for i in nb.prange(src.shape[0] // 4):
-        p0 = src[4 * i]
-        p1 = src[4 * i + 1]
-        p2 = src[4 * i + 2]
-        p3 = src[4 * i + 3]
-        out[5 * i] = np.uint8((p0 >> 2) & 255)
-        out[5 * i + 1] = np.uint8(((p0 & 3) << 6) | ((p1 >> 4) & 63))
-        out[5 * i + 2] = np.uint8(((p1 & 15) << 4) | ((p2 >> 6) & 15))
-        out[5 * i + 3] = np.uint8(((p2 & 63) << 2) | ((p3 >> 8) & 3))
-        out[5 * i + 4] = np.uint8(p3 & 255)
+def _windows(raw: np.ndarray, group: int, count: int, offset: int) -> np.ndarray:
+    """Big-endian uint16 at byte `offset` of each `group`-byte group (a strided view, no copy)."""
+    return np.ndarray((count,), dtype=">u2", buffer=raw, offset=offset, strides=(group,))
+
+
+def _unpack12_numpy(raw: np.ndarray, out: np.ndarray) -> None:
+    g = raw.size // 3
+    if not g:
+        return
+    o = out.reshape(g, 2)
+    np.right_shift(_windows(raw, 3, g, 0), 4, out=o[:, 0], casting="unsafe")           # b0<<4 | b1>>4
+    np.bitwise_and(_windows(raw, 3, g, 1), 0x0FFF, out=o[:, 1], casting="unsafe")      # (b1&15)<<8 | b2
+
+
+def _unpack10_numpy(raw: np.ndarray, out: np.ndarray) -> None:
+    g = raw.size // 5
+    if not g:
+        return
+    o = out.reshape(g, 4)
+    np.right_shift(_windows(raw, 5, g, 0), 6, out=o[:, 0], casting="unsafe")           # b0<<2 | b1>>6
+    for k, shift in ((1, 4), (2, 2)):                                                    # straddle b1/b2, b2/b3
+        np.right_shift(_windows(raw, 5, g, k), shift, out=o[:, k], casting="unsafe")
+        o[:, k] &= 0x03FF
+    np.bitwise_and(_windows(raw, 5, g, 3), 0x03FF, out=o[:, 3], casting="unsafe")      # (b3&3)<<8 | b4
 
 
 _GROUP = {8: (1, 1), 10: (5, 4), 12: (3, 2), 16: (2, 1)}  # bits -> (bytes, values) per group
@@ -98,10 +103,14 @@ def unpack(raw: np.ndarray, bits: int, out: np.ndarray | None = None) -> np.ndar
         out[...] = raw
     elif bits == 16:
         out[...] = raw.view("<u2")
-    elif bits == 12:
-        _unpack12(raw, out)
     else:
-        _unpack10(raw, out)
+        raw = np.ascontiguousarray(raw)
+        k = _kernels(raw.size)
+        if k is not None:
+            (k._unpack12 if bits == 12 else k._unpack10)(raw, out)
+        else:
+            (_unpack12_numpy if bits == 12 else _unpack10_numpy)(raw, out)
+        _state["decoded"] += raw.size
     return out
 
 
@@ -124,5 +133,7 @@ def pack(values: np.ndarray, bits: int) -> np.ndarray:
         return flat.astype("<u2").view(np.uint8)
     flat = flat.astype(np.uint16, copy=False)
     out = np.empty(flat.size // nvals * nbytes, dtype=np.uint8)
-    (_pack12 if bits == 12 else _pack10)(flat, out)
+    from . import _mraw_kernels as k  # writing: the simulated camera and tests, not a cold-start path
+
+    (k._pack12 if bits == 12 else k._pack10)(flat, out)
     return out

@@ -25,21 +25,22 @@ import sys
 from pathlib import Path
 from typing import Iterator
 
-import cv2
 import numpy as np
 
 from ..errors import PhotronFormatError
 from . import mraw_codec
 from .cih import PhotronHeader, read_header
 
-#: CFA phases (colour of the top-left 2x2 block, row-major) -> OpenCV demosaic code giving RGB.
+#: CFA phases (colour of the top-left 2x2 block, row-major) -> name of the OpenCV demosaic code
+#: giving RGB (a name: cv2 is imported only when a frame is demosaiced or an image read, which
+#: keeps a mono reader's start-up short).
 #: OpenCV names Bayer codes after the second row's pattern, hence the apparent swap; the mapping is
 #: pinned by tests/test_photron.py::test_demosaic_phases.
 CFA_CODES = {
-    "RGGB": cv2.COLOR_BayerBG2RGB,
-    "BGGR": cv2.COLOR_BayerRG2RGB,
-    "GRBG": cv2.COLOR_BayerGB2RGB,
-    "GBRG": cv2.COLOR_BayerGR2RGB,
+    "RGGB": "COLOR_BayerBG2RGB",
+    "BGGR": "COLOR_BayerRG2RGB",
+    "GRBG": "COLOR_BayerGB2RGB",
+    "GBRG": "COLOR_BayerGR2RGB",
 }
 
 # 8 MiB of decoded frames per block: measured fastest on this 2-core machine (cache-sized blocks,
@@ -159,9 +160,12 @@ class Recording(abc.ABC):
     def _demosaic(self, planes: np.ndarray) -> np.ndarray:
         if not self.cfa:
             return planes
+        import cv2
+
         out = np.empty(planes.shape + (3,), np.uint16)
+        code = getattr(cv2, CFA_CODES[self.cfa])
         for k, plane in enumerate(planes):
-            cv2.cvtColor(plane, CFA_CODES[self.cfa], dst=out[k])
+            cv2.cvtColor(plane, code, dst=out[k])
         return out
 
 
@@ -250,6 +254,8 @@ class SequenceRecording(Recording):
         return [self.header_path, *self.frame_paths]
 
     def _read(self, a: int, b: int, out: np.ndarray | None = None) -> np.ndarray:
+        import cv2
+
         out = np.empty((b - a,) + self.frame_shape, np.uint16)
         for k, p in enumerate(self.frame_paths[a:b]):
             img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)

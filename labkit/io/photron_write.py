@@ -13,7 +13,6 @@ import os
 from pathlib import Path
 from typing import Iterable
 
-import cv2
 import numpy as np
 
 from ..errors import PhotronFormatError
@@ -176,6 +175,8 @@ def write_sequence(path, frames: np.ndarray, *, fps: float, fmt: str = "tiff", b
     `frames` is (N, H, W) or (N, H, W, 3) RGB; `bit_depth` is 8 or 16 per channel (PNG/TIFF hold
     16-bit, BMP only 8-bit).
     """
+    import cv2  # here, not at module import: readers of .mraw exports never need it
+
     fmt = fmt.lower()
     ext = {"tiff": ".tif", "tif": ".tif", "png": ".png", "bmp": ".bmp"}.get(fmt)
     if ext is None:
