@@ -11,7 +11,7 @@ import sys
 import click
 
 from . import __version__
-from .commands import calibrate, demo, inspect, measure, reconstruct, report, rig, session, synth, train
+from .commands import calibrate, demo, inspect, measure, reconstruct, report, reprocess, rig, session, synth, train
 from .commands._common import console, err_console, print_json, progress_bar
 from .errors import LabkitError
 
@@ -33,6 +33,7 @@ cli.add_command(measure.measure_cmd)
 cli.add_command(reconstruct.reconstruct_cmd)
 cli.add_command(demo.demo_cmd)
 cli.add_command(report.report_cmd)
+cli.add_command(reprocess.reprocess_cmd)
 cli.add_command(rig.rig)
 cli.add_command(rig.run_cmd)
 

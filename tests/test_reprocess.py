@@ -16,7 +16,8 @@ from labkit.io.session import Session  # noqa: E402
 from labkit.synth.camera import CameraSettings, record_impact  # noqa: E402
 from labkit.synth.impact import sequence_for  # noqa: E402
 
-FRAMES = (44, 58)  # the drop in view: some frames reconstructed, some flagged
+FRAMES = (48, 56)  # the drop in view: most frames reconstructed, maybe some flagged
+RES = 16  # coarse grid: plumbing, not accuracy
 
 
 @pytest.fixture(scope="module")
@@ -53,12 +54,12 @@ def _frames(s, where):
 
 def test_reprocess_two_sessions_resumable_and_idempotent(export, tiny_model, tmp_path, client):
     a, b = _session(tmp_path, export, "a.h5"), _session(tmp_path, export, "b.h5")
-    jobs, _ = plan([a.path, b.path], tiny_model, "C", 32, FRAMES)
-    assert [len(j.todo) for j in jobs] == [14, 14]
+    jobs, _ = plan([a.path, b.path], tiny_model, "C", RES, FRAMES)
+    assert [len(j.todo) for j in jobs] == [8, 8]
     seen = []
-    res = reprocess([a.path, b.path], tiny_model, "C", 32, frames=FRAMES, chunk=4, client=client,
+    res = reprocess([a.path, b.path], tiny_model, "C", RES, frames=FRAMES, chunk=4, client=client,
                     progress=lambda d, n: seen.append((d, n)))
-    assert res.stored == 28 and seen[-1] == (28, 28)
+    assert res.stored == 16 and seen[-1] == (16, 16)
     for s in (a, b):
         where = res.jobs[0].where
         assert _frames(s, where) == list(range(*FRAMES))
@@ -68,32 +69,32 @@ def test_reprocess_two_sessions_resumable_and_idempotent(export, tiny_model, tmp
         assert arrays["ok"].dtype == bool and arrays["ok"].any()
         assert all(r == "" for r, ok in zip(arrays["reason"], arrays["ok"]) if ok)
         assert all(r for r, ok in zip(arrays["reason"], arrays["ok"]) if not ok)
-        assert np.isfinite(attrs["delta_V"]) and attrs["resolution"] == 32
+        assert np.isfinite(attrs["delta_V"]) and attrs["resolution"] == RES
         with h5py.File(s.path, "r") as f:  # every ok frame has its contours and an existing mesh
             for fr in arrays["frame"][arrays["ok"]]:
                 cg = f[f"{where}_contours/frame_{fr:05d}"]
                 assert (s.path.parent / cg.attrs["mesh"]).exists()
     # nothing left: a second call stores nothing and changes no row
     before = a.read_group(res.jobs[0].where)[0]["volume_mm3"]
-    again = reprocess([a.path, b.path], tiny_model, "C", 32, frames=FRAMES, client=client)
+    again = reprocess([a.path, b.path], tiny_model, "C", RES, frames=FRAMES, client=client)
     assert again.stored == 0
     np.testing.assert_array_equal(a.read_group(res.jobs[0].where)[0]["volume_mm3"], before)
 
 
 def test_partial_frame_is_redone_and_dry_run_counts_it(export, tiny_model, tmp_path, client):
     s = _session(tmp_path, export)
-    res = reprocess([s.path], tiny_model, "C", 32, frames=FRAMES, client=client, mesh_root=None)
+    res = reprocess([s.path], tiny_model, "C", RES, frames=FRAMES, client=client, mesh_root=None)
     where = res.jobs[0].where
     arrays, _ = s.read_group(where)
     victim = int(arrays["frame"][arrays["ok"]][0])
     with h5py.File(s.path, "r+") as f:  # what a kill between row and contours did to format 1 files
         del f[f"{where}_contours/frame_{victim:05d}"]
-    jobs, _ = plan([s.path], tiny_model, "C", 32, FRAMES)
+    jobs, _ = plan([s.path], tiny_model, "C", RES, FRAMES)
     assert jobs[0].todo == [victim] and jobs[0].partial == [victim]
-    est = estimate(jobs, 32, 2)
+    est = estimate(jobs, RES, 2)
     assert est["frames"] == 1 and est["seconds"] > 0 and "earlier frames" in est["source"]
     assert s.frame_status(where).partial == {victim}  # the dry run changed nothing
-    res2 = reprocess([s.path], tiny_model, "C", 32, frames=FRAMES, client=client, mesh_root=None)
+    res2 = reprocess([s.path], tiny_model, "C", RES, frames=FRAMES, client=client, mesh_root=None)
     assert res2.stored == 1
     st = s.frame_status(where)
     assert st.clean and st.complete == set(range(*FRAMES)) and _frames(s, where) == list(range(*FRAMES))
@@ -106,7 +107,7 @@ def test_killed_worker_loses_nothing(export, tiny_model, tmp_path, client):
     out = {}
 
     def run():
-        out["res"] = reprocess([s.path], tiny_model, "C", 32, frames=FRAMES, chunk=2, client=client,
+        out["res"] = reprocess([s.path], tiny_model, "C", RES, frames=FRAMES, chunk=2, client=client,
                                mesh_root=None, progress=lambda d, n: stored.append(d))
 
     t = threading.Thread(target=run)

@@ -1,7 +1,8 @@
 """Reconstruct a session's recordings frame by frame and store rows, contours and metrics in it.
 
-    /reconstruction/<rec_id>/<run>            per frame (appended, resumable): frame, t_s, ok, volume_mm3,
-                                              area_mm2, iou, true_volume_mm3, queries, seconds; attrs:
+    /reconstruction/<rec_id>/<run>            per frame (one atomic store per frame, resumable): frame, t_s,
+                                              ok (bool), reason, volume_mm3, area_mm2, iou,
+                                              true_volume_mm3, queries, seconds; attrs: geometry, frames_requested,
                                               provenance and the sequence metrics (delta_V, sigma_V,
                                               mean_iou, V_GT_mm3, summary as JSON)
     /reconstruction/<rec_id>/<run>_contours/frame_NNNNN   the frame's in-plane and out-of-plane sections
@@ -11,13 +12,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Callable
 
-from ..errors import SessionError
+from .. import jsonutil
 from ..io import photron
-from ..io.session import Session
+from ..io.session import Session, attrs_dict
 from .session_ops import crosstalk_of, scale_of
 
 
@@ -41,6 +41,7 @@ def reconstruct(session: Session, rec_ids: list[str], model_name=None, variant: 
     out_dir/<rec_id>/ (none written without it); `on_frame(rec_id, FrameResult)` after each frame.
     Returns {rec_id: summary} (the summary covers every frame of the run, this call's and earlier).
     """
+    from ..campaign.reprocess import crop_geometry, frame_row
     from ..recon.infer import load_model
     from ..recon.pipeline import FrameResult, finish_metrics, provenance, reconstruct_recording
     from ..synth.camera import load_truth
@@ -52,23 +53,17 @@ def reconstruct(session: Session, rec_ids: list[str], model_name=None, variant: 
     for rid in rec_ids:
         header = session.export_path(session.recording(rid))
         where = f"reconstruction/{rid}/{run}"
-        done: set[int] = set()
-        try:
-            arrays, _ = session.read_group(where)
-            done = set(int(i) for i in arrays.get("frame", []))
-        except SessionError:
-            pass
+        # complete frames are skipped; partial ones (a format 1 file killed between row and
+        # contours) and duplicates are dropped first, so that they are redone
+        session.repair_run(where)
+        done = session.frame_status(where).complete
         truth = load_truth(header) if evaluate else None
         mesh_dir = Path(out_dir) / rid if out_dir else None
 
         def store(fr, rid=rid, where=where):
-            row = {"frame": fr.index, "t_s": fr.t_s, "ok": int(fr.ok), "volume_mm3": fr.volume_mm3,
-                   "area_mm2": fr.area_mm2, "iou": fr.iou, "true_volume_mm3": fr.true_volume_mm3,
-                   "queries": fr.queries, "seconds": fr.seconds}
-            session.append_rows(where, row, provenance(model, resolution))
-            if fr.ok:
-                session.write_group(f"{where}_contours/frame_{fr.index:05d}",
-                                    {k: v for k, v in fr.contours.items()}, {"mesh": fr.mesh_path, "reason": fr.reason})
+            # one transaction: the row, the contours and the mesh reference land together or not at all
+            session.store_frame(where, frame_row(fr), fr.contours if fr.ok else None, mesh=fr.mesh_path or None,
+                                run_attrs=provenance(model, resolution))
             if on_frame:
                 on_frame(rid, fr)
 
@@ -91,6 +86,14 @@ def reconstruct(session: Session, rec_ids: list[str], model_name=None, variant: 
             g = f[where]
             for k in ("delta_V", "sigma_V", "mean_iou", "V_GT_mm3"):
                 g.attrs[k] = summary[k]
-            g.attrs["summary"] = json.dumps(summary, default=str)
+            g.attrs["summary"] = jsonutil.dumps(summary)
+            if res.crop is not None:  # where the contours lie in the camera frames (report overlays)
+                g.attrs["geometry"] = "json:" + jsonutil.dumps(crop_geometry(res.crop))
+            n = len(photron.open(header))
+            a, b = frames or (0, n)
+            before = attrs_dict(g).get("frames_requested")
+            if before:  # the span of every call so far: a gap between two calls' ranges is incomplete
+                a, b = min(a, int(before[0])), max(b, int(before[1]))
+            g.attrs["frames_requested"] = "json:" + jsonutil.dumps([a, min(b, n)])
         summaries[rid] = summary
     return summaries

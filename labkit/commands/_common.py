@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
-
 import click
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from .. import jsonutil
 
 console = Console()
 err_console = Console(stderr=True)
@@ -19,5 +19,5 @@ def progress_bar() -> Progress:
 
 
 def print_json(obj) -> None:
-    """Print `obj` as indented JSON on stdout (values JSON does not know as their str())."""
-    click.echo(json.dumps(obj, indent=2, default=str))
+    """Print `obj` as indented, strict JSON on stdout (NaN/inf as null, numpy as numbers; see labkit.jsonutil)."""
+    click.echo(jsonutil.dumps(obj, indent=2))

@@ -1,4 +1,4 @@
-"""`labkit report`: delta_V, sigma_V and 3D-IoU per substrate and orientation of a session."""
+"""`labkit report`: delta_V, sigma_V and 3D-IoU per substrate and orientation of sessions (CSV, PNG, HTML)."""
 
 from __future__ import annotations
 
@@ -11,22 +11,34 @@ from ._common import console
 
 
 @click.command("report")
-@click.argument("session_path", type=click.Path(exists=True, path_type=Path))
+@click.argument("session_paths", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
 @click.option("--out", type=click.Path(path_type=Path), help="Folder for report.csv and report.png "
-              "(default: beside the session).")
+              "(default: beside the first session).")
+@click.option("--html", "html_out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also write the interactive campaign page (one self-contained, offline HTML file).")
 @click.option("--run", help="Only this reconstruction run (default: all).")
-def report_cmd(session_path, out, run):
-    """Tabulate delta_V, sigma_V and 3D-IoU per substrate and orientation (campaign report)."""
+def report_cmd(session_paths, out, html_out, run):
+    """Tabulate delta_V, sigma_V and 3D-IoU per substrate and orientation of SESSION... (campaign report)."""
+    from ..campaign.report import write_report
     from ..io.session import Session
-    from ..report import write_report
 
-    groups, csv_path, png = write_report(Session(session_path), out or session_path.parent / "report", run)
-    t = Table(title=f"reconstruction per substrate and orientation ({session_path.name})")
-    for col in ("model", "substrate", "alpha", "recordings", "delta_V %", "sigma_V %", "3D-IoU"):
+    sessions = [Session(p) for p in session_paths]
+    first = session_paths[0]
+    groups, csv_path, png = write_report(sessions, out or first.parent / "report", run)
+    names = ", ".join(p.name for p in session_paths)
+    t = Table(title=f"reconstruction per substrate and orientation ({names})")
+    for col in ("model", "substrate", "alpha", "recordings", "delta_V %", "sigma_V %", "3D-IoU", "status"):
         t.add_column(col)
     for g in groups:
         t.add_row(g["variant"], g["substrate"], f"{g['alpha_deg']:g}", str(g["recordings"]),
                   f"{100 * g['delta_V']:.2f}", f"{100 * g['sigma_V']:.2f}",
-                  f"{g['mean_iou']:.4f}" if g["mean_iou"] == g["mean_iou"] else "n/a")
+                  f"{g['mean_iou']:.4f}" if g["mean_iou"] == g["mean_iou"] else "n/a",
+                  "complete" if g["complete"] else f"[red]{g['incomplete_recordings']} incomplete[/]")
     console.print(t)
+    if not all(g["complete"] for g in groups):
+        console.print("[yellow]some runs are incomplete (frames missing or partial): 'labkit reprocess' finishes them[/]")
     console.print(f"{csv_path}\n{png}")
+    if html_out:
+        from ..campaign.html import write_html
+
+        console.print(str(write_html(sessions, html_out, run)))

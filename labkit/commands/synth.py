@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
 
+from .. import jsonutil
 from ._common import console, progress_bar
 from .params import PART
 
@@ -39,7 +39,7 @@ def synth_render(shape, size, fov, out, no_lateral, spp, scattering, elevation, 
     write_png(r.counts, optics.sensor.bits, out)
     if as_json:
         side = out.with_suffix(".json")
-        side.write_text(json.dumps({"shape": shape, "volume_mm3": sh.volume_mm3, **optics.describe()}, indent=1))
+        side.write_text(jsonutil.dumps({"shape": shape, "volume_mm3": sh.volume_mm3, **optics.describe()}, indent=1))
     console.print(f"wrote {out} ({size}x{size}, volume {sh.volume_mm3:.4f} uL)")
 
 

@@ -192,6 +192,11 @@ def _from_attr(value: Any):
     return value
 
 
+def _float_or_nan(v: Any) -> float:
+    """JSON null (how strict JSON writes NaN) back to NaN."""
+    return float("nan") if v is None else float(v)
+
+
 def attrs_dict(obj: h5py.HighLevelObject) -> dict[str, Any]:
     """An HDF5 object's attributes as plain Python values (JSON attrs decoded)."""
     return {k: _from_attr(v) for k, v in obj.attrs.items()}
@@ -374,7 +379,7 @@ class Session:
                 "header": rec.header.summary(),
                 "registered_at": now_iso(),
                 "substrate": str(meta.pop("substrate", "")),
-                "alpha_deg": float(meta.pop("alpha_deg", float("nan"))),
+                "alpha_deg": _float_or_nan(meta.pop("alpha_deg", None)),
                 "drop_index": int(meta.pop("drop_index", -1)),
                 "protocol_step": str(meta.pop("protocol_step", "")),
                 "leds": meta.pop("leds", {}),
@@ -413,7 +418,7 @@ class Session:
     def journal_append(self, event: dict[str, Any]) -> None:
         """Append one event (a JSON-able dict; a 'time' is added) to /journal."""
         with self.transaction() as f:
-            _append_str(f, "journal", json.dumps({"time": now_iso(), **event}))
+            _append_str(f, "journal", jsonutil.dumps({"time": now_iso(), **event}))
 
     def journal(self) -> list[dict[str, Any]]:
         with self.read() as f:
@@ -422,7 +427,7 @@ class Session:
     def expect(self, metadata: dict[str, Any]) -> None:
         """Queue metadata for the next export that arrives (used by the protocol runner)."""
         with self.transaction() as f:
-            _append_str(f, "pending", json.dumps(metadata))
+            _append_str(f, "pending", jsonutil.dumps(metadata))
 
     def pop_expected(self, f: h5py.File) -> dict[str, Any] | None:
         """Within a transaction: take the oldest queued metadata, or None."""

@@ -1,0 +1,76 @@
+"""`labkit reprocess`: reconstruct the frames of many sessions on a Dask cluster, resumably."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from rich.table import Table
+
+from ..errors import LabkitError
+from ._common import console, print_json, progress_bar
+from .params import FRAME_RANGE
+
+
+@click.command("reprocess")
+@click.argument("session_paths", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--workers", type=click.IntRange(1, 1024), help="Local worker processes, one thread each "
+              "(default: one per core).")
+@click.option("--scheduler", metavar="ADDRESS", help="A running Dask scheduler, e.g. tcp://host:8786 (instead of "
+              "local workers).")
+@click.option("--model", "model", help="Model file, or bundled-C / bundled-E (default: bundled of --variant).")
+@click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)
+@click.option("--resolution", default=128, show_default=True, help="Grid resolution (cells per axis).")
+@click.option("--frames", type=FRAME_RANGE, help="A:B, frames A to B-1 of every recording (default: all).")
+@click.option("--meshes", type=click.Path(file_okay=False, path_type=Path),
+              help="Root folder for the meshes (default: SESSION.meshes/ beside each session).")
+@click.option("--no-meshes", is_flag=True, help="Write no mesh files (no 3D view in the HTML report).")
+@click.option("--chunk", type=click.IntRange(1, 1000), help="Frames per task (default: about 4 tasks per worker, "
+              "at most 16).")
+@click.option("--dry-run", is_flag=True, help="Say what would be (re)done and roughly how long; change nothing.")
+@click.option("--json", "as_json", is_flag=True, help="Print the plan or the result as JSON.")
+def reprocess_cmd(session_paths, workers, scheduler, model, variant, resolution, frames, meshes, no_meshes, chunk,
+                  dry_run, as_json):
+    """Reconstruct every frame of SESSION... not yet stored (resumable, idempotent, one writer per file)."""
+    from ..campaign.reprocess import estimate, plan, reprocess
+
+    if workers and scheduler:
+        raise LabkitError("--workers and --scheduler exclude each other (the scheduler's cluster has its own workers)")
+    mesh_root = None if no_meshes else (meshes or "auto")
+    if dry_run:
+        import os
+
+        jobs, m = plan(list(session_paths), model, variant, resolution, frames, mesh_root, repair=False)
+        n_workers = workers or (os.cpu_count() or 1)
+        est = estimate(jobs, resolution, n_workers)
+        if as_json:
+            print_json({"jobs": [{"session": str(j.session), "recording": j.rec_id, "run": j.run, "frames": j.frames,
+                                  "todo": len(j.todo), "partial": j.partial} for j in jobs], "estimate": est,
+                        "workers": n_workers if not scheduler else None})
+            return
+        t = Table(title=f"reprocess plan ({m.variant}, {resolution}^3, model {m.sha256[:10]})")
+        for col in ("session", "recording", "frames", "to (re)do", "partial"):
+            t.add_column(col)
+        for j in jobs:
+            t.add_row(j.session.name, j.rec_id, str(j.frames), str(len(j.todo)), str(len(j.partial)))
+        console.print(t)
+        where = f"scheduler {scheduler}" if scheduler else f"{n_workers} local worker(s)"
+        console.print(f"dry run: {est['frames']} frame(s) of {sum(1 for j in jobs if j.todo)} recording(s) would be "
+                      f"(re)done, roughly {est['seconds'] / 60:.1f} min on {where} "
+                      f"({est['seconds_per_frame']:.2f} s per frame, {est['source']}); nothing changed")
+        return
+    with progress_bar() as bar:
+        task = bar.add_task("frames", total=None)
+        res = reprocess(list(session_paths), model, variant, resolution, workers, scheduler, frames, chunk, mesh_root,
+                        progress=lambda d, n: bar.update(task, completed=d, total=n))
+    if as_json:
+        print_json({"stored": res.stored, "seconds": res.seconds, "workers": res.workers, "summaries": res.summaries})
+        return
+    t = Table(title=f"reprocessed {res.stored} frame(s) in {res.seconds:.1f} s on {res.workers} worker(s)")
+    for col in ("session", "recording", "run", "frames", "flagged", "delta_V %", "sigma_V %", "3D-IoU"):
+        t.add_column(col)
+    for sp, recs in res.summaries.items():
+        for rid, d in recs.items():
+            t.add_row(Path(sp).name, rid, d["run"], str(d["frames"]), str(d["flagged"]), f"{100 * d['delta_V']:.2f}",
+                      f"{100 * d['sigma_V']:.2f}", f"{d['mean_iou']:.4f}" if d["mean_iou"] == d["mean_iou"] else "n/a")
+    console.print(t)
