@@ -83,6 +83,26 @@ def test_incomplete_run_is_not_presented_as_complete(tmp_path):
     assert "incomplete: 5 of 6 frames stored, 1 partial" in markup and "1 incomplete" in markup
 
 
+def test_report_cli_writes_html_and_strict_json(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from labkit.cli import cli
+
+    s = _session(tmp_path)
+    r = CliRunner().invoke(cli, ["report", str(s.path), "--out", str(tmp_path / "rep"), "--html",
+                                 str(tmp_path / "campaign.html")])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "campaign.html").stat().st_size > 1e6 and "some runs are incomplete" not in r.output
+    rows = json.loads((tmp_path / "rep" / "report_recordings.json").read_text())  # strict: NaN became null
+    assert rows[0]["complete"] is True
+    s2 = Session.create(tmp_path / "nan.h5")
+    s2.add_recording(photron.write(tmp_path / "x", _frames(), fps=10000, bit_depth=12))  # alpha unknown: NaN
+    r = CliRunner().invoke(cli, ["session", "list", str(s2.path), "--json"])
+    assert r.exit_code == 0 and "NaN" not in r.output and json.loads(r.output)[0]["alpha_deg"] is None
+
+
 def _browser():
     exe = shutil.which("chromium") or shutil.which("chromium-browser")
     if exe is None:

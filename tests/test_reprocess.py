@@ -52,6 +52,7 @@ def _frames(s, where):
         return sorted(f[where]["frame"][()].tolist())
 
 
+@pytest.mark.slow
 def test_reprocess_two_sessions_resumable_and_idempotent(export, tiny_model, tmp_path, client):
     a, b = _session(tmp_path, export, "a.h5"), _session(tmp_path, export, "b.h5")
     jobs, _ = plan([a.path, b.path], tiny_model, "C", RES, FRAMES)
@@ -81,6 +82,7 @@ def test_reprocess_two_sessions_resumable_and_idempotent(export, tiny_model, tmp
     np.testing.assert_array_equal(a.read_group(res.jobs[0].where)[0]["volume_mm3"], before)
 
 
+@pytest.mark.slow
 def test_partial_frame_is_redone_and_dry_run_counts_it(export, tiny_model, tmp_path, client):
     s = _session(tmp_path, export)
     res = reprocess([s.path], tiny_model, "C", RES, frames=FRAMES, client=client, mesh_root=None)
@@ -129,3 +131,25 @@ def test_killed_worker_loses_nothing(export, tiny_model, tmp_path, client):
     assert _frames(s, where) == list(range(*FRAMES))  # every frame once, none twice
     assert s.frame_status(where).clean
     client.wait_for_workers(2, timeout=60)  # the nanny restarted the killed worker
+    # resumable and idempotent: nothing is left, so a second call stores nothing
+    assert reprocess([s.path], tiny_model, "C", RES, frames=FRAMES, client=client, mesh_root=None).stored == 0
+    assert _frames(s, where) == list(range(*FRAMES))
+
+
+def test_dry_run_cli_counts_frames_and_changes_nothing(export, tiny_model, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from labkit.cli import cli
+
+    s = _session(tmp_path, export)
+    before = s.path.read_bytes()
+    r = CliRunner().invoke(cli, ["reprocess", str(s.path), "--model", str(tiny_model), "--resolution", str(RES),
+                                 "--frames", "48:56", "--workers", "2", "--dry-run", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert d["jobs"][0]["todo"] == 8 and d["estimate"]["frames"] == 8 and d["estimate"]["seconds"] > 0
+    assert s.path.read_bytes() == before
+    r = CliRunner().invoke(cli, ["reprocess", str(s.path), "--workers", "2", "--scheduler", "tcp://x:1"])
+    assert r.exit_code != 0 and "exclude each other" in str(r.exception)

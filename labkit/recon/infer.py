@@ -88,7 +88,9 @@ def load_model(name: str | Path | None = None, variant: str = "C", device: torch
 def network_field(model: LoadedModel, net_input: np.ndarray, chunk: int | None = None) -> Callable[[np.ndarray], np.ndarray]:
     """Occupancy function of normalised points (n, 3) -> (n,) float32 for one image (C, S, S)."""
     dev = model.device
-    chunk = chunk or (1 << 18 if dev.type == "cuda" else 1 << 16)
+    # CPU: 8192 points a chunk keeps the MLP's activations (8192 x 256 float32 = 8 MB) in cache;
+    # 65536 made every layer's concatenation and activation memory-bound (query 2.2x slower)
+    chunk = chunk or (1 << 18 if dev.type == "cuda" else 1 << 13)
     with torch.no_grad():
         img = torch.from_numpy(np.ascontiguousarray(net_input))[None].float().to(dev)
         feats = model.net.features(img)[-1]
