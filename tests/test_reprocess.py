@@ -153,3 +153,24 @@ def test_dry_run_cli_counts_frames_and_changes_nothing(export, tiny_model, tmp_p
     assert s.path.read_bytes() == before
     r = CliRunner().invoke(cli, ["reprocess", str(s.path), "--workers", "2", "--scheduler", "tcp://x:1"])
     assert r.exit_code != 0 and "exclude each other" in str(r.exception)
+
+
+def test_reconstruct_repairs_a_partial_frame_and_report_says_so(export, tiny_model, tmp_path):
+    """Issue 16.5: a frame left with its row but without contours is redone by the next reconstruct,
+    and until then the report does not call the run complete."""
+    from labkit.analysis.reconstruct import reconstruct
+    from labkit.campaign.report import collect
+
+    s = _session(tmp_path, export)
+    summ = reconstruct(s, ["rec_00001"], tiny_model, "C", RES, frames=FRAMES)["rec_00001"]
+    where = f"reconstruction/rec_00001/{summ['run']}"
+    assert collect(s)[0]["complete"]
+    arrays, _ = s.read_group(where)
+    victim = int(arrays["frame"][arrays["ok"]][-1])
+    with h5py.File(s.path, "r+") as f:  # the kill -9 between row and contours of format 1
+        del f[f"{where}_contours/frame_{victim:05d}"]
+    row = collect(s)[0]
+    assert not row["complete"] and row["partial_frames"] == [victim]
+    reconstruct(s, ["rec_00001"], tiny_model, "C", RES, frames=FRAMES)
+    assert s.frame_status(where).clean and _frames(s, where) == list(range(*FRAMES))
+    assert collect(s)[0]["complete"]
