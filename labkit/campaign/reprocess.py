@@ -3,8 +3,8 @@
     result = reprocess(["a.h5", "b.h5"], model=None, variant="C", resolution=128, workers=2)
 
 Workers read the exports and return per-frame results; the calling process (the Dask client) is
-the only one that writes session files, one `Session.store_frame` transaction per frame, so HDF5
-is never written concurrently and a frame is either wholly stored or not at all. What a session
+the only one that writes session files, one `Session.store_frames` transaction per finished task,
+so HDF5 is never written concurrently and a frame is either wholly stored or not at all. What a session
 holds complete is skipped (partial frames of format 1 files are dropped first and redone), so a
 second call does nothing and an interrupted one continues where it stopped. A worker that dies
 mid-task loses nothing: the scheduler hands its tasks to another worker and the client stores
@@ -274,7 +274,7 @@ def _client(workers: int | None, scheduler: str | None):
 
     if scheduler:
         try:
-            return Client(scheduler, timeout="20s"), None
+            return Client(scheduler, timeout="10s"), None
         except (OSError, TimeoutError) as exc:
             raise LabkitError(f"--scheduler {scheduler}: no Dask scheduler answers there ({exc})") from None
     n = workers or max(1, (os.cpu_count() or 1))
@@ -334,12 +334,12 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
                     _store_measurement(s, j.rec_id, out["measurement"], scale_ct[j.session][0])
                 attrs = {**prov, "V_GT_mm3": out["V_GT_mm3"], "geometry": out["geometry"],
                          "frames_requested": [j.first, j.first + j.frames]}
-                for fr in out["frames"]:
-                    s.store_frame(j.where, frame_row(fr), fr.contours if fr.ok else None,
-                                  mesh=fr.mesh_path or None, run_attrs=attrs)
-                    stored += 1
-                    if progress:
-                        progress(stored, total)
+                # one transaction for the task's frames: each frame whole, and one file copy per task
+                s.store_frames(j.where, [(frame_row(fr), fr.contours if fr.ok else None, fr.mesh_path or None)
+                                         for fr in out["frames"]], run_attrs=attrs)
+                stored += len(out["frames"])
+                if progress:
+                    progress(stored, total)
         finally:
             for obj in opened:
                 obj.close()

@@ -490,22 +490,30 @@ class Session:
         path (stored relative to the session file) and the reason. Idempotent: storing a frame
         that the run holds already replaces its row and contours, so a frame is never stored twice.
         """
-        if "frame" not in row:
-            raise SessionError(f"{self.path}: store_frame at {where}: the row has no 'frame'")
-        frame = int(row["frame"])
+        return self.store_frames(where, [(row, contours, mesh)], run_attrs)
+
+    def store_frames(self, where: str, frames: list[tuple[dict[str, Any], dict | None, str | Path | None]],
+                     run_attrs: dict[str, Any] | None = None) -> int:
+        """`store_frame` for several frames (row, contours, mesh) in one transaction (all or none)."""
+        for row, _, _ in frames:
+            if "frame" not in row:
+                raise SessionError(f"{self.path}: store_frame at {where}: the row has no 'frame'")
         with self.transaction() as f:
             g = f.require_group(where)
             _set_attrs(g, run_attrs)
-            n = _put_row(g, row, frame)
-            cpath = f"{where}_contours/frame_{frame:05d}"
-            if cpath in f:
-                del f[cpath]
-            if contours is not None:
-                cg = f.require_group(cpath)
-                for k, v in contours.items():
-                    _label(cg.create_dataset(k, data=np.asarray(v, float)))
-                cg.attrs["mesh"] = self.relpath(mesh) if mesh else ""
-                cg.attrs["reason"] = str(row.get("reason", ""))
+            n = len(g["frame"]) if "frame" in g else 0
+            for row, contours, mesh in frames:
+                frame = int(row["frame"])
+                n = _put_row(g, row, frame)
+                cpath = f"{where}_contours/frame_{frame:05d}"
+                if cpath in f:
+                    del f[cpath]
+                if contours is not None:
+                    cg = f.require_group(cpath)
+                    for k, v in contours.items():
+                        _label(cg.create_dataset(k, data=np.asarray(v, float)))
+                    cg.attrs["mesh"] = self.relpath(mesh) if mesh else ""
+                    cg.attrs["reason"] = str(row.get("reason", ""))
             return n
 
     def frame_status(self, where: str) -> "FrameStatus":
