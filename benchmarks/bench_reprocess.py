@@ -42,16 +42,26 @@ def run(session_path: Path, workers: int, resolution: int, frames: tuple[int, in
     client.run(lambda: __import__("labkit.campaign.reprocess", fromlist=["_worker_model"])._worker_model(model, "C", 1))
     startup = time.perf_counter() - t0
     stamps = []
+    cpu0 = sum(client.run(_cpu_seconds).values())
     try:
         res = reprocess([session_path], None, "C", resolution, frames=frames, chunk=chunk, client=client,
                         mesh_root=None, progress=lambda d, n: stamps.append(time.perf_counter()))
+        cpu = sum(client.run(_cpu_seconds).values()) - cpu0
     finally:
         client.close()
         cluster.close()
     t_start = stamps[0]
     phase = stamps[-1] - t_start
     return {"workers": workers, "frames": res.stored, "startup_s": startup, "frame_phase_s": phase,
-            "frames_per_s": res.stored / phase}
+            "frames_per_s": res.stored / phase, "worker_cpu_s_per_frame": cpu / res.stored}
+
+
+def _cpu_seconds() -> float:
+    """CPU time (user + system) of the calling worker process so far."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def main() -> None:
@@ -82,12 +92,17 @@ def main() -> None:
     same = bool(np.allclose(va["volume_mm3"][oa], vb["volume_mm3"][ob], equal_nan=True))
     ratio = results[1]["frames_per_s"] / results[0]["frames_per_s"]
     print(f"reprocess {a.frames} frames at {a.resolution}^3, chunk {a.chunk}, bundled C model; "
-          f"{os.cpu_count()} cores, shared with other work")
-    print(f"{'workers':>7} {'startup s':>10} {'frames s':>9} {'frames/s':>9}")
+          f"{os.cpu_count()} cores, shared with other work (load average {os.getloadavg()[0]:.1f})")
+    print(f"{'workers':>7} {'startup s':>10} {'frames s':>9} {'frames/s':>9} {'worker CPU s/frame':>19}")
     for r in results:
-        print(f"{r['workers']:>7} {r['startup_s']:>10.1f} {r['frame_phase_s']:>9.1f} {r['frames_per_s']:>9.3f}")
+        print(f"{r['workers']:>7} {r['startup_s']:>10.1f} {r['frame_phase_s']:>9.1f} {r['frames_per_s']:>9.3f} "
+              f"{r['worker_cpu_s_per_frame']:>19.3f}")
+    cpu_ratio = results[0]["worker_cpu_s_per_frame"] / results[1]["worker_cpu_s_per_frame"]
     print(f"ratio 2 workers / 1 worker: {ratio:.2f} (target >= 1.8); same volumes in both sessions: {same}")
+    print(f"CPU per frame, 1 worker / 2 workers: {cpu_ratio:.2f} (1.0: splitting the work costs no extra CPU; "
+          "the wall-time ratio is then bounded by the cores other work leaves free)")
     out = {"frames": a.frames, "resolution": a.resolution, "chunk": a.chunk, "runs": results, "ratio": ratio,
+           "cpu_per_frame_ratio_1_over_2": cpu_ratio, "load_average_1min": os.getloadavg()[0],
            "same_volumes": same, "machine": f"{os.cpu_count()} cores, shared with other work (ratios only)"}
     (HERE / "results").mkdir(exist_ok=True)
     (HERE / "results" / "reprocess.json").write_text(json.dumps(out, indent=1))
