@@ -17,7 +17,7 @@ from labkit.synth.camera import CameraSettings, record_impact  # noqa: E402
 from labkit.synth.impact import sequence_for  # noqa: E402
 
 FRAMES = (48, 56)  # the drop in view: most frames reconstructed, maybe some flagged
-RES = 16  # coarse grid: plumbing, not accuracy
+RES = 32  # the coarsest grid reconstruct accepts: plumbing, not accuracy
 
 
 @pytest.fixture(scope="module")

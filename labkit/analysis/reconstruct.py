@@ -2,9 +2,12 @@
 
     /reconstruction/<rec_id>/<run>            per frame (one atomic store per frame, resumable): frame, t_s,
                                               ok (bool), reason, volume_mm3, area_mm2, iou,
-                                              true_volume_mm3, queries, seconds; attrs: geometry, frames_requested,
-                                              provenance and the sequence metrics (delta_V, sigma_V,
-                                              mean_iou, V_GT_mm3, summary as JSON)
+                                              true_volume_mm3, queries, seconds; attrs: geometry,
+                                              frames_requested,
+                                              provenance (model, resolution, labkit version), the
+                                              calibration and its sources (mm_per_px, mm_per_px_source,
+                                              crosstalk_source, dark_counts) and the sequence metrics
+                                              (delta_V, sigma_V, mean_iou, V_GT_mm3, summary as JSON)
     /reconstruction/<rec_id>/<run>_contours/frame_NNNNN   the frame's in-plane and out-of-plane sections
 
 `run` is `<variant>_<first 10 hex of the model's SHA-256>_r<resolution>`.
@@ -12,20 +15,49 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Callable
 
-from .. import jsonutil
+from ..errors import LabkitError, SessionError
 from ..io import photron
+from .. import jsonutil
 from ..io.session import Session, attrs_dict
-from .session_ops import crosstalk_of, scale_of
+from .session_ops import calibration_for, named
+
+MAX_RESOLUTION = 1024
+
+
+def check_resolution(resolution: int) -> int:
+    """`resolution` if it is a grid the narrow-band extraction can refine to (32 times a power of
+    two, at most MAX_RESOLUTION voxels per side); LabkitError otherwise."""
+    r = int(resolution)
+    if r < 32 or r > MAX_RESOLUTION or r & (r - 1):
+        allowed = ", ".join(str(32 << k) for k in range((MAX_RESOLUTION // 32).bit_length()))
+        raise LabkitError(f"resolution {resolution}: expected 32 x a power of two ({allowed})")
+    return r
+
+
+def check_frames(frames: tuple[int, int] | None, n_frames: int, where: str) -> None:
+    """LabkitError unless `frames` (A, B) is a non-empty, forward range starting inside a
+    recording of `n_frames` frames (B may run past the end: the recording's end is taken)."""
+    if frames is None:
+        return
+    a, b = frames
+    if b <= a:
+        raise LabkitError(f"{where}: frames {a}:{b}: the range is {'empty' if a == b else 'reversed'}; "
+                          "B must be greater than A")
+    if not 0 <= a < n_frames:
+        raise LabkitError(f"{where}: frames {a}:{b} are outside the recording's {n_frames} frames")
 
 
 def count_frames(session: Session, rec_ids: list[str], frames: tuple[int, int] | None = None) -> int:
-    """How many frames `reconstruct` will visit: all of each recording, or those of `frames` (A, B) in it."""
+    """How many frames `reconstruct` will visit: all of each recording, or those of `frames` (A, B)
+    in it; a LabkitError naming the recording if `frames` does not fit one."""
     total = 0
     for rid in rec_ids:
         n = len(photron.open(session.export_path(session.recording(rid))))
+        check_frames(frames, n, rid)
         total += len(range(frames[0], min(frames[1], n))) if frames else n
     return total
 
@@ -33,67 +65,119 @@ def count_frames(session: Session, rec_ids: list[str], frames: tuple[int, int] |
 def reconstruct(session: Session, rec_ids: list[str], model_name=None, variant: str = "C", resolution: int = 128,
                 frames: tuple[int, int] | None = None, out_dir: str | Path | None = None,
                 mm_per_px: float | None = None, evaluate: bool = True,
-                on_frame: Callable | None = None, mesh_format: str = "ply") -> dict[str, dict]:
+                on_frame: Callable | None = None, mesh_format: str = "ply", plots: bool = False) -> dict[str, dict]:
     """Reconstruct recordings frame by frame; resumable (frames already in the run are skipped).
 
     `model_name`: a model file, "bundled-C"/"bundled-E", a LoadedModel, or None (bundled of
     `variant`); `frames`: (A, B), frames A to B-1, or None for all; `out_dir`: meshes go to
-    out_dir/<rec_id>/ (none written without it); `on_frame(rec_id, FrameResult)` after each frame.
-    Returns {rec_id: summary} (the summary covers every frame of the run, this call's and earlier).
+    out_dir/<rec_id>/ (none written without it); `on_frame(rec_id, FrameResult)` after each frame;
+    `plots`: with out_dir, also the volume and contour plots out_dir/<rec_id>_{volume,contours}.png
+    (listed under "plots" in the summary). Every recording's frame range, the resolution and the
+    calibration are checked before anything is computed; an error names the recording.
+    Returns {rec_id: summary} (the summary covers every frame of the run, this call's and earlier;
+    it names the calibration's sources, the session, the group `where` and the mesh folder).
     """
-    from ..campaign.reprocess import crop_geometry, frame_row
     from ..recon.infer import load_model
     from ..recon.pipeline import FrameResult, finish_metrics, provenance, reconstruct_recording
     from ..synth.camera import load_truth
 
+    check_resolution(resolution)
+    count_frames(session, rec_ids, frames)  # every recording's range checked before anything runs
+    cals = {rid: calibration_for(session, rid, mm_per_px) for rid in rec_ids}
     model = load_model(model_name, variant)
-    scale = scale_of(session, mm_per_px)
     run = f"{model.variant}_{model.sha256[:10]}_r{resolution}"
     summaries = {}
     for rid in rec_ids:
-        header = session.export_path(session.recording(rid))
-        where = f"reconstruction/{rid}/{run}"
-        # complete frames are skipped; partial ones (a format 1 file killed between row and
-        # contours) and duplicates are dropped first, so that they are redone
-        session.repair_run(where)
-        done = session.frame_status(where).complete
-        truth = load_truth(header) if evaluate else None
-        mesh_dir = Path(out_dir) / rid if out_dir else None
+        try:
+            summaries[rid] = _reconstruct_one(session, rid, model, run, cals[rid], resolution, frames, out_dir,
+                                              evaluate, on_frame, mesh_format)
+        except LabkitError as exc:
+            raise named(exc, rid) from None
+    if plots and out_dir:
+        from ..plotting import reconstruction_plots
 
-        def store(fr, rid=rid, where=where):
-            # one transaction: the row, the contours and the mesh reference land together or not at all
-            session.store_frame(where, frame_row(fr), fr.contours if fr.ok else None, mesh=fr.mesh_path or None,
-                                run_attrs=provenance(model, resolution))
-            if on_frame:
-                on_frame(rid, fr)
-
-        res = reconstruct_recording(header, model, scale, resolution, frames, mesh_dir, crosstalk_of(session),
-                                    truth=truth, done=done, on_frame=store, mesh_format=mesh_format)
-        # metrics over every frame of the run, including those from an earlier, interrupted call
-        arrays, _ = session.read_group(where)
-        all_frames = [FrameResult(int(i), float(t), bool(ok), volume_mm3=float(v), iou=float(u), queries=int(q),
-                                  seconds=float(sec))
-                      for i, t, ok, v, u, q, sec in zip(arrays["frame"], arrays["t_s"], arrays["ok"],
-                                                        arrays["volume_mm3"], arrays["iou"], arrays["queries"],
-                                                        arrays["seconds"])]
-        finish_metrics(res, all_frames)
-        this_call = res.frames
-        res.frames = sorted(all_frames, key=lambda f: f.index)  # the summary covers the whole run
-        summary = res.summary()
-        summary["run"] = run
-        summary["flag_reasons"] = {f.index: f.reason for f in this_call if not f.ok}
-        with session.transaction() as f:
-            g = f[where]
-            for k in ("delta_V", "sigma_V", "mean_iou", "V_GT_mm3"):
-                g.attrs[k] = summary[k]
-            g.attrs["summary"] = jsonutil.dumps(summary)
-            if res.crop is not None:  # where the contours lie in the camera frames (report overlays)
-                g.attrs["geometry"] = "json:" + jsonutil.dumps(crop_geometry(res.crop))
-            n = len(photron.open(header))
-            a, b = frames or (0, n)
-            before = attrs_dict(g).get("frames_requested")
-            if before:  # the span of every call so far: a gap between two calls' ranges is incomplete
-                a, b = min(a, int(before[0])), max(b, int(before[1]))
-            g.attrs["frames_requested"] = "json:" + jsonutil.dumps([a, min(b, n)])
-        summaries[rid] = summary
+        reconstruction_plots(session, summaries, out_dir)
     return summaries
+
+
+def _reconstruct_one(session, rid, model, run, cal, resolution, frames, out_dir, evaluate, on_frame,
+                     mesh_format) -> dict:
+    from ..campaign.reprocess import crop_geometry, frame_row
+    from ..recon.pipeline import FrameResult, finish_metrics, provenance, reconstruct_recording
+    from ..synth.camera import load_truth
+
+    header = session.export_path(session.recording(rid))
+    where = f"reconstruction/{rid}/{run}"
+    # complete frames are skipped; partial ones (a format 1 file killed between row and
+    # contours) and duplicates are dropped first, so that they are redone
+    session.repair_run(where)
+    done = session.frame_status(where).complete
+    truth = load_truth(header) if evaluate else None
+    mesh_dir = Path(out_dir) / rid if out_dir else None
+
+    def store(fr, rid=rid, where=where):
+        # one transaction: the row, the contours and the mesh reference land together or not at all
+        session.store_frame(where, frame_row(fr), fr.contours if fr.ok else None, mesh=fr.mesh_path or None,
+                            run_attrs={**provenance(model, resolution), **cal.to_dict()})
+        if on_frame:
+            on_frame(rid, fr)
+
+    res = reconstruct_recording(header, model, cal.mm_per_px, resolution, frames, mesh_dir, cal.crosstalk,
+                                cal.dark_counts, truth=truth, done=done, on_frame=store, mesh_format=mesh_format)
+    # metrics over every frame of the run, including those from an earlier, interrupted call
+    arrays, _ = session.read_group(where)
+    all_frames = [FrameResult(int(i), float(t), bool(ok), volume_mm3=float(v), iou=float(u), queries=int(q),
+                              seconds=float(sec))
+                  for i, t, ok, v, u, q, sec in zip(arrays["frame"], arrays["t_s"], arrays["ok"],
+                                                    arrays["volume_mm3"], arrays["iou"], arrays["queries"],
+                                                    arrays["seconds"])]
+    finish_metrics(res, all_frames)
+    this_call = res.frames
+    res.frames = sorted(all_frames, key=lambda f: f.index)  # the summary covers the whole run
+    summary = res.summary()
+    summary["run"] = run
+    summary.update(cal.to_dict())
+    summary["meshes"] = str(mesh_dir) if mesh_dir else None
+    summary["session"] = str(session.path)
+    summary["where"] = where
+    summary["flag_reasons"] = {f.index: f.reason for f in this_call if not f.ok}
+    with session.transaction() as f:
+        g = f[where]
+        for k in ("delta_V", "sigma_V", "mean_iou", "V_GT_mm3"):
+            g.attrs[k] = summary[k]
+        g.attrs["summary"] = jsonutil.dumps(summary)
+        if res.crop is not None:  # where the contours lie in the camera frames (report overlays)
+            g.attrs["geometry"] = "json:" + jsonutil.dumps(crop_geometry(res.crop))
+        n = len(photron.open(header))
+        a, b = frames or (0, n)
+        before = attrs_dict(g).get("frames_requested")
+        if before:  # the span of every call so far: a gap between two calls' ranges is incomplete
+            a, b = min(a, int(before[0])), max(b, int(before[1]))
+        g.attrs["frames_requested"] = "json:" + jsonutil.dumps([a, min(b, n)])
+    return summary
+
+
+def runs_of(session: Session, rec_id: str) -> list[str]:
+    """The reconstruction runs stored for a recording, sorted by name."""
+    with session.read() as f:
+        g = f.get(f"reconstruction/{rec_id}")
+        return sorted(k for k in g if not k.endswith("_contours")) if g is not None else []
+
+
+def read_reconstruction(session: Session, rec_id: str, run: str | None = None) -> tuple[dict, dict]:
+    """(rows, summary) of a recording's reconstruction run (default: the only run there is).
+
+    rows: {column: (n,) array}, one entry per frame in the order stored: frame, t_s, ok,
+    volume_mm3, area_mm2, iou, true_volume_mm3, queries, seconds. summary: as `reconstruct` returned it.
+    """
+    runs = runs_of(session, rec_id)
+    if run is None:
+        if len(runs) != 1:
+            raise SessionError(f"{session.path}: {rec_id} has {len(runs)} reconstruction runs "
+                               f"({', '.join(runs) or 'none'}); name one")
+        run = runs[0]
+    elif run not in runs:
+        raise SessionError(f"{session.path}: {rec_id} has no reconstruction run {run!r} "
+                           f"(stored: {', '.join(runs) or 'none'})")
+    rows, attrs = session.read_group(f"reconstruction/{rec_id}/{run}")
+    return rows, json.loads(attrs.get("summary", "{}"))

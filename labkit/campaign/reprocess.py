@@ -51,6 +51,7 @@ class Job:
     partial: list[int] = field(default_factory=list)   # frames stored incompletely (to be redone)
     mesh_dir: Path | None = None
     first: int = 0                  # first frame of the requested range
+    calibration: Any = None         # analysis.session_ops.Calibration: scale, crosstalk, dark level, sources
 
     @property
     def where(self) -> str:
@@ -71,14 +72,6 @@ def run_name(variant: str, model_sha256: str, resolution: int) -> str:
     return f"{variant}_{model_sha256[:10]}_r{resolution}"
 
 
-def _scale_and_crosstalk(session: Session) -> tuple[float, np.ndarray]:
-    try:
-        from ..analysis.session_ops import crosstalk_of, scale_of  # after the CLI split
-    except ImportError:
-        from ..workflows import _crosstalk as crosstalk_of, scale_of
-    return scale_of(session), np.asarray(crosstalk_of(session), float)
-
-
 def plan(sessions: list[str | Path], model: str | Path | None = None, variant: str = "C", resolution: int = 128,
          frames: tuple[int, int] | None = None, mesh_root: str | Path | None = "auto",
          repair: bool = False) -> tuple[list[Job], Any]:
@@ -91,8 +84,10 @@ def plan(sessions: list[str | Path], model: str | Path | None = None, variant: s
     from ..io import photron
     from ..recon.infer import load_model
 
-    if resolution < 8 or resolution > 1024:
-        raise LabkitError(f"--resolution {resolution}: expected 8..1024 cells per axis")
+    from ..analysis.reconstruct import check_resolution
+    from ..analysis.session_ops import calibration_for, named
+
+    check_resolution(resolution)
     m = load_model(model, variant)
     run = run_name(m.variant, m.sha256, resolution)
     jobs = []
@@ -111,6 +106,10 @@ def plan(sessions: list[str | Path], model: str | Path | None = None, variant: s
             if not 0 <= a < n or b <= a:
                 raise LabkitError(f"{header}: frames {a}:{b} are outside the recording's {n} frames")
             b = min(b, n)
+            try:
+                cal = calibration_for(s, r["id"])  # checked before anything is computed
+            except LabkitError as exc:
+                raise named(exc, r["id"]) from None
             where = f"reconstruction/{r['id']}/{run}"
             st = s.frame_status(where)
             partial = sorted(st.partial)
@@ -122,7 +121,7 @@ def plan(sessions: list[str | Path], model: str | Path | None = None, variant: s
                 mesh_dir = s.path.with_suffix(".meshes") / r["id"] / run
             elif mesh_root is not None:
                 mesh_dir = Path(mesh_root) / s.path.stem / r["id"] / run
-            jobs.append(Job(s.path, r["id"], header, run, b - a, todo, partial, mesh_dir, a))
+            jobs.append(Job(s.path, r["id"], header, run, b - a, todo, partial, mesh_dir, a, cal))
     return jobs, m
 
 
@@ -167,8 +166,8 @@ def _worker_model(path: str, variant: str, threads: int):
 
 
 def reconstruct_chunk(header: str, model_path: str, variant: str, resolution: int, mm_per_px: float,
-                      crosstalk: np.ndarray, frames: list[int], mesh_dir: str | None, evaluate: bool = True,
-                      threads: int = 1, mesh_format: str = "ply") -> dict[str, Any]:
+                      crosstalk: np.ndarray, dark: float, frames: list[int], mesh_dir: str | None,
+                      evaluate: bool = True, threads: int = 1, mesh_format: str = "ply") -> dict[str, Any]:
     """Worker task: reconstruct `frames` (consecutive indices) of one export; returns plain results.
 
     Returns {"frames": [FrameResult, ...], "V_GT_mm3": float, "pid": int}. Writes nothing but the
@@ -181,8 +180,8 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, resolution: in
     a, b = min(frames), max(frames) + 1
     skip = set(range(a, b)) - set(frames)
     truth = load_truth(header) if evaluate else None
-    res = reconstruct_recording(header, model, mm_per_px, resolution, (a, b), mesh_dir, crosstalk, truth=truth,
-                                done=skip, mesh_format=mesh_format)
+    res = reconstruct_recording(header, model, mm_per_px, resolution, (a, b), mesh_dir, crosstalk, dark,
+                                truth=truth, done=skip, mesh_format=mesh_format)
     meas = res.measurement.to_dict() if res.measurement else {}
     return {"frames": res.frames, "V_GT_mm3": meas.get("V_GT_mm3", float("nan")), "measurement": meas,
             "geometry": crop_geometry(res.crop) if res.crop is not None else {}, "pid": os.getpid()}
@@ -311,15 +310,14 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
         nworkers = len(client.scheduler_info()["workers"]) or 1
         size = chunk or max(1, min(16, math.ceil(total / (4 * nworkers))))
         per_session = {p: Session(p) for p in {j.session for j in jobs}}
-        scale_ct = {p: _scale_and_crosstalk(s) for p, s in per_session.items()}
         futures = {}
         try:
             for j in jobs:
-                scale, ct = scale_ct[j.session]
+                cal = j.calibration
                 for part in _chunks(j.todo, size):
-                    fut = client.submit(reconstruct_chunk, str(j.header), str(m.path), m.variant, resolution, scale,
-                                        ct, part, str(j.mesh_dir) if j.mesh_dir else None, evaluate,
-                                        pure=False, retries=2)
+                    fut = client.submit(reconstruct_chunk, str(j.header), str(m.path), m.variant, resolution,
+                                        cal.mm_per_px, cal.crosstalk, cal.dark_counts, part,
+                                        str(j.mesh_dir) if j.mesh_dir else None, evaluate, pure=False, retries=2)
                     futures[fut] = j
             from ..recon.pipeline import provenance as run_provenance
 
@@ -331,8 +329,8 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
                 v_gt[(j.session, j.rec_id)] = out["V_GT_mm3"]
                 if (j.session, j.rec_id) not in measured:
                     measured.add((j.session, j.rec_id))
-                    _store_measurement(s, j.rec_id, out["measurement"], scale_ct[j.session][0])
-                attrs = {**prov, "V_GT_mm3": out["V_GT_mm3"], "geometry": out["geometry"],
+                    _store_measurement(s, j.rec_id, out["measurement"], j.calibration.mm_per_px)
+                attrs = {**prov, **j.calibration.to_dict(), "V_GT_mm3": out["V_GT_mm3"], "geometry": out["geometry"],
                          "frames_requested": [j.first, j.first + j.frames]}
                 # one transaction for the task's frames: each frame whole, and one file copy per task
                 s.store_frames(j.where, [(frame_row(fr), fr.contours if fr.ok else None, fr.mesh_path or None)

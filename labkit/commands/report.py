@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ._common import console
+from ._common import console, plain
 
 
 @click.command("report")
@@ -25,20 +25,20 @@ def report_cmd(session_paths, out, html_out, run):
     sessions = [Session(p) for p in session_paths]
     first = session_paths[0]
     groups, csv_path, png = write_report(sessions, out or first.parent / "report", run)
-    names = ", ".join(p.name for p in session_paths)
+    names = ", ".join(plain(p.name) for p in session_paths)
     t = Table(title=f"reconstruction per substrate and orientation ({names})")
     for col in ("model", "substrate", "alpha", "recordings", "delta_V %", "sigma_V %", "3D-IoU", "status"):
         t.add_column(col)
     for g in groups:
-        t.add_row(g["variant"], g["substrate"], f"{g['alpha_deg']:g}", str(g["recordings"]),
+        t.add_row(plain(g["variant"]), plain(g["substrate"]), f"{g['alpha_deg']:g}", str(g["recordings"]),
                   f"{100 * g['delta_V']:.2f}", f"{100 * g['sigma_V']:.2f}",
                   f"{g['mean_iou']:.4f}" if g["mean_iou"] == g["mean_iou"] else "n/a",
                   "complete" if g["complete"] else f"[red]{g['incomplete_recordings']} incomplete[/]")
     console.print(t)
     if not all(g["complete"] for g in groups):
         console.print("[yellow]some runs are incomplete (frames missing or partial): 'labkit reprocess' finishes them[/]")
-    console.print(f"{csv_path}\n{png}")
+    console.print(f"{csv_path}\n{png}", markup=False)
     if html_out:
         from ..campaign.html import write_html
 
-        console.print(str(write_html(sessions, html_out, run)))
+        console.print(str(write_html(sessions, html_out, run)), markup=False)

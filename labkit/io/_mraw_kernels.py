@@ -1,8 +1,8 @@
 """numba-compiled, parallel 10/12-bit kernels for `labkit.io.mraw_codec` (imported only when worth it).
 
-Loading them costs a fresh process about 0.5-1 s (numba's import, the on-disk cache and the
-parallel runtime's start), so `mraw_codec` decodes with numpy until a process has decoded enough
-data for the compiled loop (2-3x numpy's speed) to pay that back.
+Loading them is slow in a fresh process (numba's import, the on-disk cache and the parallel
+runtime's start), so `mraw_codec` decodes with numpy until a process has decoded enough data for
+the faster compiled loop to pay that back (figures in BENCHMARKS.md).
 """
 
 from __future__ import annotations

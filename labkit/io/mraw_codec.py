@@ -6,7 +6,8 @@ little-endian uint16; 12-bit packs two values in three bytes MSB-first
 
 Two decoders give the same values: numpy (big-endian 16-bit windows over the packed bytes, one
 shift/mask per value: no compiler, nothing to load) and numba-compiled parallel loops
-(`_mraw_kernels`, 2-3x numpy's throughput, but about 0.5-1 s to load in a fresh process). A
+(`_mraw_kernels`: faster on large reads, but slow to load in a fresh process: numba's import,
+its on-disk cache and the parallel runtime; figures in BENCHMARKS.md). A
 process decodes with numpy until it has decoded COMPILED_AFTER_BYTES in all, or a single call
 asks for at least that much, then loads the compiled kernels and keeps them: a first frame or a
 one-off whole-file read in a new process (a worker, `labkit inspect`) pays no start-up, a
@@ -22,7 +23,7 @@ import numpy as np
 from ..errors import PhotronFormatError
 
 #: packed bytes a process decodes with numpy before it loads the compiled kernels: about the
-#: data numpy decodes in the time the kernels take to load (0.5-1 s), so neither choice loses much
+#: data numpy decodes in the time the kernels take to load, so neither choice loses much
 COMPILED_AFTER_BYTES = 512 * 2**20
 
 _state = {"decoded": 0, "force": None}
