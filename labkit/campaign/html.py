@@ -29,6 +29,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import LabkitError, SessionError
+from ..fileutil import atomic_write_text
 from ..io.session import Session, attrs_dict
 from .report import collect, group
 
@@ -338,9 +339,5 @@ def write_html(sessions: list[Session] | Session, out: str | Path, run: str | No
             f"<style>{_CSS}</style></head><body>" + "\n".join(parts) + "</body></html>")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.part")
-    tmp.write_text(page, encoding="utf-8")
-    import os
-
-    os.replace(tmp, out)
+    atomic_write_text(out, page)
     return out

@@ -41,7 +41,6 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import fcntl
-import hashlib
 import json
 import os
 import shlex
@@ -57,6 +56,7 @@ import numpy as np
 from .. import __version__
 from .. import jsonutil
 from ..errors import SessionError
+from ..fileutil import atomic_path, file_sha256
 
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
@@ -165,13 +165,9 @@ def provenance() -> dict[str, Any]:
             "python_version": sys.version.split()[0]}
 
 
-def sha256_file(path: str | Path, bufsize: int = 8 * 2**20) -> str:
-    """Hex SHA-256 of a file, read in 8 MiB blocks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(bufsize):
-            h.update(block)
-    return h.hexdigest()
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file (`labkit.fileutil.file_sha256`; this name stays for callers)."""
+    return file_sha256(path)
 
 
 def _to_attr(value: Any):
@@ -245,8 +241,7 @@ class Session:
                 return cls(path)
             raise SessionError(f"{path}: already exists; open it, or choose another name")
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.new")
-        with h5py.File(tmp, "w") as f:
+        with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["labkit_version"] = __version__
             f.attrs["name"] = name or path.stem
@@ -256,7 +251,6 @@ class Session:
             f.attrs["provenance"] = _to_attr(provenance())
             for g in ("recordings", "calibration", "measurements", "reconstruction"):
                 f.create_group(g)
-        os.replace(tmp, path)
         return cls(path)
 
     @contextlib.contextmanager
@@ -404,14 +398,12 @@ class Session:
         folder = self.path.with_suffix(".frames")
         folder.mkdir(exist_ok=True)
         target = folder / f"{rec_id}.h5"
-        tmp = target.with_name(target.name + ".part")
-        with h5py.File(tmp, "w") as f:
+        with atomic_path(target) as tmp, h5py.File(tmp, "w") as f:
             ds = f.create_dataset("frames", shape=(len(rec),) + rec.frame_shape, dtype=np.uint16,
                                   chunks=(1,) + rec.frame_shape, compression="lzf")
             _label(ds)
             for start, block in rec.iter_chunks():
                 ds[start:start + len(block)] = block
-        os.replace(tmp, target)
         return target
 
     # ------------------------------------------------------------- journal / pending
