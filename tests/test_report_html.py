@@ -1,5 +1,6 @@
 """The offline HTML campaign report: content, completeness, and a real headless Chromium loading it."""
 
+import os
 import re
 import shutil
 
@@ -85,7 +86,6 @@ def test_incomplete_run_is_not_presented_as_complete(tmp_path):
 
 def test_report_cli_writes_html_and_strict_json(tmp_path):
     import json
-import os
 
     from click.testing import CliRunner
 
