@@ -24,8 +24,7 @@ from scipy import ndimage
 from skimage import measure
 
 from ..errors import CalibrationError
-
-G = 9.81
+from ..liquids import G, WATER, Liquid, dimensionless  # noqa: F401  (Liquid, dimensionless: re-exported)
 
 
 @dataclass
@@ -92,22 +91,6 @@ def fit_ellipse(contour: np.ndarray) -> Ellipse:
 
 
 @dataclass
-class Liquid:
-    """SI: density kg/m^3, surface tension N/m, viscosity Pa s."""
-
-    rho: float = 998.0
-    sigma: float = 0.0728
-    mu: float = 1.0e-3
-
-
-def dimensionless(D0_mm: float, U0_m_s: float, liq: Liquid = Liquid()) -> dict[str, float]:
-    """We, Re, Oh and Bo (all on D0)."""
-    D = D0_mm * 1e-3
-    return {"We": liq.rho * U0_m_s ** 2 * D / liq.sigma, "Re": liq.rho * U0_m_s * D / liq.mu,
-            "Oh": liq.mu / math.sqrt(liq.rho * liq.sigma * D), "Bo": liq.rho * G * D ** 2 / liq.sigma}
-
-
-@dataclass
 class DropMeasurement:
     """Results of `measure_sequence` (mm, s, uL)."""
 
@@ -125,6 +108,7 @@ class DropMeasurement:
     contact_time_s: float = float("nan")  # (liftoff - contact) / fps for a rebounding drop
     beta: list = field(default_factory=list)  # (frame, beta) after contact
     contact_angles_deg: list = field(default_factory=list)  # (frame, left, right)
+    liquid: dict = field(default_factory=dict)  # the Liquid We/Re/Oh/Bo were computed with
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -151,7 +135,7 @@ def _contact_angles(contour: np.ndarray, line_row: float, n_px: float = 6.0) -> 
 
 
 def measure_sequence(frames_gray, substrate_row: float, mm_per_px: float, fps: float,
-                     liquid: Liquid = Liquid(), pre_frames: int = 11, background: float | None = None
+                     liquid: Liquid = WATER, pre_frames: int = 11, background: float | None = None
                      ) -> DropMeasurement:
     """Measure a backlit impact sequence.
 
@@ -220,4 +204,5 @@ def measure_sequence(frames_gray, substrate_row: float, mm_per_px: float, fps: f
     return DropMeasurement(V, float(vols.std()), D0, U0, int(contact), [int(f) for f in frames_ok[-pre_frames:]],
                            dims["We"], dims["Re"], dims["Oh"], dims["Bo"],
                            int(liftoff) if liftoff is not None else -1,
-                           (liftoff - contact) / fps if liftoff is not None else float("nan"), beta, angles)
+                           (liftoff - contact) / fps if liftoff is not None else float("nan"), beta, angles,
+                           liquid.to_dict())

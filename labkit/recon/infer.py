@@ -95,6 +95,49 @@ def network_field(model: LoadedModel, net_input: np.ndarray, chunk: int | None =
     return f
 
 
+def silhouette_field(blue: np.ndarray, background: float, mask: np.ndarray,
+                     substrate_row: float | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """What the camera saw, as a function of normalised points (n, 3) -> (n,) in [0, 1]: 1 inside the silhouette.
+
+    Only x and z matter (orthographic camera along y). Inside the mask eroded by one pixel the value
+    is 1 (glare points included), outside the mask dilated by one pixel 0, and in between the
+    darkness 1 - blue/background, which crosses 0.5 at the 50 % contour; bilinear interpolation
+    between pixel centres makes the edge subpixel. Rows at and below `substrate_row` (the view's
+    z = 0, rows grow downwards) are 0: nothing lies below the substrate.
+    """
+    m = mask.astype(bool)
+    dark = np.clip(1.0 - np.asarray(blue, np.float32) / max(float(background), 1e-6), 0.0, 1.0)
+    soft = np.where(ndimage.binary_erosion(m, iterations=1), 1.0,
+                    np.where(ndimage.binary_dilation(m, iterations=1), dark, 0.0)).astype(np.float32)
+    if substrate_row is not None:
+        soft[int(np.ceil(substrate_row)):] = 0.0
+    S = soft.shape[0]
+    padded = np.pad(soft, 1)
+
+    def f(points: np.ndarray) -> np.ndarray:
+        p = np.asarray(points, np.float32)
+        u = (p[:, 0] + 1.0) * 0.5 * S - 0.5 + 1.0  # pixel-centre coordinates in the padded image
+        v = (1.0 - p[:, 2]) * 0.5 * S - 0.5 + 1.0
+        u = np.clip(u, 0.0, S + 1 - 1e-4)
+        v = np.clip(v, 0.0, S + 1 - 1e-4)
+        u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+        du, dv = u - u0, v - v0
+        u1, v1 = np.minimum(u0 + 1, S + 1), np.minimum(v0 + 1, S + 1)
+        return ((1 - dv) * ((1 - du) * padded[v0, u0] + du * padded[v0, u1])
+                + dv * ((1 - du) * padded[v1, u0] + du * padded[v1, u1])).astype(np.float32)
+    return f
+
+
+def carve_field(field: Callable, silhouette: Callable) -> Callable[[np.ndarray], np.ndarray]:
+    """The occupancy cut to the silhouette's cylinder: min(network, silhouette) at every point.
+
+    Under an orthographic camera no liquid can lie where the camera saw background, at any depth.
+    """
+    def f(points: np.ndarray) -> np.ndarray:
+        return np.minimum(field(points), silhouette(points))
+    return f
+
+
 def _grid_coords(idx: np.ndarray, n: int) -> np.ndarray:
     """Normalised coordinates in [-1, 1] of integer grid indices (k, 3) on an (n+1)^3 grid."""
     return (idx.astype(np.float32) / n) * 2.0 - 1.0

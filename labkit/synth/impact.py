@@ -24,20 +24,7 @@ import numpy as np
 
 from .shapes import RevolvedBody, Sphere, Spheroid, Union, spheroid_body, truncated_sphere
 
-G = 9.81  # m/s^2
-
-
-@dataclass(frozen=True)
-class Liquid:
-    """Liquid properties in SI units: density kg/m^3, surface tension N/m, viscosity Pa s."""
-
-    name: str = "water"
-    rho: float = 998.0
-    sigma: float = 0.0728
-    mu: float = 1.0e-3
-
-
-WATER = Liquid()
+from ..liquids import G, WATER, Liquid  # noqa: F401  (one Liquid, one g for all of labkit)
 
 
 @dataclass(frozen=True)
