@@ -260,17 +260,21 @@ def mirror_pairs(gray: np.ndarray, background: float | None = None, below_row: f
         if m.sum() < min_area_px:
             continue
         r0, r1, c0, c1 = sl[0].start, sl[0].stop, sl[1].start, sl[1].stop
-        if r1 >= H or c0 == 0 or c1 >= W or (c1 - c0) > 0.8 * W:
+        if c0 == 0 or c1 >= W or (c1 - c0) > 0.8 * W:
             continue
         bodies.append((k, r0, r1, c0, c1))
     out = []
     for ka, a0, a1, ac0, ac1 in bodies:
+        if a1 >= H:
+            continue  # the drop itself must be whole; its reflection may run out of the frame
         for kb, b0, b1, bc0, bc1 in bodies:
             if kb == ka or b0 <= a1 or (below_row is not None and b1 < below_row):
                 continue
             wa, wb = ac1 - ac0, bc1 - bc0
             ov = min(ac1, bc1) - max(ac0, bc0)
-            if abs(wa - wb) > 0.15 * max(wa, wb) or ov < 0.8 * min(wa, wb):
+            cut = b1 >= H  # a reflection cut by the frame's bottom may be narrower, never wider
+            if (wb > 1.15 * wa or (not cut and wb < 0.85 * wa) or ov < 0.8 * min(wa, wb)
+                    or (cut and ov < 0.3 * wa)):
                 continue
             cols = np.arange(max(ac0, bc0), min(ac1, bc1))
             low = _column_edges(lab == ka, g, thr, cols, lower=True)

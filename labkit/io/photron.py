@@ -273,7 +273,8 @@ def open(path: str | Path, cfa: str | None = None) -> Recording:  # noqa: A001 -
     Parameters
     ----------
     path : str or Path
-        The `.cih`/`.cihx` header, the `.mraw`, or a folder holding exactly one export.
+        The `.cih`/`.cihx` header, the `.mraw`, or a folder holding exactly one export (a folder
+        of numbered frames without a header opens as `labkit.io.images.open(folder)`).
     cfa : {"RGGB", "BGGR", "GRBG", "GBRG"}, optional
         CFA phase of a Raw/Bayer export; given, frames are demosaiced to (H, W, 3) RGB. It is a
         property of the camera (a rig setting); left out, the raw CFA plane is returned as (H, W).
@@ -283,6 +284,11 @@ def open(path: str | Path, cfa: str | None = None) -> Recording:  # noqa: A001 -
     PhotronFormatError
         A partner file is missing, the header cannot be parsed, or the data size disagrees.
     """
+    p = Path(path)
+    if p.is_dir() and not any(q.suffix.lower() in (".cih", ".cihx") for q in p.iterdir()):
+        from . import images  # a folder of numbered frames (fps from its sidecar): labkit.io.images
+
+        return images.open(p)
     header_path, mraw_path = find_partner_files(path)
     header = read_header(header_path)
     if header.is_sequence:
