@@ -10,9 +10,9 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import ConfigError
+from .errors import ConfigError, LabkitError
 
 
 class Strict(BaseModel):
@@ -99,6 +99,19 @@ class RigConfig(Strict):
     camera: CameraSpec = CameraSpec()
     simulation: SimulationSpec = SimulationSpec()
     base_dir: str = Field(".", description="folder relative paths are taken from (the rig file's folder)")
+    liquid: str | dict | None = Field(None, description="the liquid: a preset name of labkit.liquids, or "
+                                      "{name, rho, sigma, mu} in SI units (default: water)")
+
+    @field_validator("liquid")
+    @classmethod
+    def _known_liquid(cls, v):
+        from .liquids import from_config
+
+        try:
+            from_config(v)
+        except LabkitError as exc:  # reported with the file's path by format_validation_error
+            raise ValueError(str(exc)) from None
+        return v
 
 
 def format_validation_error(exc: ValidationError, source: str) -> str:

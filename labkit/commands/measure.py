@@ -8,6 +8,7 @@ import click
 from rich.table import Table
 
 from ._common import console, print_json
+from .recon_options import analysis_options, liquid_from
 
 
 def measure_table(rid: str, d: dict) -> Table:
@@ -21,8 +22,10 @@ def measure_table(rid: str, d: dict) -> Table:
             ("contact time", f"{d['contact_time_s'] * 1e3:.3f} ms (lift-off at frame {d['liftoff_frame']})"
              if d.get("liftoff_frame", -1) >= 0 else "no lift-off in the clip"),
             ("We / Re / Oh / Bo", f"{d['We']:.2f} / {d['Re']:.0f} / {d['Oh']:.5f} / {d['Bo']:.3f}"),
-            ("substrate line", f"row {line['intercept']:.2f} + {line['slope']:.5f} col, residual "
-                               f"{line['residual_px']:.3f} px, confidence {line['confidence']:.2f}")]
+            ("substrate line", f"{line.get('kind', 'dark')}: row {line['intercept']:.2f} + {line['slope']:.5f} col, "
+                               f"residual {line['residual_px']:.3f} px, confidence {line['confidence']:.2f}")]
+    if d.get("liquid"):
+        rows.insert(5, ("liquid", d["liquid"].get("name", "")))
     for k, v in rows:
         t.add_row(k, v)
     return t
@@ -33,13 +36,14 @@ def measure_table(rid: str, d: dict) -> Table:
 @click.option("--mm-per-px", type=float, help="Pixel scale (default: from the session).")
 @click.option("--out", type=click.Path(path_type=Path), help="For a bare export: folder of its session.")
 @click.option("--json", "as_json", is_flag=True)
-def measure_cmd(target, mm_per_px, out, as_json):
-    """Measure drops (V_GT, D0, U0, contact, We/Re/Oh, substrate line) of a SESSION or EXPORT."""
+@analysis_options
+def measure_cmd(target, mm_per_px, out, as_json, substrate_kind, line_row, liquid_name, rho, sigma, mu, dark, fps):
+    """Measure drops (V_GT, D0, U0, contact, We/Re/Oh, substrate line) of a SESSION, EXPORT or image FOLDER."""
     from ..analysis.measure import measure
     from ..analysis.session_ops import session_for
 
-    s, ids = session_for(target, out)
-    res = measure(s, ids, mm_per_px)
+    s, ids = session_for(target, out, fps, mm_per_px)
+    res = measure(s, ids, mm_per_px, substrate_kind, line_row, liquid_from(liquid_name, rho, sigma, mu), dark)
     if as_json:
         print_json(res)
         return

@@ -9,6 +9,7 @@ from rich.table import Table
 
 from ._common import console, print_json, progress_bar
 from .params import FRAME_RANGE
+from .recon_options import analysis_options, liquid_from
 
 
 def recon_table(rid: str, d: dict) -> Table:
@@ -16,12 +17,18 @@ def recon_table(rid: str, d: dict) -> Table:
     t = Table(title=f"{rid}: reconstruction ({d['run']})")
     t.add_column("metric")
     t.add_column("value")
-    rows = [("frames reconstructed", f"{d['reconstructed']} of {d['frames']} ({d['flagged']} flagged)"),
+    rows = [("frames reconstructed", f"{d['reconstructed']} of {d['frames']} ({d['flagged']} flagged"
+                                     + (f", {d['suspect']} suspect" if d.get("suspect") else "") + ")"),
             ("V_GT", f"{d['V_GT_mm3']:.4f} uL"), ("bias delta_V", f"{100 * d['delta_V']:.2f} %"),
             ("uncertainty sigma_V", f"{100 * d['sigma_V']:.2f} %"),
             ("3D-IoU vs ground truth", f"{d['mean_iou']:.4f}" if d['mean_iou'] == d['mean_iou'] else "n/a"),
             ("time per frame", f"{d['seconds_per_frame']:.2f} s"),
             ("network queries per frame", f"{d['queries_per_frame']:.0f}")]
+    setup = d.get("setup") or {}
+    if setup.get("view"):
+        rows.append(("view", f"{setup['view']['fov_mm']:.3f} mm ({setup.get('view_from', '')})"))
+    if setup.get("size_problem"):
+        rows.append(("not reconstructed", setup["size_problem"]))
     for k, v in rows:
         t.add_row(k, v)
     return t
@@ -30,7 +37,8 @@ def recon_table(rid: str, d: dict) -> Table:
 @click.command("reconstruct")
 @click.argument("target", type=click.Path(exists=True, path_type=Path))
 @click.option("--model", "model", help="Model file, or bundled-C / bundled-E (default: bundled of --variant).")
-@click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)
+@click.option("--variant", type=click.Choice(["C", "E"]), default=None,
+              help="C (glare points, colour exports) or E (shadowgraph); default: E on mono, C on colour exports.")
 @click.option("--resolution", default=128, show_default=True, help="Grid resolution (32 x a power of two).")
 @click.option("--frames", type=FRAME_RANGE, help="A:B, frames A to B-1 (default: all).")
 @click.option("--out", type=click.Path(path_type=Path), help="Folder for the meshes.")
@@ -38,21 +46,28 @@ def recon_table(rid: str, d: dict) -> Table:
 @click.option("--recording", "recording", help="Only this recording id of a session.")
 @click.option("--format", "mesh_format", type=click.Choice(["ply", "stl", "obj", "glb"]), default="ply",
               show_default=True, help="Mesh file format.")
+@click.option("--no-carve", is_flag=True, help="Do not cut the reconstruction to the silhouette's cylinder.")
+@click.option("--fixed-view", is_flag=True, help="Use the model's fixed training view (mm) instead of one scaled to D0.")
 @click.option("--json", "as_json", is_flag=True)
-def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, recording, mesh_format, as_json):
-    """Reconstruct every frame of a SESSION or EXPORT in 3D; metrics go to the session file."""
+@analysis_options
+def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, recording, mesh_format, no_carve,
+                    fixed_view, as_json, substrate_kind, line_row, liquid_name, rho, sigma, mu, dark, fps):
+    """Reconstruct every frame of a SESSION, EXPORT or image FOLDER in 3D; metrics go to the session file."""
     from ..analysis.reconstruct import count_frames, reconstruct
     from ..analysis.session_ops import session_for
     from ..plotting import reconstruction_plots
 
-    s, ids = session_for(target, out)
+    s, ids = session_for(target, out, fps, mm_per_px)
     if recording:
         ids = [s.recording(recording)["id"]]
     total = count_frames(s, ids, frames)
     with progress_bar() as bar:
         task = bar.add_task("reconstruct", total=total)
         res = reconstruct(s, ids, model, variant, resolution, frames, out,
-                          mm_per_px, on_frame=lambda rid, fr: bar.advance(task), mesh_format=mesh_format)
+                          mm_per_px, on_frame=lambda rid, fr: bar.advance(task), mesh_format=mesh_format,
+                          substrate_kind=substrate_kind, line_row=line_row,
+                          liquid=liquid_from(liquid_name, rho, sigma, mu), dark=dark, carve=not no_carve,
+                          scale_free=not fixed_view)
     plots = reconstruction_plots(s, res, out) if out else {}
     if as_json:
         print_json(res)

@@ -42,12 +42,31 @@ def _defaults(substrate, alpha):
 @click.option("--substrate", help="Substrate name for exports without queued metadata.")
 @click.option("--alpha", type=float, help="Orientation angle alpha in deg for such exports.")
 @click.option("--copy-frames", is_flag=True, help="Also copy the frames into the session (external HDF5).")
-def session_ingest(session_path, folder, substrate, alpha, copy_frames):
-    """Register every complete export in FOLDER (idempotent)."""
+@click.option("--fps", type=float, help="Frame rate of a folder of numbered image frames (stored beside them).")
+@click.option("--mm-per-px", type=float, help="Pixel scale of such a folder, mm per pixel.")
+def session_ingest(session_path, folder, substrate, alpha, copy_frames, fps, mm_per_px):
+    """Register every complete export in FOLDER, or FOLDER itself if it holds numbered image frames (idempotent).
+
+    An image folder (TIFF/PNG/JPEG/BMP frames numbered in their names, no Photron header) needs its
+    frame rate (--fps) the first time; it and --mm-per-px are kept in the folder's labkit_images.json.
+    A folder with neither exports nor frames is refused.
+    """
     from .. import capture
+    from ..analysis.session_ops import prepare_image_folder
+    from ..errors import LabkitError
+    from ..io import images
     from ..io.session import Session
 
     s = Session(session_path)
+    if images.is_image_folder(folder):
+        prepare_image_folder(folder, fps, mm_per_px)
+        rid, new = s.add_recording(folder, _defaults(substrate, alpha), copy_frames=copy_frames, take_pending=True)
+        console.print(f"{'added' if new else 'already registered'} {rid} <- {folder} (image folder)")
+        return
+    if not Path(folder).is_dir():
+        raise LabkitError(f"{folder}: export folder not found")
+    if not capture.find_headers(folder):
+        raise LabkitError(f"{folder}: holds no Photron export (.cih/.cihx) and no numbered TIFF/PNG/JPEG/BMP frames")
     with progress_bar() as bar:
         task = bar.add_task("ingest", total=None)
         rep = capture.ingest(s, folder, _defaults(substrate, alpha), copy_frames,
@@ -55,6 +74,8 @@ def session_ingest(session_path, folder, substrate, alpha, copy_frames):
     console.print(f"added {len(rep.added)}, already registered {len(rep.known)}, incomplete {len(rep.incomplete)}")
     for name, why in rep.incomplete.items():
         console.print(f"  [yellow]skipped[/] {name}: {why}")
+    if not rep.added and not rep.known:
+        raise LabkitError(f"{folder}: none of its {len(rep.incomplete)} export(s) could be read")
 
 
 @session.command("watch")

@@ -386,7 +386,8 @@ def reconstruct_recording(header, model: LoadedModel, mm_per_px: float, resoluti
                           on_frame: Callable[[FrameResult], None] | None = None,
                           mesh_format: str = "ply", substrate_kind: str = "auto",
                           line_row: float | None = None, carve: bool = True, scale_free: bool = True,
-                          gain: float | None = None, liquid: Liquid = WATER, rec=None) -> SequenceResult:
+                          gain: float | None = None, liquid: Liquid = WATER, rec=None,
+                          on_setup: Callable[[dict], None] | None = None) -> SequenceResult:
     """Reconstruct frames [a, b) of an export (see module docstring). `done` lists frames to skip.
 
     `header`: a Photron header path (or pass an open recording as `rec`, e.g. an images folder).
@@ -444,6 +445,11 @@ def reconstruct_recording(header, model: LoadedModel, mm_per_px: float, resoluti
 
         seq = sequence_from_truth(truth)
     V_GT = meas.V_GT_mm3 if meas is not None else None
+    setup = {"view": view.to_dict(), "view_from": size_from, "D0_view_mm": D0, "D0_train_mm": D0_train,
+             "scale_free": scale_free, "carve": carve, "size_problem": problem,
+             "levels": lv.to_dict(), "substrate_line": line.to_dict(), "liquid": liquid.to_dict()}
+    if on_setup:
+        on_setup(setup)
     results = []
     for i in range(a, b):
         if done and i in done:
@@ -503,10 +509,7 @@ def reconstruct_recording(header, model: LoadedModel, mm_per_px: float, resoluti
     result = SequenceResult(results, meas, line, model.sha256, resolution)
     result.view = view
     result.levels = lv
-    result.setup = {"view": view.to_dict(), "view_from": size_from, "D0_view_mm": D0, "D0_train_mm": D0_train,
-                    "scale_free": scale_free, "carve": carve, "size_problem": problem,
-                    "levels": lv.to_dict(), "substrate_line": line.to_dict(),
-                    "liquid": liquid.to_dict()}
+    result.setup = setup
     finish_metrics(result)
     return result
 
