@@ -53,7 +53,9 @@ class View:
     @property
     def substrate_row(self) -> float:
         """Continuous image row of z = 0 (rows at or below it are substrate)."""
-        return (self.z_bottom_mm + self.fov_mm) / (self.fov_mm / self.size_px)
+        # rounded: a view scaled to a drop (fov and z_bottom times D0/D0_train) must keep the exact row
+        # (120.00000000000001 would keep a substrate row in the mask after ceil())
+        return round((self.z_bottom_mm + self.fov_mm) / (self.fov_mm / self.size_px), 9)
 
     def to_dict(self) -> dict:
         return {"fov_mm": self.fov_mm, "z_bottom_mm": self.z_bottom_mm, "size_px": self.size_px}
