@@ -11,12 +11,13 @@ through a crosstalk column). E reconstructs mono, C colour; with and without car
 
 Also: a mirror-substrate and a grey-edge sequence (the substrate line found with no options,
 error against the drawn line), and a drop too small for its pixels (must be flagged, not
-reconstructed).
+reconstructed). For comparison, the pipeline as it was before: the model's fixed 4.8 mm view and
+no carving (E on mono), at 0.3, 1 and 4 mm ("fixedview_nocarve").
 
 Reported per sequence: volume error of every fully visible falling frame against the drawn
 volume (target: within 3 %), V_GT error, the sessile frames' error, flagged and suspect frames.
 
-    python benchmarks/bench_foreign_frames.py [--quick] [--resolution 128]
+    python benchmarks/bench_foreign_frames.py [--quick] [--resolution 128] [--only NAME_PART] [--out JSON]
 
 writes benchmarks/results/foreign_frames.json.
 """
@@ -141,7 +142,7 @@ def run_case(tmp: Path, case: dict, resolution: int, models: dict) -> dict:
     line = H - 0.22 * H + 0.3
     frames, info = falling_sequence(D0, mpp, H, W, line, spot=case.get("spot", False),
                                     substrate=case.get("substrate", "dark"), seed=case.get("seed", 0))
-    name = f"{case['name']}"
+    name = case['name'].replace('.', 'p')  # a dot would read as a file suffix
     hp = write_export(tmp, name, frames, case["camera"], fps=case.get("fps", 4000.0))
     rec = photron.open(hp)
     variant = "C" if case["camera"].startswith("colour") else "E"
@@ -150,7 +151,7 @@ def run_case(tmp: Path, case: dict, resolution: int, models: dict) -> dict:
         T = np.array([[1.0, 0.10, CROSS_BLUE[0]], [0.12, 1.0, CROSS_BLUE[1]], [0.02, 0.09, CROSS_BLUE[2]]])
     t0 = time.perf_counter()
     res = reconstruct_recording(hp, models[variant], mpp, resolution, crosstalk=T, rec=rec,
-                                carve=case.get("carve", True))
+                                carve=case.get("carve", True), scale_free=case.get("scale_free", True))
     secs = time.perf_counter() - t0
     true_V = info[1]["volume_px3"] * mpp ** 3
     rows = []
@@ -210,6 +211,10 @@ def cases(quick: bool) -> list[dict]:
                     "camera": "colour12", "carve": False})
         out.append({"name": "d1_mirror_mono8", "D0_mm": 1.0, "mm_per_px": 0.012, "size": (256, 320),
                     "camera": "mono8", "substrate": "mirror"})
+    for D0 in (0.3, 1.0, 4.0):  # the pipeline as it was: the model's fixed 4.8 mm view, no carving
+        mpp, size = geo[D0]
+        out.append({"name": f"d{D0:g}_mono12_fixedview_nocarve", "D0_mm": D0, "mm_per_px": mpp, "size": size,
+                    "camera": "mono12", "carve": False, "scale_free": False, "group": "before"})
     out.append({"name": "d0.2_too_small", "D0_mm": 0.2, "mm_per_px": 0.01, "size": (160, 200), "camera": "mono12"})
     return out
 
@@ -218,6 +223,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="mono 12-bit only, fewer extras")
     ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--only", help="run only the sequences whose name contains this")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "foreign_frames.json")
     args = ap.parse_args()
     import torch
@@ -232,7 +238,7 @@ def main():
         for k, (sub, cam) in enumerate((("mirror", "mono12"), ("mirror", "mono8"), ("grey", "mono12"),
                                         ("grey", "mono8"), ("dark", "mono8"))):
             lines.append(line_case(tmp, sub, cam, k))
-        for c in cases(args.quick):
+        for c in [c for c in cases(args.quick) if not args.only or args.only in c["name"]]:
             r = run_case(tmp, c, args.resolution, models)
             results.append(r)
             print(f"{r['name']:<22} {r['variant']} D0 {r['D0_mm']:>4} mm {r['D0_px']:>5.0f} px  "

@@ -15,7 +15,8 @@ import json
 import numpy as np
 
 from ..io.session import Session
-from .session_ops import crosstalk_of, liquid_of, open_export, recording_settings, scale_of, store_settings
+from .session_ops import (calibrated_crosstalk, crosstalk_of, liquid_of, open_export, recording_settings, scale_of,
+                          store_settings)
 
 
 def measure(session: Session, rec_ids: list[str], mm_per_px: float | None = None, substrate_kind: str | None = None,
@@ -42,6 +43,10 @@ def measure(session: Session, rec_ids: list[str], mm_per_px: float | None = None
         d["substrate_line"] = cal.line.to_dict()
         d["mm_per_px"] = scale
         d["camera_levels"] = cal.levels.to_dict()
+        if not cal.levels.mono:
+            d["camera_levels"]["source"]["crosstalk"] = (
+                "the session's /calibration/crosstalk" if calibrated_crosstalk(session) is not None
+                else "the training renders' matrix (no crosstalk calibration in the session)")
         arrays = {"beta": np.array(m.beta, float).reshape(-1, 2),
                   "contact_angles_deg": np.array(m.contact_angles_deg, float).reshape(-1, 3)}
         attrs = {k: v for k, v in d.items() if k not in ("beta", "contact_angles_deg")}
