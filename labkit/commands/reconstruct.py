@@ -7,14 +7,14 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ._common import console, print_json, progress_bar
-from .params import FRAME_RANGE
+from ._common import console, plain, print_json, progress_bar
+from .params import FRAME_RANGE, RESOLUTION
 from .recon_options import analysis_options, liquid_from
 
 
 def recon_table(rid: str, d: dict) -> Table:
     """One recording's reconstruction summary (as `labkit.analysis.reconstruct` returns it) as a table."""
-    t = Table(title=f"{rid}: reconstruction ({d['run']})")
+    t = Table(title=plain(f"{rid}: reconstruction ({d['run']})"))
     t.add_column("metric")
     t.add_column("value")
     rows = [("frames reconstructed", f"{d['reconstructed']} of {d['frames']} ({d['flagged']} flagged"
@@ -23,14 +23,16 @@ def recon_table(rid: str, d: dict) -> Table:
             ("uncertainty sigma_V", f"{100 * d['sigma_V']:.2f} %"),
             ("3D-IoU vs ground truth", f"{d['mean_iou']:.4f}" if d['mean_iou'] == d['mean_iou'] else "n/a"),
             ("time per frame", f"{d['seconds_per_frame']:.2f} s"),
-            ("network queries per frame", f"{d['queries_per_frame']:.0f}")]
+            ("network queries per frame", f"{d['queries_per_frame']:.0f}"),
+            ("calibration", f"{d['mm_per_px']:.5g} mm/px ({d.get('mm_per_px_source', '?')}); crosstalk: "
+                            f"{d.get('crosstalk_source', '?')}")]
     setup = d.get("setup") or {}
     if setup.get("view"):
         rows.append(("view", f"{setup['view']['fov_mm']:.3f} mm ({setup.get('view_from', '')})"))
     if setup.get("size_problem"):
         rows.append(("not reconstructed", setup["size_problem"]))
     for k, v in rows:
-        t.add_row(k, v)
+        t.add_row(k, plain(v))
     return t
 
 
@@ -39,9 +41,11 @@ def recon_table(rid: str, d: dict) -> Table:
 @click.option("--model", "model", help="Model file, or bundled-C / bundled-E (default: bundled of --variant).")
 @click.option("--variant", type=click.Choice(["C", "E"]), default=None,
               help="C (glare points, colour exports) or E (shadowgraph); default: E on mono, C on colour exports.")
-@click.option("--resolution", default=128, show_default=True, help="Grid resolution (32 x a power of two).")
+@click.option("--resolution", type=RESOLUTION, default=128, show_default=True,
+              help="Grid resolution: 32 x a power of two (32 ... 1024).")
 @click.option("--frames", type=FRAME_RANGE, help="A:B, frames A to B-1 (default: all).")
-@click.option("--out", type=click.Path(path_type=Path), help="Folder for the meshes.")
+@click.option("--out", type=click.Path(path_type=Path), help="Folder for the meshes and plots (without it: "
+              "metrics into the session only; for a bare export the session goes to labkit_out/ beside it).")
 @click.option("--mm-per-px", type=float, help="Pixel scale (default: from the session).")
 @click.option("--recording", "recording", help="Only this recording id of a session.")
 @click.option("--format", "mesh_format", type=click.Choice(["ply", "stl", "obj", "glb"]), default="ply",
@@ -55,7 +59,6 @@ def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, 
     """Reconstruct every frame of a SESSION, EXPORT or image FOLDER in 3D; metrics go to the session file."""
     from ..analysis.reconstruct import count_frames, reconstruct
     from ..analysis.session_ops import session_for
-    from ..plotting import reconstruction_plots
 
     s, ids = session_for(target, out, fps, mm_per_px)
     if recording:
@@ -65,14 +68,16 @@ def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, 
         task = bar.add_task("reconstruct", total=total)
         res = reconstruct(s, ids, model, variant, resolution, frames, out,
                           mm_per_px, on_frame=lambda rid, fr: bar.advance(task), mesh_format=mesh_format,
-                          substrate_kind=substrate_kind, line_row=line_row,
+                          plots=True, substrate_kind=substrate_kind, line_row=line_row,
                           liquid=liquid_from(liquid_name, rho, sigma, mu), dark=dark, carve=not no_carve,
                           scale_free=not fixed_view)
-    plots = reconstruction_plots(s, res, out) if out else {}
     if as_json:
         print_json(res)
         return
     for rid, d in res.items():
         console.print(recon_table(rid, d))
-        for p in plots.get(rid, []):
-            console.print(f"plot: {p}")
+        for p in d.get("plots", []):
+            console.print(f"plot: {plain(p)}", soft_wrap=True)
+        console.print(f"metrics: {plain(s.path)} under /{plain(d['where'])}", soft_wrap=True)
+        console.print(f"meshes:  {plain(d['meshes'])}" if d["meshes"] else
+                      "meshes:  none written (give --out DIR for meshes and plots)", soft_wrap=True)
