@@ -297,8 +297,8 @@ def fit_mirror_sequence(frames, background: float | None = None, max_residual_px
         pairs = mirror_pairs(g, background)
         if pairs:
             used += 1
-            # the nearest pair (smallest gap) is the drop over its own reflection
-            c, m = pairs[0] if len(pairs) == 1 else min(pairs, key=lambda p: np.ptp(p[1]) + 0.0)
+            # several pairs (satellites): the drop over its own reflection gives the most uniform midpoints
+            c, m = pairs[0] if len(pairs) == 1 else min(pairs, key=lambda p: float(np.ptp(p[1])))
             cols.append(c)
             mids.append(m)
     if not used:
