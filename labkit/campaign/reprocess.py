@@ -52,6 +52,7 @@ class Job:
     mesh_dir: Path | None = None
     first: int = 0                  # first frame of the requested range
     calibration: Any = None         # analysis.session_ops.Calibration: scale, crosstalk, dark level, sources
+    settings: dict = field(default_factory=dict)  # the recording's stored options: substrate kind, line, liquid, dark
 
     @property
     def where(self) -> str:
@@ -121,8 +122,22 @@ def plan(sessions: list[str | Path], model: str | Path | None = None, variant: s
                 mesh_dir = s.path.with_suffix(".meshes") / r["id"] / run
             elif mesh_root is not None:
                 mesh_dir = Path(mesh_root) / s.path.stem / r["id"] / run
-            jobs.append(Job(s.path, r["id"], header, run, b - a, todo, partial, mesh_dir, a, cal))
+            jobs.append(Job(s.path, r["id"], header, run, b - a, todo, partial, mesh_dir, a, cal,
+                            _worker_settings(s, r["id"], cal)))
     return jobs, m
+
+
+def _worker_settings(s: Session, rec_id: str, cal) -> dict[str, Any]:
+    """What `labkit reconstruct` would use for this recording beyond the calibration: the stored
+    substrate kind and line row (--substrate-kind/--line-row), its liquid, and the dark level."""
+    from ..analysis.session_ops import dark_level, liquid_of, recording_settings
+
+    st = recording_settings(s, rec_id)
+    dark, _ = dark_level(cal)
+    line_row = st.get("line_row")
+    return {"substrate_kind": st.get("substrate_kind") or "auto",
+            "line_row": None if line_row is None or not math.isfinite(float(line_row)) else float(line_row),
+            "liquid": liquid_of(s, rec_id).to_dict(), "dark": dark}
 
 
 def estimate(jobs: list[Job], resolution: int, workers: int) -> dict[str, float]:
@@ -167,21 +182,30 @@ def _worker_model(path: str, variant: str, threads: int):
 
 def reconstruct_chunk(header: str, model_path: str, variant: str, resolution: int, mm_per_px: float,
                       crosstalk: np.ndarray, dark: float, frames: list[int], mesh_dir: str | None,
-                      evaluate: bool = True, threads: int = 1, mesh_format: str = "ply") -> dict[str, Any]:
+                      evaluate: bool = True, threads: int = 1, mesh_format: str = "ply",
+                      settings: dict | None = None) -> dict[str, Any]:
     """Worker task: reconstruct `frames` (consecutive indices) of one export; returns plain results.
 
     Returns {"frames": [FrameResult, ...], "V_GT_mm3": float, "pid": int}. Writes nothing but the
     meshes (one file per frame, named by frame, so a redone frame overwrites its own file).
+    `settings`: the recording's substrate_kind, line_row, liquid (dict) and dark (None: from the data).
     """
+    from ..liquids import Liquid
     from ..recon.pipeline import reconstruct_recording
     from ..synth.camera import load_truth
+
+    st = dict(settings or {})
+    if "dark" in st:
+        dark = st["dark"]
 
     model = _worker_model(model_path, variant, threads)
     a, b = min(frames), max(frames) + 1
     skip = set(range(a, b)) - set(frames)
-    truth = load_truth(header) if evaluate else None
+    truth = load_truth(header) if evaluate and Path(header).is_file() else None
     res = reconstruct_recording(header, model, mm_per_px, resolution, (a, b), mesh_dir, crosstalk, dark,
-                                truth=truth, done=skip, mesh_format=mesh_format)
+                                truth=truth, done=skip, mesh_format=mesh_format,
+                                substrate_kind=st.get("substrate_kind", "auto"), line_row=st.get("line_row"),
+                                **({"liquid": Liquid(**st["liquid"])} if st.get("liquid") else {}))
     meas = res.measurement.to_dict() if res.measurement else {}
     return {"frames": res.frames, "V_GT_mm3": meas.get("V_GT_mm3", float("nan")), "measurement": meas,
             "geometry": crop_geometry(res.crop) if res.crop is not None else {}, "pid": os.getpid()}
@@ -220,7 +244,9 @@ def frame_row(fr) -> dict[str, Any]:
     """One FrameResult as the row stored in the session (units in the names; reason as text)."""
     return {"frame": int(fr.index), "t_s": float(fr.t_s), "ok": bool(fr.ok), "reason": str(fr.reason),
             "volume_mm3": float(fr.volume_mm3), "area_mm2": float(fr.area_mm2), "iou": float(fr.iou),
-            "true_volume_mm3": float(fr.true_volume_mm3), "queries": int(fr.queries), "seconds": float(fr.seconds)}
+            "true_volume_mm3": float(fr.true_volume_mm3), "queries": int(fr.queries), "seconds": float(fr.seconds),
+            "checks": int(fr.checks),
+            **{k: float(fr.checks_values.get(k, float("nan"))) for k in ("reproj_iou", "depth_ratio", "volume_ratio")}}
 
 
 def _store_measurement(session: Session, rec_id: str, meas: dict[str, Any], mm_per_px: float) -> None:
@@ -317,7 +343,8 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
                 for part in _chunks(j.todo, size):
                     fut = client.submit(reconstruct_chunk, str(j.header), str(m.path), m.variant, resolution,
                                         cal.mm_per_px, cal.crosstalk, cal.dark_counts, part,
-                                        str(j.mesh_dir) if j.mesh_dir else None, evaluate, pure=False, retries=2)
+                                        str(j.mesh_dir) if j.mesh_dir else None, evaluate,
+                                        settings=j.settings, pure=False, retries=2)
                     futures[fut] = j
             from ..recon.pipeline import provenance as run_provenance
 

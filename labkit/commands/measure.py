@@ -8,6 +8,7 @@ import click
 from rich.table import Table
 
 from ._common import console, err_console, plain, print_json
+from .recon_options import analysis_options, liquid_from
 
 
 def measure_table(rid: str, d: dict) -> Table:
@@ -23,8 +24,10 @@ def measure_table(rid: str, d: dict) -> Table:
             ("We / Re / Oh / Bo", f"{d['We']:.2f} / {d['Re']:.0f} / {d['Oh']:.5f} / {d['Bo']:.3f}"),
             ("calibration", f"{d['mm_per_px']:.5g} mm/px ({d.get('mm_per_px_source', '?')}); crosstalk: "
                             f"{d.get('crosstalk_source', '?')}"),
-            ("substrate line", f"row {line['intercept']:.2f} + {line['slope']:.5f} col, residual "
-                               f"{line['residual_px']:.3f} px, confidence {line['confidence']:.2f}")]
+            ("substrate line", f"{line.get('kind', 'dark')}: row {line['intercept']:.2f} + {line['slope']:.5f} col, "
+                               f"residual {line['residual_px']:.3f} px, confidence {line['confidence']:.2f}")]
+    if d.get("liquid"):
+        rows.insert(5, ("liquid", d["liquid"].get("name", "")))
     for k, v in rows:
         t.add_row(k, plain(v))
     return t
@@ -37,8 +40,10 @@ def measure_table(rid: str, d: dict) -> Table:
               "(default: labkit_out/ beside the export).")
 @click.option("--recording", "recordings", multiple=True, help="Only this recording id of a session (repeatable).")
 @click.option("--json", "as_json", is_flag=True)
-def measure_cmd(target, mm_per_px, out, recordings, as_json):
-    """Measure drops (V_GT, D0, U0, contact, We/Re/Oh, substrate line) of a SESSION or EXPORT.
+@analysis_options
+def measure_cmd(target, mm_per_px, out, recordings, as_json, substrate_kind, line_row, liquid_name, rho, sigma, mu,
+                dark, fps):
+    """Measure drops (V_GT, D0, U0, contact, We/Re/Oh, substrate line) of a SESSION, EXPORT or image FOLDER.
 
     A recording that cannot be measured is named with the reason; the others are still measured
     and stored, and the command then exits with status 1."""
@@ -46,10 +51,11 @@ def measure_cmd(target, mm_per_px, out, recordings, as_json):
     from ..analysis.session_ops import session_for
     from ..errors import LabkitError
 
-    s, ids = session_for(target, out)
+    s, ids = session_for(target, out, fps, mm_per_px)
     if recordings:
         ids = [s.recording(r)["id"] for r in recordings]
-    res, failed = measure_each(s, ids, mm_per_px)
+    res, failed = measure_each(s, ids, mm_per_px, substrate_kind=substrate_kind, line_row=line_row,
+                               liquid=liquid_from(liquid_name, rho, sigma, mu), dark=dark)
     if as_json:
         print_json(res)
     else:

@@ -78,6 +78,11 @@ _KNOWN: dict[str, tuple[str | list[str], str]] = {
     "true_volume_mm3": ("mm^3", "volume of the simulated ground truth (NaN: no truth)"),
     "queries": ("1", "network queries spent on the frame"),
     "seconds": ("s", "wall time spent on the frame"),
+    "checks": ("1", "failed checks against the camera, bits of labkit.recon.pipeline.CHECK_BITS "
+                    "(1 reprojection, 2 depth, 4 volume; 0 = agrees)"),
+    "reproj_iou": ("1", "IoU of the reconstruction's silhouette with the camera's"),
+    "depth_ratio": ("1", "depth extent of the reconstruction over its in-plane width"),
+    "volume_ratio": ("1", "reconstructed volume over V_GT"),
     "matrix": ("1", "crosstalk matrix: camera channel i = sum_j M[i, j] * light j"),
     "gains": ("1", "per-light gain of the crosstalk calibration"),
     "frames": ("DN", "camera frames, digital numbers (counts)"),
