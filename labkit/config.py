@@ -10,13 +10,20 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import ConfigError
+from .paths import read_regular_file
+
+#: Largest rig or protocol YAML read (a 10 000-unit protocol is well under 1 MiB).
+MAX_YAML_BYTES = 4 * 2**20
+#: Devices of the simulated rig that take injected faults (`simulation.faults`).
+FAULT_DEVICES = ("dispenser", "leds")
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # allow_inf_nan=False: a NaN or infinite width, rate or angle is refused, never compared
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class SyringeSpec(Strict):
@@ -90,6 +97,22 @@ class SimulationSpec(Strict):
     fall_height_mm: float = Field(25.0, gt=0)
     faults: dict[str, list[str]] = {}
 
+    @field_validator("faults")
+    @classmethod
+    def _known_faults(cls, faults: dict[str, list[str]]) -> dict[str, list[str]]:
+        try:
+            from simulators.base import FAULTS  # the simulators define which faults exist
+        except ImportError:  # pragma: no cover - the package ships with labkit
+            return faults
+
+        for device, names in faults.items():
+            if device not in FAULT_DEVICES:
+                raise ValueError(f"unknown device {device!r}; faults can be injected into {', '.join(FAULT_DEVICES)}")
+            unknown = sorted(set(names) - FAULTS)
+            if unknown:
+                raise ValueError(f"{device}: unknown fault(s) {unknown}; known: {sorted(FAULTS)}")
+        return faults
+
 
 class RigConfig(Strict):
     name: str = "rig"
@@ -101,25 +124,35 @@ class RigConfig(Strict):
     base_dir: str = Field(".", description="folder relative paths are taken from (the rig file's folder)")
 
 
-def format_validation_error(exc: ValidationError, source: str) -> str:
-    """'file: path.in.file: reason' lines, one per problem."""
+def format_validation_error(exc: ValidationError, source: str, most: int = 5) -> str:
+    """One line: 'file: path.in.file: reason' per problem, joined by '; ' (the first `most` of them)."""
     lines = []
-    for err in exc.errors():
+    errors = exc.errors()
+    for err in errors[:most]:
         path = ""
         for part in err["loc"]:
             path += f"[{part}]" if isinstance(part, int) else (f".{part}" if path else str(part))
-        lines.append(f"{source}: {path or '(top level)'}: {err['msg']}")
-    return "\n".join(lines)
+        lines.append(f"{source}: {path or '(top level)'}: {' '.join(str(err['msg']).split())}")
+    if len(errors) > most:
+        lines.append(f"and {len(errors) - most} more problem(s)")
+    return "; ".join(lines)
 
 
 def load_yaml(path: str | Path) -> dict:
+    """The top-level mapping of a YAML file (UTF-8, a regular file of at most MAX_YAML_BYTES)."""
     path = Path(path)
-    if not path.exists():
-        raise ConfigError(f"{path}: file not found")
+    raw = read_regular_file(path, MAX_YAML_BYTES, "YAML file", ConfigError)
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}: {raw[exc.start:exc.start + 1]!r})") from None
+    try:
+        data = yaml.safe_load(text) or {}
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+        first = " ".join(str(exc).split())  # PyYAML's message spans lines; the CLI prints one
+        raise ConfigError(f"{path}: not valid YAML ({first})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: YAML nested too deeply to be a labkit file") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     return data

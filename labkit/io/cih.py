@@ -14,11 +14,13 @@ Facts this rests on (checked on real exports, see tests/data/photron/README.md):
 from __future__ import annotations
 
 import dataclasses
+import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
 from ..errors import PhotronFormatError
+from ..paths import printable, read_regular_file
 
 #: Colour types as Photron writes them in `colorInfo/type` / "Color Type".
 COLOR_TYPES = ("Mono", "Color", "Raw", "Bayer")
@@ -26,6 +28,13 @@ COLOR_TYPES = ("Mono", "Color", "Raw", "Bayer")
 MONO_BITS = (8, 10, 12, 16)
 COLOR_BITS = (24, 36, 48)  # interleaved RGB: 8/12/16 bit per channel
 SEQUENCE_FORMATS = ("tiff", "tif", "png", "bmp", "jpg", "jpeg")
+#: Largest header file read (real ones are 1-20 KiB); a larger "header" is refused unread.
+MAX_HEADER_BYTES = 4 * 2**20
+#: Deepest XML nesting accepted in a `.cihx` (real ones nest 4 levels).
+MAX_XML_DEPTH = 32
+#: Bounds of the integer fields: no camera has a side over 2**16 px or more than 2**31 frames.
+MAX_SIDE_PX = 2**16
+MAX_FRAMES = 2**31
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,8 +110,22 @@ class PhotronHeader:
                 raise PhotronFormatError(f"{where}: {name} must be positive, got {getattr(self, name)}")
         if self.frames < 0:
             raise PhotronFormatError(f"{where}: frames must be >= 0, got {self.frames}")
+        for name, top in (("width", MAX_SIDE_PX), ("height", MAX_SIDE_PX), ("frames", MAX_FRAMES)):
+            if getattr(self, name) > top:
+                raise PhotronFormatError(f"{where}: {name} {getattr(self, name)} is larger than {top}")
+        for name in ("start_frame", "trigger_frame"):
+            if abs(getattr(self, name)) > MAX_FRAMES:
+                raise PhotronFormatError(f"{where}: {name} {getattr(self, name)} is outside +-{MAX_FRAMES}")
+        for name, unit in (("fps", "frames/s"), ("shutter_s", "s")):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise PhotronFormatError(f"{where}: {name} must be a finite number >= 0 {unit}, got {value}")
         if self.effective_bit_depth == 0:
             object.__setattr__(self, "effective_bit_depth", self.channel_bits)
+        if not 1 <= self.effective_bit_depth <= self.channel_bits:
+            raise PhotronFormatError(
+                f"{where}: effective bit depth {self.effective_bit_depth} must be 1..{self.channel_bits} "
+                f"(the stored bits per value at {self.bit_depth} bit {self.color})")
 
     @property
     def channels(self) -> int:
@@ -160,27 +183,51 @@ def _decode_text(raw: bytes, path: Path) -> str:
     raise PhotronFormatError(f"{path}: header is neither UTF-8 nor Shift-JIS (cp932) text")
 
 
-def _flatten(elem: ET.Element, prefix: str, out: dict[str, str]) -> None:
-    children = list(elem)
-    if not children:
-        key = prefix
-        # Repeated leaves (e.g. externalInInfo) keep the first; they do not matter to us.
-        out.setdefault(key, (elem.text or "").strip())
-        return
-    for child in children:
-        _flatten(child, f"{prefix}/{child.tag}" if prefix else child.tag, out)
+def _flatten(root: ET.Element, path: Path) -> dict[str, str]:
+    """Leaves of the XML tree as {"a/b/c": text}; iterative, and refusing absurd nesting."""
+    out: dict[str, str] = {}
+    stack = [(root, "", 0)]
+    while stack:
+        elem, prefix, depth = stack.pop()
+        if depth > MAX_XML_DEPTH:
+            raise PhotronFormatError(f"{path}: the <cih> XML nests deeper than {MAX_XML_DEPTH} levels; "
+                                     "not a Photron header")
+        children = list(elem)
+        if not children:
+            # Repeated leaves (e.g. externalInInfo) keep the first; they do not matter to us.
+            out.setdefault(_clean(prefix), _clean((elem.text or "").strip()))
+            continue
+        for child in reversed(children):  # reversed: the stack pops them in document order
+            tag = child.tag if isinstance(child.tag, str) else "?"  # comments/PIs have a function as tag
+            stack.append((child, f"{prefix}/{tag}" if prefix else tag, depth + 1))
+    return out
+
+
+def _clean(text: str) -> str:
+    """Header text with control characters (ESC, NUL, ...) escaped: it is printed to terminals."""
+    return printable(text)
 
 
 def _num(fields: dict[str, str], key: str, path: Path, cast=int, default=None, required=True):
+    """Field `key` as an int (whole numbers only) or a finite float; a clear error otherwise."""
     value = fields.get(key)
     if value is None or value == "":
         if required and default is None:
             raise PhotronFormatError(f"{path}: required field {key!r} is missing")
         return default
+    shown = value if len(value) <= 40 else value[:37] + "..."
+    expected = "a whole number" if cast is int else "a number"
     try:
-        return cast(float(value)) if cast is int else cast(value)
+        number = float(value)
     except ValueError:
-        raise PhotronFormatError(f"{path}: field {key!r} has value {value!r}, expected a number") from None
+        raise PhotronFormatError(f"{path}: field {key!r} has value {shown!r}, expected {expected}") from None
+    if not math.isfinite(number):
+        raise PhotronFormatError(f"{path}: field {key!r} has value {shown!r}, expected a finite number")
+    if cast is not int:
+        return cast(number)
+    if not number.is_integer():
+        raise PhotronFormatError(f"{path}: field {key!r} has value {shown!r}, expected {expected}")
+    return int(number)
 
 
 def _shutter_from(denominator: float | None, nsec: float | None) -> float:
@@ -200,8 +247,7 @@ def parse_cihx(path: Path, raw: bytes) -> PhotronHeader:
         root = ET.fromstring(raw[start:end + len(b"</cih>")].decode("utf-8", errors="strict"))
     except (ET.ParseError, UnicodeDecodeError) as exc:
         raise PhotronFormatError(f"{path}: the <cih> XML cannot be parsed ({exc})") from None
-    f: dict[str, str] = {}
-    _flatten(root, "", f)
+    f = _flatten(root, path)
     p = path
     return PhotronHeader(
         width=_num(f, "imageDataInfo/resolution/width", p),
@@ -234,7 +280,7 @@ def parse_cih(path: Path, raw: bytes) -> PhotronHeader:
         if " : " not in line:
             continue
         key, _, value = line.partition(" : ")
-        f.setdefault(key.strip(), value.strip())
+        f.setdefault(_clean(key.strip()), _clean(value.strip()))
     if "Image Width" not in f:
         raise PhotronFormatError(f"{path}: no 'Image Width : ...' line; not a .cih header")
     shutter_text = f.get("Shutter Speed(s)", "")
@@ -243,7 +289,9 @@ def parse_cih(path: Path, raw: bytes) -> PhotronHeader:
         try:
             shutter = (1.0 / float(shutter_text.split("/", 1)[1]) if "/" in shutter_text
                        else float(shutter_text))
-        except (ValueError, ZeroDivisionError):
+            if not (math.isfinite(shutter) and shutter >= 0):
+                raise ValueError(shutter)
+        except (ValueError, ZeroDivisionError, OverflowError):
             raise PhotronFormatError(f"{path}: field 'Shutter Speed(s)' = {shutter_text!r} is not 1/N or seconds")\
                 from None
     p = path
@@ -265,12 +313,7 @@ def parse_cih(path: Path, raw: bytes) -> PhotronHeader:
 def read_header(path: str | Path) -> PhotronHeader:
     """Read a `.cih` or `.cihx` file into a `PhotronHeader`."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise PhotronFormatError(f"{path}: header file not found") from None
-    except OSError as exc:
-        raise PhotronFormatError(f"{path}: cannot read header ({exc.strerror})") from None
+    raw = read_regular_file(path, MAX_HEADER_BYTES, "header file", PhotronFormatError)
     suffix = path.suffix.lower()
     if suffix == ".cihx":
         return parse_cihx(path, raw)

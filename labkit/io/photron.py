@@ -21,6 +21,7 @@ import abc
 import builtins
 import mmap
 import re
+import stat
 import sys
 from pathlib import Path
 from typing import Iterator
@@ -172,7 +173,14 @@ class MrawRecording(Recording):
         super().__init__(header, header_path, cfa)
         self.mraw_path = mraw_path
         expected = header.frames * header.frame_bytes
-        actual = mraw_path.stat().st_size
+        try:
+            st = mraw_path.stat()
+        except OSError as exc:
+            raise PhotronFormatError(f"{mraw_path}: cannot read frames file ({exc.strerror})") from None
+        if not stat.S_ISREG(st.st_mode):
+            raise PhotronFormatError(f"{mraw_path}: is not a regular file (a folder, pipe or device?); "
+                                     "expected the export's frames")
+        actual = st.st_size
         if actual != expected:
             kind = "truncated" if actual < expected else "longer than its header says"
             raise PhotronFormatError(
@@ -250,21 +258,36 @@ class SequenceRecording(Recording):
         return [self.header_path, *self.frame_paths]
 
     def _read(self, a: int, b: int, out: np.ndarray | None = None) -> np.ndarray:
-        out = np.empty((b - a,) + self.frame_shape, np.uint16)
+        # each image is checked against the header before any block is allocated: a header
+        # claiming huge frames must not cost memory before the first file contradicts it
+        out = None
         for k, p in enumerate(self.frame_paths[a:b]):
-            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                raise PhotronFormatError(f"{p}: image cannot be decoded")
-            if img.ndim == 3:
-                img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB if img.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
-            if img.shape[:2] != (self.header.height, self.header.width):
-                raise PhotronFormatError(
-                    f"{p}: image is {img.shape[1]}x{img.shape[0]}, header says "
-                    f"{self.header.width}x{self.header.height}")
-            if self.cfa and img.ndim == 2:
-                img = self._demosaic(img[None].astype(np.uint16))[0]
+            img = self._decode(p)
+            if out is None:
+                out = np.empty((b - a,) + self.frame_shape, np.uint16)
             out[k] = img
-        return out
+        return out if out is not None else np.empty((0,) + self.frame_shape, np.uint16)
+
+    def _decode(self, p: Path) -> np.ndarray:
+        """One image file as a frame of `frame_shape`, or a PhotronFormatError naming the file."""
+        h = self.header
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise PhotronFormatError(f"{p}: image cannot be decoded")
+        if img.ndim == 3 and img.shape[2] in (3, 4):
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB if img.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
+        if img.shape[:2] != (h.height, h.width):
+            raise PhotronFormatError(f"{p}: image is {img.shape[1]}x{img.shape[0]}, header says {h.width}x{h.height}")
+        channels = 1 if img.ndim == 2 else img.shape[2]
+        if channels != h.channels:
+            raise PhotronFormatError(
+                f"{p}: image has {channels} channel(s), but the header's colour type {h.color!r} means "
+                f"{h.channels}")
+        if img.dtype not in (np.uint8, np.uint16):
+            raise PhotronFormatError(f"{p}: image samples are {img.dtype}, expected 8- or 16-bit unsigned integers")
+        if self.cfa:
+            img = self._demosaic(img[None].astype(np.uint16))[0]
+        return img
 
 
 def open(path: str | Path, cfa: str | None = None) -> Recording:  # noqa: A001 - mirrors io.open

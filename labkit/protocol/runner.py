@@ -21,7 +21,7 @@ from .. import capture
 from ..errors import LabkitError, SafetyLimitError
 from ..hardware.rig import Rig
 from ..io.session import Session
-from .schema import Protocol
+from .schema import MAX_UNITS, Protocol
 
 
 @dataclass
@@ -46,6 +46,9 @@ def _led_settings(leds: dict) -> dict:
 
 def expand(protocol: Protocol) -> list[Unit]:
     """The flat list of units a protocol runs, in order."""
+    n = protocol.unit_count()  # counted first: building 10**7 units would hang or exhaust memory
+    if n > MAX_UNITS:
+        raise SafetyLimitError(f"protocol {protocol.name!r} expands into {n} units, more than {MAX_UNITS}")
     units: list[Unit] = []
     for i, step in enumerate(protocol.steps):
         base = f"steps[{i}].{step.kind}"

@@ -15,15 +15,45 @@ Each step is a mapping with exactly one key. An error names its place, e.g.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from ..config import format_validation_error, load_yaml
 from ..errors import ConfigError
+from ..paths import control_characters
+
+#: Most units (prompts, primes, recordings, drops) one protocol may expand into. The syringe limit
+#: of the rig stops real protocols far earlier; this one refuses a typo such as `drops: 10000000`
+#: before any unit is built.
+MAX_UNITS = 10_000
+
+
+def _no_control(text: str) -> str:
+    bad = control_characters(text, allow="\t\n")
+    if bad:
+        raise ValueError(f"contains control character(s) {', '.join(bad)}")
+    return text
+
+
+#: Text shown to the operator or stored in the session: no NUL, ESC or other control characters.
+Text = Annotated[str, Field(max_length=2000), AfterValidator(_no_control)]
+
+
+def _one_line(text: str) -> str:
+    bad = control_characters(text)
+    if bad:
+        raise ValueError(f"must be one line without control characters, has {', '.join(bad)}")
+    return text
+
+
+#: A name (protocol, substrate, LED): one line without control characters.
+Name = Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_one_line)]
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # allow_inf_nan=False: a NaN or infinite volume, rate or angle is refused, never compared
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class LedSetting(Strict):
@@ -33,7 +63,7 @@ class LedSetting(Strict):
 
 
 class Prompt(Strict):
-    message: str
+    message: Text
 
 
 class Prime(Strict):
@@ -42,25 +72,26 @@ class Prime(Strict):
 
 
 class Crosstalk(Strict):
-    frames: int = Field(5, gt=0)
-    lights: list[str] = ["red", "green", "blue"]
+    frames: int = Field(5, gt=0, le=100_000)
+    lights: list[Name] = Field(["red", "green", "blue"], max_length=64)
 
 
 class DropSeries(Strict):
-    drops: int = Field(gt=0)
-    substrate: str = "SiOx"
+    drops: int = Field(gt=0, le=MAX_UNITS)
+    substrate: Name = "SiOx"
     alpha_deg: float = Field(0.0, ge=0, le=180)
-    leds: dict[str, LedSetting] = {}
+    leds: dict[Name, LedSetting] = {}
     wait_export: bool = True
     pause_s: float = Field(0.0, ge=0, description="wait between drops (surface drying, camera download)")
 
 
 class Campaign(Strict):
-    substrates: list[str] = Field(min_length=1)
-    alphas_deg: list[float] = [0.0, 45.0, 90.0]
-    repetitions: int = Field(1, gt=0)
-    drops: int = Field(1, gt=0)
-    leds: dict[str, LedSetting] = {}
+    substrates: list[Name] = Field(min_length=1, max_length=MAX_UNITS)
+    alphas_deg: list[Annotated[float, Field(ge=0, le=180)]] = Field([0.0, 45.0, 90.0], min_length=1,
+                                                                     max_length=MAX_UNITS)
+    repetitions: int = Field(1, gt=0, le=MAX_UNITS)
+    drops: int = Field(1, gt=0, le=MAX_UNITS)
+    leds: dict[Name, LedSetting] = {}
     prompt_mount: bool = True
 
 
@@ -84,9 +115,34 @@ class Step(Strict):
         return next(k for k in ("prompt", "prime", "crosstalk", "drop_series", "campaign") if getattr(self, k))
 
 
+def step_units(step: Step) -> int:
+    """How many units `step` expands into (see labkit.protocol.runner.expand), counted without building them."""
+    if step.crosstalk:
+        return len(step.crosstalk.lights) + 1
+    if step.drop_series:
+        return step.drop_series.drops
+    if step.campaign:
+        c = step.campaign
+        per_angle = c.repetitions * c.drops + (1 if c.prompt_mount else 0)
+        return len(c.substrates) * len(c.alphas_deg) * per_angle
+    return 1
+
+
 class Protocol(Strict):
-    name: str = "protocol"
-    steps: list[Step] = Field(min_length=1)
+    name: Name = "protocol"
+    steps: list[Step] = Field(min_length=1, max_length=MAX_UNITS)
+
+    @model_validator(mode="after")
+    def _bounded(self):
+        n = self.unit_count()
+        if n > MAX_UNITS:
+            raise ValueError(f"the protocol expands into {n} units, more than the {MAX_UNITS} one run may have; "
+                             "split it into several protocols")
+        return self
+
+    def unit_count(self) -> int:
+        """Units the protocol expands into, counted without building them."""
+        return sum(step_units(s) for s in self.steps)
 
 
 def load_protocol(path: str | Path) -> Protocol:
