@@ -13,10 +13,13 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import ConfigError
-from .paths import read_regular_file
+from .paths import control_characters, read_regular_file
 
 #: Largest rig or protocol YAML read (a 10 000-unit protocol is well under 1 MiB).
 MAX_YAML_BYTES = 4 * 2**20
+#: libyaml's loader where PyYAML has it: 100x faster, and it refuses absurd nesting in a millisecond
+#: where the pure-Python one takes a second to run out of stack
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 #: Devices of the simulated rig that take injected faults (`simulation.faults`).
 FAULT_DEVICES = ("dispenser", "leds")
 
@@ -24,6 +27,17 @@ FAULT_DEVICES = ("dispenser", "leds")
 class Strict(BaseModel):
     # allow_inf_nan=False: a NaN or infinite width, rate or angle is refused, never compared
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _no_control_characters(cls, value):
+        # names, ports and folders end up in file names, HDF5 attributes and terminals, where a NUL
+        # or an ESC does harm
+        if isinstance(value, str):
+            bad = control_characters(value)
+            if bad:
+                raise ValueError(f"must be one line without control characters, has {', '.join(bad)}")
+        return value
 
 
 class SyringeSpec(Strict):
@@ -147,9 +161,10 @@ def load_yaml(path: str | Path) -> dict:
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}: {raw[exc.start:exc.start + 1]!r})") from None
     try:
-        data = yaml.safe_load(text) or {}
+        data = yaml.load(text, Loader=_YAML_LOADER) or {}  # noqa: S506 - a safe loader
     except yaml.YAMLError as exc:
-        first = " ".join(str(exc).split())  # PyYAML's message spans lines; the CLI prints one
+        # PyYAML's message spans lines and names the text "<unicode string>"; the CLI prints one line
+        first = " ".join(str(exc).replace('in "<unicode string>", ', "at ").split())
         raise ConfigError(f"{path}: not valid YAML ({first})") from None
     except RecursionError:
         raise ConfigError(f"{path}: YAML nested too deeply to be a labkit file") from None
