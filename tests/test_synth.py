@@ -109,12 +109,27 @@ def test_revolved_body_volume_is_exact():
     assert stretched.volume_mm3 == pytest.approx(0.75 * 2 * math.pi, rel=1e-6)
 
 
+def _counted_volume(shape, n: int = 48) -> float:
+    """Volume of `shape` in mm^3 from its `contains` on an n^3 midpoint grid over its mesh's bounds.
+
+    Independent of the shapes' analytic `volume_mm3` (which `shape_at` uses to set the volume, so
+    comparing the two would hold by construction).
+    """
+    lo, hi = shape.mesh().bounds
+    pad = 0.02 * (hi - lo)
+    lo, hi = lo - pad, hi + pad
+    axes = [lo[k] + (np.arange(n) + 0.5) * (hi[k] - lo[k]) / n for k in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    return float(shape.contains(pts).sum() * np.prod((hi - lo) / n))
+
+
 @pytest.mark.parametrize("case", ["flat", "PLA", "PDMS"])
 def test_impact_sequences_conserve_volume(case):
     seq = impact.sequence_for(case, U0_m_s=0.7, alpha_deg=45.0)
     for t in (-1e-3, 0.0, 0.5e-3, 2e-3, 5e-3, 11e-3):
         sh = seq.shape_at(t)
-        assert sh.volume_mm3 == pytest.approx(seq.volume_mm3, rel=1e-9)
+        # counted from the inside test, not from volume_mm3: a wrong volume formula fails here
+        assert _counted_volume(sh) == pytest.approx(seq.volume_mm3, rel=0.04)
         m = sh.mesh()
         assert m.is_watertight
         assert m.volume == pytest.approx(seq.volume_mm3, rel=5e-3)
@@ -135,7 +150,12 @@ def test_pdms_jet_pinches_off():
     seq = impact.sequence_for("PDMS")
     sh = seq.shape_at(11.5e-3)
     assert isinstance(sh, shapes.Union) and len(sh.bodies) == 2
-    assert sh.volume_mm3 == pytest.approx(seq.volume_mm3)
+    body, jet = sh.bodies
+    # pinched off: the jet drop is a separate body above the sessile drop, not overlapping it
+    assert jet.mesh().bounds[0, 2] > body.mesh().bounds[1, 2]
+    assert 0 < jet.volume_mm3 < 0.1 * seq.volume_mm3
+    # and the two together still hold the drop's volume, counted from their inside tests
+    assert _counted_volume(sh, 64) == pytest.approx(seq.volume_mm3, rel=0.05)
 
 
 def test_dimensionless_numbers():
@@ -161,7 +181,8 @@ def test_mesh_import_repair_and_refusal(tmp_path):
 
 def test_rotation_and_scaling_keep_volume():
     base = impact.sequence_for("PLA").shape_at(3e-3)
-    assert base.rotated(30.0).volume_mm3 == pytest.approx(base.volume_mm3)
+    # counted, not taken from volume_mm3 (which ignores the yaw and so would hold by construction)
+    assert _counted_volume(base.rotated(30.0)) == pytest.approx(base.volume_mm3, rel=0.04)
     assert base.scaled(1.1).volume_mm3 == pytest.approx(base.volume_mm3 * 1.331, rel=1e-9)
     p = np.array([[0.5, 0.2, 0.3]])
     assert base.rotated(90.0).contains(p @ np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1]]).T) == base.contains(p)
