@@ -43,9 +43,17 @@ def _transcript_pairs():
     return pairs
 
 
-@pytest.mark.parametrize("sent,expected", [(s, g) for s, g in _transcript_pairs()
-                                           if s in (b"$I\n", b"$\n", b"$G\n", b"G99\n", b"X1 X2\n",
-                                                    b"$999=1\n", b"$100=-5\n", b"G1 X1 F0\n", b"$100\n")])
+_CHECKED_COMMANDS = (b"$I\n", b"$\n", b"$G\n", b"G99\n", b"X1 X2\n", b"$999=1\n", b"$100=-5\n", b"G1 X1 F0\n",
+                     b"$100\n")
+_CHECKED_PAIRS = [(s, g) for s, g in _transcript_pairs() if s in _CHECKED_COMMANDS]
+
+
+def test_transcripts_hold_every_checked_command():
+    # an empty parametrize list would skip the fidelity test silently (e.g. a transcript format change)
+    assert sorted({s for s, _ in _CHECKED_PAIRS}) == sorted(_CHECKED_COMMANDS)
+
+
+@pytest.mark.parametrize("sent,expected", _CHECKED_PAIRS)
 def test_simulator_answers_like_real_firmware(sent, expected):
     sim = simulators.make("grbl")
     port = serial.serial_for_url("sim://grbl", timeout=0.1)
@@ -204,12 +212,35 @@ def test_fault_slow_replies():
         d.command("$I")
 
 
-def test_serial_link_open_error_and_dtr():
+def test_serial_link_open_error_and_dtr(monkeypatch):
     link = SerialLink("sim://nonesuch", "x")
     with pytest.raises(DeviceError, match="cannot open sim://nonesuch"):
         link.open()
     with pytest.raises(DeviceError, match="not open"):
         SerialLink("sim://grbl", "x").write(b"?")
+    # DTR and RTS must already be low when the port opens (DTR high on open resets an Arduino-based
+    # controller such as GRBL): record their state at the moment of open on a loop:// port
+    from serial.urlhandler.protocol_loop import Serial as LoopSerial
+
+    seen = []
+
+    class Recording(LoopSerial):
+        def open(self):
+            seen.append((self.dtr, self.rts))
+            super().open()
+
+    def fake_for_url(url, do_not_open=False, **kw):
+        port = Recording(**kw)
+        port.port = "loop://"
+        return port
+
+    monkeypatch.setattr(serial, "serial_for_url", fake_for_url)
+    opened = SerialLink("loop://", "x").open()
+    try:
+        assert seen == [(False, False)]
+        assert opened._port.dtr is False and opened._port.rts is False
+    finally:
+        opened.close()
 
 
 # ------------------------------------------------------------------ pulse generator
