@@ -1,8 +1,12 @@
 """Reconstruction pipeline on a simulated export: crop geometry, flags, HDF5 rows, resume."""
 
+import hashlib
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+import labkit
 from labkit import workflows
 from labkit.calib.substrate import fit_substrate_line
 from labkit.errors import LabkitError
@@ -59,13 +63,16 @@ def test_reconstruct_flags_rows_and_resume(export, tiny_model, tmp_path):
     # the drop is above the view in the first frames and enters through its top border
     assert summ["flag_reasons"][0] == "no drop in the view"
     assert any("touches the border" in r for r in summ["flag_reasons"].values())
-    assert attrs["model_sha256"] and attrs["labkit_version"] and attrs["resolution"] == 32
+    # provenance names this very model file and this labkit (not merely some non-empty strings)
+    assert attrs["model_sha256"] == hashlib.sha256(Path(tiny_model).read_bytes()).hexdigest()
+    assert attrs["labkit_version"] == labkit.__version__ and attrs["resolution"] == 32
     assert np.isfinite(arrays["true_volume_mm3"][arrays["ok"] == 1]).all()  # evaluation read the sidecar
     assert summ["V_GT_mm3"] == pytest.approx(sequence_for("flat").volume_mm3, rel=0.01)
     again = workflows.reconstruct(s, [rid], tiny_model, "C", 32, frames=(0, 58))[rid]
     arrays2, _ = s.read_group(f"reconstruction/{rid}/{summ['run']}")
     assert len(arrays2["frame"]) == 58  # resumed: nothing redone
-    assert again["delta_V"] == pytest.approx(summ["delta_V"], nan_ok=True)
+    # delta_V must be a number here (frames were reconstructed, V_GT is known): NaN == NaN proves nothing
+    assert np.isfinite(summ["delta_V"]) and again["delta_V"] == pytest.approx(summ["delta_V"])
     # the summary of a call that had nothing left to do still covers the whole run
     assert again["reconstructed"] == summ["reconstructed"] > 0
     assert again["seconds_per_frame"] == pytest.approx(summ["seconds_per_frame"])
