@@ -66,8 +66,12 @@ def test_examples_validate():
 
     root = Path(__file__).parent.parent / "protocols"
     load_rig(root / "rig_simulated.yaml")
-    for name in ("drop_series.yaml", "crosstalk.yaml", "orientation_campaign.yaml"):
-        assert expand(load_protocol(root / name))
+    # what each example says it does (see the comment at its top), unit by unit
+    expected = {"drop_series.yaml": ["prompt", "prime"] + ["drop"] * 5,
+                "crosstalk.yaml": ["prompt"] + ["light"] * 4,  # red, green, blue alone, then all
+                "orientation_campaign.yaml": ["prime"] + (["prompt"] + ["drop"] * 2 * 3) * 2 * 3}
+    for name, kinds in expected.items():
+        assert [u.kind for u in expand(load_protocol(root / name))] == kinds, name
 
 
 def test_campaign_expansion_ids():

@@ -246,15 +246,26 @@ def test_deeper_hourglass_has_coarser_innermost_maps():
         assert seen == [coarsest] and f[-1].shape[-2:] == (64, 64)
 
 
-def test_flush_denormals_is_switched_on_by_loading_a_model():
+def _flushing() -> bool:
+    """Whether torch currently flushes denormals (torch has no getter for the flag)."""
+    return float(torch.tensor([1e-39], dtype=torch.float32) * 1.0) == 0.0
+
+
+@pytest.fixture
+def keep_flush_denormal():
+    """Restore torch's process-wide flush-denormal flag to what it was before the test."""
+    before = _flushing()
+    yield
+    torch.set_flush_denormal(before)
+    assert _flushing() == before
+
+
+def test_flush_denormals_is_switched_on_by_loading_a_model(keep_flush_denormal):
     torch.set_flush_denormal(False)
     tiny = torch.tensor([1e-39], dtype=torch.float32)
     assert float(tiny * 1.0) != 0.0  # a denormal survives arithmetic by default
     infer.load_model(None, "E")
-    try:
-        assert float(tiny * 1.0) == 0.0
-    finally:
-        torch.set_flush_denormal(True)
+    assert float(tiny * 1.0) == 0.0
 
 
 def test_dataset_parts_are_disjoint_and_complete(tmp_path):
