@@ -64,14 +64,21 @@ def load_model(name: str | Path | None = None, variant: str = "C", device: torch
     flush_denormals()
     device = device or pick_device()
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=False)
+        # weights_only: tensors and plain containers only, so a crafted file cannot run code on load.
+        obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise ModelError(f"{path}: cannot be read as a model ({exc})") from None
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelError(f"{path}: cannot be read as a labkit model (only tensors and plain data are "
+                         f"loaded, never pickled code): {first}") from None
     if not isinstance(obj, dict) or obj.get("format") != "labkit-pifu":
         raise ModelError(f"{path}: not a labkit PIFu model file")
-    cfg = PIFuConfig(**obj["config"])
-    net = PIFu(cfg)
-    net.load_state_dict(obj["state_dict"])
+    try:
+        cfg = PIFuConfig.from_dict(obj["config"])
+        net = PIFu(cfg)
+        net.load_state_dict(obj["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise ModelError(f"{path}: the network in this model file does not match its config: {first}") from None
     net.to(device).eval()
     v = obj["view"]
     return LoadedModel(net, View(v["fov_mm"], v["z_bottom_mm"], v["size_px"]), obj["variant"],
@@ -83,15 +90,19 @@ def network_field(model: LoadedModel, net_input: np.ndarray, chunk: int | None =
     dev = model.device
     chunk = chunk or (1 << 18 if dev.type == "cuda" else 1 << 16)
     with torch.no_grad():
-        feats = model.net.features(torch.from_numpy(np.ascontiguousarray(net_input))[None].float().to(dev))[-1]
+        img = torch.from_numpy(np.ascontiguousarray(net_input))[None].float().to(dev)
+        feats = model.net.features(img)[-1]
+        logit = model.net.turn_logit(img)
 
     def f(points: np.ndarray) -> np.ndarray:
         out = np.empty(len(points), np.float32)
         with torch.no_grad():
             for s in range(0, len(points), chunk):
                 p = torch.from_numpy(np.ascontiguousarray(points[s:s + chunk], np.float32)).to(dev)[None]
-                out[s:s + chunk] = model.net.query(feats, p)[0].float().cpu().numpy()
+                out[s:s + chunk] = model.net.query_turned(feats, p, logit)[0].float().cpu().numpy()
         return out
+    # canonical-turn models: the classifier's logit (> 0: shown in the canonical turn), else None
+    f.turn_logit = None if logit is None else float(logit[0])
     return f
 
 
