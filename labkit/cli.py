@@ -9,6 +9,7 @@ from __future__ import annotations
 import sys
 
 import click
+from rich.markup import escape
 
 from . import __version__
 from .commands import calibrate, demo, inspect, measure, reconstruct, report, rig, session, synth, train
@@ -48,7 +49,8 @@ def main(argv=None):
         exc.show()
         sys.exit(exc.exit_code)
     except LabkitError as exc:
-        err_console.print(f"[red]error:[/] {exc}", highlight=False)
+        # escape: a message quoting "[/]" from a file is not markup; soft_wrap: one line, never wrapped
+        err_console.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         sys.exit(1)
 
 

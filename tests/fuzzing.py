@@ -345,27 +345,17 @@ def api_photron(path: Path) -> None:
         rec[-1]
 
 
-class _NoSession:
-    """A session with nothing recorded (what a dry run plans against)."""
-
-    def journal(self):
-        return []
-
-    def recordings(self):
-        return []
-
-
 def api_dry_run(protocol_path: Path, rig_path: Path) -> None:
     """Validate a protocol against a rig and check its limits, touching no device (as `run --dry-run`)."""
     from labkit.config import load_rig
     from labkit.hardware.rig import open_rig
-    from labkit.protocol.runner import Runner
+    from labkit.protocol.plan import plan
     from labkit.protocol.schema import load_protocol
 
     proto = load_protocol(protocol_path)
     rig = open_rig(load_rig(rig_path, simulate=True))
     try:
-        Runner(proto, rig, _NoSession()).check_limits()
+        plan(proto, rig)
     finally:
         rig.close()
 

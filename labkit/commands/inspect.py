@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+from rich.markup import escape
 from rich.table import Table
 
 from ._common import console, print_json
@@ -22,9 +23,9 @@ def inspect(path: Path, as_json: bool):
     if as_json:
         print_json(info)
         return
-    t = Table(title=f"{rec.header_path.name}", show_header=False)
+    t = Table(title=escape(rec.header_path.name), show_header=False)  # header text is data, not markup
     units = {"fps": "frames/s", "shutter_s": "s"}
     for k, v in info.items():
-        t.add_row(k, f"{v} {units.get(k, '')}".strip())
+        t.add_row(k, escape(f"{v} {units.get(k, '')}".strip()))
     t.add_row("duration", f"{len(rec) / info['fps']:.6g} s" if info["fps"] else "?")
     console.print(t)

@@ -6,8 +6,10 @@ import json
 from pathlib import Path
 
 import click
+from rich.markup import escape
 from rich.table import Table
 
+from ..paths import safe_name
 from ._common import console, print_json, progress_bar
 
 
@@ -66,14 +68,15 @@ def run_cmd(protocol_file, rig_file, session_path, simulate, dry_run, resume, ye
     cfg = load_rig(rig_file, simulate)
     r = open_rig(cfg)
     folder = r.export_folder
-    session_path = session_path or folder.parent / f"{proto.name.replace(' ', '_')}.h5"
+    # safe_name: a protocol named "../../.." must not move the session out of the export's folder
+    session_path = session_path or folder.parent / f"{safe_name(proto.name, 'protocol')}.h5"
     if dry_run:
         units = plan(proto, r)
-        t = Table(title=f"plan of {proto.name!r} ({len(units)} units)")
+        t = Table(title=escape(f"plan of {proto.name!r} ({len(units)} units)"))  # names are data, not markup
         for col in ("unit", "kind", "substrate", "alpha"):
             t.add_column(col)
         for u in units:
-            t.add_row(u.id, u.kind, str(u.meta.get("substrate", "")), str(u.meta.get("alpha_deg", "")))
+            t.add_row(*(escape(str(v)) for v in (u.id, u.kind, u.meta.get("substrate", ""), u.meta.get("alpha_deg", ""))))
         console.print(t)
         console.print("dry run: limits checked, no device touched")
         r.close()
@@ -82,13 +85,13 @@ def run_cmd(protocol_file, rig_file, session_path, simulate, dry_run, resume, ye
     with progress_bar() as bar:
         task = bar.add_task("units", total=None)
         runner = Runner(proto, r, s, resume=resume,
-                        confirm=(lambda m: bar.console.print(f"[bold]operator:[/] {m} (auto-confirmed)")) if yes
+                        confirm=(lambda m: bar.console.print(f"[bold]operator:[/] {escape(m)} (auto-confirmed)")) if yes
                         else None,
-                        log=lambda m: bar.console.print(m),
-                        progress=lambda k, n, uid: bar.update(task, completed=k, total=n, description=uid[-40:]))
+                        log=lambda m: bar.console.print(m, markup=False),
+                        progress=lambda k, n, uid: bar.update(task, completed=k, total=n, description=escape(uid[-40:])))
         try:
             rep = runner.run()
         finally:
             r.close()
     console.print(f"{rep.done} unit(s) run, {rep.skipped} already done; {len(rep.recordings)} export(s) registered "
-                  f"in {s.path} ({rep.seconds:.1f} s)")
+                  f"in {s.path} ({rep.seconds:.1f} s)", markup=False)
