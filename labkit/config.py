@@ -82,6 +82,8 @@ class LedsSpec(Strict):
     @model_validator(mode="after")
     def _limits(self):
         for name, led in self.channels.items():
+            if control_characters(name) or not name:
+                raise ValueError(f"channels: LED name {name!r} must be a non-empty line without control characters")
             if led.width_us > led.max_width_us:
                 raise ValueError(f"channels.{name}: width_us {led.width_us} exceeds max_width_us {led.max_width_us}")
             duty = led.width_us * 1e-6 * self.fps
@@ -94,8 +96,8 @@ class CameraSpec(Strict):
     export_folder: str = "exports"
     mm_per_px: float = Field(0.02, gt=0)
     fps: float = Field(7500.0, gt=0)
-    width: int = Field(320, gt=0)
-    height: int = Field(256, gt=0)
+    width: int = Field(320, gt=0, le=2**16)
+    height: int = Field(256, gt=0, le=2**16)
     color: bool = True
     cfa: str | None = None
     settle_s: float = Field(0.3, ge=0)
@@ -106,7 +108,7 @@ class SimulationSpec(Strict):
     """How the simulated rig behaves (only read when simulated: true)."""
 
     camera_mode: Literal["render", "fast"] = "render"
-    frames: int = Field(110, gt=1)
+    frames: int = Field(110, gt=1, le=100_000)
     pre_trigger_frames: int = Field(50, ge=1)
     fall_height_mm: float = Field(25.0, gt=0)
     faults: dict[str, list[str]] = {}

@@ -20,6 +20,7 @@ from __future__ import annotations
 import abc
 import builtins
 import mmap
+import os
 import re
 import stat
 import sys
@@ -271,6 +272,12 @@ class SequenceRecording(Recording):
     def _decode(self, p: Path) -> np.ndarray:
         """One image file as a frame of `frame_shape`, or a PhotronFormatError naming the file."""
         h = self.header
+        try:
+            regular = stat.S_ISREG(os.stat(p).st_mode)
+        except OSError as exc:
+            raise PhotronFormatError(f"{p}: cannot read image ({exc.strerror})") from None
+        if not regular:  # a FIFO would block the decoder forever
+            raise PhotronFormatError(f"{p}: is not a regular file; expected an image of the sequence")
         img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise PhotronFormatError(f"{p}: image cannot be decoded")

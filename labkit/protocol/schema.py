@@ -82,7 +82,7 @@ class DropSeries(Strict):
     alpha_deg: float = Field(0.0, ge=0, le=180)
     leds: dict[Name, LedSetting] = {}
     wait_export: bool = True
-    pause_s: float = Field(0.0, ge=0, description="wait between drops (surface drying, camera download)")
+    pause_s: float = Field(0.0, ge=0, le=86_400, description="wait between drops (surface drying, camera download)")
 
 
 class Campaign(Strict):
