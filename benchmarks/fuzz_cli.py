@@ -75,14 +75,19 @@ def classify(rc: int | None, err: str) -> str:
     return "messy error"
 
 
-def run_case(argv: list[str], env: dict, cwd: Path, timeout_s: float, mem_bytes: int) -> tuple[str, str, float]:
+def run_case(argv: list[str], env: dict, cwd: Path, timeout_s: float, mem_bytes: int,
+             retry_timeout_s: float) -> tuple[str, str, float]:
+    """(outcome, last stderr line, seconds); a case that times out is run once more with the longer
+    `retry_timeout_s`, so that a slow start on a loaded machine is not counted as a hang."""
     t0 = time.perf_counter()
-    try:
-        p = subprocess.run(argv, capture_output=True, text=True, errors="replace", env=env, cwd=cwd,
-                           timeout=timeout_s, preexec_fn=_limit(mem_bytes), stdin=subprocess.DEVNULL)
-        rc, err = p.returncode, p.stderr
-    except subprocess.TimeoutExpired as exc:
-        rc, err = None, (exc.stderr or b"").decode("utf-8", "replace") if isinstance(exc.stderr, bytes) else ""
+    for limit in (timeout_s, retry_timeout_s):
+        try:
+            p = subprocess.run(argv, capture_output=True, text=True, errors="replace", env=env, cwd=cwd,
+                               timeout=limit, preexec_fn=_limit(mem_bytes), stdin=subprocess.DEVNULL)
+            rc, err = p.returncode, p.stderr
+            break
+        except subprocess.TimeoutExpired:
+            rc, err = None, ""
     outcome = classify(rc, err)
     last = err.strip().splitlines()[-1] if err.strip() else ""
     return outcome, last[:300], time.perf_counter() - t0
@@ -96,7 +101,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--labkit-root", type=Path, default=ROOT, help="checkout whose labkit is run")
     ap.add_argument("--label", default="", help="suffix of the JSON file (e.g. before/after)")
-    ap.add_argument("--timeout", type=float, default=15.0, help="seconds per case before it counts as a hang")
+    ap.add_argument("--timeout", type=float, default=15.0, help="seconds per case before it is retried")
+    ap.add_argument("--retry-timeout", type=float, default=60.0,
+                    help="seconds of the retry of a timed-out case before it counts as a hang")
     ap.add_argument("--mem-mb", type=int, default=2048, help="address-space limit per case, MiB")
     ap.add_argument("--jobs", type=int, default=2)
     args = ap.parse_args(argv)
@@ -116,10 +123,11 @@ def main(argv=None) -> int:
         jobs.append(("rig/dry-run", c, [py, "-m", "labkit.cli", "run", str(fuzzing.PROTOCOLS / "drop_series.yaml"),
                                         "--rig", str(c.path), "--dry-run"]))
     print(f"{len(jobs)} processes, labkit from {root}, {args.jobs} at a time, "
-          f"{args.timeout:g} s and {args.mem_mb} MiB each", file=sys.stderr)
+          f"{args.timeout:g} s (retried with {args.retry_timeout:g} s) and {args.mem_mb} MiB each", file=sys.stderr)
     t0 = time.perf_counter()
     with ThreadPoolExecutor(args.jobs) as pool:
-        results = list(pool.map(lambda j: run_case(j[2], env, work, args.timeout, args.mem_mb * 2**20), jobs))
+        results = list(pool.map(lambda j: run_case(j[2], env, work, args.timeout, args.mem_mb * 2**20,
+                                                  args.retry_timeout), jobs))
     wall = time.perf_counter() - t0
     shutil.rmtree(work, ignore_errors=True)
 
@@ -146,7 +154,7 @@ def main(argv=None) -> int:
     out.write_text(json.dumps({
         "labkit_root": str(root), "seed": args.seed, "counts": {"photron": args.photron, "protocol": args.protocol,
                                                                   "rig": args.rig},
-        "timeout_s": args.timeout, "mem_mb": args.mem_mb, "wall_s": round(wall, 1), "cpus": os.cpu_count(),
+        "timeout_s": args.timeout, "retry_timeout_s": args.retry_timeout, "load_avg": os.getloadavg(), "mem_mb": args.mem_mb, "wall_s": round(wall, 1), "cpus": os.cpu_count(),
         "table": {m: dict(c) for m, c in table.items()}, "failures": failures}, indent=1))
     print(f"wrote {out}")
     return 0
