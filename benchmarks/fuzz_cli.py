@@ -14,8 +14,8 @@ address-space limit:
 - rig/dry-run:     `labkit run drop_series.yaml --rig RIG --dry-run`
 
 Outcome classes: ok (exit 0), clean error (exit 1, one line on stderr, no traceback), traceback,
-messy error (exit != 0 without a traceback but not one line), hang (timeout), memory (MemoryError
-or killed under the limit). `--labkit-root` runs another checkout's labkit on the same cases (the
+messy error (exit != 0 without a traceback but not one line), hang (timed out twice: after
+--timeout, then after --retry-timeout), memory (MemoryError or killed under the limit). `--labkit-root` runs another checkout's labkit on the same cases (the
 "before" figure). Prints a table and writes benchmarks/results/fuzz_cli[_LABEL].json.
 """
 
