@@ -9,11 +9,10 @@ from __future__ import annotations
 import sys
 
 import click
-from rich.markup import escape
 
 from . import __version__
 from .commands import calibrate, demo, inspect, measure, reconstruct, report, rig, session, synth, train
-from .commands._common import console, err_console, print_json, progress_bar
+from .commands._common import console, err_console, plain, print_json, progress_bar
 from .errors import LabkitError
 
 __all__ = ["cli", "main", "console", "err_console", "progress_bar", "print_json"]
@@ -49,8 +48,7 @@ def main(argv=None):
         exc.show()
         sys.exit(exc.exit_code)
     except LabkitError as exc:
-        # escape: a message quoting "[/]" from a file is not markup; soft_wrap: one line, never wrapped
-        err_console.print(f"[red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+        err_console.print(f"[red]error:[/] {plain(exc)}", highlight=False, soft_wrap=True)
         sys.exit(1)
 
 

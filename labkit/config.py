@@ -25,8 +25,14 @@ FAULT_DEVICES = ("dispenser", "leds")
 
 
 class Strict(BaseModel):
+    """Base of every rig-file and protocol model: unknown keys are errors (a typo is never ignored)."""
+
     # allow_inf_nan=False: a NaN or infinite width, rate or angle is refused, never compared
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class RigStrict(Strict):
+    """Base of the rig-file models: their strings (names, ports, folders) are single lines."""
 
     @field_validator("*", mode="after")
     @classmethod
@@ -40,20 +46,20 @@ class Strict(BaseModel):
         return value
 
 
-class SyringeSpec(Strict):
+class SyringeSpec(RigStrict):
     inner_diameter_mm: float = Field(4.61, gt=0, le=50)
     travel_mm: float = Field(60.0, gt=0)
     max_flow_ul_s: float = Field(20.0, gt=0)
     steps_per_mm: float = Field(250.0, gt=0)
 
 
-class DropSpec(Strict):
+class DropSpec(RigStrict):
     step_ul: float = Field(0.1, gt=0, description="volume per jog while forming a drop")
     rate_ul_s: float = Field(2.0, gt=0)
     max_ul: float = Field(15.0, gt=0, description="give up if no drop detached after this volume")
 
 
-class DispenserSpec(Strict):
+class DispenserSpec(RigStrict):
     backend: Literal["grbl", "ne1000"] = "grbl"
     port: str = "sim://grbl/dispenser"
     baudrate: int = 115200
@@ -62,7 +68,7 @@ class DispenserSpec(Strict):
     drop: DropSpec = DropSpec()
 
 
-class LedSpec(Strict):
+class LedSpec(RigStrict):
     channel: int = Field(ge=1, le=8)
     width_us: float = Field(20.0, gt=0)
     delay_us: float = 0.0
@@ -70,7 +76,7 @@ class LedSpec(Strict):
     max_duty: float = Field(0.5, gt=0, le=1.0)
 
 
-class LedsSpec(Strict):
+class LedsSpec(RigStrict):
     port: str = "sim://pulsegen/leds"
     baudrate: int = 115200
     timeout_s: float = Field(2.0, gt=0)
@@ -92,7 +98,7 @@ class LedsSpec(Strict):
         return self
 
 
-class CameraSpec(Strict):
+class CameraSpec(RigStrict):
     export_folder: str = "exports"
     mm_per_px: float = Field(0.02, gt=0)
     fps: float = Field(7500.0, gt=0)
@@ -104,7 +110,7 @@ class CameraSpec(Strict):
     export_timeout_s: float = Field(120.0, gt=0)
 
 
-class SimulationSpec(Strict):
+class SimulationSpec(RigStrict):
     """How the simulated rig behaves (only read when simulated: true)."""
 
     camera_mode: Literal["render", "fast"] = "render"
@@ -130,7 +136,7 @@ class SimulationSpec(Strict):
         return faults
 
 
-class RigConfig(Strict):
+class RigConfig(RigStrict):
     name: str = "rig"
     simulated: bool = False
     dispenser: DispenserSpec = DispenserSpec()

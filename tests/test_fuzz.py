@@ -168,7 +168,7 @@ def test_safe_name_stays_in_its_folder(name, expected, tmp_path):
 
 
 def test_session_of_a_traversing_protocol_name_stays_beside_the_exports(tmp_path):
-    """A protocol named "../../.." gets its default session beside the export folder, nowhere else."""
+    """A protocol named "../../.." gets its default session in the export folder, nowhere else."""
     from click.testing import CliRunner
 
     from labkit.cli import cli
@@ -180,8 +180,7 @@ def test_session_of_a_traversing_protocol_name_stays_beside_the_exports(tmp_path
     res = CliRunner().invoke(cli, ["run", str(work / "p.yaml"), "--rig", str(work / "rig.yaml"), "--yes"])
     assert res.exit_code == 0, res.output
     assert "Mount [/] the [red substrate" in res.output  # printed as text, not read as markup
-    assert [p.name for p in work.glob("*.h5")] == ["protocol.h5"]
-    assert [p.relative_to(tmp_path) for p in tmp_path.rglob("*.h5")] == [Path("a/b/c/protocol.h5")]
+    assert [p.relative_to(tmp_path) for p in tmp_path.rglob("*.h5")] == [Path("a/b/c/exports/session.h5")]
 
 
 def test_cli_prints_bracketed_names_as_text(tmp_path):

@@ -17,9 +17,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, Field, ValidationError, model_validator
 
-from ..config import format_validation_error, load_yaml
+from ..config import Strict, format_validation_error, load_yaml
 from ..errors import ConfigError
 from ..paths import control_characters
 
@@ -49,11 +49,6 @@ def _one_line(text: str) -> str:
 
 #: A name (protocol, substrate, LED): one line without control characters.
 Name = Annotated[str, Field(min_length=1, max_length=200), AfterValidator(_one_line)]
-
-
-class Strict(BaseModel):
-    # allow_inf_nan=False: a NaN or infinite volume, rate or angle is refused, never compared
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class LedSetting(Strict):
