@@ -17,6 +17,7 @@ from labkit.hardware.grbl import GrblDispenser, GrblError, SyringeConfig
 from labkit.hardware.ne1000 import NE1000Pump
 from labkit.hardware.pulsegen import LedChannel, LedTrigger, PulseGenerator
 from labkit.hardware.serial_link import SerialLink
+from simulators.grbl import Syringe as _SimSyringe
 
 TRANSCRIPTS = Path(__file__).parent / "data" / "grbl-1.1h-transcripts.txt"
 _n = iter(range(10 ** 6))
@@ -25,6 +26,7 @@ _n = iter(range(10 ** 6))
 def _grbl(faults=(), **kw):
     name = f"g{next(_n)}"
     sim = simulators.instance("grbl", name, set(faults), **kw)
+    sim.clear_output()  # the power-up banner (the driver resets first anyway)
     return sim, GrblDispenser(SerialLink(f"sim://grbl/{name}", "dispenser", timeout_s=0.5), SyringeConfig())
 
 
@@ -64,6 +66,7 @@ def test_simulator_answers_like_real_firmware(sent, expected):
 
 
 def test_simulator_status_and_hold_format():
+    # issue 15: the real firmware adds WCO:/Ov: fields and resets a completed hold to Idle (no ALARM:3)
     sim = simulators.make("grbl")
     sim.clear_output()
     sim.feed(b"G21 G91\nG1 Z5 F60\n")
@@ -74,24 +77,125 @@ def test_simulator_status_and_hold_format():
     sim.feed(b"!")
     time.sleep(0.05)
     sim.feed(b"?")
-    assert re.fullmatch(rb"<Hold:0\|MPos:0\.000,0\.000,0\.\d{3}\|FS:0,0>\r\n", sim.read(1000))
+    assert re.fullmatch(rb"<Hold:0\|MPos:0\.000,0\.000,0\.\d{3}\|FS:0,0(\|WCO:[-\d.,]+)?(\|Ov:100,100,100)?>\r\n",
+                        sim.read(1000))
     sim.feed(b"\x18")
-    assert sim.read(1000) == b"ALARM:3\r\n\r\nGrbl 1.1h ['$' for help]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
+    assert sim.read(1000) == b"\r\nGrbl 1.1h ['$' for help]\r\n"  # completed hold: Idle, no alarm
+    sim.feed(b"?")
+    assert sim.read(1000).startswith(b"<Idle|")
+
+
+def test_simulator_reset_in_motion_alarm3_banner_after_1s_and_lock():
+    sim = simulators.make("grbl")
+    sim.clear_output()
+    sim.feed(b"G91 G1 Z5 F60\n")
+    time.sleep(0.05)
+    sim.feed(b"\x18")
+    assert sim.read(1000) == b"ok\r\nALARM:3\r\n"  # the banner is not there yet
+    time.sleep(1.05)
+    assert sim.read(1000) == b"\r\nGrbl 1.1h ['$' for help]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
     sim.feed(b"G1 Z1\n")
     assert sim.read(100) == b"error:9\r\n"  # locked until $X
 
 
 def test_soft_limits_jog_vs_gcode():
+    # issue 15: $20=1 needs homing ($22=1) first (error:10), as transcript 1 shows
     sim = simulators.make("grbl")
     sim.clear_output()
-    sim.feed(b"$20=1\n$130=10\n$J=G90 X5 F100\n")
-    assert sim.read(100) == b"ok\r\nok\r\nerror:15\r\n"
+    sim.feed(b"$20=1\n")
+    assert sim.read(100) == b"error:10\r\n"
+    sim.feed(b"$22=1\n$20=1\n$130=10\n$J=G90 X5 F100\n")
+    assert sim.read(100) == b"ok\r\nok\r\nok\r\nerror:15\r\n"
     sim.feed(b"G90 G0 X5\n")
-    assert sim.read(100) == b"ALARM:2\r\n[MSG:Reset to continue]\r\n"
+    assert sim.read(100) == b"ALARM:2\r\n"
+    sim.feed(b"\x18")  # inside report_alarm_message's 500 ms delay: discarded
     sim.feed(b"?$X\n")
     assert sim.read(100) == b""  # silent until a soft reset
+    time.sleep(0.55)
+    assert sim.read(100) == b"[MSG:Reset to continue]\r\n"
     sim.feed(b"\x18")
-    assert b"Grbl 1.1h" in sim.read(200)
+    assert sim.read(200) == b"ok\r\n\r\nGrbl 1.1h ['$' for help]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
+
+
+def test_simulator_status_follows_dollar10_with_wco_and_ov_cadence():
+    sim = simulators.make("grbl")
+    sim.clear_output()
+    sim.feed(b"G92 Z-2\n?")  # work Z = -2 at machine Z = 0: WCO = 2
+    assert sim.read(1000) == b"ok\r\n<Idle|MPos:0.000,0.000,0.000|FS:0,0|WCO:0.000,0.000,2.000>\r\n"
+    sim.feed(b"?")
+    assert sim.read(1000) == b"<Idle|MPos:0.000,0.000,0.000|FS:0,0|Ov:100,100,100>\r\n"
+    sim.feed(b"$10=0\n?")
+    assert sim.read(1000) == b"ok\r\n<Idle|WPos:0.000,0.000,-2.000|FS:0,0>\r\n"
+    sim.feed(b"$10=3\n?")
+    assert sim.read(1000) == b"ok\r\n<Idle|MPos:0.000,0.000,0.000|Bf:15,128|FS:0,0>\r\n"
+    reports = []
+    for _ in range(20):
+        sim.feed(b"?")
+        reports.append(sim.read(1000))
+    wco = [i for i, r in enumerate(reports) if b"WCO:" in r]
+    assert len(wco) == 2 and wco[1] - wco[0] == 10  # idle refresh: every 10 reports
+    assert all(b"Ov:" in reports[i + 1] for i in wco)
+
+
+def test_simulator_dwell_answers_after_motion_and_its_time():
+    sim = simulators.make("grbl")
+    sim.clear_output()
+    sim.feed(b"G91 G1 Z0.5 F300\nG4 P0\n$I\n")  # a 0.45 s move at $122 = 10 mm/s^2
+    assert sim.read(100) == b"ok\r\n"  # G4's ok (and the $I behind it) wait for the move
+    time.sleep(0.3)
+    assert sim.read(1000) == b""
+    time.sleep(0.25)
+    assert sim.read(1000).startswith(b"ok\r\n[VER:1.1h")
+    t0 = time.monotonic()
+    sim.feed(b"G4 P1\n")
+    while not sim.read(100):
+        time.sleep(0.01)
+    assert 0.95 < time.monotonic() - t0 < 1.3  # as the firmware: G4 P1 answers after 1 s
+
+
+def test_simulator_homing_power_up_lock_and_data_commands():
+    sim = simulators.make("grbl")
+    sim.clear_output()
+    sim.feed(b"$H\n")
+    assert sim.read(100) == b"error:5\r\n"  # homing off
+    sim.feed(b"$N\n$#\n")
+    out = sim.read(2000)
+    assert out.startswith(b"$N0=\r\n$N1=\r\nok\r\n[G54:0.000,0.000,0.000]\r\n") and b"[TLO:0.000]" in out
+    sim.feed(b"$C\n")
+    assert sim.read(100) == b"[MSG:Enabled]\r\nok\r\n"
+    sim.feed(b"$C\n")
+    assert sim.read(200) == b"[MSG:Disabled]\r\nok\r\n\r\nGrbl 1.1h ['$' for help]\r\n"
+    homed = simulators.make("grbl", settings={22: 1, 20: 1})
+    assert homed.read(200) == b"\r\nGrbl 1.1h ['$' for help]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
+    homed.feed(b"?")
+    assert homed.read(200).startswith(b"<Alarm|")
+    homed.feed(b"$H\n?")
+    assert homed.read(200).startswith(b"<Home|")
+    time.sleep(0.3)
+    homed.feed(b"?")
+    assert homed.read(200).startswith(b"ok\r\n<Idle|MPos:-1.000,-1.000,-1.000|")
+
+
+def test_simulator_early_idle_race_is_reproducible():
+    sim = simulators.make("grbl", start_delay_s=0.05)
+    sim.clear_output()
+    sim.feed(b"G91 G1 Z0.2 F300\n?")
+    assert sim.read(1000).startswith(b"ok\r\n<Idle|")  # ok came, the planner has not started
+    time.sleep(0.08)
+    sim.feed(b"?")
+    assert sim.read(1000).startswith(b"<Run|")
+
+
+def test_simulator_probe_pin_is_live():
+    sim = simulators.make("grbl", barrier_s=0.1)
+    sim.clear_output()
+    sim.feed(b"G91 G1 Z0.35 F600\n")  # 5.8 uL: one drop detaches
+    time.sleep(0.45)
+    sim.feed(b"?")
+    assert sim.syringe.drops == 1 and b"|Pn:P" in sim.read(1000)
+    time.sleep(0.15)
+    sim.feed(b"?")
+    assert b"Pn:" not in sim.read(1000)  # the barrier clears again: a level, not a latch
 
 
 # ------------------------------------------------------------------ GRBL driver, byte exchanges
@@ -112,7 +216,8 @@ def test_dispense_byte_exchange_and_volume():
     d.dispense(ul_per_mm * 0.1, 5.0)  # exactly 0.1 mm of plunger
     tx = _tx(type("L", (), {"log": d.link.log[n:]})())
     assert tx[0] == f"G1 Z0.1000 F{5.0 / ul_per_mm * 60:.3f}\n".encode()
-    assert set(tx[1:]) == {b"?"}  # then only status polls until Idle
+    # issue 15: completion is the ok of a G4 P0 dwell (the first `?` Idle is not trusted)
+    assert tx[1] == b"G4 P0\n" and set(tx[2:]) == {b"?"}  # then only status polls until its ok
     assert sim.pos[2] == pytest.approx(0.1)
     assert d.position_mm == pytest.approx(0.1)
 
@@ -397,3 +502,160 @@ def test_third_party_nesp_lib_drives_the_ne1000_simulator_on_a_pty():
         pump.safe_mode_timeout_s = 0
     finally:
         proc.kill()
+
+
+# ------------------------------------------------------------------ GRBL as the real firmware behaves (issue 15)
+def test_driver_with_wpos_reports_and_a_work_offset():
+    sim, d = _grbl(settings={10: 0})
+    sim.g92 = (0.0, 0.0, 5.0)  # WCO 5: WPos = MPos - 5
+    d.connect()
+    assert d.wco == (0.0, 0.0, 5.0)  # read from $# at connect
+    d.dispense(d.syringe.ul_per_mm * 0.1, 5.0)
+    assert d.status().z_mm == pytest.approx(0.1) and sim.pos[2] == pytest.approx(0.1)
+
+
+def test_early_idle_race_does_not_end_a_move():
+    """The planner starts 80 ms after `ok`: the first `?` says Idle; trusting it (the old driver)
+    returned with the plunger still to move; the G4 P0 dwell's ok does not."""
+    sim, d = _grbl(start_delay_s=0.08)
+    d.connect()
+    n = len(d.link.log)
+    d.command(f"G1 Z0.0500 F{5.0 / d.syringe.ul_per_mm * 60:.3f}")
+    assert d.status().state == "Idle" and sim.pos[2] == 0.0  # the race, reproduced
+    d.wait_idle()
+    assert sim.pos[2] == pytest.approx(0.05) and not sim.queue
+    d.dispense(d.syringe.ul_per_mm * 0.05, 5.0)
+    assert sim.pos[2] == pytest.approx(0.1) and not sim.queue  # done when dispense() returns
+    assert b"G4 P0\n" in _tx(type("L", (), {"log": d.link.log[n:]})())
+
+
+def test_homing_enabled_starts_in_alarm_and_is_reported():
+    sim, d = _grbl(settings={22: 1})
+    d.connect()
+    assert d.needs_homing and d.state == "Alarm" and sim.locked  # no silent $X
+    assert b"$X\n" not in _tx(d.link)
+    with pytest.raises(DeviceError, match=r"homing is enabled \(\$22=1\).*home it first"):
+        d.dispense(1.0, 5.0)
+    st = d.home()
+    assert not d.needs_homing and st.state == "Idle" and st.z_mm == pytest.approx(-1.0)
+
+
+def test_soft_limits_push_into_negative_machine_space_and_check_travel():
+    sim, d = _grbl(settings={22: 1, 20: 1, 132: 3.0}, syringe=_SimSyringe(push_sign=-1))
+    d.connect()
+    d.home()
+    assert d.push_sign == -1  # away from the home switch at the retracted end
+    d.dispense(d.syringe.ul_per_mm * 0.5, 10.0)
+    assert sim.pos[2] == pytest.approx(-1.5) and not sim.alarm_silent  # no ALARM:2
+    n = len(d.link.log)
+    with pytest.raises(SafetyLimitError, match=r"leaves GRBL's machine space \[-3, 0\] mm \(\$20=1, \$132=3\)"):
+        d.dispense(d.syringe.ul_per_mm * 2.0, 10.0)
+    assert b"G1" not in b"".join(_tx(type("L", (), {"log": d.link.log[n:]})()))  # nothing moved
+    assert sim.syringe.pendant_ul > 0 or sim.syringe.drops  # -Z really pushed liquid
+
+
+def test_inches_and_steps_disagreeing_with_the_rig_file_are_refused():
+    sim, d = _grbl(settings={13: 1})
+    with pytest.raises(DeviceError, match=r"\$13=1 makes GRBL report inches"):
+        d.connect()
+    sim, d = _grbl(settings={102: 400})
+    with pytest.raises(DeviceError, match=r"\$102 = 400 steps/mm disagrees with the rig file's "
+                                          r"dispenser.syringe.steps_per_mm = 250"):
+        d.connect()
+
+
+def test_alarm_recovery_waits_500ms_and_gets_the_banner():
+    sim, d = _grbl(["alarm"])
+    d.connect()
+    t0 = time.monotonic()
+    with pytest.raises(GrblError, match=r"ALARM:1 .*motion stopped and controller reset"):
+        d.dispense(1.0, 5.0)
+    assert time.monotonic() - t0 >= 0.5 and not sim.alarm_silent and not sim.locked
+    assert d.command("$I")
+
+
+def test_dispense_drop_refuses_a_blocked_light_barrier():
+    sim, d = _grbl()
+    d.connect()
+    sim.barrier_until = time.monotonic() + 5.0  # something sits in the light barrier
+    with pytest.raises(DeviceError, match=r"light barrier \(probe pin, Pn:P\) is blocked before the drop"):
+        d.dispense_drop(step_ul=0.25, rate_ul_s=10.0)
+    assert sim.syringe.pendant_ul == 0.0  # nothing pushed
+
+
+def test_stop_from_a_second_thread_does_not_race_the_move():
+    import threading
+
+    sim, d = _grbl()
+    d.connect()
+    errors = []
+
+    def move():
+        try:
+            d.dispense(d.syringe.ul_per_mm * 5.0, 10.0)  # 5 mm: several seconds
+        except DeviceError as exc:
+            errors.append(exc)
+    t = threading.Thread(target=move)
+    t.start()
+    time.sleep(0.3)
+    d.stop()  # from this thread, while the mover owns the replies
+    t.join(5)
+    assert not t.is_alive() and errors and "stopped on request" in str(errors[0])
+    assert not sim.queue and sim.state == "Idle"  # held, then reset in a completed hold: no ALARM:3
+    assert d.command("$I")  # the link is in step: no reply was stolen
+    z = sim.pos[2]
+    time.sleep(0.1)
+    sim.advance()
+    assert sim.pos[2] == z
+
+
+def test_rig_check_reports_alarm_and_needs_homing(tmp_path):
+    import yaml
+
+    from labkit.config import load_rig
+    from labkit.hardware.rig import open_rig
+    from simulators.grbl import GrblSim
+
+    p = tmp_path / "rig.yaml"
+    p.write_text(yaml.safe_dump({"simulated": True, "camera": {"export_folder": "exports"},
+                                 "simulation": {"camera_mode": "fast"}}))
+    rig = open_rig(load_rig(p))
+    homed = GrblSim(settings={22: 1})  # this controller has homing enabled: power-up in Alarm
+    simulators.put("grbl", f"{rig.simulation.name}-dispenser", homed)
+    rig.connect()
+    info = rig.check()
+    rig.close()
+    assert info["dispenser"]["state"] == "Alarm (needs homing: $22=1)" and info["dispenser"]["needs_homing"]
+    assert homed.locked  # not unlocked behind the operator's back
+
+
+class _CountingPort:
+    """A stand-in pyserial port that counts read calls (checks SerialLink reads in chunks)."""
+
+    def __init__(self, data: bytes):
+        self.data, self.reads = bytearray(data), 0
+
+    @property
+    def in_waiting(self):
+        return len(self.data)
+
+    def read(self, n=1):
+        self.reads += 1
+        out = bytes(self.data[:n])
+        del self.data[:n]
+        return out
+
+
+def test_serial_link_reads_in_chunks_and_keeps_its_log_file_open(tmp_path):
+    link = SerialLink("sim://grbl", "x", log_path=tmp_path / "x.log")
+    link.open()
+    logf = link._logf
+    reply = b"$0=10\r\n" * 40 + b"ok\r\n"
+    port = _CountingPort(reply)
+    link._port = port
+    lines = [link.read_until(b"\r\n") for _ in range(41)]
+    assert lines[-1] == b"ok" and port.reads <= 2  # one chunk, not 284 one-byte reads
+    link._port = None
+    assert link._logf is logf  # one open file for the whole connection
+    link.close()
+    assert (tmp_path / "x.log").read_text().count(" RX ") == 41

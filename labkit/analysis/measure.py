@@ -7,30 +7,49 @@ Stored per recording:
 
     /measurements/<rec_id>    attrs: V_GT_mm3, D0_mm, U0_m_s, contact frame, We/Re/Oh/Bo, substrate line,
                               mm_per_px and the calibration's provenance (mm_per_px_source,
-                              crosstalk_source, dark_counts); arrays: beta (n, 2): t_s, beta;
-                              contact_angles_deg (n, 3)
+                              crosstalk_source, dark_counts, dark_source), the substrate line with
+                              its kind, the liquid, camera_levels (JSON); arrays: beta (n, 2): t_s,
+                              beta; contact_angles_deg (n, 3)
+
+Overrides (substrate kind, line row, liquid) are stored in /settings/<rec_id> first, so that
+`reconstruct` later uses the same; without them the stored ones (or the rig file's liquid) apply.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+import json
+
 from ..errors import LabkitError
-from ..io import photron
 from ..io.session import Session
-from .session_ops import calibration_for, named
+from .session_ops import calibration_for, dark_level, liquid_of, named, open_export, store_settings
 
 
-def measure_recording(session: Session, rec_id: str, mm_per_px: float | None = None) -> dict:
-    """Calibrate and measure one recording; store under /measurements/<rec_id>; return the values."""
-    from ..recon.pipeline import calibrate_sequence
+def measure_recording(session: Session, rec_id: str, mm_per_px: float | None = None, substrate_kind: str | None = None,
+                      line_row: float | None = None, liquid=None, dark: float | None = None) -> dict:
+    """Calibrate and measure one recording; store under /measurements/<rec_id>; return the values.
 
+    `liquid`: a labkit.liquids.Liquid (default: the recording's stored one, the rig file's, water);
+    `dark`: the camera's dark level in counts (default: calibrated, else from the data).
+    """
+    from ..recon.pipeline import calibrate
+
+    st = store_settings(session, rec_id, substrate_kind=substrate_kind, line_row=line_row,
+                        liquid=liquid.to_dict() if liquid is not None else None)
+    liq = liquid_of(session, rec_id, liquid)
     cal = calibration_for(session, rec_id, mm_per_px)
-    rec = photron.open(session.export_path(session.recording(rec_id)))
-    line, m = calibrate_sequence(rec, cal.mm_per_px, cal.crosstalk, cal.dark_counts)
+    dk, dk_src = dark_level(cal, dark)
+    rec = open_export(session, rec_id)
+    c = calibrate(rec, cal.mm_per_px, cal.crosstalk, dk, substrate_kind=st.get("substrate_kind", "auto"),
+                  line_row=st.get("line_row"), liquid=liq)
+    m = c.measurement
     d = m.to_dict()
-    d["substrate_line"] = line.to_dict()
+    d["substrate_line"] = c.line.to_dict()
     d.update(cal.to_dict())
+    d["dark_counts"] = float(sum(c.levels.dark) / 3) if hasattr(c.levels.dark, "__len__") else float(c.levels.dark)
+    d["dark_source"] = dk_src if dk is not None else c.levels.source.get("dark", dk_src)
+    d["camera_levels"] = json.dumps(c.levels.to_dict())
     arrays = {"beta": np.array(m.beta, float).reshape(-1, 2),
               "contact_angles_deg": np.array(m.contact_angles_deg, float).reshape(-1, 3)}
     attrs = {k: v for k, v in d.items() if k not in ("beta", "contact_angles_deg")}
@@ -38,19 +57,20 @@ def measure_recording(session: Session, rec_id: str, mm_per_px: float | None = N
     return d
 
 
-def measure(session: Session, rec_ids: list[str], mm_per_px: float | None = None) -> dict[str, dict]:
-    """Measure each recording (see `measure_recording`); a LabkitError names the recording it came from."""
+def measure(session: Session, rec_ids: list[str], mm_per_px: float | None = None, **settings) -> dict[str, dict]:
+    """Measure each recording (see `measure_recording`, which takes `settings`); a LabkitError names
+    the recording it came from."""
     out = {}
     for rid in rec_ids:
         try:
-            out[rid] = measure_recording(session, rid, mm_per_px)
+            out[rid] = measure_recording(session, rid, mm_per_px, **settings)
         except LabkitError as exc:
             raise named(exc, rid) from None
     return out
 
 
-def measure_each(session: Session, rec_ids: list[str],
-                 mm_per_px: float | None = None) -> tuple[dict[str, dict], dict[str, str]]:
+def measure_each(session: Session, rec_ids: list[str], mm_per_px: float | None = None,
+                 **settings) -> tuple[dict[str, dict], dict[str, str]]:
     """Measure every recording that can be; returns (results, failures: {rec_id: one-line reason}).
 
     Only bad input (LabkitError) is caught and reported per recording; anything else is a bug and
@@ -58,7 +78,7 @@ def measure_each(session: Session, rec_ids: list[str],
     results, failures = {}, {}
     for rid in rec_ids:
         try:
-            results[rid] = measure_recording(session, rid, mm_per_px)
+            results[rid] = measure_recording(session, rid, mm_per_px, **settings)
         except LabkitError as exc:
             failures[rid] = str(exc)
     return results, failures

@@ -15,11 +15,19 @@ fixes it, or (only where it is the truth) taken from the simulation and recorded
   synthetic sensor's, which is what rendered it; a mono recording needs no matrix and, without a
   dark calibration, is taken with a dark level of 0 counts (recorded so). Otherwise
   CalibrationError: real colour frames unmixed with the renderer's matrix would look plausible
-  and be wrong, and nothing downstream could tell.
+  and be wrong, and nothing downstream could tell. `dark_level` turns a mono recording's
+  uncalibrated 0 into "from the data" (labkit.recon.pipeline.camera_levels: its darkest region).
+- An image folder (numbered frames, no Photron header; labkit.io.images) carries its own fps and
+  mm_per_px in its sidecar; its mm_per_px comes before /calibration/scale.
+
+Per-recording analysis settings live in `/settings/<rec_id>` (attrs: substrate_kind, line_row,
+liquid as JSON); a command given `--substrate-kind`, `--line-row` or a liquid stores them there,
+so later commands on the session use them without being told again (`recording_settings`).
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +35,7 @@ import numpy as np
 import yaml
 
 from ..errors import CalibrationError, LabkitError, SessionError
-from ..io import photron
+from ..io import images, photron
 from ..io.session import Session
 
 SIMULATED_CAMERA_PREFIX = "labkit simulated"
@@ -60,13 +68,19 @@ def is_simulated(session: Session, rec_id: str) -> bool:
     return camera.startswith(SIMULATED_CAMERA_PREFIX) or bool(_rig(session).get("simulated"))
 
 
-def scale_with_source(session: Session, override: float | None = None) -> tuple[float, str]:
-    """(mm per pixel, where it came from): the override, else /calibration/scale, else the rig
-    file's camera.mm_per_px stored in the session. CalibrationError naming the fixes otherwise."""
+def scale_with_source(session: Session, override: float | None = None,
+                      rec_id: str | None = None) -> tuple[float, str]:
+    """(mm per pixel, where it came from): the override, else the recording's own (an image
+    folder's sidecar), else /calibration/scale, else the rig file's camera.mm_per_px stored in the
+    session. CalibrationError naming the fixes otherwise."""
     if override:
         if override <= 0:
             raise CalibrationError(f"--mm-per-px must be positive, got {override}")
         return float(override), "given (--mm-per-px)"
+    if rec_id is not None:
+        own = getattr(open_export(session, rec_id), "mm_per_px", None)
+        if own:
+            return float(own), "the image folder's labkit_images.json"
     try:
         _, attrs = session.read_group("calibration/scale")
         return float(attrs["mm_per_px"]), f"calibration/scale ({attrs.get('source', 'unknown')})"
@@ -91,6 +105,9 @@ def crosstalk_with_source(session: Session, rec_id: str) -> tuple[np.ndarray, fl
     try:
         arrays, attrs = session.read_group("calibration/crosstalk")
         dark = float(attrs.get("dark_counts", 0.0))
+        from ..calib.crosstalk import check_conditioning  # a bad stored matrix: a clear error, not LinAlgError
+
+        check_conditioning(arrays["matrix"], f"{session.path}: calibration/crosstalk")
         return np.asarray(arrays["matrix"], float), dark, "calibration/crosstalk"
     except SessionError:
         pass
@@ -116,7 +133,7 @@ def crosstalk_of(session: Session, rec_id: str) -> np.ndarray:
 
 def calibration_for(session: Session, rec_id: str, mm_per_px: float | None = None) -> Calibration:
     """Everything a recording is measured and reconstructed with, and its provenance."""
-    scale, scale_src = scale_with_source(session, mm_per_px)
+    scale, scale_src = scale_with_source(session, mm_per_px, rec_id)
     ct, dark, ct_src = crosstalk_with_source(session, rec_id)
     return Calibration(scale, scale_src, ct, dark, ct_src)
 
@@ -131,9 +148,15 @@ def named(exc: LabkitError, rec_id: str) -> LabkitError:
         return LabkitError(f"{rec_id}: {exc}")
 
 
-def session_for(target: str | Path, out: str | Path | None = None) -> tuple[Session, list[str]]:
-    """Open a session file, or wrap a bare export in a session OUT/session.h5 (default OUT: the
-    folder `labkit_out` beside the export). Returns (session, recording ids)."""
+def session_for(target: str | Path, out: str | Path | None = None, fps: float | None = None,
+                mm_per_px: float | None = None) -> tuple[Session, list[str]]:
+    """Open a session file, or wrap a bare export or image folder in a session OUT/session.h5 (default
+    OUT: the folder `labkit_out` beside the export).
+
+    An image folder (numbered frames, no Photron header) needs its frame rate: `fps`, or the
+    folder's sidecar from an earlier ingest; given, `fps`/`mm_per_px` are written to the sidecar.
+    Returns (session, rec ids).
+    """
     target = Path(target)
     if target.suffix.lower() in (".h5", ".hdf5"):
         s = Session(target)
@@ -141,8 +164,82 @@ def session_for(target: str | Path, out: str | Path | None = None) -> tuple[Sess
         if not ids:
             raise SessionError(f"{target}: no recordings registered; run 'labkit session ingest' first")
         return s, ids
+    if images.is_image_folder(target):
+        prepare_image_folder(target, fps, mm_per_px)
+        out = Path(out or target.parent / "labkit_out")
+        s = Session.create(out / "session.h5", exist_ok=True)
+        rid, _ = s.add_recording(target)
+        return s, [rid]
     photron.open(target)  # a clear error if it is not an export
     out = Path(out or target.parent / "labkit_out")
     s = Session.create(out / "session.h5", exist_ok=True)
     rid, _ = s.add_recording(photron.find_partner_files(target)[0])
     return s, [rid]
+
+
+def prepare_image_folder(folder: Path, fps: float | None, mm_per_px: float | None):
+    """Check an image folder opens; write its fps/mm_per_px sidecar when given. Returns the recording."""
+    side = images.read_sidecar(folder)
+    if fps is not None or (mm_per_px is not None and mm_per_px != side.get("mm_per_px")):
+        fps = fps if fps is not None else side.get("fps")
+        if fps is None:
+            raise images.ImageFolderError(f"{folder}: an image folder needs its frame rate: give --fps")
+        images.open(folder, fps, mm_per_px)  # refuse before writing anything
+        images.write_sidecar(folder, fps, mm_per_px if mm_per_px is not None else side.get("mm_per_px"))
+    return images.open(folder)
+
+
+def open_export(session: Session, rec_id: str):
+    """The recording of a registered export (a Photron export or an image folder)."""
+    return photron.open(session.export_path(session.recording(rec_id)))
+
+
+def recording_settings(session: Session, rec_id: str) -> dict:
+    """Stored analysis settings of a recording: substrate_kind, line_row, liquid (dict); {} if none."""
+    try:
+        _, attrs = session.read_group(f"settings/{rec_id}")
+    except SessionError:
+        return {}
+    out = {k: attrs[k] for k in ("substrate_kind", "line_row") if k in attrs and attrs[k] not in ("", None)}
+    if attrs.get("liquid"):
+        out["liquid"] = json.loads(attrs["liquid"]) if isinstance(attrs["liquid"], str) else attrs["liquid"]
+    if "line_row" in out:
+        out["line_row"] = float(out["line_row"])
+        if not np.isfinite(out["line_row"]):
+            del out["line_row"]
+    return out
+
+
+def store_settings(session: Session, rec_id: str, **changes) -> dict:
+    """Merge `changes` (None values ignored) into the recording's stored settings; returns them."""
+    changes = {k: v for k, v in changes.items() if v is not None}
+    cur = recording_settings(session, rec_id)
+    if not changes:
+        return cur
+    cur.update(changes)
+    attrs = {"substrate_kind": cur.get("substrate_kind", ""), "line_row": float(cur.get("line_row", float("nan"))),
+             "liquid": json.dumps(cur["liquid"]) if "liquid" in cur else ""}
+    session.write_group(f"settings/{rec_id}", {}, attrs)
+    return cur
+
+
+def liquid_of(session: Session, rec_id: str, override=None):
+    """The liquid of a recording: the override, else its stored setting, else the rig file's, else water."""
+    from ..liquids import Liquid, from_config
+
+    if override is not None:
+        return override
+    st = recording_settings(session, rec_id).get("liquid")
+    if st:
+        return Liquid(**st)
+    rig = yaml.safe_load(session.info.get("rig_yaml") or "") or {}
+    return from_config(rig.get("liquid"))
+
+
+def dark_level(cal: Calibration, override: float | None = None) -> tuple[float | None, str]:
+    """(dark level in counts or None = from the data, where it comes from) for a recording."""
+    if override is not None:
+        return float(override), "given (--dark)"
+    if cal.crosstalk_source.startswith("none needed"):  # mono, no dark calibration: the data's own
+        return None, "from the data (darkest region; no dark calibration)"
+    return cal.dark_counts, cal.crosstalk_source

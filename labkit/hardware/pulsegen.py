@@ -8,6 +8,7 @@ public datasheet for them) are checked before anything is sent: duty = width x f
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 from ..errors import DeviceError, SafetyLimitError
@@ -70,6 +71,19 @@ class LedTrigger:
     fps: float = 7500.0
     master: bool = False  # True: T0 runs at fps; False: T0 triggered by the camera's sync
 
+    def connect(self) -> "LedTrigger":
+        self.gen.connect()
+        return self
+
+    def close(self) -> None:
+        self.gen.close()
+
+    def trigger(self):
+        """Arm T0 (the LEDs pulse on each frame sync); returns a done Status."""
+        from .devices import Status
+
+        return Status.run(self.arm)
+
     def check(self, settings: dict | None = None) -> None:
         """Refuse widths or duties beyond each LED's limits (nothing is sent)."""
         for name, led in self.leds.items():
@@ -118,8 +132,68 @@ class LedTrigger:
     def disarm(self) -> None:
         self.gen.set(":PULSE0:STAT", "0")
 
-    def all_off(self) -> None:
-        """Stop T0 and disable every LED channel; used on every fault and on exit."""
-        self.disarm()
-        for led in self.leds.values():
-            self.gen.set(f":PULSE{led.channel}:STAT", "0")
+    def all_off(self, confirm_s: float = 3.0) -> None:
+        """Stop T0 and disable every LED channel; used on every fault and on exit.
+
+        Every off command is sent even when an earlier reply is bad (a garbled `ok` must not
+        leave a channel on), then the states are read back until all are off or `confirm_s`
+        has passed. Raises DeviceError if it cannot confirm the LEDs are off.
+        """
+        link = self.gen.link
+        chans = [0] + [led.channel for led in self.leds.values()]
+        t_end = time.monotonic() + confirm_s
+        last = ""
+        with link.transaction():
+            for n in chans:  # all first: a bad reply must not keep a later channel on
+                link.write(f":PULSE{n}:STAT 0\r\n".encode())
+            while True:
+                try:
+                    states = self._read_states(chans, t_end)
+                    on = [n for n, v in states.items() if v not in ("0", "OFF")]
+                    if not on:
+                        return
+                    last = f"read back as on: channel(s) {on} ({states})"
+                    for n in on:
+                        link.write(f":PULSE{n}:STAT 0\r\n".encode())
+                except DeviceError as exc:
+                    last = str(exc)
+                if time.monotonic() > t_end:
+                    raise DeviceError(f"{link.name}: LEDs not confirmed off within {confirm_s:g} s ({last}); "
+                                      "switch the pulse generator's outputs off by hand")
+                time.sleep(0.05)
+
+    def _read_states(self, chans: list[int], t_end: float) -> dict:
+        """Query every channel's STAT at once (pipelined) and read the answers in order, skipping
+        the `ok`/`?n` replies of earlier commands that may still be on their way."""
+        link = self.gen.link
+        for n in chans:
+            link.write(f":PULSE{n}:STAT?\r\n".encode())
+        values = []
+        while len(values) < len(chans):
+            left = t_end - time.monotonic()
+            if left <= 0:
+                raise DeviceError(f"{link.name}: {len(values)} of {len(chans)} state queries answered")
+            line = link.read_until(b"\r\n", timeout_s=min(left, 2 * link.timeout_s)).decode(errors="replace").strip()
+            if line == "ok" or line.startswith("?"):
+                continue
+            values.append(line)
+        return dict(zip(chans, values))
+
+    def read(self) -> dict:
+        """Named values with timestamps (time.time()): T0 running and each LED's width (s), enabled."""
+        g = self.gen
+        t = time.time()
+        out = {"running": {"value": g.query(":PULSE0:STAT") in ("1", "ON"), "timestamp": t}}
+        for name, led in self.leds.items():
+            out[f"{name}_width_s"] = {"value": float(g.query(f":PULSE{led.channel}:WIDT")), "timestamp": time.time()}
+            out[f"{name}_enabled"] = {"value": g.query(f":PULSE{led.channel}:STAT") in ("1", "ON"),
+                                      "timestamp": time.time()}
+        return out
+
+    def describe(self) -> dict:
+        return {"backend": "scpi pulse generator", "port": self.gen.link.url, "idn": self.gen.idn, "fps": self.fps,
+                "master": self.master, "leds": {n: {"channel": c.channel, "max_width_s": c.max_width_s,
+                                                    "max_duty": c.max_duty} for n, c in self.leds.items()}}
+
+    def stop(self) -> None:
+        self.all_off()

@@ -27,21 +27,22 @@ import sys
 from pathlib import Path
 from typing import Iterator
 
-import cv2
 import numpy as np
 
 from ..errors import PhotronFormatError
 from . import mraw_codec
 from .cih import PhotronHeader, read_header
 
-#: CFA phases (colour of the top-left 2x2 block, row-major) -> OpenCV demosaic code giving RGB.
+#: CFA phases (colour of the top-left 2x2 block, row-major) -> name of the OpenCV demosaic code
+#: giving RGB (a name: cv2 is imported only when a frame is demosaiced or an image read, which
+#: keeps a mono reader's start-up short).
 #: OpenCV names Bayer codes after the second row's pattern, hence the apparent swap; the mapping is
 #: pinned by tests/test_photron.py::test_demosaic_phases.
 CFA_CODES = {
-    "RGGB": cv2.COLOR_BayerBG2RGB,
-    "BGGR": cv2.COLOR_BayerRG2RGB,
-    "GRBG": cv2.COLOR_BayerGB2RGB,
-    "GBRG": cv2.COLOR_BayerGR2RGB,
+    "RGGB": "COLOR_BayerBG2RGB",
+    "BGGR": "COLOR_BayerRG2RGB",
+    "GRBG": "COLOR_BayerGB2RGB",
+    "GBRG": "COLOR_BayerGR2RGB",
 }
 
 # 8 MiB of decoded frames per block: cache-sized blocks read fastest (benchmarks/bench_photron.py,
@@ -161,9 +162,12 @@ class Recording(abc.ABC):
     def _demosaic(self, planes: np.ndarray) -> np.ndarray:
         if not self.cfa:
             return planes
+        import cv2
+
         out = np.empty(planes.shape + (3,), np.uint16)
+        code = getattr(cv2, CFA_CODES[self.cfa])
         for k, plane in enumerate(planes):
-            cv2.cvtColor(plane, CFA_CODES[self.cfa], dst=out[k])
+            cv2.cvtColor(plane, code, dst=out[k])
         return out
 
 
@@ -271,6 +275,8 @@ class SequenceRecording(Recording):
 
     def _decode(self, p: Path) -> np.ndarray:
         """One image file as a frame of `frame_shape`, or a PhotronFormatError naming the file."""
+        import cv2
+
         h = self.header
         try:
             regular = stat.S_ISREG(os.stat(p).st_mode)
@@ -303,7 +309,8 @@ def open(path: str | Path, cfa: str | None = None) -> Recording:  # noqa: A001 -
     Parameters
     ----------
     path : str or Path
-        The `.cih`/`.cihx` header, the `.mraw`, or a folder holding exactly one export.
+        The `.cih`/`.cihx` header, the `.mraw`, or a folder holding exactly one export (a folder
+        of numbered frames without a header opens as `labkit.io.images.open(folder)`).
     cfa : {"RGGB", "BGGR", "GRBG", "GBRG"}, optional
         CFA phase of a Raw/Bayer export; given, frames are demosaiced to (H, W, 3) RGB. It is a
         property of the camera (a rig setting); left out, the raw CFA plane is returned as (H, W).
@@ -313,6 +320,11 @@ def open(path: str | Path, cfa: str | None = None) -> Recording:  # noqa: A001 -
     PhotronFormatError
         A partner file is missing, the header cannot be parsed, or the data size disagrees.
     """
+    p = Path(path)
+    if p.is_dir() and not any(q.suffix.lower() in (".cih", ".cihx") for q in p.iterdir()):
+        from . import images  # a folder of numbered frames (fps from its sidecar): labkit.io.images
+
+        return images.open(p)
     header_path, mraw_path = find_partner_files(path)
     header = read_header(header_path)
     if header.is_sequence:

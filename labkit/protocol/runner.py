@@ -8,17 +8,23 @@ whose journal entry did not (a fault at the wrong moment) is recognised by the u
 metadata and counts as done.
 
 Any fault or Ctrl-C: motion stopped, LEDs off, complete exports registered, the fault journaled,
-then a clear DeviceError/LabkitError for the CLI.
+then a clear one-line LabkitError for the CLI. Only expected faults (LabkitError, Ctrl-C, serial
+errors) become that one line; anything else is a bug and is re-raised as it is, after the same
+safe stop.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+import serial
+
 from .. import capture
 from ..errors import LabkitError, SafetyLimitError
+from ..hardware.grbl import SyringeConfig
 from ..hardware.rig import Rig
 from ..io.session import Session
 from .schema import MAX_UNITS, Protocol
@@ -91,6 +97,18 @@ def expand(protocol: Protocol) -> list[Unit]:
     return units
 
 
+def _ask_operator(message: str) -> None:
+    """Wait for the operator's Enter; a closed stdin (no terminal) is a clear error."""
+    if sys.stdin is None or not sys.stdin.isatty() and sys.stdin.closed:
+        raise LabkitError(f"operator prompt {message!r} but stdin is closed; pass --yes to confirm prompts "
+                          "automatically")
+    try:
+        input(f"{message}  [Enter to continue] ")
+    except EOFError:
+        raise LabkitError(f"operator prompt {message!r} but stdin is closed (no terminal); pass --yes to confirm "
+                          "prompts automatically") from None
+
+
 @dataclass
 class RunReport:
     units: int
@@ -105,14 +123,20 @@ class Runner:
 
     def __init__(self, protocol: Protocol, rig: Rig, session: Session, resume: bool = False,
                  confirm: Callable[[str], None] | None = None, log: Callable[[str], None] = print,
-                 progress: Callable[[int, int, str], None] | None = None):
+                 progress: Callable[[int, int, str], None] | None = None,
+                 resume_hint: str = "Resume with --resume."):
         self.protocol, self.rig, self.session = protocol, rig, session
         self.resume = resume
-        self.confirm = confirm or (lambda msg: input(f"{msg}  [Enter to continue] "))
+        self.confirm = confirm or _ask_operator
+        self.resume_hint = resume_hint
         self.log = log
         self.progress = progress
         self.units = expand(protocol)
         self._led_state: dict | None = None
+        self._inflight: list[tuple[Unit, float]] = []  # triggered units whose export is not registered yet
+        self._ignored: set = set()
+        self._known: set | None = None  # resolved header paths registered in the session
+        self.ignored_exports: list[str] = []
 
     # ------------------------------------------------------------ planning
     def done_units(self) -> set[str]:
@@ -138,7 +162,7 @@ class Runner:
                                            f"max_flow_ul_s {cap.max_flow_ul_s}")
         drops = sum(u.kind == "drop" for u in self.units)
         sy = self.rig.config.dispenser.syringe
-        cap_ul = sy.travel_mm * 3.14159265 * sy.inner_diameter_mm ** 2 / 4
+        cap_ul = SyringeConfig(sy.inner_diameter_mm, sy.travel_mm).capacity_ul
         need = drops * 5.0 + sum(u.params.get("volume_ul", 0.0) for u in self.units if u.kind == "prime")
         if need > cap_ul:
             raise SafetyLimitError(f"the protocol needs about {need:.0f} uL ({drops} drops of ~5 uL) but the syringe "
@@ -159,10 +183,12 @@ class Runner:
                               "use --resume to continue it, or a new session")
         plan = self.plan()
         todo = [u for u, done in plan if not done]
+        self._known = {str(self.session.export_path(r).resolve()) for r in self.session.recordings()}
         self.session.journal_append({"event": "run_start", "protocol": self.protocol.name, "units": len(plan),
                                      "todo": len(todo), "resume": self.resume})
         recs: list[str] = []
         current = None
+        stopped = False
         try:
             if todo:
                 self.rig.connect()
@@ -174,21 +200,32 @@ class Runner:
                 if rid:
                     recs.append(rid)
                 self.session.journal_append({"event": "unit_done", "unit": u.id, "recording": rid})
+            self._flush_inflight()
             if self.progress:
                 self.progress(len(plan), len(plan), "done")
         except BaseException as exc:
-            problems = self.rig.safe_stop()
+            expected = isinstance(exc, (LabkitError, KeyboardInterrupt, serial.SerialException, OSError))
+            stop = self.rig.safe_stop()  # first, whatever the fault: motion stopped, LEDs off
+            stopped = True
             rescued = self._register_leftovers()
-            what = "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else f"fault: {exc}"
+            if isinstance(exc, KeyboardInterrupt):
+                what = "interrupted (Ctrl-C)"
+            elif expected:
+                what = "fault: " + " ".join(str(exc).split())
+            else:
+                what = f"internal error {type(exc).__name__}: {exc}"
             self.session.journal_append({"event": "fault", "unit": current.id if current else None,
-                                         "message": what, "stop_problems": problems, "registered_after": rescued})
-            msg = (f"run stopped at {current.id if current else 'start'}: {what}. Motion stopped, LEDs off"
-                   + (f" ({'; '.join(problems)})" if problems else "")
-                   + f"; {len(rescued)} complete export(s) registered. Resume with --resume.")
+                                         "message": what, "stop_problems": stop.problems,
+                                         "motion_stopped": stop.motion_stopped, "leds_off": stop.leds_off,
+                                         "registered_after": rescued})
+            if not expected:
+                raise  # a bug: its traceback is the report (the hardware is already safe)
+            msg = (f"run stopped at {current.id if current else 'start'}: {what}. {stop.summary()}"
+                   f"; {len(rescued)} complete export(s) registered. {self.resume_hint}")
             raise LabkitError(msg) from (None if isinstance(exc, KeyboardInterrupt) else exc)
         finally:
             try:
-                if self.rig.connected:
+                if self.rig.connected and not stopped:
                     self.rig.leds.all_off()
             except Exception:
                 pass
@@ -196,12 +233,41 @@ class Runner:
         return RunReport(len(plan), len(todo), len(plan) - len(todo), recs, time.monotonic() - t0)
 
     def _register_leftovers(self) -> list[str]:
+        """After a fault: the export of a drop already triggered, if it arrives and fits."""
+        out = []
         try:
-            self.rig.simulation and self.rig.simulation.camera.wait(10.0)
-            rep = capture.ingest(self.session, self.rig.export_folder)
-            return rep.added
+            self.rig.camera.settle(10.0)
+            while self._inflight:
+                u, t = self._inflight.pop(0)
+                # a short grace: an export that arrives later is stale on resume (that drop is redone)
+                rid = self._await(u, t, timeout_s=min(self.rig.config.camera.settle_s + 1.0,
+                                                      self.rig.config.camera.export_timeout_s))
+                if rid:
+                    out.append(rid)
         except Exception:
-            return []
+            pass
+        return out
+
+    def _note_ignored(self, header, reason: str) -> None:
+        msg = f"{header.name}: not registered ({reason}); left in place"
+        self.ignored_exports.append(msg)
+        self.log(msg)
+        try:
+            self.session.journal_append({"event": "export_ignored", "export": header.name, "reason": reason})
+        except Exception:
+            pass
+
+    def _armed(self, u: Unit):
+        cam = self.rig.config.camera
+        frames = self.rig.camera_frames if u.kind == "drop" else None
+        return capture.Armed(cam.width, cam.height, cam.fps, frames)
+
+    def _await(self, u: Unit, t_trigger: float, timeout_s: float | None = None) -> str | None:
+        cam = self.rig.config.camera
+        return capture.await_export(self.session, self.rig.export_folder, self._armed(u), t_trigger, u.meta,
+                                    settle_s=cam.settle_s, timeout_s=cam.export_timeout_s if timeout_s is None
+                                    else timeout_s, on_ignored=self._note_ignored, ignored=self._ignored,
+                                    known=self._known)
 
     def _leds(self, settings: dict) -> None:
         if settings != self._led_state:
@@ -213,8 +279,8 @@ class Runner:
             self.rig.leds.all_off()
             self._led_state = None
             self.confirm(u.params["message"])
-            if "stage" in u.params and self.rig.simulation is not None:
-                self.rig.simulation.stage(*u.params["stage"])
+            if "stage" in u.params:
+                self.rig.stage.set(*u.params["stage"]).wait()
             return None
         if u.kind == "prime":
             self.rig.leds.disarm()
@@ -223,33 +289,43 @@ class Runner:
         if u.kind == "light":
             settings = {name: {"enabled": bool(u.params["lights"].get(name))} for name in self.rig.leds.leds}
             self._leds(settings)
-            self.session.expect(u.meta)
+            t = time.time()
+            self._inflight.append((u, t))
             self.rig.leds.arm()
-            if self.rig.simulation is not None:
-                self.rig.simulation.record_lights(self.rig.simulation.lights(self.rig.simulation.channels))
-            else:
-                self.confirm(f"Record a calibration clip with {u.meta['light']} light(s) on the card")
-            rid = self._wait_export(u)
+            self.rig.camera.trigger(u.params["lights"], operator=self.confirm).wait()
+            rid = self._wait_export(u, t)
             self.rig.leds.disarm()
             return rid
         # a drop
         self._leds(u.params["leds"])
-        self.session.expect(u.meta)
+        self._flush_inflight()
+        t = time.time()
+        self._inflight.append((u, t))
         self.rig.leds.arm()
         cfg = self.rig.config.dispenser.drop
-        self.rig.dispenser.dispense_drop(cfg.step_ul, cfg.rate_ul_s, cfg.max_ul)
-        rid = self._wait_export(u) if u.params.get("wait_export", True) else None
+        pushed = self.rig.dispenser.dispense_drop(cfg.step_ul, cfg.rate_ul_s, cfg.max_ul)
+        # what every device said at this drop goes with its recording
+        u.meta = {**u.meta, "pushed_ul": pushed, "devices": self.rig.read()}
+        rid = self._wait_export(u, t) if u.params.get("wait_export", True) else None
         if u.params.get("pause_s"):
             time.sleep(u.params["pause_s"])
         return rid
 
-    def _wait_export(self, u: Unit) -> str:
+    def _flush_inflight(self) -> None:
+        """Register the exports of earlier drops that did not wait for theirs (wait_export: false)."""
+        while self._inflight:
+            u, t = self._inflight[0]
+            self._wait_export(u, t)
+
+    def _wait_export(self, u: Unit, t_trigger: float) -> str:
         cam = self.rig.config.camera
-        ids = capture.watch(self.session, self.rig.export_folder, poll_s=0.05, settle_s=cam.settle_s,
-                            timeout_s=cam.export_timeout_s, max_exports=1)
-        if self.rig.simulation is not None and self.rig.simulation.camera.errors:
-            raise LabkitError(f"simulated camera failed: {self.rig.simulation.camera.errors[-1]}")
-        if not ids:
-            raise LabkitError(f"{u.id}: no export arrived in {self.rig.export_folder} within "
-                              f"{cam.export_timeout_s} s (camera not triggered? export not downloaded?)")
-        return ids[0]
+        rid = self._await(u, t_trigger)
+        if self._inflight and self._inflight[0][0] is u:
+            self._inflight.pop(0)
+        if self.rig.camera.errors:
+            raise LabkitError(f"camera failed: {self.rig.camera.errors[-1]}")
+        if not rid:
+            raise LabkitError(f"{u.id}: no export fitting the armed camera ({cam.width}x{cam.height} px, "
+                              f"{cam.fps:g} fps) arrived in {self.rig.export_folder} within {cam.export_timeout_s} s "
+                              "after the trigger (camera not triggered? export not downloaded?)")
+        return rid
