@@ -13,28 +13,53 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import ConfigError, LabkitError
+from .paths import control_characters, read_regular_file
+
+#: Largest rig or protocol YAML read (a 10 000-unit protocol is well under 1 MiB).
+MAX_YAML_BYTES = 4 * 2**20
+#: libyaml's loader where PyYAML has it: 100x faster, and it refuses absurd nesting in a millisecond
+#: where the pure-Python one takes a second to run out of stack
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+#: Devices of the simulated rig that take injected faults (`simulation.faults`).
+FAULT_DEVICES = ("dispenser", "leds")
 
 
 class Strict(BaseModel):
     """Base of every rig-file and protocol model: unknown keys are errors (a typo is never ignored)."""
 
-    model_config = ConfigDict(extra="forbid")
+    # allow_inf_nan=False: a NaN or infinite width, rate or angle is refused, never compared
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
-class SyringeSpec(Strict):
+class RigStrict(Strict):
+    """Base of the rig-file models: their strings (names, ports, folders) are single lines."""
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _no_control_characters(cls, value):
+        # names, ports and folders end up in file names, HDF5 attributes and terminals, where a NUL
+        # or an ESC does harm
+        if isinstance(value, str):
+            bad = control_characters(value)
+            if bad:
+                raise ValueError(f"must be one line without control characters, has {', '.join(bad)}")
+        return value
+
+
+class SyringeSpec(RigStrict):
     inner_diameter_mm: float = Field(4.61, gt=0, le=50)
     travel_mm: float = Field(60.0, gt=0)
     max_flow_ul_s: float = Field(20.0, gt=0)
     steps_per_mm: float = Field(250.0, gt=0)
 
 
-class DropSpec(Strict):
+class DropSpec(RigStrict):
     step_ul: float = Field(0.1, gt=0, description="volume per jog while forming a drop")
     rate_ul_s: float = Field(2.0, gt=0)
     max_ul: float = Field(15.0, gt=0, description="give up if no drop detached after this volume")
 
 
-class DispenserSpec(Strict):
+class DispenserSpec(RigStrict):
     backend: Literal["grbl", "ne1000"] = "grbl"
     port: str = "sim://grbl/dispenser"
     baudrate: int = 115200
@@ -43,7 +68,7 @@ class DispenserSpec(Strict):
     drop: DropSpec = DropSpec()
 
 
-class LedSpec(Strict):
+class LedSpec(RigStrict):
     channel: int = Field(ge=1, le=8)
     width_us: float = Field(20.0, gt=0)
     delay_us: float = 0.0
@@ -51,7 +76,7 @@ class LedSpec(Strict):
     max_duty: float = Field(0.5, gt=0, le=1.0)
 
 
-class LedsSpec(Strict):
+class LedsSpec(RigStrict):
     port: str = "sim://pulsegen/leds"
     baudrate: int = 115200
     timeout_s: float = Field(2.0, gt=0)
@@ -63,6 +88,8 @@ class LedsSpec(Strict):
     @model_validator(mode="after")
     def _limits(self):
         for name, led in self.channels.items():
+            if control_characters(name) or not name:
+                raise ValueError(f"channels: LED name {name!r} must be a non-empty line without control characters")
             if led.width_us > led.max_width_us:
                 raise ValueError(f"channels.{name}: width_us {led.width_us} exceeds max_width_us {led.max_width_us}")
             duty = led.width_us * 1e-6 * self.fps
@@ -71,29 +98,45 @@ class LedsSpec(Strict):
         return self
 
 
-class CameraSpec(Strict):
+class CameraSpec(RigStrict):
     export_folder: str = "exports"
     mm_per_px: float = Field(0.02, gt=0)
     fps: float = Field(7500.0, gt=0)
-    width: int = Field(320, gt=0)
-    height: int = Field(256, gt=0)
+    width: int = Field(320, gt=0, le=2**16)
+    height: int = Field(256, gt=0, le=2**16)
     color: bool = True
     cfa: str | None = None
     settle_s: float = Field(0.3, ge=0)
     export_timeout_s: float = Field(120.0, gt=0)
 
 
-class SimulationSpec(Strict):
+class SimulationSpec(RigStrict):
     """How the simulated rig behaves (only read when simulated: true)."""
 
     camera_mode: Literal["render", "fast"] = "render"
-    frames: int = Field(110, gt=1)
+    frames: int = Field(110, gt=1, le=100_000)
     pre_trigger_frames: int = Field(50, ge=1)
     fall_height_mm: float = Field(25.0, gt=0)
     faults: dict[str, list[str]] = {}
 
+    @field_validator("faults")
+    @classmethod
+    def _known_faults(cls, faults: dict[str, list[str]]) -> dict[str, list[str]]:
+        try:
+            from simulators.base import FAULTS  # the simulators define which faults exist
+        except ImportError:  # pragma: no cover - the package ships with labkit
+            return faults
 
-class RigConfig(Strict):
+        for device, names in faults.items():
+            if device not in FAULT_DEVICES:
+                raise ValueError(f"unknown device {device!r}; faults can be injected into {', '.join(FAULT_DEVICES)}")
+            unknown = sorted(set(names) - FAULTS)
+            if unknown:
+                raise ValueError(f"{device}: unknown fault(s) {unknown}; known: {sorted(FAULTS)}")
+        return faults
+
+
+class RigConfig(RigStrict):
     name: str = "rig"
     simulated: bool = False
     dispenser: DispenserSpec = DispenserSpec()
@@ -116,25 +159,36 @@ class RigConfig(Strict):
         return v
 
 
-def format_validation_error(exc: ValidationError, source: str) -> str:
-    """'file: path.in.file: reason' lines, one per problem."""
+def format_validation_error(exc: ValidationError, source: str, most: int = 5) -> str:
+    """One line: 'file: path.in.file: reason' per problem, joined by '; ' (the first `most` of them)."""
     lines = []
-    for err in exc.errors():
+    errors = exc.errors()
+    for err in errors[:most]:
         path = ""
         for part in err["loc"]:
             path += f"[{part}]" if isinstance(part, int) else (f".{part}" if path else str(part))
-        lines.append(f"{source}: {path or '(top level)'}: {err['msg']}")
-    return "\n".join(lines)
+        lines.append(f"{source}: {path or '(top level)'}: {' '.join(str(err['msg']).split())}")
+    if len(errors) > most:
+        lines.append(f"and {len(errors) - most} more problem(s)")
+    return "; ".join(lines)
 
 
 def load_yaml(path: str | Path) -> dict:
+    """The top-level mapping of a YAML file (UTF-8, a regular file of at most MAX_YAML_BYTES)."""
     path = Path(path)
-    if not path.exists():
-        raise ConfigError(f"{path}: file not found")
+    raw = read_regular_file(path, MAX_YAML_BYTES, "YAML file", ConfigError)
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}: {raw[exc.start:exc.start + 1]!r})") from None
+    try:
+        data = yaml.load(text, Loader=_YAML_LOADER) or {}  # noqa: S506 - a safe loader
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+        # PyYAML's message spans lines and names the text "<unicode string>"; the CLI prints one line
+        first = " ".join(str(exc).replace('in "<unicode string>", ', "at ").split())
+        raise ConfigError(f"{path}: not valid YAML ({first})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: YAML nested too deeply to be a labkit file") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     return data

@@ -7,11 +7,11 @@ file and what the session records of the rig.
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import yaml
 
+from ..paths import safe_name
 from .runner import Runner, Unit
 from .schema import Protocol
 
@@ -35,10 +35,10 @@ def plan(protocol: Protocol, rig) -> list[Unit]:
 
 
 def file_stem(name: str) -> str:
-    """`name` as one safe file-name component: runs of anything but letters, digits, '.', '-' and
-    '_' become '_', leading dots are dropped (no hidden files, no '..'); "session" if nothing is left."""
-    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", name).lstrip(".")
-    return stem[:100] or "session"
+    """`name` as one safe file-name component (`labkit.paths.safe_name`): runs of anything but ASCII
+    letters, digits and '._+-' become '_', leading dots are dropped (no hidden files, no '..');
+    "session" if nothing is left."""
+    return safe_name(name, default="session")
 
 
 def default_session_path(protocol: Protocol, rig) -> Path:
