@@ -91,6 +91,7 @@ def watch(session: Session, folder: str | Path, defaults: dict[str, Any] | None 
     added: list[str] = []
     known = {str(session.export_path(r).resolve()) for r in session.recordings()}
     while True:
+        chosen = None  # the first fitting export; the scan goes on so that every other one is reported
         for h in find_headers(folder):
             key = str(h.resolve())
             if key in known:
@@ -150,6 +151,7 @@ def await_export(session: Session, folder: str | Path, armed: Armed | None, afte
     if known is None:
         known = {str(session.export_path(r).resolve()) for r in session.recordings()}
     while True:
+        chosen = None  # the first fitting export; the scan goes on so that every other one is reported
         for h in find_headers(folder):
             key = str(h.resolve())
             if key in known or key in ignored:
@@ -175,8 +177,11 @@ def await_export(session: Session, folder: str | Path, armed: Armed | None, afte
                 continue
             if time.time() - mtime < settle_s:
                 continue
-            rec_id, _ = session.add_recording(h, metadata)
-            known.add(key)
+            if chosen is None:
+                chosen = (h, key)
+        if chosen is not None:
+            rec_id, _ = session.add_recording(chosen[0], metadata)
+            known.add(chosen[1])
             return rec_id
         if time.monotonic() - t0 > timeout_s:
             return None

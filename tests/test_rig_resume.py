@@ -93,11 +93,8 @@ def test_export_that_does_not_fit_the_armed_camera_is_not_taken(tmp_path):
     real = sim.camera.trigger
 
     def foreign_first(*a, **kw):  # another camera writes into the folder right after the trigger
-        import threading
-
-        t = threading.Thread(target=_foreign_export, args=(tmp_path / "exports", f"other_{time.monotonic_ns()}"))
-        t.start()
-        sim.camera.threads.append(t)
+        # complete before the drop's own export starts, so the scan sees it whatever the load
+        _foreign_export(tmp_path / "exports", f"other_{time.monotonic_ns()}")
         return real(*a, **kw)
     sim.camera.trigger = foreign_first
     logged = []
