@@ -17,21 +17,22 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from simulators.fault_matrix import DEVICES, FAULTS, run_case  # noqa: E402
+from simulators.fault_matrix import CASES, run_case  # noqa: E402
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--faults", default=",".join(FAULTS))
-    ap.add_argument("--devices", default=",".join(DEVICES))
+    ap.add_argument("--faults", help="comma-separated fault kinds (default: every one that applies)")
+    ap.add_argument("--devices", help="comma-separated devices (default: dispenser, leds, camera)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "rig_faults.json"))
     args = ap.parse_args(argv)
     rows = []
     t0 = time.monotonic()
-    for device in args.devices.split(","):
-        for fault in args.faults.split(","):
-            with tempfile.TemporaryDirectory() as tmp:
-                rows.append(run_case(tmp, device, fault))
+    for device, fault in CASES:
+        if (args.devices and device not in args.devices.split(",")) or (args.faults and fault not in args.faults.split(",")):
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            rows.append(run_case(tmp, device, fault))
     cols = ["device", "fault", "motion_stopped", "leds_off", "message_true", "claims_motion_stopped",
             "claims_leds_off", "recordings_before_resume", "each_drop_once", "labels_ok", "seconds_to_stop",
             "seconds_total"]

@@ -36,6 +36,9 @@ class SimulatedCamera:
     count: int = 0
     threads: list = field(default_factory=list)
     errors: list = field(default_factory=list)
+    # injected faults (CAMERA_FAULTS): "no_reply" = the camera records nothing when triggered (not
+    # armed, trigger cable off, download failed); "garbage" = it writes an export that is not one
+    faults: set = field(default_factory=set)
 
     def __post_init__(self):
         # a camera killed mid-download (kill -9 of the host) leaves its own partial files; it
@@ -55,6 +58,13 @@ class SimulatedCamera:
         """Record one export (asynchronously); returns its stem."""
         self.folder.mkdir(parents=True, exist_ok=True)
         stem = self.next_name()
+        if "no_reply" in self.faults:
+            return stem
+        if "garbage" in self.faults:  # a header and data that no reader can make sense of
+            rng = np.random.default_rng(self.count)
+            stem.with_suffix(".cih").write_bytes(b"#Camera Information Header\n" + rng.bytes(300))
+            stem.with_suffix(".mraw").write_bytes(rng.bytes(4096))
+            return stem
         D0 = (6 * volume_ul / math.pi) ** (1 / 3)
         U0 = math.sqrt(2 * 9.81 * self.fall_height_mm * 1e-3)
         t = threading.Thread(target=self._record, args=(stem, D0, U0, substrate, alpha_deg, dict(lights)), daemon=True)

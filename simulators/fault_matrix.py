@@ -1,5 +1,5 @@
-"""The rig's fault matrix: every fault kind x every serial device of the simulated rig, each
-followed by `--resume` (used by tests/test_rig_faults.py and benchmarks/rig_faults.py).
+"""The rig's fault matrix: every fault kind x every serial device of the simulated rig, and the
+camera's own faults, each followed by `--resume` (used by tests/test_rig_faults.py and benchmarks/rig_faults.py).
 
 One case: a 3-drop protocol runs on a fresh simulated rig; after 1 drop the fault is injected
 into one device; the run must stop with one clear line; then (fault cleared, as an operator
@@ -24,6 +24,11 @@ from labkit.protocol.schema import load_protocol
 
 FAULTS = ["no_reply", "garbage", "lost_terminator", "disconnect", "alarm", "stall", "slow"]
 DEVICES = ["dispenser", "leds"]
+# The camera has no serial link: of the fault kinds only these apply to it (no export after the
+# trigger; a broken export in the folder). Its "slow" (a late export) is covered by the runner's
+# export timeout and is not a fault until that runs out.
+CAMERA_FAULTS = ["no_reply", "garbage"]
+CASES = [(d, f) for d in DEVICES for f in FAULTS] + [("camera", f) for f in CAMERA_FAULTS]
 DROPS = 3
 
 
@@ -32,7 +37,7 @@ def _files(folder: Path) -> tuple[Path, Path]:
            "dispenser": {"timeout_s": 0.4, "drop": {"step_ul": 1.6, "rate_ul_s": 20.0, "max_ul": 15}},
            "leds": {"timeout_s": 0.4},
            "camera": {"export_folder": "exports", "width": 48, "height": 40, "mm_per_px": 0.1, "settle_s": 0.0,
-                      "export_timeout_s": 10},
+                      "export_timeout_s": 4},
            "simulation": {"camera_mode": "fast", "frames": 12, "pre_trigger_frames": 6}}
     (folder / "rig.yaml").write_text(yaml.safe_dump(rig))
     (folder / "proto.yaml").write_text(f"name: fault matrix\nsteps:\n  - drop_series: {{drops: {DROPS}}}\n")
@@ -57,12 +62,13 @@ def run_case(folder: str | Path, device: str, fault: str) -> dict:
     t0 = time.monotonic()
     runner, rig = _runner(rig_file, proto_file, session, resume=False)
     sim = rig.simulation
-    target = sim.grbl if device == "dispenser" else sim.pulsegen
+    target = {"dispenser": sim.grbl, "leds": sim.pulsegen, "camera": sim.camera}[device]
 
     def inject(k, n, uid):
         if k == 1:
             target.faults.add(fault)
-            target.slow_s = 2.0
+            if device != "camera":
+                target.slow_s = 2.0
     runner.progress = inject
     message, stopped_by = "", ""
     try:

@@ -1,13 +1,13 @@
 """The rig's fault matrix (issue 15 checks): every fault kind x every serial device of the simulated
-rig, each followed by a resumed run (simulators.fault_matrix; the table: benchmarks/rig_faults.py)."""
+rig, and the camera's faults, each followed by a resumed run (simulators.fault_matrix; the table:
+benchmarks/rig_faults.py)."""
 
 import pytest
 
-from simulators.fault_matrix import DEVICES, DROPS, FAULTS, run_case
+from simulators.fault_matrix import CASES, DROPS, run_case
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("fault", FAULTS)
+@pytest.mark.parametrize("device,fault", CASES)
 def test_fault_then_resume(tmp_path, device, fault):
     r = run_case(tmp_path, device, fault)
     assert r["stopped_by"] == "LabkitError" and r["one_line"], r
