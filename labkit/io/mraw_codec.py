@@ -22,9 +22,12 @@ import numpy as np
 
 from ..errors import PhotronFormatError
 
-#: packed bytes a process decodes with numpy before it loads the compiled kernels: about the
-#: data numpy decodes in the time the kernels take to load, so neither choice loses much
-COMPILED_AFTER_BYTES = 512 * 2**20
+#: packed bytes a process decodes with numpy before it loads the compiled kernels (counting the
+#: request at hand): about the data numpy decodes in the time the kernels take to load, so neither
+#: choice loses much. In a fresh process numpy's 12-bit unpack (with the output's first-touch page
+#: faults) ran at about 0.33 GB/s and the kernels' load took about 0.3 s (BENCHMARKS.md, Photron
+#: cold start), so 64 MiB; a first frame stays on numpy and needs no numba at all.
+COMPILED_AFTER_BYTES = 64 * 2**20
 
 _state = {"decoded": 0, "force": None}
 
