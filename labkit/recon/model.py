@@ -266,7 +266,7 @@ class PIFu(nn.Module):
 class TurnClassifier(nn.Module):
     """Which way is the drop turned? Strided convolutions over the whole input, so the positions of
     the glare points relative to the silhouette count (a CNN of this shape told the turn from C
-    inputs 96 % of the time in benchmarks/mirror_views.py --probe). (B, C, H, W) -> (B,) logits."""
+    inputs 96 % of the time in experiments/mirror_views.py --probe). (B, C, H, W) -> (B,) logits."""
 
     def __init__(self, in_channels: int):
         super().__init__()
