@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import time
 import urllib.parse
 
-from serial.serialutil import PortNotOpenError, SerialBase, SerialException
+from serial.serialutil import SerialException
 
 from simulators import replay
+from simulators.urlhandler._port import InProcessPort
 
 
-class Serial(SerialBase):
+class Serial(InProcessPort):
     """A serial port whose other end answers from a recorded (sent, answered) script."""
 
     def open(self):
@@ -23,50 +23,16 @@ class Serial(SerialBase):
             raise SerialException(str(exc)) from None
         self.is_open = True
 
-    def close(self):
-        self.is_open = False
+    poll_s = 0.001
 
-    def _reconfigure_port(self):
-        pass
-
-    def _update_dtr_state(self):
-        pass
-
-    def _update_rts_state(self):
-        pass
-
-    def _update_break_state(self):
-        pass
-
-    @property
-    def in_waiting(self):
-        if not self.is_open:
-            raise PortNotOpenError()
+    def _pending(self) -> int:
         return len(self.dev.rx)
 
-    def read(self, size=1):
-        if not self.is_open:
-            raise PortNotOpenError()
-        deadline = None if self._timeout is None else time.monotonic() + self._timeout
-        buf = bytearray()
-        while len(buf) < size:
-            buf += self.dev.read(size - len(buf))
-            if len(buf) >= size or (deadline is not None and time.monotonic() >= deadline):
-                break
-            time.sleep(0.001)
-        return bytes(buf)
+    def _take(self, n: int) -> bytes:
+        return self.dev.read(n)
 
-    def write(self, data):
-        if not self.is_open:
-            raise PortNotOpenError()
-        self.dev.write(bytes(data))
-        return len(data)
+    def _give(self, data: bytes) -> None:
+        self.dev.write(data)
 
     def reset_input_buffer(self):
         self.dev.rx.clear()
-
-    def reset_output_buffer(self):
-        pass
-
-    def flush(self):
-        pass

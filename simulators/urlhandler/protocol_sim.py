@@ -2,17 +2,27 @@
 
 from __future__ import annotations
 
-import time
+import contextlib
 import urllib.parse
 
 import serial
-from serial.serialutil import PortNotOpenError, SerialBase, SerialException
+from serial.serialutil import SerialException
 
 import simulators
 from simulators.base import LinkBroken
+from simulators.urlhandler._port import InProcessPort
 
 
-class Serial(SerialBase):
+@contextlib.contextmanager
+def _link():
+    """A simulated cable pulled out reads to pyserial's caller as a disconnected device."""
+    try:
+        yield
+    except LinkBroken as exc:
+        raise SerialException(f"device disconnected ({exc})") from None
+
+
+class Serial(InProcessPort):
     """A serial port whose other end is an in-process device simulator."""
 
     def open(self):
@@ -33,62 +43,20 @@ class Serial(SerialBase):
             self.sim.broken = False
         self.is_open = True
 
-    def close(self):
-        self.is_open = False
-
-    def _reconfigure_port(self):
-        pass
-
-    def _update_dtr_state(self):
-        pass
-
-    def _update_rts_state(self):
-        pass
-
-    def _update_break_state(self):
-        pass
-
-    @property
-    def in_waiting(self):
-        if not self.is_open:
-            raise PortNotOpenError()
-        try:
+    def _pending(self) -> int:
+        with _link():
             return self.sim.in_waiting()
-        except LinkBroken as exc:
-            raise SerialException(f"device disconnected ({exc})") from None
 
-    def read(self, size=1):
-        if not self.is_open:
-            raise PortNotOpenError()
-        deadline = None if self._timeout is None else time.monotonic() + self._timeout
-        buf = bytearray()
-        while len(buf) < size:
-            try:
-                buf += self.sim.read(size - len(buf))
-            except LinkBroken as exc:
-                raise SerialException(f"device disconnected ({exc})") from None
-            if len(buf) >= size or (deadline is not None and time.monotonic() >= deadline):
-                break
-            time.sleep(0.0005)
-        return bytes(buf)
+    def _take(self, n: int) -> bytes:
+        with _link():
+            return self.sim.read(n)
 
-    def write(self, data):
-        if not self.is_open:
-            raise PortNotOpenError()
-        try:
-            self.sim.feed(bytes(data))
-        except LinkBroken as exc:
-            raise SerialException(f"device disconnected ({exc})") from None
-        return len(data)
+    def _give(self, data: bytes) -> None:
+        with _link():
+            self.sim.feed(data)
 
     def reset_input_buffer(self):
         self.sim.clear_output()
-
-    def reset_output_buffer(self):
-        pass
-
-    def flush(self):
-        pass
 
 
 serial  # the handler module is found by pyserial through serial.protocol_handler_packages
