@@ -1,7 +1,5 @@
 """HDF5 session store and capture: layout, idempotent ingest, watch, crash safety."""
 
-import subprocess
-import sys
 import textwrap
 import threading
 import time
@@ -14,6 +12,8 @@ from labkit import capture
 from labkit.errors import SessionError
 from labkit.io import photron
 from labkit.io.session import FORMAT_VERSION, Session
+
+from killing import kill_writer
 
 
 def _export(folder, name, n=3, value=0):
@@ -138,12 +138,7 @@ def test_killed_writer_leaves_readable_file(tmp_path):
             i += 1
     """)
     for proc_no, kill_after in enumerate((0.0, 0.13, 0.41)):
-        proc = subprocess.Popen([sys.executable, "-c", script, str(proc_no)], stdout=subprocess.PIPE, text=True)
-        first = proc.stdout.readline()  # the writer is up and has completed one append (slow imports on busy CI)
-        time.sleep(kill_after)
-        proc.kill()
-        out, _ = proc.communicate()
-        completed = len((first + out).split())
+        completed = kill_writer(script, kill_after, str(proc_no))
         got = [e["n"] for e in Session(path).journal() if e.get("proc") == proc_no]
         assert completed > 0
         # every completed append is there, in order; the one in flight may or may not have landed

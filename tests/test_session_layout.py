@@ -1,12 +1,8 @@
 """Session file format 2: self-describing datasets, atomic per-frame results, repair of partial frames, strict JSON."""
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 import textwrap
-import time
 
 import h5py
 import numpy as np
@@ -15,6 +11,8 @@ import pytest
 from labkit import jsonutil
 from labkit.io import photron
 from labkit.io.session import FORMAT_VERSION, Session
+
+from killing import kill_writer
 
 
 def _export(folder, name, n=3):
@@ -137,13 +135,7 @@ def test_killed_between_frames_never_leaves_a_partial_frame(tmp_path):
             print(i, flush=True)
             i += 1
     """)
-    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})
-    first = proc.stdout.readline()
-    time.sleep(0.3)
-    proc.kill()
-    out, _ = proc.communicate()
-    completed = len((first + out).split())
+    completed = kill_writer(script, 0.3)
     st = Session(path).frame_status("reconstruction/r/run")
     assert completed > 0 and st.clean
     assert st.complete in (set(range(completed)), set(range(completed + 1)))
