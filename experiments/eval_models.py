@@ -23,7 +23,7 @@ import numpy as np
 from labkit.recon.data import load_split
 from labkit.recon.infer import extract_narrow_band, load_model, network_field, occupancy_iou
 from labkit.recon.preprocess import glare_options
-from labkit.synth.dataset import DatasetConfig, grid_points, sequence_of
+from labkit.synth.dataset import DatasetConfig, grid_points, sequence_of, view_scale
 
 HERE = Path(__file__).parent
 
@@ -57,9 +57,12 @@ def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: i
     cache = {}
     for i in idx:
         m = data.meta[i]
-        key = (case_label(m), m["alpha_deg"], m["t_s"])
+        key = (case_label(m), m["alpha_deg"], m["t_s"], m.get("D0_mm"))
         if key not in cache:
-            cache[key] = sequence_of(m).shape_at(m["t_s"])
+            world = sequence_of(m).shape_at(m["t_s"])
+            # a drop-size-augmented shard holds its drop scaled into the reference view
+            scale = view_scale(m, cfg.D0_mm)
+            cache[key] = world.scaled(1.0 / scale) if scale != 1.0 else world
         shape = cache[key]
         shape = shape.rotated(m["rotation_deg"]) if m["rotation_deg"] else shape
         # the truth is recomputed from today's shape code: it must still be the dataset's shape

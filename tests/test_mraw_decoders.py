@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 
+from labkit.errors import PhotronFormatError
 from labkit.io import mraw_codec
 
 
@@ -37,3 +38,25 @@ def test_reading_a_frame_loads_neither_numba_nor_cv2(photron_dir):
 
     video, _ = pyMRAW.load_video(str(photron_dir / "ball_12bit.cihx"))  # the third-party reader agrees
     assert int(out[0]) == int(video[0].astype(np.int64).sum())
+
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+@pytest.mark.parametrize("bits,per_group", [(8, 1), (10, 4), (12, 2), (16, 1)])
+def test_file_decode_in_threaded_chunks(bits, per_group, compiled, tmp_path, monkeypatch):
+    """Reading a file piece by piece (on threads) loses nothing at chunk edges, a short last chunk
+    or an offset, and a file cut short while open is an error naming the file, not zeros."""
+    monkeypatch.setattr(mraw_codec, "THREADED_ABOVE_BYTES", 100)
+    monkeypatch.setattr(mraw_codec, "CHUNK_BYTES", 30 * 4)  # whole groups of 1, 2, 3 and 5 bytes
+    values = np.random.default_rng(bits).integers(0, 1 << bits, 4001 * per_group, dtype=np.uint16)
+    raw = mraw_codec.pack(values, bits)
+    assert raw.size % mraw_codec.CHUNK_BYTES  # the last chunk is a short one
+    path = tmp_path / "x.mraw"
+    path.write_bytes(b"\x01" * 10 + raw.tobytes())
+    try:
+        mraw_codec.use_compiled(compiled)
+        np.testing.assert_array_equal(mraw_codec.unpack_file(path, 10, raw.size, bits), values)
+        with pytest.raises(PhotronFormatError, match="x.mraw: ended at byte"):
+            mraw_codec.unpack_file(path, 10 + 30 * 4, raw.size, bits)
+    finally:
+        mraw_codec.use_compiled(None)

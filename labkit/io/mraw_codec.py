@@ -6,30 +6,40 @@ little-endian uint16; 12-bit packs two values in three bytes MSB-first
 
 Two decoders give the same values: numpy (big-endian 16-bit windows over the packed bytes, one
 shift/mask per value: no compiler, nothing to load) and numba-compiled parallel loops
-(`_mraw_kernels`: faster on large reads, but slow to load in a fresh process: numba's import,
-its on-disk cache and the parallel runtime; figures in BENCHMARKS.md). A
-process decodes with numpy until it has decoded COMPILED_AFTER_BYTES in all, or a single call
-asks for at least that much, then loads the compiled kernels and keeps them: a first frame or a
-one-off whole-file read in a new process (a worker, `labkit inspect`) pays no start-up, a
-long-running reader gets the compiled speed. `use_compiled(True/False)` forces either.
+(`_mraw_kernels`: about 1.6x faster in a warm process, but slow to load in a fresh one: numba's
+import, its on-disk cache and the parallel runtime; figures in BENCHMARKS.md). Large numpy decodes
+run in cache-sized chunks on a few threads (numpy's ufuncs release the GIL), which also spreads
+the first-touch page faults of the map and of the output over the cores. A process decodes with
+numpy until it has decoded COMPILED_AFTER_BYTES in all, then loads the compiled kernels and keeps
+them: a first frame or a one-off whole-file read in a new process (a worker, `labkit inspect`)
+pays no start-up, a long-running reader gets the compiled speed. `unpack_file` reads and decodes
+a file's bytes piece by piece (what the `.mraw` reader uses); `unpack` decodes bytes in memory. `use_compiled(True/False)`
+forces either.
 """
 
 from __future__ import annotations
 
+import builtins
+import os
 import sys
+import threading
 
 import numpy as np
 
 from ..errors import PhotronFormatError
 
-#: packed bytes a process decodes with numpy before it loads the compiled kernels (counting the
-#: request at hand): about the data numpy decodes in the time the kernels take to load, so neither
-#: choice loses much. In a fresh process numpy's 12-bit unpack (with the output's first-touch page
-#: faults) ran at about 0.33 GB/s and the kernels' load took about 0.3 s (BENCHMARKS.md, Photron
-#: cold start), so 64 MiB; a first frame stays on numpy and needs no numba at all.
-COMPILED_AFTER_BYTES = 64 * 2**20
+#: packed bytes a process decodes with numpy before it loads the compiled kernels (the request
+#: at hand is decoded by numpy if the total so far is below it): the kernels' load in a fresh
+#: process (about 0.3 s) buys back only after a few GB of decoding (chunked, threaded numpy ran
+#: at about 0.6-0.7 GB/s against numba's 1.0 GB/s on 2 cores), so a one-off whole-file read of
+#: a large export stays on numpy, and a worker that goes on reading switches.
+COMPILED_AFTER_BYTES = 1 * 2**30
 
-_state = {"decoded": 0, "force": None}
+#: numpy decodes above this many packed bytes are split into CHUNK_BYTES pieces on threads
+THREADED_ABOVE_BYTES = 8 * 2**20
+CHUNK_BYTES = 15 * 2**16  # a whole number of 2-, 3- and 5-byte groups (16, 12, 10 bit), ~1 MB
+
+_state = {"decoded": 0, "force": None, "pool": None}
 
 
 def use_compiled(flag: bool | None) -> None:
@@ -43,9 +53,13 @@ def _kernels(nbytes: int):
     if force is False:
         return None
     mod = sys.modules.get("labkit.io._mraw_kernels")
-    if mod is None and (force or _state["decoded"] + nbytes >= COMPILED_AFTER_BYTES):
+    if mod is None and (force or _state["decoded"] >= COMPILED_AFTER_BYTES):
         from . import _mraw_kernels as mod
     return mod
+
+
+def _threads() -> int:
+    return max(1, min(4, os.cpu_count() or 1))
 
 
 def _windows(raw: np.ndarray, group: int, count: int, offset: int) -> np.ndarray:
@@ -115,6 +129,95 @@ def unpack(raw: np.ndarray, bits: int, out: np.ndarray | None = None) -> np.ndar
         else:
             (_unpack12_numpy if bits == 12 else _unpack10_numpy)(raw, out)
         _state["decoded"] += raw.size
+    return out
+
+
+def _decoder(bits: int, nbytes: int):
+    """(decode(raw, out), threads) for a request of `nbytes` packed bytes."""
+    if bits == 8:
+        return (lambda raw, out: np.copyto(out, raw)), 1
+    if bits == 16:
+        return (lambda raw, out: np.copyto(out, raw.view("<u2"))), 1
+    k = _kernels(nbytes)
+    if k is not None:  # the kernels are parallel themselves
+        return (k._unpack12 if bits == 12 else k._unpack10), 1
+    fn = _unpack12_numpy if bits == 12 else _unpack10_numpy
+    return fn, (_threads() if nbytes > THREADED_ABOVE_BYTES else 1)
+
+
+#: outputs above this many bytes come from an anonymous map of ordinary pages (see _empty_uint16)
+PLAIN_PAGES_ABOVE_BYTES = 64 * 2**20
+
+
+def _empty_uint16(count: int) -> np.ndarray:
+    """An uninitialised (count,) uint16 array; large ones on ordinary 4 KiB pages.
+
+    numpy asks the kernel for transparent huge pages on large arrays; on a machine whose memory is
+    fragmented (a full page cache) each huge-page fault may wait for compaction, and a fresh 0.5 GB
+    output then took 1.3-4.4 s to touch against 0.66-0.80 s on ordinary pages faulted in by the
+    decoding threads (BENCHMARKS.md). The map is freed with the array.
+    """
+    if count * 2 <= PLAIN_PAGES_ABOVE_BYTES:
+        return np.empty(count, np.uint16)
+    import mmap
+
+    return np.frombuffer(mmap.mmap(-1, count * 2), np.uint16)
+
+
+def unpack_file(path, offset: int, nbytes: int, bits: int, out: np.ndarray | None = None) -> np.ndarray:
+    """Decode `nbytes` packed bytes that start at byte `offset` of the file at `path`.
+
+    The file is read in CHUNK_BYTES pieces into small reused buffers (on a few threads for large
+    requests, each with its own handle) and each piece is decoded at once, while it is in cache.
+    Reading, not mapping: a map costs a page fault per 4 KiB touched, which in a fresh process
+    took longer than the decoding itself (BENCHMARKS.md, Photron cold start).
+
+    Returns the (nbytes * 8 // bits,) uint16 values (in `out` if given).
+    """
+    if bits not in _GROUP:
+        raise PhotronFormatError(f"cannot decode {bits}-bit data (expected 8, 10, 12 or 16)")
+    group, nvals = _GROUP[bits]
+    if nbytes % group:
+        raise PhotronFormatError(f"{nbytes} bytes are not a whole number of {bits}-bit groups")
+    count = nbytes // group * nvals
+    if out is None:
+        out = _empty_uint16(count)
+    elif out.size != count:
+        raise ValueError(f"out has {out.size} values, expected {count}")
+    decode, threads = _decoder(bits, nbytes)
+    local = threading.local()
+    handles = []
+
+    def piece(start: int) -> None:
+        stop = min(nbytes, start + CHUNK_BYTES)
+        if not hasattr(local, "f"):
+            local.f = builtins.open(path, "rb", buffering=0)
+            local.buf = np.empty(min(CHUNK_BYTES, nbytes), np.uint8)
+            handles.append(local.f)
+        view = local.buf[:stop - start]
+        local.f.seek(offset + start)
+        got = local.f.readinto(memoryview(view))
+        if got != stop - start:
+            raise PhotronFormatError(f"{path}: ended at byte {offset + start + (got or 0)}; expected "
+                                     f"{offset + nbytes} bytes (was the file cut short while open?)")
+        decode(view, out[start // group * nvals:stop // group * nvals])
+
+    try:
+        if threads == 1 or nbytes <= CHUNK_BYTES:
+            for start in range(0, nbytes, CHUNK_BYTES):
+                piece(start)
+        else:
+            if _state["pool"] is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                _state["pool"] = ThreadPoolExecutor(_threads(), thread_name_prefix="mraw-decode")
+            for _ in _state["pool"].map(piece, range(0, nbytes, CHUNK_BYTES)):
+                pass  # re-raises a worker's exception here
+    finally:
+        for f in handles:
+            f.close()
+    if bits in (10, 12):
+        _state["decoded"] += nbytes
     return out
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import abc
 import builtins
-import mmap
 import os
 import re
 import stat
@@ -191,47 +190,26 @@ class MrawRecording(Recording):
             raise PhotronFormatError(
                 f"{mraw_path}: file is {kind}: {actual} bytes, but totalFrame={header.frames} frames of "
                 f"{header.width}x{header.height} at {header.bit_depth} bit need {expected} bytes")
-        self._map: mmap.mmap | None = None
 
     @property
     def files(self) -> list[Path]:
         return [self.header_path, self.mraw_path]
-
-    def _mapped(self) -> mmap.mmap:
-        if self._map is None:
-            with builtins.open(self.mraw_path, "rb") as f:  # this module's open() reads exports
-                self._map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-        return self._map
 
     def _read(self, a: int, b: int, out: np.ndarray | None = None) -> np.ndarray:
         h = self.header
         fb = h.frame_bytes
         if b <= a or h.frames == 0:
             return np.empty((0,) + self.frame_shape, np.uint16)
-        mm = self._mapped()
-        start, stop = a * fb, b * fb
-        raw = np.frombuffer(mm, np.uint8, count=stop - start, offset=start)
         count = (b - a) * h.width * h.height * h.channels
         flat = out.reshape(-1) if (out is not None and out.size == count and not self.cfa) else None
-        values = mraw_codec.unpack(raw, h.channel_bits, out=flat)
-        del raw
-        # drop the pages just decoded from our resident set (they stay in the page cache)
-        page = mmap.PAGESIZE
-        lo = start // page * page
-        if hasattr(mm, "madvise") and stop - lo >= page:
-            mm.madvise(mmap.MADV_DONTNEED, lo, (stop - lo) // page * page)
+        try:
+            values = mraw_codec.unpack_file(self.mraw_path, a * fb, (b - a) * fb, h.channel_bits, out=flat)
+        except OSError as exc:
+            raise PhotronFormatError(f"{self.mraw_path}: cannot read frames {a}..{b - 1} ({exc.strerror or exc})"
+                                     ) from None
         if h.channels == 3:
             return values.reshape(b - a, h.height, h.width, 3)
         return self._demosaic(values.reshape(b - a, h.height, h.width))
-
-    def close(self) -> None:
-        """Unmap the file (frames can still be read; it is mapped again on demand)."""
-        if self._map is not None:
-            try:
-                self._map.close()
-            except BufferError:  # a caller still holds a view; let the garbage collector close it
-                pass
-            self._map = None
 
 
 class SequenceRecording(Recording):

@@ -83,7 +83,7 @@ class SplitData:
     points: np.ndarray  # (N, P, 3) float32, normalised
     labels: np.ndarray  # (N, P) uint8
     grid: np.ndarray  # (N, G^3/8) uint8 packed exact occupancy
-    meta: list  # per sample: case, t_s, rotation, volume
+    meta: list  # per sample: case, t_s, rotation, volume (view mm^3), view_scale, D0_mm, augment drawn
 
     def __len__(self):
         return len(self.inputs)
@@ -114,13 +114,16 @@ def load_split(folder: str | Path, split: str, variant: str, limit: int | None =
             rots = json.loads(f.attrs["rotations_deg"])
             first = int(f.attrs["time_index"]) % rotation_stride if turn_views else 0
             keep = list(range(first, len(counts), rotation_stride)) or [0]
+            drawn = json.loads(f.attrs["augment"]) if "augment" in f.attrs else [{}] * len(counts)
             for r in keep:
                 inputs.append(prepare_counts(counts[r], variant, view, glare=glare).astype(np.float16))
                 meta.append({"case": f.attrs["case"], "t_s": float(f.attrs["t_s"]), "rotation_deg": rots[r],
                              "volume_mm3": float(f.attrs["volume_mm3"]), "shard": s["file"],
                              "U0_m_s": float(f.attrs["U0_m_s"]), "alpha_deg": float(f.attrs["alpha_deg"]),
                              "time_index": int(f.attrs["time_index"]),
-                             **{k: float(f.attrs[k]) for k in ("aspect_eq", "aspect_spread") if k in f.attrs}})
+                             "view_scale": float(f.attrs.get("view_scale", 1.0)),
+                             "augment": drawn[r],
+                             **{k: float(f.attrs[k]) for k in ("aspect_eq", "aspect_spread", "D0_mm") if k in f.attrs}})
             points.append(view.normalise(f["points"][keep]))
             labels.append(f["labels"][keep])
             grids.append(f["grid"][keep])
