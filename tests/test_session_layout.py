@@ -153,3 +153,15 @@ def test_json_attrs_hold_no_nan(tmp_path):
     with h5py.File(s.path, "r") as f:
         raw = f["measurements/x"].attrs["line"]
     assert "NaN" not in raw and json.loads(raw[5:]) == {"residual": None}
+
+
+def test_runs_name_their_model_without_machine_paths(tmp_path):
+    """A bundled model is named by file (its site-packages path means nothing elsewhere); a user's
+    model file is stored relative to the session file."""
+    from labkit.recon.infer import BUNDLED
+    from labkit.recon.pipeline import model_reference
+
+    assert model_reference(BUNDLED / "pifu_small_C.pt") == "bundled:pifu_small_C.pt"
+    s = Session.create(tmp_path / "sess" / "s.h5")
+    assert model_reference(tmp_path / "models" / "m.pt", s.relpath) == "../models/m.pt"
+    assert model_reference(tmp_path / "models" / "m.pt") == str((tmp_path / "models" / "m.pt").resolve())

@@ -141,7 +141,7 @@ def _reconstruct_one(session, rid, model, run, cal, resolution, frames, out_dir,
     done = session.frame_status(where).complete
     truth = load_truth(header) if evaluate and header.is_file() else None
     mesh_dir = Path(out_dir) / rid if out_dir else None
-    run_attrs = {**provenance(model, resolution), **cal.to_dict(), "dark_source": dk_src}
+    run_attrs = {**provenance(model, resolution, relpath=session.relpath), **cal.to_dict(), "dark_source": dk_src}
 
     def setup(d):
         run_attrs["view"] = json.dumps(d["view"])

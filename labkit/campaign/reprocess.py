@@ -348,7 +348,6 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
                     futures[fut] = j
             from ..recon.pipeline import provenance as run_provenance
 
-            prov = run_provenance(m, resolution)
             for fut in as_completed(list(futures)):
                 j = futures[fut]
                 out = fut.result()
@@ -357,7 +356,8 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
                 if (j.session, j.rec_id) not in measured:
                     measured.add((j.session, j.rec_id))
                     _store_measurement(s, j.rec_id, out["measurement"], j.calibration.mm_per_px)
-                attrs = {**prov, **j.calibration.to_dict(), "V_GT_mm3": out["V_GT_mm3"], "geometry": out["geometry"],
+                attrs = {**run_provenance(m, resolution, relpath=s.relpath), **j.calibration.to_dict(),
+                         "V_GT_mm3": out["V_GT_mm3"], "geometry": out["geometry"],
                          "frames_requested": [j.first, j.first + j.frames]}
                 # one transaction for the task's frames: each frame whole, and one file copy per task
                 s.store_frames(j.where, [(frame_row(fr), fr.contours if fr.ok else None, fr.mesh_path or None)

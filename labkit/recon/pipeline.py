@@ -50,7 +50,7 @@ from ..errors import CalibrationError
 from ..io import photron
 from ..liquids import WATER, Liquid
 from .data import View
-from .infer import (LoadedModel, carve_field, contours, extract_narrow_band, mesh_from_field, network_field,
+from .infer import (BUNDLED, LoadedModel, carve_field, contours, extract_narrow_band, mesh_from_field, network_field,
                     occupancy_iou, silhouette_field)
 from .preprocess import glare_options, network_input, shadow_mask, unmix
 
@@ -539,9 +539,23 @@ def finish_metrics(result: SequenceResult, all_frames: list | None = None) -> No
     result.mean_iou = float(np.mean(ious)) if ious else float("nan")
 
 
-def provenance(model: LoadedModel, resolution: int, view: View | None = None) -> dict:
-    """Run attributes; `view` is the (scale-free) view the run used, the model's own if not given."""
-    return {"model_sha256": model.sha256, "model_path": str(model.path), "model_config": json.dumps(model.meta["config"]),
+def model_reference(path: str | Path, relpath: Callable[[Path], str] | None = None) -> str:
+    """How a run names its model file: 'bundled:pifu_small_C.pt' for a model shipped with labkit
+    (its place in site-packages means nothing on another machine; the sha256 pins it), otherwise
+    the path, relative to the session file when `relpath` (a session's) is given."""
+    p = Path(path).resolve()
+    try:
+        return f"bundled:{p.relative_to(BUNDLED.resolve()).as_posix()}"
+    except ValueError:
+        return relpath(p) if relpath else str(p)
+
+
+def provenance(model: LoadedModel, resolution: int, view: View | None = None,
+               relpath: Callable[[Path], str] | None = None) -> dict:
+    """Run attributes; `view` is the (scale-free) view the run used, the model's own if not given;
+    `relpath`: the session's, to store a user's model file relative to the session file."""
+    return {"model_sha256": model.sha256, "model_path": model_reference(model.path, relpath),
+            "model_config": json.dumps(model.meta["config"]),
             "variant": model.variant, "resolution": resolution, "labkit_version": __version__,
             "view": json.dumps((view or model.view).to_dict()), "model_view": json.dumps(model.view.to_dict())}
 
