@@ -102,3 +102,30 @@ def test_stored_bad_crosstalk_is_a_clear_error_and_can_be_listed_and_removed(tmp
         remove_calibration(s, "crosstalk")
     r = CliRunner().invoke(cli, ["calibrations", "remove", str(s.path), "nope"])
     assert r.exit_code == 1 and "no calibration named 'nope'" in str(r.exception)
+
+
+def test_rig_home_runs_the_homing_cycle_and_refuses_without_homing(tmp_path):
+    """`labkit rig home` clears a homing lock ($22=1 starts in Alarm) on the GRBL simulator through
+    pyserial, and on a controller without homing says so in one line."""
+    import simulators
+
+    def rig(name, settings):
+        simulators.put("grbl", name, simulators.make("grbl", settings=settings))
+        simulators.put("pulsegen", name, simulators.make("pulsegen"))
+        p = tmp_path / f"{name}.yaml"
+        p.write_text(yaml.safe_dump({"name": name, "dispenser": {"port": f"sim://grbl/{name}", "timeout_s": 0.5},
+                                     "leds": {"port": f"sim://pulsegen/{name}", "timeout_s": 0.5}}))
+        return p
+
+    try:
+        r = CliRunner().invoke(cli, ["rig", "home", str(rig("home-on", {22: 1})), "--yes"])
+        assert r.exit_code == 0, r.output
+        assert "dispenser homed (needs homing -> Idle)" in r.output
+        r = CliRunner().invoke(cli, ["rig", "home", str(rig("home-off", {22: 0})), "--yes"])
+        assert r.exit_code == 1 and "homing is disabled on the controller ($22=0)" in str(r.exception)
+        r = CliRunner().invoke(cli, ["rig", "home", str(rig("home-ask", {22: 1}))], input=None)
+        assert r.exit_code == 1 and "pass --yes" in str(r.exception)
+    finally:
+        for n in ("home-on", "home-off", "home-ask"):
+            simulators.forget("grbl", n)
+            simulators.forget("pulsegen", n)

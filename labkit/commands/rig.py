@@ -42,6 +42,42 @@ def rig_check(rig_file, simulate, as_json):
         console.print(t)
 
 
+@rig.command("home")
+@click.argument("rig_file", type=click.Path(path_type=Path))
+@click.option("--simulate", is_flag=True, help="Use the simulated devices whatever the file says.")
+@click.option("--yes", is_flag=True, help="Do not ask before the plunger moves.")
+def rig_home(rig_file, simulate, yes):
+    """Run the dispenser's homing cycle ($H on GRBL with $22=1), e.g. after an alarm or a reset.
+
+    The plunger moves to its limit switch and backs off by the pull-off distance ($27); the
+    LEDs stay off. On any fault motion is stopped and the LEDs are switched off.
+    """
+    from ..config import load_rig
+    from ..errors import LabkitError
+    from ..hardware.grbl import GrblDispenser
+    from ..hardware.rig import open_rig
+    from ..protocol.runner import _ask_operator
+
+    r = open_rig(load_rig(rig_file, simulate))
+    try:
+        r.connect()
+        d = r.dispenser
+        if not isinstance(d, GrblDispenser):
+            raise LabkitError(f"{rig_file}: the {r.config.dispenser.backend} dispenser has no homing cycle; "
+                              "set its plunger position by hand")
+        if not yes:
+            _ask_operator("The plunger will move to its limit switch: is the syringe free to move?")
+        was = "needs homing" if d.needs_homing else d.state
+        st = d.home()
+        console.print(f"dispenser homed ({plain(was)} -> {plain(st.state)}), plunger at MPos "
+                      f"{st.z_mm:.3f} mm", soft_wrap=True)
+    finally:
+        rep = r.safe_stop()
+        r.close()
+        for p in rep.problems:
+            console.print(f"[yellow]{plain(p)}[/]", soft_wrap=True)
+
+
 @click.command("run")
 @click.argument("protocol_file", type=click.Path(path_type=Path))
 @click.option("--rig", "rig_file", type=click.Path(path_type=Path), required=True, help="Rig YAML.")
