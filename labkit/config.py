@@ -108,6 +108,8 @@ class CameraSpec(RigStrict):
     cfa: str | None = None
     settle_s: float = Field(0.3, ge=0)
     export_timeout_s: float = Field(120.0, gt=0)
+    frames: int | None = Field(None, gt=0, le=10_000_000, description="frames in each drop's export, as armed "
+                               "on the camera; an export with another count is not taken (default: not checked)")
 
 
 class SimulationSpec(RigStrict):
@@ -146,6 +148,13 @@ class RigConfig(RigStrict):
     base_dir: str = Field(".", description="folder relative paths are taken from (the rig file's folder)")
     liquid: str | dict | None = Field(None, description="the liquid: a preset name of labkit.liquids, or "
                                       "{name, rho, sigma, mu} in SI units (default: water)")
+
+    @model_validator(mode="after")
+    def _frames_agree(self):
+        if self.simulated and self.camera.frames is not None and self.camera.frames != self.simulation.frames:
+            raise ValueError(f"camera.frames = {self.camera.frames} but the simulated camera records "
+                             f"simulation.frames = {self.simulation.frames}; set one or make them equal")
+        return self
 
     @field_validator("liquid")
     @classmethod

@@ -31,6 +31,8 @@ camera:
   color: true
   settle_s: 0.2
   export_timeout_s: 120
+  # frames: 110               # frames per export as armed on a real camera (checked when set);
+                              # the simulated camera records simulation.frames
 simulation:
   camera_mode: render         # render: ray-traced impacts; fast: analytic silhouettes (long test campaigns)
   frames: 110

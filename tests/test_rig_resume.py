@@ -172,3 +172,20 @@ def test_sigkill_at_random_points_then_resume(tmp_path, seed):
     assert not list((tmp_path / "exports").glob("*.part"))
     assert not list(tmp_path.glob(".*.txn"))
     assert kills >= 1
+
+
+def test_rig_file_frames_are_what_a_real_camera_export_must_have(tmp_path):
+    """camera.frames arms the frame count for real cameras; on the simulated rig it must agree with
+    the simulated camera's, and an export with another count is named as not fitting."""
+    p = tmp_path / "real.yaml"
+    p.write_text(yaml.safe_dump({"name": "real", "camera": {"export_folder": "exports", "width": 64, "height": 32,
+                                                             "fps": 5000, "frames": 8}}))
+    rig = open_rig(load_rig(p))
+    assert rig.camera_frames == 8
+    rig.close()
+    armed = capture.Armed(64, 32, 5000.0, 8)
+    _foreign_export(tmp_path / "exports", "short", frames=4)
+    from labkit.io import photron
+    assert armed.mismatch(photron.open(tmp_path / "exports" / "short.cihx").header) == "4 frames, armed 8"
+    with pytest.raises(LabkitError, match=r"camera.frames = 8 but the simulated camera records simulation.frames = 12"):
+        load_rig(_rig_file(tmp_path, camera={"export_folder": "exports", "width": 48, "height": 40, "frames": 8}))

@@ -186,6 +186,6 @@ def open_rig(config: RigConfig, log_dir: Path | None = None) -> Rig:
                                                 log_path=log("leds"))),
                       {n: LedChannel(c.channel, c.width_us * 1e-6, c.delay_us * 1e-6, c.max_width_us * 1e-6, c.max_duty)
                        for n, c in ls.channels.items()}, fps=ls.fps, master=ls.master)
-    return Rig(config, dispenser, leds, folder, sim, camera_frames=config.simulation.frames if sim else None,
+    return Rig(config, dispenser, leds, folder, sim, camera_frames=config.simulation.frames if sim else config.camera.frames,
                camera=camera, stage=stage)
 
