@@ -137,6 +137,27 @@ def test_image_folder_refusals(tmp_path):
         images.open(d, fps=-1)
 
 
+def _png_claiming(path, w, h):
+    """A few-byte PNG whose header claims w x h px (a decompression bomb's shape)."""
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b""))
+
+
+def test_image_folder_refuses_a_huge_claimed_frame_before_decoding(tmp_path):
+    d = tmp_path / "bomb"
+    d.mkdir()
+    for k in range(2):
+        _png_claiming(d / f"f{k}.png", 10000, 10000)
+    assert (d / "f0.png").stat().st_size < 200
+    with pytest.raises(images.ImageFolderError, match=r"f0.png: header claims a 10000x10000 px frame \(100 MP\)"):
+        images.open(d, fps=10)
+
+
 def _export(tmp_path, bits=12, n=24, D_px=40.0, bg=None, dark=None, W=240, H=200, line=170.0, name="drop"):
     """A falling spheroid over a dark band, written with labkit's Photron writer (mono)."""
     full = 2 ** bits - 1

@@ -39,6 +39,10 @@ from .photron import Recording
 
 EXTENSIONS = {".tif": "Tiff", ".tiff": "Tiff", ".png": "Png", ".jpg": "Jpeg", ".jpeg": "Jpeg", ".bmp": "Bmp"}
 SIDECAR = "labkit_images.json"
+#: the largest frame read (pixels): a header claiming more is refused before anything is decoded
+#: (a crafted 10^4 x 10^4 PNG of a few kB would otherwise take 0.6 GB to decode); high-speed
+#: cameras record up to a few megapixels
+MAX_FRAME_PIXELS = 64 * 2**20
 _NUMBERED = re.compile(r"^(.*?)(\d+)$")
 
 
@@ -87,6 +91,10 @@ def _sizes(paths: list[Path]) -> tuple[int, int, str]:
                 info = (im.size[0], im.size[1], im.mode)
         except Exception as exc:  # Pillow raises many kinds for a broken file
             raise ImageFolderError(f"{p}: not a readable image ({exc})") from None
+        if info[0] * info[1] > MAX_FRAME_PIXELS:
+            raise ImageFolderError(f"{p}: header claims a {info[0]}x{info[1]} px frame "
+                                   f"({info[0] * info[1] / 1e6:.0f} MP); frames up to {MAX_FRAME_PIXELS / 1e6:.0f} MP "
+                                   "are read (labkit.io.images.MAX_FRAME_PIXELS)")
         if first is None:
             first = info
         elif info[:2] != first[:2]:
