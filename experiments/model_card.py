@@ -71,20 +71,30 @@ def main():
                   + f" --feature-stride {tc.get('feature_stride', 4)}"
                   + (f" --hg-depth {tc['hg_depth']}" if tc.get("hg_depth", 2) != 2 else "")
                   + (f" --glare-gain {tc['glare_gain']:g} --glare-dilate {tc['glare_dilate_px']}" if "glare_gain" in pre else "")
-                  + (" --turn-views" if tc.get("turn_views") else "") + f" --max-minutes {tc.get('max_minutes') or 85:g}`",
+                  + (" --turn-views" if tc.get("turn_views") else "")
+                  + (" --canonical-turn" if tc.get("canonical_turn") else "") + f" --max-minutes {tc.get('max_minutes') or 85:g}`",
                   ""]
     cases = ", ".join(f"{c['case']} {c['U0_m_s']} m/s"
                       + (f" aspect {c['aspect_eq']:g}/{c.get('aspect_spread', float('nan')):g}" if "aspect_eq" in c else "")
                       for c in dcfg["cases"])
-    build = (f"labkit synth dataset runs/{dname} --cases {args.cases}" if args.cases
-             else f"labkit synth dataset runs/{dname}   # the defaults")
+    from labkit.synth.augment import PRESETS, Augment
+
+    aug = Augment.from_dict(dcfg.get("augment") or {})
+    preset = next((k for k, a in PRESETS.items() if a == aug), None)
+    aug_opt = "" if preset == "none" else f" --augment {preset}" if preset else " --augment AUGMENT.yaml"
+    build = (f"labkit synth dataset runs/{dname} --cases {args.cases}{aug_opt}" if args.cases
+             else f"labkit synth dataset runs/{dname}{aug_opt}" + ("   # the defaults" if not aug_opt else ""))
     lines += ["## Data", "", f"    {build}", "",
               f"{len(dcfg['cases'])} sequences ({cases}), {dcfg['time_steps']} time steps from "
               f"{dcfg['t_min_s'] * 1e3:g} to {dcfg['t_max_s'] * 1e3:g} ms, {dcfg['rotations']} views on the grooved "
               f"substrates ({dcfg['rotations_axisymmetric']} on flat), {dcfg['size_px']} px, {dcfg['points']} occupancy "
               f"samples per view (near-surface noise {dcfg['sigmas']} of the half-width), seed {dcfg['seed']}; split "
               f"by time step (k % {dcfg['val_every']} == 3: test, == 7: val)."
-              + (f" Rendered at commit {args.dataset_commit}." if args.dataset_commit else ""),
+              + (f" Rendered at commit {args.dataset_commit}." if args.dataset_commit else "")
+              + ("" if preset == "none" else " Augmented per image (`labkit.synth.augment`): " + ", ".join(
+                  f"{k} {v}" for k, v in aug.to_dict().items() if v != getattr(Augment(), k)
+                  and not (isinstance(v, list) and tuple(v) == getattr(Augment(), k)))
+                 + "; each size-augmented shard holds its drop scaled into the reference view (`view_scale`)."),
               "", "## Accuracy (experiments/eval_models.py)", ""]
     c, e = ev["test_C"], ev["test_E"]
     lines += [f"Held-out test split (time steps never seen in training, every view), 3D-IoU at {ev['resolution']}^3 "
@@ -154,8 +164,9 @@ def main():
             lines.append("")
     lines += ["## Limits", "",
               "Trained on labkit's parametric impact shapes and its geometric-optics renderer only: no DNS shapes, no "
-              "real photographs. Expect a domain gap on real frames (the paper's synthetic-to-real caveats apply), and "
-              "do not use it outside the 4.8 mm view (drops of about 1.5-2.5 mm diameter at 0.02 mm/px)."]
+              "real photographs. Expect a domain gap on real frames (the paper's synthetic-to-real caveats apply). "
+              "The reconstruction scales the model's view to the drop (D0 x 4.8 mm / 2.1 mm); drops of fewer than "
+              "28 px across (`labkit.recon.pipeline.MIN_DROP_PX`) are flagged, not reconstructed."]
     if args.extra:
         lines += ["", args.extra.read_text().strip()]
     (MODELS / "MODEL_CARD.md").write_text("\n".join(lines) + "\n")
