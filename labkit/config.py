@@ -151,9 +151,15 @@ class RigConfig(RigStrict):
 
     @model_validator(mode="after")
     def _frames_agree(self):
-        if self.simulated and self.camera.frames is not None and self.camera.frames != self.simulation.frames:
-            raise ValueError(f"camera.frames = {self.camera.frames} but the simulated camera records "
-                             f"simulation.frames = {self.simulation.frames}; set one or make them equal")
+        # on the simulated rig (also a real rig file run with --simulate) the simulated camera records
+        # camera.frames unless simulation.frames says otherwise; both given must agree
+        n = self.camera.frames
+        if not self.simulated or n is None or n == self.simulation.frames:
+            return self
+        if "frames" in self.simulation.model_fields_set:
+            raise ValueError(f"camera.frames = {n} but simulation.frames = {self.simulation.frames}: the simulated "
+                             "camera would record exports the camera settings refuse; make them equal or drop one")
+        self.simulation = SimulationSpec(**{**self.simulation.model_dump(exclude_unset=True), "frames": n})
         return self
 
     @field_validator("liquid")

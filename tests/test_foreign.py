@@ -156,6 +156,10 @@ def test_image_folder_refuses_a_huge_claimed_frame_before_decoding(tmp_path):
     assert (d / "f0.png").stat().st_size < 200
     with pytest.raises(images.ImageFolderError, match=r"f0.png: header claims a 10000x10000 px frame \(100 MP\)"):
         images.open(d, fps=10)
+    for k in range(2):  # beyond Pillow's own bomb limit: the same kind of message
+        _png_claiming(d / f"f{k}.png", 30000, 30000)
+    with pytest.raises(images.ImageFolderError, match=r"f0.png: header claims a frame of more than \d+ MP"):
+        images.open(d, fps=10)
 
 
 def _export(tmp_path, bits=12, n=24, D_px=40.0, bg=None, dark=None, W=240, H=200, line=170.0, name="drop"):

@@ -223,5 +223,7 @@ def test_chunks_kept_by_the_caller_are_not_overwritten(photron_dir):
     rec = photron.open(photron_dir / "ball_12bit.cihx")
     kept = [block for _, block in rec.iter_chunks(frames=2)]  # the caller keeps every block
     np.testing.assert_array_equal(np.concatenate(kept), rec[:])
-    firsts = [block[0].copy() for _, block in rec.iter_chunks(frames=2)]  # blocks dropped: memory reused
+    views = [block[0] for _, block in rec.iter_chunks(frames=2)]  # views of blocks the caller dropped
+    np.testing.assert_array_equal(np.stack(views), rec[::2])
+    firsts = [block[0].copy() for _, block in rec.iter_chunks(frames=2, reuse=True)]  # memory reused
     np.testing.assert_array_equal(np.stack(firsts), rec[::2])

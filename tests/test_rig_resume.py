@@ -187,5 +187,6 @@ def test_rig_file_frames_are_what_a_real_camera_export_must_have(tmp_path):
     _foreign_export(tmp_path / "exports", "short", frames=4)
     from labkit.io import photron
     assert armed.mismatch(photron.open(tmp_path / "exports" / "short.cihx").header) == "4 frames, armed 8"
-    with pytest.raises(LabkitError, match=r"camera.frames = 8 but the simulated camera records simulation.frames = 12"):
+    with pytest.raises(LabkitError, match=r"camera.frames = 8 but simulation.frames = 12: the simulated camera"):
         load_rig(_rig_file(tmp_path, camera={"export_folder": "exports", "width": 48, "height": 40, "frames": 8}))
+    assert load_rig(p, simulate=True).simulation.frames == 8  # --simulate on the real file: the camera's count

@@ -42,7 +42,7 @@ SIDECAR = "labkit_images.json"
 #: the largest frame read (pixels): a header claiming more is refused before anything is decoded
 #: (a crafted 10^4 x 10^4 PNG of a few kB would otherwise take 0.6 GB to decode); high-speed
 #: cameras record up to a few megapixels
-MAX_FRAME_PIXELS = 64 * 2**20
+MAX_FRAME_PIXELS = 64_000_000
 _NUMBERED = re.compile(r"^(.*?)(\d+)$")
 
 
@@ -80,21 +80,39 @@ def numbered_frames(folder: str | Path, prefix: str | None = None) -> list[Path]
     return [p for _, p in sorted(items)]
 
 
-def _sizes(paths: list[Path]) -> tuple[int, int, str]:
-    """(width, height, Pillow mode) of the first file; every file must match (headers only)."""
+def image_header(p: Path, error=None) -> tuple[int, int, str]:
+    """(width, height, Pillow mode) of one image file from its header, without decoding it.
+
+    A header claiming more than MAX_FRAME_PIXELS is refused (`error`, default ImageFolderError,
+    naming the file); so is a file Pillow cannot read.
+    """
+    import warnings
+
     from PIL import Image
 
+    error = error or ImageFolderError
+    too_big = (f"frames up to {MAX_FRAME_PIXELS / 1e6:.0f} MP are read "
+               "(labkit.io.images.MAX_FRAME_PIXELS)")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # refused below anyway
+            with Image.open(p) as im:
+                w, h, mode = im.size[0], im.size[1], im.mode
+    except Image.DecompressionBombError:
+        raise error(f"{p}: header claims a frame of more than {Image.MAX_IMAGE_PIXELS * 2 / 1e6:.0f} MP; "
+                    f"{too_big}") from None
+    except Exception as exc:  # Pillow raises many kinds for a broken file
+        raise error(f"{p}: not a readable image ({' '.join(str(exc).split())})") from None
+    if w * h > MAX_FRAME_PIXELS:
+        raise error(f"{p}: header claims a {w}x{h} px frame ({w * h / 1e6:.0f} MP); {too_big}")
+    return w, h, mode
+
+
+def _sizes(paths: list[Path]) -> tuple[int, int, str]:
+    """(width, height, Pillow mode) of the first file; every file must match (headers only)."""
     first = None
     for p in paths:
-        try:
-            with Image.open(p) as im:
-                info = (im.size[0], im.size[1], im.mode)
-        except Exception as exc:  # Pillow raises many kinds for a broken file
-            raise ImageFolderError(f"{p}: not a readable image ({exc})") from None
-        if info[0] * info[1] > MAX_FRAME_PIXELS:
-            raise ImageFolderError(f"{p}: header claims a {info[0]}x{info[1]} px frame "
-                                   f"({info[0] * info[1] / 1e6:.0f} MP); frames up to {MAX_FRAME_PIXELS / 1e6:.0f} MP "
-                                   "are read (labkit.io.images.MAX_FRAME_PIXELS)")
+        info = image_header(p)
         if first is None:
             first = info
         elif info[:2] != first[:2]:

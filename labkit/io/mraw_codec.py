@@ -59,7 +59,21 @@ def _kernels(nbytes: int):
 
 
 def _threads() -> int:
-    return max(1, min(4, os.cpu_count() or 1))
+    """Decode threads: up to 4 of the cores, fewer where OMP_NUM_THREADS says so (a Dask worker's 1)."""
+    try:
+        cap = int(os.environ.get("OMP_NUM_THREADS", "4"))
+    except ValueError:
+        cap = 4
+    return max(1, min(4, cap, os.cpu_count() or 1))
+
+
+def _forget_pool() -> None:
+    # a forked child inherits the pool object but not its threads: work put on it would never run
+    _state["pool"] = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
 
 
 def _windows(raw: np.ndarray, group: int, count: int, offset: int) -> np.ndarray:
@@ -161,7 +175,13 @@ def _empty_uint16(count: int) -> np.ndarray:
         return np.empty(count, np.uint16)
     import mmap
 
-    return np.frombuffer(mmap.mmap(-1, count * 2), np.uint16)
+    if not hasattr(mmap, "MAP_PRIVATE"):  # Windows: no huge pages to avoid, anonymous maps are private
+        return np.frombuffer(mmap.mmap(-1, count * 2), np.uint16)
+    # private: a forked child gets a copy, as with np.empty (an anonymous map is shared by default)
+    m = mmap.mmap(-1, count * 2, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    if hasattr(m, "madvise") and hasattr(mmap, "MADV_NOHUGEPAGE"):
+        m.madvise(mmap.MADV_NOHUGEPAGE)  # also where transparent huge pages are "always"
+    return np.frombuffer(m, np.uint16)
 
 
 def unpack_file(path, offset: int, nbytes: int, bits: int, out: np.ndarray | None = None) -> np.ndarray:
@@ -196,10 +216,13 @@ def unpack_file(path, offset: int, nbytes: int, bits: int, out: np.ndarray | Non
             handles.append(local.f)
         view = local.buf[:stop - start]
         local.f.seek(offset + start)
-        got = local.f.readinto(memoryview(view))
-        if got != stop - start:
-            raise PhotronFormatError(f"{path}: ended at byte {offset + start + (got or 0)}; expected "
-                                     f"{offset + nbytes} bytes (was the file cut short while open?)")
+        got, mv = 0, memoryview(view)
+        while got < len(mv):  # network and FUSE file systems may return less than asked
+            n = local.f.readinto(mv[got:])
+            if not n:
+                raise PhotronFormatError(f"{path}: ended at byte {offset + start + got}; expected "
+                                         f"{offset + nbytes} bytes (was the file cut short while open?)")
+            got += n
         decode(view, out[start // group * nvals:stop // group * nvals])
 
     try:
@@ -207,12 +230,18 @@ def unpack_file(path, offset: int, nbytes: int, bits: int, out: np.ndarray | Non
             for start in range(0, nbytes, CHUNK_BYTES):
                 piece(start)
         else:
+            from concurrent.futures import wait
+
             if _state["pool"] is None:
                 from concurrent.futures import ThreadPoolExecutor
 
                 _state["pool"] = ThreadPoolExecutor(_threads(), thread_name_prefix="mraw-decode")
-            for _ in _state["pool"].map(piece, range(0, nbytes, CHUNK_BYTES)):
-                pass  # re-raises a worker's exception here
+            futures = [_state["pool"].submit(piece, s) for s in range(0, nbytes, CHUNK_BYTES)]
+            # every piece finishes (or fails) before the handles close and before this returns:
+            # no thread reads a closed handle or writes into `out` after the caller has it
+            wait(futures)
+            for fut in futures:
+                fut.result()  # the first error, in file order
     finally:
         for f in handles:
             f.close()

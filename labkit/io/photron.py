@@ -7,11 +7,11 @@
     for start, block in rec.iter_chunks():    # bounded memory over the whole file
         ...
 
-Frames are decoded on access straight from a memory map of the `.mraw` (no copy), and the mapped
-pages of each block are released after decoding (`madvise(MADV_DONTNEED)`; the data stays in the
-page cache), so the process's memory stays bounded by one block, not by the file. Nothing is
-read at open time except the header and the file sizes, which must match the header exactly (a truncated or over-long `.mraw` is an
-error, never a partial result). Raw/Bayer exports return the CFA plane unless a CFA phase is given
+Frames are decoded on access: the requested bytes of the `.mraw` are read in ~1 MB pieces and
+decoded as they arrive (`mraw_codec.unpack_file`; no map, no file handle kept open between
+reads), so memory stays bounded by the block asked for, not by the file. Nothing is read at open
+time except the header and the file sizes, which must match the header exactly (a truncated or
+over-long `.mraw` is an error, never a partial result). Raw/Bayer exports return the CFA plane unless a CFA phase is given
 (`cfa="RGGB"` etc.), in which case frames are demosaiced to RGB with OpenCV.
 """
 
@@ -22,7 +22,6 @@ import builtins
 import os
 import re
 import stat
-import sys
 from pathlib import Path
 from typing import Iterator
 
@@ -136,12 +135,14 @@ class Recording(abc.ABC):
             return out
         raise TypeError(f"frames are indexed by int or slice, not {type(key).__name__}")
 
-    def iter_chunks(self, frames: int | None = None, max_bytes: int = DEFAULT_CHUNK_BYTES
-                    ) -> Iterator[tuple[int, np.ndarray]]:
+    def iter_chunks(self, frames: int | None = None, max_bytes: int = DEFAULT_CHUNK_BYTES,
+                    reuse: bool = False) -> Iterator[tuple[int, np.ndarray]]:
         """Yield (first index, (k, H, W[, 3]) uint16 block) over the whole recording.
 
         Memory stays bounded by one block: `frames` per block, or as many as fit in `max_bytes`
-        of decoded uint16 data.
+        of decoded uint16 data. `reuse=True` decodes each block into the previous one's memory
+        (fresh allocations cost a page fault per 4 KiB, a third of the decode time here): then
+        keep nothing of a block, not even a view, past the next step; copy what you keep.
         """
         if frames is None:
             frames = max(1, max_bytes // (int(np.prod(self.frame_shape)) * 2))
@@ -149,9 +150,7 @@ class Recording(abc.ABC):
         for start in range(0, len(self), frames):
             block = self._read(start, min(len(self), start + frames), out=spare)
             yield start, block
-            # reuse the block's memory for the next one if the caller kept no reference to it
-            # (fresh allocations cost a page fault per 4 KiB, a third of the decode time here)
-            spare = block if sys.getrefcount(block) <= 2 and block.flags.c_contiguous else None
+            spare = block if reuse and block.flags.c_contiguous else None
             del block
 
     @abc.abstractmethod
@@ -211,6 +210,9 @@ class MrawRecording(Recording):
             return values.reshape(b - a, h.height, h.width, 3)
         return self._demosaic(values.reshape(b - a, h.height, h.width))
 
+    def close(self) -> None:
+        """Nothing to release: no file stays open between reads (kept for callers that close)."""
+
 
 class SequenceRecording(Recording):
     """An image-sequence export: one TIFF/PNG/BMP/JPEG per frame, numbered, beside its header."""
@@ -262,6 +264,11 @@ class SequenceRecording(Recording):
             raise PhotronFormatError(f"{p}: cannot read image ({exc.strerror})") from None
         if not regular:  # a FIFO would block the decoder forever
             raise PhotronFormatError(f"{p}: is not a regular file; expected an image of the sequence")
+        from .images import image_header  # (images builds on this module)
+
+        w, hh, _ = image_header(p, PhotronFormatError)  # sizes from the header, before any decoding
+        if (hh, w) != (h.height, h.width):
+            raise PhotronFormatError(f"{p}: image is {w}x{hh}, header says {h.width}x{h.height}")
         img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise PhotronFormatError(f"{p}: image cannot be decoded")

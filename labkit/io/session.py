@@ -407,7 +407,7 @@ class Session:
             ds = f.create_dataset("frames", shape=(len(rec),) + rec.frame_shape, dtype=np.uint16,
                                   chunks=(1,) + rec.frame_shape, compression="lzf")
             _label(ds)
-            for start, block in rec.iter_chunks():
+            for start, block in rec.iter_chunks(reuse=True):
                 ds[start:start + len(block)] = block
         return target
 

@@ -257,7 +257,7 @@ def calibrate(rec, mm_per_px: float, crosstalk: np.ndarray, dark: float | None =
     (measurement None, the reason in `measure_error`).
     """
     levels = camera_levels(rec, crosstalk, dark, gain)
-    chunks = [_signal(block, crosstalk, levels.dark, levels.mono) for _, block in rec.iter_chunks(frames=32)]
+    chunks = [_signal(block, crosstalk, levels.dark, levels.mono) for _, block in rec.iter_chunks(frames=32, reuse=True)]
     blue = np.concatenate(chunks)
     if line is None:
         line = detect_substrate_line(blue, substrate_kind, line_row)
@@ -547,7 +547,7 @@ def model_reference(path: str | Path, relpath: Callable[[Path], str] | None = No
     try:
         return f"bundled:{p.relative_to(BUNDLED.resolve()).as_posix()}"
     except ValueError:
-        return relpath(p) if relpath else str(p)
+        return Path(relpath(p)).as_posix() if relpath else str(p)  # '/' also on Windows: portable
 
 
 def provenance(model: LoadedModel, resolution: int, view: View | None = None,
