@@ -69,8 +69,14 @@ def main():
     ap.add_argument("--samples", type=int, default=160)
     ap.add_argument("--model-C", dest="model_C", nargs="+", required=True)
     ap.add_argument("--model-E", dest="model_E", nargs="*", default=[])
+    ap.add_argument("--hard-turn", action="store_true",
+                    help="canonical-turn models: answer with the likelier turn alone (no blend of the two)")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "glare_ablation.json")
     args = ap.parse_args()
+    if args.hard_turn:
+        import labkit.recon.model
+
+        labkit.recon.model.TURN_CERTAIN = 0.5
     from labkit.synth.dataset import grid_points, DatasetConfig
 
     t0 = time.time()

@@ -145,8 +145,14 @@ def main():
     ap.add_argument("--model-C", dest="model_C", nargs="*", default=[])
     ap.add_argument("--model-E", dest="model_E", nargs="*", default=[])
     ap.add_argument("--out", type=Path, default=HERE / "results" / "mirror_views.json")
+    ap.add_argument("--hard-turn", action="store_true",
+                    help="canonical-turn models: answer with the likelier turn alone (no blend of the two)")
     ap.add_argument("--probe", action="store_true", help="first train the small CNN that tells the turn")
     args = ap.parse_args()
+    if args.hard_turn:
+        import labkit.recon.model
+
+        labkit.recon.model.TURN_CERTAIN = 0.5
     t0 = time.time()
     probe = turn_probe(args.dataset) if args.probe else None
     man = load_manifest(args.dataset)

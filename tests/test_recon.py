@@ -399,8 +399,9 @@ def test_glare_options_travel_with_the_model(tiny_dataset, tmp_path):
 
 
 def test_query_turned_mirrors_views_judged_the_other_way():
-    """Canonical-turn models answer a view judged turned (logit < 0) with the depth mirror (y -> -y)
-    of their canonical prediction; without a classifier the query is PIFu's own."""
+    """Canonical-turn models answer a view surely turned the other way with the depth mirror (y -> -y)
+    of their canonical prediction, an undecided one with the blend of both turns weighted by the
+    classifier's belief; without a classifier the query is PIFu's own."""
     torch.manual_seed(0)
     m = PIFu(PIFuConfig.small("C", canonical_turn=True)).eval()
     assert PIFu(PIFuConfig.small("C")).turn_logit(torch.rand(1, 4, 32, 32)) is None
@@ -408,10 +409,15 @@ def test_query_turned_mirrors_views_judged_the_other_way():
     pts = torch.rand(2, 50, 3) * 2 - 1
     mirrored = pts * torch.tensor([1.0, -1.0, 1.0])
     with torch.no_grad():
-        out = m.query_turned(feats, pts, torch.tensor([2.0, -3.0]))
+        out = m.query_turned(feats, pts, torch.tensor([8.0, -9.0]))
         assert torch.allclose(out[0], m.query(feats, pts)[0])
         assert torch.allclose(out[1], m.query(feats, mirrored)[1])
         assert not torch.allclose(out[1], m.query(feats, pts)[1])
+        both = m.query_turned(feats, pts, torch.tensor([0.0, 1.0]))
+        a, b = m.query(feats, pts), m.query(feats, mirrored)
+        assert torch.allclose(both[0], (a[0] + b[0]) / 2, atol=1e-6)  # undecided: front and back alike
+        p = torch.sigmoid(torch.tensor(1.0))
+        assert torch.allclose(both[1], p * a[1] + (1 - p) * b[1], atol=1e-6)
         assert torch.allclose(m.query_turned(feats, pts, None), m.query(feats, pts))
 
 

@@ -93,6 +93,9 @@ class PIFuConfig:
 # labkit's small variant (and every model file written before these fields existed): GroupNorm
 # groups capped at C/4, the stack output added back without PIFu's `al` conv, depth fed unscaled,
 # no out-of-image rule. The bundled small models were trained so; PIFuConfig() is the original.
+#: a canonical-turn model's classifier this sure of a view's turn answers with that turn alone
+TURN_CERTAIN = 0.98
+
 LEGACY = {"norm_rule": "capped", "feedback_convs": False, "depth_scale": 1.0, "outside_zero": False}
 
 
@@ -249,12 +252,23 @@ class PIFu(nn.Module):
         return None if self.turn_classifier is None else self.turn_classifier(images)
 
     def query_turned(self, feats: torch.Tensor, points: torch.Tensor, logit: torch.Tensor | None) -> torch.Tensor:
-        """`query` for the drop as seen: points of views judged turned the other way (logit < 0)
-        are mirrored in depth before querying the canonical prediction. (B, P, 3) -> (B, P)."""
+        """`query` for the drop as seen. (B, P, 3) -> (B, P).
+
+        With p = sigmoid(logit) the classifier's belief that the view shows the canonical turn, the
+        occupancy is the expectation p f(x, y, z) + (1 - p) f(x, -y, z) over the two turns: the
+        canonical prediction, its depth mirror, or (where the input cannot tell) a front-back
+        blend instead of a coin toss. Views the classifier is sure of (p or 1 - p above
+        TURN_CERTAIN) cost one query, not two.
+        """
         if logit is None:
             return self.query(feats, points)
-        flip = torch.where(logit < 0, -1.0, 1.0).to(points.dtype)[:, None]
-        return self.query(feats, torch.stack([points[..., 0], points[..., 1] * flip, points[..., 2]], -1))
+        p = torch.sigmoid(logit.float()).to(points.dtype)[:, None]
+        mirrored = torch.stack([points[..., 0], -points[..., 1], points[..., 2]], -1)
+        if bool((p >= TURN_CERTAIN).all()):
+            return self.query(feats, points)
+        if bool((p <= 1 - TURN_CERTAIN).all()):
+            return self.query(feats, mirrored)
+        return p * self.query(feats, points) + (1 - p) * self.query(feats, mirrored)
 
     def forward(self, images: torch.Tensor, points: torch.Tensor, all_stacks: bool = True) -> list[torch.Tensor]:
         """Occupancy predictions of every stack (training) or of the last one only."""
