@@ -88,7 +88,8 @@ def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: i
             "per_orientation": _summary(per_orientation), "samples": samples}
 
 
-def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tuple | None = None) -> list[dict]:
+def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tuple | None = None,
+              only: list | None = None) -> list[dict]:
     """Simulated recordings at U0 = 0.7 m/s: flat, PLA and PDMS at alpha 0/45/90 with the contact-angle
     anisotropy, and with `aspects` = (aspect_eq, aspect_spread) the grooved ones once more at that."""
     from labkit.analysis.reconstruct import reconstruct
@@ -114,6 +115,8 @@ def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tu
     if aspects:
         pin = {"aspect_eq": aspects[0], "aspect_spread": aspects[1]}
         cases += [(c, a, pin) for c in ("PLA", "PDMS") for a in (0.0, 45.0, 90.0)]
+    if only:
+        cases = [c for c in cases if (c[0], c[1]) in only]
     for case, alpha, extra in cases:
         tag = f"_aspect{extra['aspect_eq']:g}" if extra else ""
         folder = out / "sequences" / f"{case}{tag}_a{alpha:g}"
@@ -143,6 +146,9 @@ def main():
     ap.add_argument("--frames", type=int, default=110)
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--skip-sequences", action="store_true")
+    ap.add_argument("--skip-test", action="store_true", help="only the sequences (the test results are kept)")
+    ap.add_argument("--sequence-cases", metavar="CASE:ALPHA,...",
+                    help="only these simulated sequences, e.g. flat:0,PLA:45,PDMS:90 (default: all seven)")
     ap.add_argument("--sequence-aspects", metavar="EQ,SPREAD",
                     help="also simulate the grooved sequences with this footprint anisotropy (e.g. 1.4,1.5)")
     ap.add_argument("--variants", nargs="+", default=["C", "E"], choices=["C", "E"],
@@ -177,12 +183,12 @@ def main():
         raise SystemExit("--dataset is required")
     t0 = time.time()
     models = {v: load_model(getattr(args, f"model_{v}"), v) for v in args.variants}
-    result = json.loads(path.read_text()) if path.exists() and len(args.variants) < 2 else {}
+    result = json.loads(path.read_text()) if path.exists() and (len(args.variants) < 2 or args.skip_test) else {}
     if result.get("resolution", args.resolution) != args.resolution:
         raise SystemExit(f"{path} holds results at another resolution; evaluate both variants")
     result["resolution"] = args.resolution
     result.setdefault("models", {}).update({v: {"sha256": m.sha256, "path": str(m.path)} for v, m in models.items()})
-    for v, m in models.items():
+    for v, m in ({} if args.skip_test else models).items():
         print(f"test split, model {v} ...", flush=True)
         result[f"test_{v}"] = test_split_iou(args.dataset, v, m, args.resolution, args.limit)
         print(f"  mean 3D-IoU {result[f'test_{v}']['mean']:.4f} over {result[f'test_{v}']['n']} images", flush=True)
@@ -193,7 +199,9 @@ def main():
     if not args.skip_sequences:
         print("simulated sequences ...", flush=True)
         aspects = tuple(float(v) for v in args.sequence_aspects.split(",")) if args.sequence_aspects else None
-        rows = sequences(args.out, models, args.resolution, args.frames, aspects)
+        only = ([(c.split(":")[0], float(c.split(":")[1])) for c in args.sequence_cases.split(",")]
+                if args.sequence_cases else None)
+        rows = sequences(args.out, models, args.resolution, args.frames, aspects, only)
         result["sequences"] = [r for r in result.get("sequences", []) if r["variant"] not in models] + rows
     result.setdefault("seconds", {})
     if not isinstance(result["seconds"], dict):
