@@ -168,3 +168,15 @@ def test_ne1000_against_the_manuals_packets():
     assert script.done
     from labkit.hardware.ne1000 import safe_packet
     assert safe_packet(b"SAF0") == b"\x02\x08SAF0\x55\x43\x03"
+
+
+def test_in_process_port_handlers_must_provide_their_hooks():
+    """The shared base of the sim:// and replay:// handlers cannot be used without its three hooks."""
+    from simulators.urlhandler._port import InProcessPort
+
+    class Half(InProcessPort):
+        def _pending(self):
+            return 0
+
+    with pytest.raises(TypeError, match="Half must implement _give, _take"):
+        Half()

@@ -3,6 +3,7 @@ read that polls its other end until `size` bytes or the port's timeout."""
 
 from __future__ import annotations
 
+import abc
 import time
 
 from serial.serialutil import PortNotOpenError, SerialBase
@@ -13,6 +14,12 @@ class InProcessPort(SerialBase):
     `_pending()` (bytes waiting), `_take(n)` (up to n of them) and `_give(data)` (bytes written)."""
 
     poll_s = 0.0005  # how often a blocking read looks again, s
+
+    def __new__(cls, *args, **kwargs):
+        # io's C base class skips ABCMeta's instantiation check: do it here
+        if cls.__abstractmethods__:
+            raise TypeError(f"{cls.__name__} must implement {', '.join(sorted(cls.__abstractmethods__))}")
+        return super().__new__(cls)
 
     def close(self):
         self.is_open = False
@@ -61,13 +68,15 @@ class InProcessPort(SerialBase):
     def flush(self):
         pass
 
-    # subclasses
+    # what each handler provides (abstract: a handler that lacks one cannot be instantiated)
+    @abc.abstractmethod
     def _pending(self) -> int:
-        raise NotImplementedError
+        """Bytes waiting to be read."""
 
+    @abc.abstractmethod
     def _take(self, n: int) -> bytes:
-        raise NotImplementedError
+        """Up to n waiting bytes (b"" if none)."""
 
+    @abc.abstractmethod
     def _give(self, data: bytes) -> None:
-        raise NotImplementedError
-
+        """Deliver bytes written to the port to its other end."""
