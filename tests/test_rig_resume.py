@@ -73,6 +73,11 @@ def _foreign_export(folder: Path, name: str, w=64, h=32, fps=5000.0, frames=4):
 
 def test_stale_and_foreign_exports_are_reported_and_left_alone(tmp_path):
     _foreign_export(tmp_path / "exports", "drop_0000")  # there before the run, another camera
+    # a minute old: written just before the run, the first trigger can follow within the 50 ms
+    # clock tolerance of the stale rule and the export is then refused as foreign, not as stale
+    old = time.time() - 60.0
+    for f in (tmp_path / "exports").glob("drop_0000.*"):
+        os.utime(f, (old, old))
     s = Session.create(tmp_path / "s.h5")
     runner, rig = _runner(tmp_path, s)
     logged = []
@@ -83,7 +88,7 @@ def test_stale_and_foreign_exports_are_reported_and_left_alone(tmp_path):
     names = {Path(r["header_path"]).name for r in s.recordings()}
     assert not any(n.startswith("drop_0000.") for n in names)
     assert (tmp_path / "exports" / "drop_0000.cihx").exists()  # left alone
-    assert any("drop_0000" in m and "stale" in m for m in logged)
+    assert any("drop_0000" in m and "stale" in m for m in logged), logged
 
 
 def test_export_that_does_not_fit_the_armed_camera_is_not_taken(tmp_path):
