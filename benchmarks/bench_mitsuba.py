@@ -16,7 +16,10 @@ channel holds one light's radiance. The Mitsuba scene is built independently of 
 Glare points are detected per channel (labkit.synth.glare: regions above 10 % of the channel's
 peak and above 1 % of the backlight, the backlight's only inside the silhouette less its edge
 pixels, both images smoothed by 1 px, one threshold for both images) and each Mitsuba glare point
-is paired with labkit's nearest, and each of labkit's with Mitsuba's nearest. Printed per scene and colour: the largest distance
+is paired with labkit's nearest, and each of labkit's with Mitsuba's nearest, the partner looked for
+among the other image's points above half the threshold (hysteresis: a point at 11 % of the peak
+in one renderer and 9 % in the other is one point, compared by position; the count with the same
+threshold on both sides is printed too). Printed per scene and colour: the largest distance
 (px) over the paired points above 10 % of the peak, unpaired points, and the blue energy ratio
 labkit / Mitsuba inside the silhouette near the base (z < 0.25 mm) and over the whole silhouette.
 Side-by-side PNGs go to benchmarks/results/mitsuba/, the table to benchmarks/results/mitsuba.json.
@@ -223,19 +226,28 @@ def compare(name: str, shape, desc: str, size: int, spp: int, reflectance: float
         pk_ours = _peak(ours.radiance[..., k], region)
         floor = 0.01 * optics.backlight
         thr = max(0.1 * pk_ref, floor)
-        b = glare_points(ref[..., k], region, 1.0, smooth_px=1.0, peak=thr)
-        a = glare_points(ours.radiance[..., k], region, 1.0, smooth_px=1.0, peak=thr)
-        pairs = match(a, b)
+        def points(img, t):
+            return glare_points(img, region, 1.0, smooth_px=1.0, peak=t)
+        # hysteresis: a point above the threshold in one image is looked for among the other
+        # image's points above half of it, so that one glare point at 11 % of the peak in one
+        # renderer and 9 % in the other is compared by position instead of counted as missing
+        # (the strict count, same threshold on both sides, is kept beside it)
+        b = points(ref[..., k], thr)
+        a = points(ours.radiance[..., k], thr)
+        pairs_strict = match(a, b)
+        pairs = match(points(ours.radiance[..., k], thr / 2), b)
         thr2 = max(0.1 * pk_ours, floor)
-        back = match(glare_points(ref[..., k], region, 1.0, smooth_px=1.0, peak=thr2),
-                     glare_points(ours.radiance[..., k], region, 1.0, smooth_px=1.0, peak=thr2))
+        a2 = points(ours.radiance[..., k], thr2)
+        back_strict = match(points(ref[..., k], thr2), a2)
+        back = match(points(ref[..., k], thr2 / 2), a2)
         d = [p["distance_px"] for p in pairs if p["distance_px"] is not None]
         d += [p["distance_px"] for p in back if p["distance_px"] is not None]
         rows[colour] = {"mitsuba_points": len(b), "labkit_points": len(a), "threshold": thr,
                         "max_distance_px": max(d) if d else None,
                         "unpaired_mitsuba": sum(p["distance_px"] is None for p in pairs),
-                        "unpaired_labkit": sum(p["distance_px"] is None for p in back), "pairs": pairs,
-                        "pairs_labkit": back}
+                        "unpaired_labkit": sum(p["distance_px"] is None for p in back),
+                        "unpaired_strict": sum(p["distance_px"] is None for p in pairs_strict + back_strict),
+                        "pairs": pairs, "pairs_labkit": back}
         if d:
             worst = max(worst, max(d))
     zpix = cam.world_of(np.zeros(size), np.arange(size))[1]
@@ -299,10 +311,13 @@ def main():
     worst = max(r["max_distance_px"] for r in results_new)
     unpaired = sum(r["colours"][k]["unpaired_mitsuba"] + r["colours"][k]["unpaired_labkit"]
                    for r in results_new for k in r["colours"])
+    strict = sum(r["colours"][k]["unpaired_strict"] for r in results_new for k in r["colours"])
     summary = {"target_px": 1.0, "worst_distance_px": worst, "unpaired_points": unpaired,
+               "unpaired_points_same_threshold": strict,
                "met": bool(worst <= 1.0 and unpaired == 0), "command": "python benchmarks/bench_mitsuba.py "
                + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k != "out")}
-    print(f"worst distance {worst:.2f} px (target <= 1 px), {unpaired} unpaired glare points: "
+    print(f"worst distance {worst:.2f} px (target <= 1 px), {unpaired} glare points without a partner above "
+          f"half the threshold ({strict} without one above the same threshold): "
           f"{'met' if summary['met'] else 'NOT met'}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"summary": summary, "scenes": results}, indent=1))

@@ -49,8 +49,9 @@ def ious(model, data, view, pts, pick, blank_glare: bool, grid: int) -> list[tup
             if blank_glare:
                 x[:, :2] = 0.0
             feats, logit = model.net.features(x)[-1], model.net.turn_logit(x)
-            occ = torch.cat([model.net.query_turned(feats, pts[s:s + 65536][None], logit)
-                             for s in range(0, len(pts), 65536)], 1)
+            # 8192 points a chunk: the MLP activations stay in cache (see labkit.recon.infer.network_field)
+            occ = torch.cat([model.net.query_turned(feats, pts[s:s + 8192][None], logit)
+                             for s in range(0, len(pts), 8192)], 1)
             pred = (occ[0] > 0.5).cpu().numpy()
             gt = np.unpackbits(data.grid[i])[: len(pred)].astype(bool)
             P, G = pred.reshape(grid, grid, grid), gt.reshape(grid, grid, grid)  # axes x, y (depth), z

@@ -16,6 +16,25 @@ ROOT = Path(__file__).parent.parent
 MODELS = ROOT / "labkit" / "recon" / "models"
 
 
+def _turn_refit(variant: str, run_sha: str, dname: str) -> list[str]:
+    """Card lines for a bundled model whose turn classifier was refitted (`labkit train-turn`)."""
+    bundled = MODELS / f"pifu_small_{variant}.pt"
+    if not bundled.exists():
+        return []
+    tt = torch.load(bundled, map_location="cpu", weights_only=True).get("turn_training")
+    if not tt or tt["base_model_sha256"] != run_sha:
+        return []
+    from labkit.recon.train import file_sha256
+
+    return [f"- turn classifier refitted alone, the occupancy network above frozen (`labkit.recon.turn`): over "
+            f"{', '.join(tt['channel_names'])}, {tt['labelled_train_views']} labelled training views, {tt['epochs']} "
+            f"epochs (best {tt['best_epoch']}), {tt['seconds'] / 60:.1f} min; validation turn accuracy "
+            f"{tt['val_accuracy']:.3f} ({tt['val_accuracy_glare_blanked']:.3f} with the glare points blanked)",
+            f"- bundled file sha256: `{file_sha256(bundled)}`",
+            f"- command: `labkit train-turn runs/train_{variant}/model.pt runs/{dname} --out pifu_small_{variant}.pt "
+            f"--channels {tt['config']['channels']} --epochs {tt['epochs']} --threads 1`"]
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", nargs="+", type=Path, required=True)
@@ -73,7 +92,7 @@ def main():
                   + (f" --glare-gain {tc['glare_gain']:g} --glare-dilate {tc['glare_dilate_px']}" if "glare_gain" in pre else "")
                   + (" --turn-views" if tc.get("turn_views") else "")
                   + (" --canonical-turn" if tc.get("canonical_turn") else "") + f" --max-minutes {tc.get('max_minutes') or 85:g}`",
-                  ""]
+                  *_turn_refit(v, card["sha256"], dname), ""]
     cases = ", ".join(f"{c['case']} {c['U0_m_s']} m/s"
                       + (f" aspect {c['aspect_eq']:g}/{c.get('aspect_spread', float('nan')):g}" if "aspect_eq" in c else "")
                       for c in dcfg["cases"])

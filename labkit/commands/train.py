@@ -68,3 +68,34 @@ def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, fe
                       canonical_turn=canonical_turn,
                       glare_gain=glare_gain, glare_dilate_px=glare_dilate, seed=seed, max_minutes=max_minutes, threads=threads)
     run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(plain(m), highlight=False))
+
+
+@click.command("train-turn")
+@click.argument("model", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("dataset", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The new model file.")
+@click.option("--channels", default="glare", show_default=True,
+              help="Input channels the classifier sees: 'glare' (C: red, green, mask), 'all', or numbers like 0,1,3.")
+@click.option("--epochs", default=12, show_default=True)
+@click.option("--batch", default=32, show_default=True)
+@click.option("--lr", default=1e-3, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--flip/--no-flip", default=True, show_default=True,
+              help="Also train on each view mirrored left-right (red and green swapped, the turn reversed).")
+@click.option("--resume", is_flag=True, help="Continue from OUT.turn-ckpt.")
+@click.option("--threads", type=int, help="CPU threads for torch.")
+def train_turn(model, dataset, out, channels, epochs, batch, lr, seed, flip, resume, threads):
+    """Refit the turn classifier of a canonical-turn MODEL on DATASET, its occupancy network frozen.
+
+    The new file keeps MODEL's network and records how its classifier was trained; the epoch with
+    the best validation accuracy is kept.
+    """
+    from ..recon.turn import TurnTrainConfig
+    from ..recon.turn import train_turn as run
+
+    if out.resolve() == model.resolve():
+        from ..errors import LabkitError
+        raise LabkitError(f"--out {out}: write the refitted model to a new file, not over MODEL")
+    cfg = TurnTrainConfig(channels=channels, epochs=epochs, batch=batch, lr=lr, seed=seed, flip=flip,
+                          threads=threads)
+    run(model, dataset, out, cfg, resume=resume, log=lambda m: err_console.print(plain(m), highlight=False))

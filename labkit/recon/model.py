@@ -63,6 +63,11 @@ class PIFuConfig:
     # way the drop is turned; queries of a view judged the other way are mirrored in depth (y -> -y).
     # The +phi / -phi views share one silhouette, so without it PIFu can only hedge between them.
     canonical_turn: bool = False
+    # The input channels that classifier sees (None: all). A C model's classifier over its glare
+    # channels and the mask only ([0, 1, 3]) decides the turn from the lateral LEDs' glare points
+    # alone, the cue the paper's optics verify; the backlight's refraction pattern, which also
+    # differs between the turns, is left to the occupancy network (see labkit.recon.turn).
+    turn_channels: list | None = None
 
     @classmethod
     def small(cls, variant: str = "C", in_channels: int | None = None, feature_stride: int = 2,
@@ -222,7 +227,11 @@ class PIFu(nn.Module):
         if cfg.turn_head and not cfg.global_channels:
             raise ValueError("turn_head needs global_channels > 0")
         self.turn_head = nn.Linear(cfg.global_channels, 2) if cfg.turn_head else None
-        self.turn_classifier = TurnClassifier(cfg.in_channels) if cfg.canonical_turn else None
+        if cfg.turn_channels is not None and not (cfg.turn_channels and all(
+                0 <= c < cfg.in_channels for c in cfg.turn_channels)):
+            raise ValueError(f"turn_channels {cfg.turn_channels} must be input channels 0..{cfg.in_channels - 1}")
+        self.turn_classifier = (TurnClassifier(len(cfg.turn_channels or range(cfg.in_channels)))
+                                if cfg.canonical_turn else None)
 
     def features(self, images: torch.Tensor) -> list[torch.Tensor]:
         """Run the image filter once: (B, C, H, W) -> per-stack feature maps."""
@@ -249,7 +258,11 @@ class PIFu(nn.Module):
 
     def turn_logit(self, images: torch.Tensor) -> torch.Tensor | None:
         """(B,) logit that each input shows the drop in the canonical turn (None without a classifier)."""
-        return None if self.turn_classifier is None else self.turn_classifier(images)
+        if self.turn_classifier is None:
+            return None
+        if self.cfg.turn_channels is not None:
+            images = images[:, list(self.cfg.turn_channels)]
+        return self.turn_classifier(images)
 
     def query_turned(self, feats: torch.Tensor, points: torch.Tensor, logit: torch.Tensor | None) -> torch.Tensor:
         """`query` for the drop as seen. (B, P, 3) -> (B, P).

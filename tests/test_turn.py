@@ -1,0 +1,97 @@
+"""The turn classifier refitted on its own (labkit.recon.turn, `labkit train-turn`): the occupancy
+network is kept bit for bit, the classifier sees only the channels asked for, the run resumes,
+and models it cannot refit are refused by name."""
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from labkit.cli import cli
+from labkit.errors import ModelError
+from labkit.recon import infer
+from labkit.recon.train import TrainConfig, train
+from labkit.recon.turn import TurnTrainConfig, channel_indices, mirror_order, train_turn
+from labkit.synth.dataset import DatasetConfig, build_dataset
+
+
+@pytest.fixture(scope="module")
+def grooved(tmp_path_factory):
+    """A grooved case at 45 deg (footprints elongated both ways) and a one-epoch canonical-turn C model."""
+    root = tmp_path_factory.mktemp("turn")
+    ds = root / "ds"
+    build_dataset(ds, DatasetConfig(cases=[{"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 45.0}], time_steps=10,
+                                    rotations=4, size_px=64, points=512, grid=32), workers=1)
+    model = train(ds, root / "run", TrainConfig(epochs=1, milestones=[1], batch=4, points_per_sample=256,
+                                                eval_samples=2, threads=1, canonical_turn=True), log=lambda m: None)
+    return ds, model
+
+
+def test_refit_keeps_the_network_and_reads_only_the_glare_channels(grooved, tmp_path):
+    ds, base = grooved
+    logs = []
+    out = tmp_path / "C_glare.pt"
+    rec = train_turn(base, ds, out, TurnTrainConfig(channels="glare", epochs=2, threads=1), log=logs.append)
+    old, new = infer.load_model(base), infer.load_model(out)
+    assert new.net.cfg.turn_channels == [0, 1, 3] and old.net.cfg.turn_channels is None
+    so, sn = old.net.state_dict(), new.net.state_dict()
+    body = [k for k in so if not k.startswith("turn_classifier.")]
+    assert body and all(torch.equal(so[k], sn[k]) for k in body)  # the occupancy network untouched
+    assert not torch.equal(so["turn_classifier.net.0.weight"], sn["turn_classifier.net.0.weight"])
+    assert sn["turn_classifier.net.0.weight"].shape[1] == 3
+    x = torch.rand(2, 4, 64, 64)
+    y = x.clone()
+    y[:, 2] = torch.rand(2, 64, 64)  # another backlight image, same glare points and mask
+    with torch.no_grad():
+        assert torch.equal(new.net.turn_logit(x), new.net.turn_logit(y))
+        assert not torch.equal(old.net.turn_logit(x), old.net.turn_logit(y))
+    tt = new.meta["turn_training"]
+    assert tt["channel_names"] == ["red", "green", "mask"] and tt["epochs"] == 2 == len(tt["history"]) and tt["flip"]
+    assert 0.0 <= tt["val_accuracy"] <= 1.0 and tt["base_model_sha256"] == old.sha256
+    assert rec["sha256"] == new.sha256
+    assert any("labelled" in m for m in logs) and not out.with_name(out.name + ".turn-ckpt").exists()
+
+
+def test_refit_resumes_to_the_same_classifier(grooved, tmp_path):
+    """Stopped after its first epoch and resumed, the run ends where an unbroken one does."""
+    ds, base = grooved
+    whole = tmp_path / "whole.pt"
+    train_turn(base, ds, whole, TurnTrainConfig(epochs=2, threads=1), log=lambda m: None)
+    part = tmp_path / "part.pt"
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_first(m):
+        if m.startswith("epoch 1/2"):
+            raise Stop
+    with pytest.raises(Stop):
+        train_turn(base, ds, part, TurnTrainConfig(epochs=2, threads=1), log=stop_after_first)
+    assert not part.exists() and part.with_name(part.name + ".turn-ckpt").exists()
+    logs = []
+    train_turn(base, ds, part, TurnTrainConfig(epochs=2, threads=1), log=logs.append, resume=True)
+    assert any("resumed after epoch 1" in m for m in logs)
+    a, b = infer.load_model(whole).net.state_dict(), infer.load_model(part).net.state_dict()
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a if k.startswith("turn_classifier."))
+
+
+def test_refit_refuses_what_it_cannot_do(grooved, tiny_model, tmp_path):
+    ds, base = grooved
+    with pytest.raises(ModelError, match="not a canonical-turn model"):
+        train_turn(tiny_model, ds, tmp_path / "x.pt", TurnTrainConfig(epochs=1, threads=1), log=lambda m: None)
+    with pytest.raises(ModelError, match=r"variant C has input channels 0..3"):
+        channel_indices("0,7", "C")
+    with pytest.raises(ModelError, match="not one of"):
+        channel_indices("glint", "C")
+    assert channel_indices("glare", "C") == [0, 1, 3] and channel_indices("all", "E") == [0, 1]
+    r = CliRunner().invoke(cli, ["train-turn", str(base), str(ds), "--out", str(base)])
+    assert r.exit_code != 0 and "not over MODEL" in str(r.exception)
+    assert not np.isnan(infer.load_model(base).net.turn_classifier.net[0].weight.sum().item())  # left as it was
+
+
+def test_mirrored_views_swap_the_lateral_leds():
+    """Mirrored left-right, the red LED's glare points are where the green LED's would be."""
+    assert mirror_order([0, 1, 3], "C") == [1, 0, 2]
+    assert mirror_order([0, 1, 2, 3], "C") == [1, 0, 2, 3]
+    assert mirror_order([0, 3], "C") is None  # red without green: no valid mirror
+    assert mirror_order([0, 1], "E") == [0, 1]
