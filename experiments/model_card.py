@@ -22,17 +22,21 @@ def _turn_refit(variant: str, run_sha: str, dname: str) -> list[str]:
     if not bundled.exists():
         return []
     tt = torch.load(bundled, map_location="cpu", weights_only=True).get("turn_training")
-    if not tt or tt["base_model_sha256"] != run_sha:
+    if not tt:
         return []
+    if tt["base_model_sha256"] != run_sha:
+        raise SystemExit(f"{bundled}: its turn classifier was refitted on model {tt['base_model_sha256'][:12]}, "
+                         f"not on this run's {run_sha[:12]}")
     from labkit.recon.train import file_sha256
 
     return [f"- turn classifier refitted alone, the occupancy network above frozen (`labkit.recon.turn`): over "
             f"{', '.join(tt['channel_names'])}, {tt['labelled_train_views']} labelled training views, {tt['epochs']} "
             f"epochs (best {tt['best_epoch']}), {tt['seconds'] / 60:.1f} min; validation turn accuracy "
-            f"{tt['val_accuracy']:.3f} ({tt['val_accuracy_glare_blanked']:.3f} with the glare points blanked)",
+            f"{tt['val_accuracy']:.3f} (the picked epoch's)"
+            + (f", {tt['val_accuracy_glare_blanked']:.3f} with the glare points blanked"
+               if tt.get("val_accuracy_glare_blanked") is not None else ""),
             f"- bundled file sha256: `{file_sha256(bundled)}`",
-            f"- command: `labkit train-turn runs/train_{variant}/model.pt runs/{dname} --out pifu_small_{variant}.pt "
-            f"--channels {tt['config']['channels']} --epochs {tt['epochs']} --threads 1`"]
+            f"- command: `{tt.get('command') or 'labkit train-turn ...'}`"]
 
 
 def main():

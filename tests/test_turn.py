@@ -37,8 +37,7 @@ def test_refit_keeps_the_network_and_reads_only_the_glare_channels(grooved, tmp_
     so, sn = old.net.state_dict(), new.net.state_dict()
     body = [k for k in so if not k.startswith("turn_classifier.")]
     assert body and all(torch.equal(so[k], sn[k]) for k in body)  # the occupancy network untouched
-    assert not torch.equal(so["turn_classifier.net.0.weight"], sn["turn_classifier.net.0.weight"])
-    assert sn["turn_classifier.net.0.weight"].shape[1] == 3
+    assert sn["turn_classifier.net.0.weight"].shape[1] == 3 and so["turn_classifier.net.0.weight"].shape[1] == 4
     x = torch.rand(2, 4, 64, 64)
     y = x.clone()
     y[:, 2] = torch.rand(2, 64, 64)  # another backlight image, same glare points and mask
@@ -71,8 +70,31 @@ def test_refit_resumes_to_the_same_classifier(grooved, tmp_path):
     logs = []
     train_turn(base, ds, part, TurnTrainConfig(epochs=2, threads=1), log=logs.append, resume=True)
     assert any("resumed after epoch 1" in m for m in logs)
-    a, b = infer.load_model(whole).net.state_dict(), infer.load_model(part).net.state_dict()
-    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a if k.startswith("turn_classifier."))
+    a, b = infer.load_model(whole), infer.load_model(part)
+    sa, sb = a.net.state_dict(), b.net.state_dict()
+    assert all(torch.allclose(sa[k], sb[k], atol=1e-6) for k in sa if k.startswith("turn_classifier."))
+    ha, hb = a.meta["turn_training"]["history"], b.meta["turn_training"]["history"]
+    assert [h["val_accuracy"] for h in ha] == [h["val_accuracy"] for h in hb]
+    assert a.meta["turn_training"]["best_epoch"] == b.meta["turn_training"]["best_epoch"]
+
+
+def test_resume_refuses_a_checkpoint_of_another_run(grooved, tmp_path):
+    ds, base = grooved
+    out = tmp_path / "m.pt"
+
+    class Stop(Exception):
+        pass
+
+    def stop(m):
+        if m.startswith("epoch 1/"):
+            raise Stop
+    with pytest.raises(Stop):
+        train_turn(base, ds, out, TurnTrainConfig(epochs=2, threads=1), log=stop)
+    with pytest.raises(ModelError, match=r"made by another run \(differs in channels\)"):
+        train_turn(base, ds, out, TurnTrainConfig(channels="all", epochs=2, threads=1), log=lambda m: None, resume=True)
+    out.with_name(out.name + ".turn-ckpt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ModelError, match="cannot be read"):
+        train_turn(base, ds, out, TurnTrainConfig(epochs=2, threads=1), log=lambda m: None, resume=True)
 
 
 def test_refit_refuses_what_it_cannot_do(grooved, tiny_model, tmp_path):
@@ -81,12 +103,43 @@ def test_refit_refuses_what_it_cannot_do(grooved, tiny_model, tmp_path):
         train_turn(tiny_model, ds, tmp_path / "x.pt", TurnTrainConfig(epochs=1, threads=1), log=lambda m: None)
     with pytest.raises(ModelError, match=r"variant C has input channels 0..3"):
         channel_indices("0,7", "C")
-    with pytest.raises(ModelError, match="not one of"):
-        channel_indices("glint", "C")
-    assert channel_indices("glare", "C") == [0, 1, 3] and channel_indices("all", "E") == [0, 1]
+    with pytest.raises(ModelError, match="variant E takes one of"):
+        channel_indices("glare", "E")
+    assert channel_indices("glare", "C") == [0, 1, 3] == channel_indices(None, "C")
+    assert channel_indices("all", "E") == [0, 1] == channel_indices(None, "E")
+    before = base.read_bytes()
     r = CliRunner().invoke(cli, ["train-turn", str(base), str(ds), "--out", str(base)])
     assert r.exit_code != 0 and "not over MODEL" in str(r.exception)
-    assert not np.isnan(infer.load_model(base).net.turn_classifier.net[0].weight.sum().item())  # left as it was
+    with pytest.raises(ModelError, match="does not exist"):
+        train_turn(base, ds, tmp_path / "no" / "m.pt", TurnTrainConfig(epochs=1, threads=1), log=lambda m: None)
+    r = CliRunner().invoke(cli, ["train-turn", str(base), str(ds), "--out", str(tmp_path / "m.pt"), "--epochs", "0"])
+    assert r.exit_code == 2 and "--epochs" in r.output
+    assert base.read_bytes() == before  # MODEL left as it was
+
+
+def test_model_files_without_turn_channels_still_load(grooved, tmp_path):
+    """Files written before the classifier's channels could be chosen: the classifier sees every channel."""
+    _, base = grooved
+    obj = torch.load(base, map_location="cpu", weights_only=True)
+    del obj["config"]["turn_channels"]
+    old = tmp_path / "old.pt"
+    torch.save(obj, old)
+    m = infer.load_model(old)
+    assert m.net.cfg.turn_channels is None and m.net.turn_classifier.net[0].weight.shape[1] == 4
+
+
+def test_mirroring_a_drop_left_right_reverses_its_turn_label():
+    """The label the mirrored training views get: an elongated footprint mirrored in x flips e sin 2 theta."""
+    from labkit.recon.turn import turn_labels
+
+    g = 16
+    c = np.arange(g) - (g - 1) / 2
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    u, v = (x + y) / np.sqrt(2), (x - y) / np.sqrt(2)  # long axis at 45 deg in the x-y (footprint) plane
+    occ = (u / 7) ** 2 + (v / 3) ** 2 + (z / 6) ** 2 <= 1
+    packed = np.packbits(np.stack([occ, occ[::-1]]).reshape(2, -1), axis=1)
+    label, labelled = turn_labels(packed, g, 0.02)
+    assert labelled.all() and label[0] != label[1]
 
 
 def test_mirrored_views_swap_the_lateral_leds():

@@ -74,10 +74,11 @@ def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, fe
 @click.argument("model", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.argument("dataset", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The new model file.")
-@click.option("--channels", default="glare", show_default=True,
-              help="Input channels the classifier sees: 'glare' (C: red, green, mask), 'all', or numbers like 0,1,3.")
-@click.option("--epochs", default=12, show_default=True)
-@click.option("--batch", default=32, show_default=True)
+@click.option("--channels", default=None,
+              help="Input channels the classifier sees: 'glare' (C: red, green, mask; C's default), 'all' (E's "
+                   "default), or numbers like 0,1,3.")
+@click.option("--epochs", type=click.IntRange(min=1), default=40, show_default=True)
+@click.option("--batch", type=click.IntRange(min=1), default=32, show_default=True)
 @click.option("--lr", default=1e-3, show_default=True)
 @click.option("--seed", default=0, show_default=True)
 @click.option("--flip/--no-flip", default=True, show_default=True,
@@ -93,9 +94,10 @@ def train_turn(model, dataset, out, channels, epochs, batch, lr, seed, flip, res
     from ..recon.turn import TurnTrainConfig
     from ..recon.turn import train_turn as run
 
-    if out.resolve() == model.resolve():
-        from ..errors import LabkitError
-        raise LabkitError(f"--out {out}: write the refitted model to a new file, not over MODEL")
+    import shlex
+    import sys
+
     cfg = TurnTrainConfig(channels=channels, epochs=epochs, batch=batch, lr=lr, seed=seed, flip=flip,
                           threads=threads)
-    run(model, dataset, out, cfg, resume=resume, log=lambda m: err_console.print(plain(m), highlight=False))
+    run(model, dataset, out, cfg, resume=resume, log=lambda m: err_console.print(plain(m), highlight=False),
+        command="labkit " + " ".join(shlex.quote(a) for a in sys.argv[1:]))

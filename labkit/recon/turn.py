@@ -15,8 +15,6 @@ occupancy network, a new classifier, and a `turn_training` record of how it was 
 
 from __future__ import annotations
 
-import shlex
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -41,8 +39,8 @@ CHANNEL_NAMES = {"C": ["red", "green", "blue", "mask"], "E": ["blue", "mask"]}
 
 @dataclass
 class TurnTrainConfig:
-    channels: str = "glare"  # a name of CHANNEL_SETS or comma-separated indices
-    epochs: int = 12
+    channels: str | None = None  # a name of CHANNEL_SETS or comma-separated indices; None: C glare, E all
+    epochs: int = 40
     batch: int = 32
     lr: float = 1e-3
     seed: int = 0
@@ -53,16 +51,20 @@ class TurnTrainConfig:
     flip: bool = True
 
 
-def channel_indices(spec: str, variant: str) -> list[int]:
-    """'glare', 'all' or '0,1,3' -> input channel indices, checked against the variant."""
+def channel_indices(spec: str | None, variant: str) -> list[int]:
+    """'glare', 'all' or '0,1,3' -> input channel indices, checked against the variant (None: the
+    variant's default, the glare channels for C, every channel for E)."""
     n = len(CHANNEL_NAMES[variant])
     named = CHANNEL_SETS.get(variant, {})
+    if spec is None:
+        spec = "glare" if "glare" in named else "all"
     if spec in named:
         return list(named[spec])
     try:
         idx = [int(v) for v in spec.split(",") if v.strip()]
     except ValueError:
-        raise ModelError(f"--channels {spec!r}: not one of {sorted(named)} nor comma-separated channel numbers") from None
+        raise ModelError(f"--channels {spec!r}: variant {variant} takes one of {sorted(named)} or comma-separated "
+                         "channel numbers") from None
     if not idx or any(not 0 <= c < n for c in idx) or len(set(idx)) != len(idx):
         raise ModelError(f"--channels {spec!r}: variant {variant} has input channels 0..{n - 1} "
                          f"({', '.join(CHANNEL_NAMES[variant])})")
@@ -101,7 +103,7 @@ def _logits(clf: TurnClassifier, x: np.ndarray, channels: list[int], device, bla
 
 
 def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg: TurnTrainConfig | None = None,
-               log: Callable[[str], None] = print, resume: bool = False) -> dict:
+               log: Callable[[str], None] = print, resume: bool = False, command: str = "") -> dict:
     """Refit the turn classifier of `model_file` on `dataset`; write the new model to `out`.
 
     Resumable: a checkpoint (`out` + '.turn-ckpt') is written after every epoch and read back
@@ -111,6 +113,12 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
 
     cfg = cfg or TurnTrainConfig()
     out = Path(out)
+    if cfg.epochs < 1 or cfg.batch < 1:
+        raise ModelError(f"epochs {cfg.epochs}, batch {cfg.batch}: both must be at least 1")
+    if out.exists() and out.resolve() == Path(model_file).resolve():
+        raise ModelError(f"--out {out}: write the refitted model to a new file, not over MODEL")
+    if not out.parent.is_dir():
+        raise ModelError(f"--out {out}: folder {out.parent} does not exist")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     obj = torch.load(model_file, map_location="cpu", weights_only=True)
@@ -132,6 +140,10 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
     val, _, _ = load_split(dataset, "val", variant, glare=glare)
     if int(man["config"]["grid"]) != g:
         raise ModelError(f"{dataset}: grid {man['config']['grid']} but the model was trained on grid {g}")
+    want = {k: obj["view"][k] for k in ("fov_mm", "z_bottom_mm", "size_px")}
+    have = {k: man["config"][k] for k in want}
+    if any(abs(float(want[k]) - float(have[k])) > 1e-9 for k in want):
+        raise ModelError(f"{dataset}: its view {have} is not the model's {want}")
     y_tr, m_tr = turn_labels(train.grid, g, min_axis)
     y_va, m_va = turn_labels(val.grid, g, min_axis)
     x_tr = train.inputs[m_tr]
@@ -151,8 +163,18 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
     ckpt = out.with_name(out.name + ".turn-ckpt")
     state = {"epoch": 0, "best": None, "history": [], "seconds": 0.0}
+    # what a checkpoint must agree with to be continued
+    run_id = {**{k: v for k, v in asdict(cfg).items() if k != "threads"}, "channels": channels, "min_axis": min_axis,
+              "base_model_sha256": file_sha256(model_file), "dataset": str(Path(dataset).resolve())}
     if resume and ckpt.exists():
-        c = torch.load(ckpt, map_location="cpu", weights_only=True)
+        try:
+            c = torch.load(ckpt, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise ModelError(f"{ckpt}: cannot be read ({type(exc).__name__}); delete it to start over") from None
+        if c.get("run") != run_id:
+            diff = sorted(k for k in run_id if (c.get("run") or {}).get(k) != run_id[k])
+            raise ModelError(f"{ckpt}: made by another run (differs in {', '.join(diff)}); "
+                             "resume with the same options, or delete it to start over")
         clf.load_state_dict(c["clf"])
         opt.load_state_dict(c["opt"])
         sched.load_state_dict(c["sched"])
@@ -187,24 +209,23 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
         state["epoch"] += 1
         state["seconds"] += time.time() - t_ep
         state["history"].append({"epoch": state["epoch"], "loss": loss_sum / len(perm), "val_accuracy": acc})
-        if state["best"] is None or acc > state["best"]["val_accuracy"]:
+        if state["best"] is None or acc > state["best"]["val_accuracy"]:  # ties: the earlier epoch
             state["best"] = {"epoch": state["epoch"], "val_accuracy": acc,
                              "state_dict": {k: v.detach().cpu().clone() for k, v in clf.state_dict().items()}}
         _atomic_torch_save({"clf": clf.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                            "state": state}, ckpt)
+                            "state": state, "run": run_id}, ckpt)
         log(f"epoch {state['epoch']}/{cfg.epochs}: loss {loss_sum / len(perm):.4f}  val accuracy {acc:.3f}  "
             f"({time.time() - t_ep:.0f} s)")
     best = state["best"]
     clf.load_state_dict(best["state_dict"])
-    va_blank = _logits(clf, val.inputs[m_va], channels, device,
-                       blank=[c for c in channels if CHANNEL_NAMES[variant][c] in ("red", "green")]) > 0
+    glare_ch = [c for c in channels if CHANNEL_NAMES[variant][c] in ("red", "green")]
+    va_blank = (_logits(clf, val.inputs[m_va], channels, device, blank=glare_ch) > 0) if glare_ch else None
     record = {"channels": channels, "flip": flip, "channel_names": [CHANNEL_NAMES[variant][c] for c in channels],
               "epochs": cfg.epochs, "best_epoch": best["epoch"], "val_accuracy": best["val_accuracy"],
-              "val_accuracy_glare_blanked": float((va_blank == (y_va[m_va] > 0.5)).mean()),
+              "val_accuracy_glare_blanked": None if va_blank is None else float((va_blank == (y_va[m_va] > 0.5)).mean()),
               "labelled_train_views": int(m_tr.sum()), "labelled_val_views": int(m_va.sum()), "min_axis": min_axis,
               "seconds": state["seconds"], "config": asdict(cfg), "base_model_sha256": file_sha256(model_file),
-              "dataset": str(dataset), "history": state["history"],
-              "command": "labkit " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""}
+              "dataset": str(dataset), "history": state["history"], "command": command}
     new_cfg = PIFuConfig.from_dict({**obj["config"], "turn_channels": channels})
     net = PIFu(new_cfg)
     sd = {k: v for k, v in obj["state_dict"].items() if not k.startswith("turn_classifier.")}
@@ -214,7 +235,8 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
     _atomic_torch_save(new, out)
     ckpt.unlink(missing_ok=True)
     record["sha256"] = file_sha256(out)
+    blanked = record["val_accuracy_glare_blanked"]
     log(f"wrote {out} (sha256 {record['sha256'][:12]}): best epoch {best['epoch']}, val accuracy "
-        f"{best['val_accuracy']:.3f} ({record['val_accuracy_glare_blanked']:.3f} with the glare points blanked), "
-        f"{(time.time() - t0) / 60:.1f} min")
+        f"{best['val_accuracy']:.3f}" + (f" ({blanked:.3f} with the glare points blanked)" if blanked is not None else "")
+        + f", {(time.time() - t0) / 60:.1f} min (the accuracy is of the epoch it picked: optimistic)")
     return record
