@@ -34,7 +34,8 @@ def _turn_refit(variant: str, run_sha: str, dname: str) -> list[str]:
             f"epochs (best {tt['best_epoch']}), {tt['seconds'] / 60:.1f} min; validation turn accuracy "
             f"{tt['val_accuracy']:.3f} (the picked epoch's)"
             + (f", {tt['val_accuracy_glare_blanked']:.3f} with the glare points blanked"
-               if tt.get("val_accuracy_glare_blanked") is not None else ""),
+               if tt.get("val_accuracy_glare_blanked") is not None
+               and {"red", "green"} & set(tt["channel_names"]) else ""),
             f"- bundled file sha256: `{file_sha256(bundled)}`",
             f"- command: `{tt.get('command') or 'labkit train-turn ...'}`"]
 
