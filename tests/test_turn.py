@@ -91,7 +91,7 @@ def test_resume_refuses_a_checkpoint_of_another_run(grooved, tmp_path):
     with pytest.raises(Stop):
         train_turn(base, ds, out, TurnTrainConfig(epochs=2, threads=1), log=stop)
     with pytest.raises(ModelError, match=r"made by another run \(differs in channels\)"):
-        train_turn(base, ds, out, TurnTrainConfig(channels="all", epochs=2, threads=1), log=lambda m: None, resume=True)
+        train_turn(base, ds, out, TurnTrainConfig(channels="glare", epochs=2, threads=1), log=lambda m: None, resume=True)
     out.with_name(out.name + ".turn-ckpt").write_bytes(b"not a checkpoint")
     with pytest.raises(ModelError, match="cannot be read"):
         train_turn(base, ds, out, TurnTrainConfig(epochs=2, threads=1), log=lambda m: None, resume=True)
@@ -105,7 +105,7 @@ def test_refit_refuses_what_it_cannot_do(grooved, tiny_model, tmp_path):
         channel_indices("0,7", "C")
     with pytest.raises(ModelError, match="variant E takes one of"):
         channel_indices("glare", "E")
-    assert channel_indices("glare", "C") == [0, 1, 3] == channel_indices(None, "C")
+    assert channel_indices("glare", "C") == [0, 1, 3] and channel_indices(None, "C") == [0, 1, 2, 3]
     assert channel_indices("all", "E") == [0, 1] == channel_indices(None, "E")
     before = base.read_bytes()
     r = CliRunner().invoke(cli, ["train-turn", str(base), str(ds), "--out", str(base)])

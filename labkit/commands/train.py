@@ -75,8 +75,8 @@ def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, fe
 @click.argument("dataset", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The new model file.")
 @click.option("--channels", default=None,
-              help="Input channels the classifier sees: 'glare' (C: red, green, mask; C's default), 'all' (E's "
-                   "default), or numbers like 0,1,3.")
+              help="Input channels the classifier sees: 'all' (the default; the bundled models), 'glare' (C: red, "
+                   "green and mask only, so that the glare points alone decide the turn), or numbers like 0,1,3.")
 @click.option("--epochs", type=click.IntRange(min=1), default=40, show_default=True)
 @click.option("--batch", type=click.IntRange(min=1), default=32, show_default=True)
 @click.option("--lr", default=1e-3, show_default=True)

@@ -5,12 +5,13 @@ small CNN which way the drop in the image is turned (the views at +phi and -phi 
 silhouette). `labkit train` fits that CNN jointly, over the whole input, with a tenth of the loss
 weight; it then reads the turn mostly from the backlight's refraction pattern and an E model's
 classifier never leaves 0.5 (experiments/results/model_experiments.md). Here the classifier is
-refitted alone, over chosen input channels (for C: the two glare channels and the mask), on the
-training split's views whose footprint is elongated enough for the turn to matter, and the
-epoch with the best validation accuracy is kept. The result is a new model file: the same
+refitted alone, over chosen input channels (all of them, or for C only the two glare channels and
+the mask, so that the glare points alone decide the turn), on the training split's views whose
+footprint is elongated enough for the turn to matter, and the epoch with the best validation
+accuracy is kept. The result is a new model file: the same
 occupancy network, a new classifier, and a `turn_training` record of how it was made.
 
-    labkit train-turn MODEL DATASET --out NEW.pt [--channels glare] [--epochs 12]
+    labkit train-turn MODEL DATASET --out NEW.pt [--channels all|glare] [--epochs 40]
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ CHANNEL_NAMES = {"C": ["red", "green", "blue", "mask"], "E": ["blue", "mask"]}
 
 @dataclass
 class TurnTrainConfig:
-    channels: str | None = None  # a name of CHANNEL_SETS or comma-separated indices; None: C glare, E all
+    channels: str | None = None  # a name of CHANNEL_SETS or comma-separated indices; None: all
     epochs: int = 40
     batch: int = 32
     lr: float = 1e-3
@@ -52,12 +53,12 @@ class TurnTrainConfig:
 
 
 def channel_indices(spec: str | None, variant: str) -> list[int]:
-    """'glare', 'all' or '0,1,3' -> input channel indices, checked against the variant (None: the
-    variant's default, the glare channels for C, every channel for E)."""
+    """'glare', 'all' or '0,1,3' -> input channel indices, checked against the variant (None: every
+    channel, as the bundled models were refitted)."""
     n = len(CHANNEL_NAMES[variant])
     named = CHANNEL_SETS.get(variant, {})
     if spec is None:
-        spec = "glare" if "glare" in named else "all"
+        spec = "all"
     if spec in named:
         return list(named[spec])
     try:
