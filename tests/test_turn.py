@@ -51,21 +51,26 @@ def test_refit_keeps_the_network_and_reads_only_the_glare_channels(grooved, tmp_
     assert any("labelled" in m for m in logs) and not out.with_name(out.name + ".turn-ckpt").exists()
 
 
+class _Stop(Exception):
+    pass
+
+
+def _interrupted_after_first_epoch(base, ds, out):
+    """A two-epoch refit stopped as its first epoch is logged (its checkpoint already written)."""
+    def stop(m):
+        if m.startswith("epoch 1/"):
+            raise _Stop
+    with pytest.raises(_Stop):
+        train_turn(base, ds, out, TurnTrainConfig(epochs=2, threads=1), log=stop)
+
+
 def test_refit_resumes_to_the_same_classifier(grooved, tmp_path):
     """Stopped after its first epoch and resumed, the run ends where an unbroken one does."""
     ds, base = grooved
     whole = tmp_path / "whole.pt"
     train_turn(base, ds, whole, TurnTrainConfig(epochs=2, threads=1), log=lambda m: None)
     part = tmp_path / "part.pt"
-
-    class Stop(Exception):
-        pass
-
-    def stop_after_first(m):
-        if m.startswith("epoch 1/2"):
-            raise Stop
-    with pytest.raises(Stop):
-        train_turn(base, ds, part, TurnTrainConfig(epochs=2, threads=1), log=stop_after_first)
+    _interrupted_after_first_epoch(base, ds, part)
     assert not part.exists() and part.with_name(part.name + ".turn-ckpt").exists()
     logs = []
     train_turn(base, ds, part, TurnTrainConfig(epochs=2, threads=1), log=logs.append, resume=True)
@@ -81,15 +86,7 @@ def test_refit_resumes_to_the_same_classifier(grooved, tmp_path):
 def test_resume_refuses_a_checkpoint_of_another_run(grooved, tmp_path):
     ds, base = grooved
     out = tmp_path / "m.pt"
-
-    class Stop(Exception):
-        pass
-
-    def stop(m):
-        if m.startswith("epoch 1/"):
-            raise Stop
-    with pytest.raises(Stop):
-        train_turn(base, ds, out, TurnTrainConfig(epochs=2, threads=1), log=stop)
+    _interrupted_after_first_epoch(base, ds, out)
     with pytest.raises(ModelError, match=r"made by another run \(differs in channels\)"):
         train_turn(base, ds, out, TurnTrainConfig(channels="glare", epochs=2, threads=1), log=lambda m: None, resume=True)
     out.with_name(out.name + ".turn-ckpt").write_bytes(b"not a checkpoint")
