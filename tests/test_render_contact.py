@@ -117,3 +117,21 @@ def test_turned_mesh_carries_the_crease_normals():
     got, got_wet = mesh.metadata["labkit_crease_normals"]
     assert np.array_equal(got_wet, wet) and np.abs(got - want).max() < 1e-9
     assert np.allclose(mesh.vertices, body.rotated(37.0).mesh().vertices, atol=1e-12)
+
+
+def test_sub_pixel_samples_count_a_thin_feature_by_its_area():
+    """The substrate's edge crosses pixel row 50 at 0.4 px below its centre, so 90 % of that row's
+    pixels sees the backlight. Cell centres of a fixed 8 x 8 grid would give 7/8 = 0.875 (what made a
+    2 um sliver at the contact line a glare point 20x too bright); samples jittered in their cells
+    give the area, and the same seed gives the same image."""
+    cam = Camera.square(64, fov_mm=1.6, z_bottom_mm=-0.3275)  # z = 0 at row 50.4
+    opt = RigOptics.paper(camera=cam)
+    drop = shapes.Sphere(0.1, (0.0, 0.0, 1.0))
+    a = render(drop, opt, spp=64, noise=False, counts=False, seed=3)
+    row = a.radiance[50, :, 2] / opt.backlight
+    assert row.mean() == pytest.approx(0.9, abs=0.008)
+    assert (a.radiance[49, :, 2] == opt.backlight).all() and not a.radiance[51, :, 2].any()
+    again = render(drop, opt, spp=64, noise=False, counts=False, seed=3)
+    np.testing.assert_array_equal(a.radiance, again.radiance)
+    centre = render(drop, opt, spp=1, noise=False, counts=False)  # spp 1: the pixel centre, as before
+    assert (centre.radiance[50, :, 2] == opt.backlight).all()

@@ -36,7 +36,9 @@ try:  # embreex is the fast path; trimesh falls back to its pure-Python intersec
 except ImportError:  # pragma: no cover
     from trimesh.ray.ray_triangle import RayMeshIntersector
 
-#: Stratified sub-pixel offsets (deterministic): a k x k grid for spp = k^2 (1, 4, 16, 64).
+#: Stratified sub-pixel cells: the centres of a k x k grid for spp = k^2 (1, 4, 16, 64). For spp > 1
+#: each pixel's sample is jittered within its cell (`render`), so that a feature thinner than a
+#: cell is hit in proportion to its area instead of all or nothing.
 _SPP = {k * k: [(((i + 0.5) / k - 0.5), ((j + 0.5) / k - 0.5)) for j in range(k) for i in range(k)]
         for k in (1, 2, 4, 8)}
 
@@ -334,7 +336,12 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
     optics : RigOptics
         Camera, lights, sensor and substrate.
     spp : {1, 4, 16, 64}
-        Samples per pixel (stratified, deterministic).
+        Samples per pixel. 1: the pixel centre (the training datasets and the simulated camera).
+        More: one sample in each cell of a k x k grid, jittered within its cell per pixel (seeded by
+        `seed`, so deterministic). Jitter matters at the contact line: a path there (LED -> drop ->
+        wetted base -> back surface -> camera) lights a sliver about 0.5 % of a pixel's area; on a
+        fixed grid the cells' centres either miss it or count it with a whole cell's weight (a
+        glare point 20x too bright at spp 64 that a path tracer does not show).
     noise : bool
         Add shot and read noise (seeded by `seed`).
     counts : bool
@@ -353,7 +360,12 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
     rows, cols = np.mgrid[0:H, 0:W]
     y0 = float(mesh.bounds[0, 1]) - 1.0
     blur_layers: list[tuple[np.ndarray, float]] = []
+    jitter = np.random.default_rng([seed, 0x5EED])
+    half = 0.5 / math.isqrt(spp)
     for (dx, dz) in _SPP[spp]:
+        if spp > 1:
+            dx = dx + jitter.uniform(-half, half, H * W)
+            dz = dz + jitter.uniform(-half, half, H * W)
         x, z = cam.world_of(cols.ravel() + dx, rows.ravel() + dz)
         origins = np.stack([x, np.full_like(x, y0), z], 1)
         dirs = np.tile([0.0, 1.0, 0.0], (len(x), 1))
