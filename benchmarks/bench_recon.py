@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from labkit.recon.infer import extract_dense, extract_narrow_band, load_model, mesh_from_field, network_field
-from labkit.recon.preprocess import glare_options
+from labkit.recon.preprocess import input_options
 
 HERE = Path(__file__).parent
 
@@ -37,7 +37,7 @@ def sample_input(dataset: Path | None, model) -> np.ndarray:
     if dataset:
         from labkit.recon.data import load_split
 
-        data, _, _ = load_split(dataset, "test", model.variant, limit=40, glare=glare_options(model.meta["preprocess"]))
+        data, _, _ = load_split(dataset, "test", model.variant, limit=40, glare=input_options(model.meta["preprocess"]))
         return data.inputs[len(data) // 2].astype(np.float32)
     # no dataset: render one frame of a spreading drop
     from labkit.recon.data import prepare_counts
@@ -48,7 +48,7 @@ def sample_input(dataset: Path | None, model) -> np.ndarray:
     job = {"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 0.0}
     seq = sequence_of(job)
     r = render(seq.shape_at(3e-3), optics_for(seq, cfg.camera()))
-    return prepare_counts(r.counts, model.variant, model.view, glare=glare_options(model.meta["preprocess"]))
+    return prepare_counts(r.counts, model.variant, model.view, glare=input_options(model.meta["preprocess"]))
 
 
 def full_size_timing(model, x: np.ndarray, R: int, repeats: int = 3) -> dict:

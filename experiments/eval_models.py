@@ -22,7 +22,7 @@ import numpy as np
 
 from labkit.recon.data import load_split
 from labkit.recon.infer import extract_narrow_band, load_model, network_field, occupancy_iou
-from labkit.recon.preprocess import glare_options
+from labkit.recon.preprocess import input_options
 from labkit.synth.dataset import DatasetConfig, grid_points, sequence_of, view_scale
 
 HERE = Path(__file__).parent
@@ -47,7 +47,7 @@ def _summary(groups: dict) -> dict:
 def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: int | None) -> dict:
     """3D-IoU over the test split (or `limit` samples spread evenly over it), grouped per case and,
     on the grooved substrates, per observation angle of the view."""
-    data, view, man = load_split(dataset, "test", variant, glare=glare_options(model.meta["preprocess"]))
+    data, view, man = load_split(dataset, "test", variant, glare=input_options(model.meta["preprocess"]))
     cfg = DatasetConfig(**man["config"])
     gpts = grid_points(cfg)
     per_case: dict[str, list[float]] = {}

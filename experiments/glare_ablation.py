@@ -1,9 +1,11 @@
-"""Does a C model use the glare points? Its 3D-IoU with and without the lateral lights' channels.
+"""Does a C model use the glare points? Its 3D-IoU with and without them.
 
 The C input is (red, green, blue, mask): red and green carry the two lateral LEDs' glare points,
-blue the backlight. Zeroing red and green leaves the shadowgraph a C model would see without the
-lateral LEDs. If the IoU does not move, the model reconstructs from the silhouette alone and its
-margin over an E model does not come from the glare points.
+blue the backlight with its p=1 glare point. Two ablations (`preprocess.blank_glare_points`):
+"without glare points" zeroes red and green, leaving the shadowgraph a C model would see without
+the lateral LEDs; "silhouette only" zeroes blue too, so no glare point of any kind is left, as in
+the paper's dataset for E. If the IoU does not move, the model reconstructs from what is left and
+its margin over an E model does not come from the glare points.
 
 IoU here is against the dataset's stored G^3 exact occupancy (voxel centres), per case and time
 window, on `--samples` images of a split spread evenly over it; E models can be listed for
@@ -26,7 +28,7 @@ import torch
 
 from labkit.recon.data import load_split
 from labkit.recon.infer import load_model
-from labkit.recon.preprocess import glare_options
+from labkit.recon.preprocess import blank_glare_points, input_options
 
 HERE = Path(__file__).parent
 
@@ -37,7 +39,7 @@ def group_of(meta: dict) -> str:
     return f"{meta['case']}{pinned} {phase}"
 
 
-def ious(model, data, view, pts, pick, blank_glare: bool, grid: int) -> list[tuple[float, float, float]]:
+def ious(model, data, view, pts, pick, blank: str | None, grid: int) -> list[tuple[float, float, float]]:
     """Per image: 3D-IoU; IoU of the silhouettes (occupancy projected along the camera axis y);
     and the share of wrong voxels that lie inside both silhouettes, i.e. errors in depth that the
     silhouette cannot show and that only depth cues such as glare points can fix."""
@@ -46,8 +48,8 @@ def ious(model, data, view, pts, pick, blank_glare: bool, grid: int) -> list[tup
     with torch.no_grad():
         for i in pick:
             x = torch.from_numpy(data.inputs[i:i + 1].astype(np.float32)).to(dev)
-            if blank_glare:
-                x[:, :2] = 0.0
+            if blank:
+                blank_glare_points(x, blank)
             feats, logit = model.net.features(x)[-1], model.net.turn_logit(x)
             # 8192 points a chunk: the MLP activations stay in cache (see labkit.recon.infer.network_field)
             occ = torch.cat([model.net.query_turned(feats, pts[s:s + 8192][None], logit)
@@ -102,10 +104,11 @@ def main():
         for f in files:
             m = load_model(f, variant)
             p = pts.to(m.device)
-            d = data_for(variant, glare_options(m.meta["preprocess"]))[0]
-            runs = {"as trained": ious(m, d, view, p, pick, False, cfg.grid)}
+            d = data_for(variant, input_options(m.meta["preprocess"]))[0]
+            runs = {"as trained": ious(m, d, view, p, pick, None, cfg.grid)}
             if variant == "C":
-                runs["without glare points"] = ious(m, d, view, p, pick, True, cfg.grid)
+                runs["without glare points"] = ious(m, d, view, p, pick, "lateral", cfg.grid)
+                runs["silhouette only"] = ious(m, d, view, p, pick, "all", cfg.grid)
             for label, trip in runs.items():
                 v = [t[0] for t in trip]
                 per = {}

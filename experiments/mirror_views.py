@@ -34,7 +34,7 @@ import torch
 
 from labkit.recon.data import View, prepare_counts
 from labkit.recon.infer import load_model
-from labkit.recon.preprocess import glare_options
+from labkit.recon.preprocess import blank_glare_points, input_options
 from labkit.synth.dataset import DatasetConfig, grid_points, load_manifest
 
 HERE = Path(__file__).parent
@@ -74,17 +74,17 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
 
 
-def score(model, variant: str, pairs: list[dict], view: View, pts: torch.Tensor, n: int, blank: bool) -> dict:
+def score(model, variant: str, pairs: list[dict], view: View, pts: torch.Tensor, n: int, blank: str | None) -> dict:
     """`symmetry`: 3D-IoU of each prediction with its own mirror image in depth (1: a drop
     symmetric front to back, the hedge between the two views)."""
     own, mirror, gt_pair, sym = [], [], [], []
     g = round(n ** (1 / 3))
-    glare = glare_options(model.meta["preprocess"])
+    glare = input_options(model.meta["preprocess"])
     for p in pairs:
         for a, b in ((0, 1), (1, 0)):
             x = prepare_counts(p["counts"][variant][a], variant, view, glare=glare)
             if blank:
-                x[:2] = 0.0
+                blank_glare_points(x, blank)
             pred = predict(model, x, pts)
             ga, gb = (np.unpackbits(p["grid"][k])[:n].astype(bool) for k in (a, b))
             own.append(iou(pred, ga))
@@ -110,7 +110,7 @@ def turn_probe(dataset: Path, epochs: int = 15, seed: int = 0) -> dict:
                 if m["case"] != "flat" and round(m["rotation_deg"]) % 90 and m["t_s"] > 0.5e-3]
         x = torch.from_numpy(d.inputs[keep].astype(np.float32))
         if blank:
-            x[:, :2] = 0.0
+            blank_glare_points(x, "lateral")
         y = torch.tensor([float(np.sin(np.radians(2 * d.meta[i]["rotation_deg"])) > 0) for i in keep])
         return x, y
 
@@ -166,10 +166,10 @@ def main():
     for variant, files in (("C", args.model_C), ("E", args.model_E)):
         for f in files:
             m = load_model(f, variant)
-            for blank in ((False, True) if variant == "C" else (False,)):
+            for blank in ((None, "lateral", "all") if variant == "C" else (None,)):
                 r = score(m, variant, pairs, view, pts.to(m.device), cfg.grid ** 3, blank)
                 r.update(model=Path(f).name, sha256=m.sha256[:12], variant=variant,
-                         input="without glare points" if blank else "as trained")
+                         input={None: "as trained", "lateral": "without glare points", "all": "silhouette only"}[blank])
                 rows.append(r)
                 print(f"{variant} {r['sha256'][:10]} {r['input']:21s} own {r['own']:.4f}  mirror {r['mirror']:.4f}  "
                       f"discrimination {r['discrimination']:+.4f}  prefers own {100 * r['prefers_own']:.0f} %  "

@@ -157,13 +157,21 @@ def main():
     for path in args.ablation or []:
         ab = json.loads(path.read_text())
         rows = {r["input"]: r["mean"] for r in ab["models"] if r["variant"] == "C" and r["sha256"] == ev["models"]["C"]["sha256"][:12]}
-        if len(rows) == 2:
+        if "without glare points" in rows:
             gap = rows["as trained"] - rows["without glare points"]
-            verdict = ("**This C model does not use its glare points**; its lead over E is not theirs." if gap < 0.002
-                       else f"Blanking them costs it {gap:.4f}: this C model uses its glare points.")
-            lines += [f"Glare-point ablation (`experiments/glare_ablation.py`, {ab['n']} {ab['split']} images of "
-                      f"{Path(ab['dataset']).name}, 64^3 truth): C {rows['as trained']:.4f} with its glare points, "
-                      f"{rows['without glare points']:.4f} with them blanked. {verdict}", ""]
+            verdict = (f"Blanking the lateral glare points costs it {gap:.4f}" if gap >= 0.002 else
+                       "The lateral glare points alone barely matter to it")
+            text = (f"Glare-point ablation (`experiments/glare_ablation.py`, {ab['n']} {ab['split']} images of "
+                    f"{Path(ab['dataset']).name}, 64^3 truth): C {rows['as trained']:.4f} with its glare points, "
+                    f"{rows['without glare points']:.4f} with the lateral LEDs' (red, green) blanked")
+            if "silhouette only" in rows:
+                all_gap = rows["as trained"] - rows["silhouette only"]
+                text += (f", {rows['silhouette only']:.4f} with every glare point blanked, the backlight's p=1 point "
+                         f"included (blue zeroed too: the silhouette alone, what the paper's E sees). {verdict}; "
+                         f"blanking them all costs {all_gap:.4f}.")
+            else:
+                text += f". {verdict}."
+            lines += [text, ""]
     for path in args.mirror or []:
         mv = json.loads(path.read_text())
         rows = [r for r in mv["models"] if r["sha256"] in (ev["models"]["C"]["sha256"][:12], ev["models"]["E"]["sha256"][:12])]

@@ -381,16 +381,16 @@ def test_glare_channels_are_grown_scaled_and_masked():
         network_input(lights, mask, "C", gain=1.0, glare_gain=0)
 
 
-def test_glare_options_travel_with_the_model(tiny_dataset, tmp_path):
-    from labkit.recon.preprocess import glare_options
+def test_input_options_travel_with_the_model(tiny_dataset, tmp_path):
+    from labkit.recon.preprocess import input_options
 
     cfg = TrainConfig(variant="C", epochs=1, milestones=[], batch=4, points_per_sample=128, eval_samples=2,
                       threads=1, glare_gain=2.0, glare_dilate_px=1, hg_depth=3, global_channels=4, turn_weight=1.0)
     m = infer.load_model(train(tiny_dataset, tmp_path / "g", cfg, log=lambda m: None))
-    assert glare_options(m.meta["preprocess"]) == {"glare_gain": 2.0, "glare_dilate_px": 1}
+    assert input_options(m.meta["preprocess"]) == {"glare_gain": 2.0, "glare_dilate_px": 1}
     assert (m.net.cfg.hg_depth, m.net.cfg.global_channels, m.net.cfg.turn_head) == (3, 4, True)  # and load back
     # what the model was trained on is what its options give
-    grown, _, _ = load_split(tiny_dataset, "val", "C", glare=glare_options(m.meta["preprocess"]), limit=3)
+    grown, _, _ = load_split(tiny_dataset, "val", "C", glare=input_options(m.meta["preprocess"]), limit=3)
     plain, _, _ = load_split(tiny_dataset, "val", "C", limit=3)
     assert (grown.inputs[:, :2] > 0).sum() > (plain.inputs[:, :2] > 0).sum()
     np.testing.assert_array_equal(grown.inputs[:, 2:], plain.inputs[:, 2:])

@@ -49,12 +49,15 @@ def _check_points(dataset: Path, points: int) -> None:
               help="Variant C: multiply the glare (red, green) channels by this.")
 @click.option("--glare-dilate", default=0, show_default=True,
               help="Variant C: grow each glare point by a disk of this radius, px.")
+@click.option("--e-input", type=click.Choice(["silhouette", "backlight"]), default="silhouette", show_default=True,
+              help="Variant E: what it sees. 'silhouette': the shadowgraph contour alone (the paper's DFS2023E); "
+                   "'backlight': also the backlight seen through the drop, which carries depth (labkit's E before).")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt.")
 @click.option("--max-minutes", type=float, help="Stop (resumably) after this long.")
 @click.option("--threads", type=int, help="CPU threads for torch.")
 def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, feature_stride, rotation_stride, turn_views,
-          hg_depth, global_channels, turn_weight, canonical_turn, glare_gain, glare_dilate, seed, resume, max_minutes,
+          hg_depth, global_channels, turn_weight, canonical_turn, glare_gain, glare_dilate, e_input, seed, resume, max_minutes,
           threads):
     """Train a PIFu model on a synthetic DATASET (the paper's schedule by default)."""
     from ..recon.train import TrainConfig
@@ -66,7 +69,7 @@ def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, fe
                       points_per_sample=points, feature_stride=int(feature_stride), hg_depth=hg_depth,
                       global_channels=global_channels, turn_weight=turn_weight, rotation_stride=rotation_stride, turn_views=turn_views,
                       canonical_turn=canonical_turn,
-                      glare_gain=glare_gain, glare_dilate_px=glare_dilate, seed=seed, max_minutes=max_minutes, threads=threads)
+                      glare_gain=glare_gain, glare_dilate_px=glare_dilate, e_input=e_input, seed=seed, max_minutes=max_minutes, threads=threads)
     run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(plain(m), highlight=False))
 
 

@@ -95,7 +95,7 @@ def load_split(folder: str | Path, split: str, variant: str, limit: int | None =
     """Read one split ('train', 'val' or 'test') of a dataset folder.
 
     `glare`: glare-channel options for C inputs (see `prepare_counts`); a model's own are
-    `preprocess.glare_options(model.meta["preprocess"])`.
+    `preprocess.input_options(model.meta["preprocess"])`.
     `rotation_stride` keeps every n-th view of each time step (n = 2: 20 deg steps of 36 views),
     from the first view, or with `turn_views` from view (time index mod n), so that consecutive
     time steps see the drop from different sides and the split as a whole covers every angle.

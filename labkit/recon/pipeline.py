@@ -52,7 +52,7 @@ from ..liquids import WATER, Liquid
 from .data import View
 from .infer import (BUNDLED, LoadedModel, carve_field, contours, extract_narrow_band, mesh_from_field, network_field,
                     occupancy_iou, silhouette_field)
-from .preprocess import glare_options, network_input, shadow_mask, unmix
+from .preprocess import input_options, network_input, shadow_mask, unmix
 
 
 @dataclass
@@ -482,7 +482,7 @@ def reconstruct_recording(header, model: LoadedModel, mm_per_px: float, resoluti
             elif (sat & mask).sum() > 0.05 * mask.sum():
                 fr.reason = f"{100 * (sat & mask).sum() / mask.sum():.0f} % of the drop is saturated"
             else:
-                x = network_input(lights, mask, model.variant, lv.gain, **glare_options(pre))
+                x = network_input(lights, mask, model.variant, lv.gain, **input_options(pre))
                 sil = silhouette_field(blue, bg, mask, view.substrate_row)
                 field_fn = network_field(model, x)
                 if carve:

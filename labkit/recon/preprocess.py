@@ -5,7 +5,12 @@ same kind of input in training and in use.
 
 Network input channels (float32, (C, S, S)):
 - variant "C" (glare points): unmixed red, green, blue, each multiplied by the mask, then the mask;
-- variant "E" (shadowgraph only): masked blue, then the mask.
+- variant "E" (shadowgraph only), as the model's `e_input` says:
+  "silhouette" (the paper's DFS2023E, trained on images "only featuring the shadowgraph contour"):
+  the mask alone, so no glare point of any kind, the backlight's p=1 point included, reaches it;
+  "backlight" (labkit's E until session 9, and files that do not say): masked blue, then the mask.
+  The backlight seen through the drop is refracted by its far side, so a "backlight" E still reads
+  depth from it (87 % turn accuracy on the test views); a "silhouette" E cannot.
 
 A C model may ask for its glare channels (red, green) to be made salient: each glare point, about
 a dozen pixels at a third of full scale in our 128 px views, is grown by a grey dilation of
@@ -21,6 +26,14 @@ from scipy import ndimage
 from ..errors import CalibrationError
 
 VARIANT_CHANNELS = {"C": 4, "E": 2}
+E_INPUTS = ("silhouette", "backlight")
+
+
+def channel_names(variant: str, e_input: str = "backlight") -> list[str]:
+    """What each channel of `network_input`'s output holds."""
+    if variant == "C":
+        return ["red", "green", "blue", "mask"]
+    return ["mask"] if e_input == "silhouette" else ["blue", "mask"]
 
 
 def unmix(image: np.ndarray, crosstalk: np.ndarray, dark: float | np.ndarray = 0.0,
@@ -72,13 +85,14 @@ def shadow_mask(blue: np.ndarray, background: float, substrate_row: float | None
     return filled
 
 
-GLARE_KEYS = ("glare_gain", "glare_dilate_px")
+INPUT_KEYS = ("glare_gain", "glare_dilate_px", "e_input")
 
 
-def glare_options(preprocess: dict | None) -> dict:
-    """The glare-channel options stored in a model's preprocessing meta (none: plain channels)."""
+def input_options(preprocess: dict | None) -> dict:
+    """The input options stored in a model's preprocessing meta, as keywords of `network_input`
+    (none: plain glare channels, and a "backlight" E for files that predate `e_input`)."""
     pre = preprocess or {}
-    return {k: pre[k] for k in GLARE_KEYS if k in pre}
+    return {k: pre[k] for k in INPUT_KEYS if k in pre}
 
 
 def _disk(radius: int) -> np.ndarray:
@@ -87,15 +101,18 @@ def _disk(radius: int) -> np.ndarray:
 
 
 def network_input(lights: np.ndarray, mask: np.ndarray, variant: str, gain: float,
-                  glare_gain: float = 1.0, glare_dilate_px: int = 0) -> np.ndarray:
+                  glare_gain: float = 1.0, glare_dilate_px: int = 0, e_input: str = "backlight") -> np.ndarray:
     """Stack the network input (C, H, W) float32 from unmixed light signals (H, W, 3) and the mask (H, W).
 
     `gain` scales light signals to about [0, 1] (fixed per rig, never per frame). For variant C,
     the red and green (glare) channels are then dilated by a disk of radius `glare_dilate_px`
-    pixels, multiplied by `glare_gain`, clipped to 1.5 and masked again.
+    pixels, multiplied by `glare_gain`, clipped to 1.5 and masked again. For variant E, `e_input`
+    picks the channels (module docstring): "silhouette" gives (1, H, W), "backlight" (2, H, W).
     """
     if variant not in VARIANT_CHANNELS:
         raise CalibrationError(f"variant {variant!r} is not 'C' or 'E'")
+    if e_input not in E_INPUTS:
+        raise CalibrationError(f"e_input {e_input!r} is not one of {', '.join(E_INPUTS)}")
     if glare_gain <= 0 or int(glare_dilate_px) != glare_dilate_px or glare_dilate_px < 0:
         raise CalibrationError(f"glare_gain must be > 0 and glare_dilate_px a whole number >= 0, "
                                f"got {glare_gain} and {glare_dilate_px}")
@@ -108,6 +125,25 @@ def network_input(lights: np.ndarray, mask: np.ndarray, variant: str, gain: floa
         if glare_dilate_px or glare_gain != 1.0:
             glare = [np.clip(g * glare_gain, 0.0, 1.5) * m for g in glare]
         chans = [glare[0], glare[1], norm[..., 2], m]
+    elif e_input == "silhouette":
+        chans = [m]
     else:
         chans = [norm[..., 2], m]
     return np.stack(chans, 0).astype(np.float32)
+
+
+#: what `blank_glare_points` removes from a C input, by name
+BLANKS = {"lateral": 2, "all": 3}
+
+
+def blank_glare_points(x, which: str = "lateral"):
+    """Remove glare points from C network inputs (..., 4, H, W), in place; returns `x`.
+
+    "lateral": zero red and green, the two lateral LEDs' p=0 glare points (the backlight stays).
+    "all": zero blue too, so the backlight's p=1 glare point and every refraction pattern behind
+    the drop go; what is left is the silhouette, the paper's E input. Works on numpy and torch.
+    """
+    if which not in BLANKS:
+        raise ValueError(f"blank {which!r} is not one of {', '.join(BLANKS)}")
+    x[..., :BLANKS[which], :, :] = 0
+    return x

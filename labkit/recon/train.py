@@ -24,6 +24,7 @@ from ..fileutil import atomic_path, file_sha256  # file_sha256: also imported fr
 from ..synth.optics import Sensor
 from .data import SplitData, View, load_split
 from .model import PIFu, PIFuConfig, count_parameters
+from .preprocess import E_INPUTS, blank_glare_points
 
 
 @dataclass
@@ -46,6 +47,8 @@ class TrainConfig:
     turn_views: bool = False  # start that stride at view (time index mod n): every angle seen
     glare_gain: float = 1.0  # C only: scale of the glare channels (preprocess.network_input)
     glare_dilate_px: int = 0  # C only: grow each glare point by a disk of this radius, px
+    # E only: "silhouette" (the paper's E: the contour alone) or "backlight" (masked blue + mask)
+    e_input: str = "silhouette"
     seed: int = 0
     eval_samples: int = 48
     eval_grid_stride: int = 2  # IoU on every 2nd cell of the stored 64^3 grid (32^3)
@@ -125,7 +128,7 @@ def evaluate_iou(model: PIFu, data: SplitData, view: View, grid_idx: np.ndarray,
         idx = pick[k:k + batch]
         img = torch.from_numpy(data.inputs[idx].astype(np.float32)).to(device)
         if blank_glare:
-            img[:, :2] = 0.0
+            blank_glare_points(img, "lateral")
         feats = model.features(img)[-1]
         logit = model.turn_logit(img)  # canonical-turn models mirror the views they judge turned
         occ = []
@@ -146,8 +149,13 @@ def _atomic_torch_save(obj, path: Path) -> None:
 
 
 def _glare(cfg: TrainConfig) -> dict:
-    """The glare options a C run trains with (none for E, and none left at their defaults)."""
-    if cfg.variant != "C" or (cfg.glare_gain == 1.0 and cfg.glare_dilate_px == 0):
+    """The input options a run trains with (preprocess.network_input): for C its glare options
+    (none left at their defaults), for E which input it sees (always written down)."""
+    if cfg.variant == "E":
+        if cfg.e_input not in E_INPUTS:
+            raise ModelError(f"e_input {cfg.e_input!r} is not one of {', '.join(E_INPUTS)}")
+        return {"e_input": cfg.e_input}
+    if cfg.glare_gain == 1.0 and cfg.glare_dilate_px == 0:
         return {}
     return {"glare_gain": float(cfg.glare_gain), "glare_dilate_px": int(cfg.glare_dilate_px)}
 
@@ -218,7 +226,7 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
     torch.manual_seed(cfg.seed)
     log(f"loading {dataset} (variant {cfg.variant}) ...")
     t_load = time.time()
-    if cfg.variant != "C" and _glare(replace(cfg, variant="C")):
+    if cfg.variant != "C" and _glare(replace(cfg, variant="C", e_input="silhouette")):
         raise ModelError("glare options (--glare-gain, --glare-dilate) are for variant C only")
     glare = _glare(cfg)
     if cfg.turn_weight > 0 and not cfg.global_channels:
@@ -227,7 +235,7 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
                                             turn_views=cfg.turn_views, glare=glare)
     val_data, _, _ = load_split(dataset, "val", cfg.variant, glare=glare)
     log(f"  {len(train_data)} train / {len(val_data)} val samples in {time.time() - t_load:.0f} s")
-    net_cfg = PIFuConfig.small(cfg.variant, feature_stride=cfg.feature_stride, hg_depth=cfg.hg_depth,
+    net_cfg = PIFuConfig.small(cfg.variant, in_channels=train_data.inputs.shape[1], feature_stride=cfg.feature_stride, hg_depth=cfg.hg_depth,
                                global_channels=cfg.global_channels, turn_head=cfg.turn_weight > 0,
                                canonical_turn=cfg.canonical_turn) if cfg.size == "small" else PIFuConfig(
         in_channels=train_data.inputs.shape[1], variant=cfg.variant, canonical_turn=cfg.canonical_turn)

@@ -27,15 +27,13 @@ import torch
 from ..errors import ModelError
 from .data import load_split
 from .model import PIFu, PIFuConfig, TurnClassifier
-from .preprocess import glare_options
+from .preprocess import channel_names, input_options
 
-#: channel selections by name, per variant (indices into the network input, see preprocess)
-CHANNEL_SETS = {"C": {"all": [0, 1, 2, 3], "glare": [0, 1, 3]}, "E": {"all": [0, 1]}}
+#: channel selections by name besides "all", per variant (indices into the network input, see preprocess)
+CHANNEL_SETS = {"C": {"glare": [0, 1, 3]}, "E": {}}
 #: input channels that trade places when the image is mirrored left-right: the red and green LEDs
 #: light the drop from mirror-image directions (RigOptics.paper: azimuth +-, same angles)
 FLIP_SWAP = {"C": {0: 1, 1: 0}, "E": {}}
-#: what each input channel holds (labkit.recon.preprocess.network_input)
-CHANNEL_NAMES = {"C": ["red", "green", "blue", "mask"], "E": ["blue", "mask"]}
 
 
 @dataclass
@@ -52,11 +50,12 @@ class TurnTrainConfig:
     flip: bool = True
 
 
-def channel_indices(spec: str | None, variant: str) -> list[int]:
-    """'glare', 'all' or '0,1,3' -> input channel indices, checked against the variant (None: every
-    channel, as the bundled models were refitted)."""
-    n = len(CHANNEL_NAMES[variant])
-    named = CHANNEL_SETS.get(variant, {})
+def channel_indices(spec: str | None, variant: str, e_input: str = "backlight") -> list[int]:
+    """'glare', 'all' or '0,1,3' -> input channel indices, checked against the variant and, for E,
+    its input (None: every channel, as the bundled models were refitted)."""
+    names = channel_names(variant, e_input)
+    n = len(names)
+    named = {"all": list(range(n)), **CHANNEL_SETS.get(variant, {})}
     if spec is None:
         spec = "all"
     if spec in named:
@@ -68,7 +67,7 @@ def channel_indices(spec: str | None, variant: str) -> list[int]:
                          "channel numbers") from None
     if not idx or any(not 0 <= c < n for c in idx) or len(set(idx)) != len(idx):
         raise ModelError(f"--channels {spec!r}: variant {variant} has input channels 0..{n - 1} "
-                         f"({', '.join(CHANNEL_NAMES[variant])})")
+                         f"({', '.join(names)})")
     return idx
 
 
@@ -130,10 +129,12 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
         raise ModelError(f"{model_file}: not a canonical-turn model (trained without --canonical-turn): "
                          "it has no turn classifier to refit")
     variant = obj["variant"]
-    channels = channel_indices(cfg.channels, variant)
+    e_input = obj["preprocess"].get("e_input", "backlight")
+    names = channel_names(variant, e_input)
+    channels = channel_indices(cfg.channels, variant, e_input)
     min_axis = cfg.min_axis if cfg.min_axis is not None else float(obj["train_config"].get("turn_min_axis", 0.02))
     g = int(obj["dataset_config"]["grid"])
-    glare = glare_options(obj["preprocess"])
+    glare = input_options(obj["preprocess"])
     device = pick_device()
     t0 = time.time()
     log(f"loading {dataset} (train and val, variant {variant}) ...")
@@ -151,7 +152,7 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
     y_tr = y_tr[m_tr]
     log(f"  {int(m_tr.sum())} of {len(m_tr)} training views and {int(m_va.sum())} of {len(m_va)} validation "
         f"views labelled (|e sin 2 theta| > {min_axis:g}); channels {channels} "
-        f"({', '.join(CHANNEL_NAMES[variant][c] for c in channels)})")
+        f"({', '.join(names[c] for c in channels)})")
     if len(y_tr) < 8 or m_va.sum() < 2:
         raise ModelError(f"{dataset}: too few views with an elongated footprint to learn the turn from")
     flip_order = mirror_order(channels, variant) if cfg.flip else None
@@ -219,9 +220,9 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
             f"({time.time() - t_ep:.0f} s)")
     best = state["best"]
     clf.load_state_dict(best["state_dict"])
-    glare_ch = [c for c in channels if CHANNEL_NAMES[variant][c] in ("red", "green")]
+    glare_ch = [c for c in channels if names[c] in ("red", "green")]
     va_blank = (_logits(clf, val.inputs[m_va], channels, device, blank=glare_ch) > 0) if glare_ch else None
-    record = {"channels": channels, "flip": flip, "channel_names": [CHANNEL_NAMES[variant][c] for c in channels],
+    record = {"channels": channels, "flip": flip, "channel_names": [names[c] for c in channels],
               "epochs": cfg.epochs, "best_epoch": best["epoch"], "val_accuracy": best["val_accuracy"],
               "val_accuracy_glare_blanked": None if va_blank is None else float((va_blank == (y_va[m_va] > 0.5)).mean()),
               "labelled_train_views": int(m_tr.sum()), "labelled_val_views": int(m_va.sum()), "min_axis": min_axis,
