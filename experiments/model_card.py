@@ -81,8 +81,10 @@ def main():
                   f"- training: {tc['epochs']} epochs, RMSprop lr {tc['lr']} x0.1 after epochs {tc['milestones']}, batch "
                   f"{tc['batch']}, {tc['points_per_sample']} points per image, every {tc['rotation_stride']}. view "
                   f"(rotation stride), seed {tc['seed']}",
+                  *([f"- input: {'the silhouette alone (the mask; no glare point of any kind, as the paper' + chr(39) + 's E)' if pre['e_input'] == 'silhouette' else 'the masked backlight and the mask'} "
+                     f"(`--e-input {pre['e_input']}`)"] if "e_input" in pre else []),
                   f"- training time: {card['training_time_s'] / 60:.1f} min on {card['device']} "
-                  "(2 shared cores, 1 torch thread, the other variant training alongside)",
+                  "(2 shared cores, 1 torch thread, other jobs alongside)",
                   f"- last epoch: loss {h['loss']:.4f}, 3D-IoU train {h['iou_train']:.4f}, val {h['iou_val']:.4f} "
                   "(32^3 grid, 48 samples)",
                   *([f"- glare channels: each glare point grown by a disk of {pre['glare_dilate_px']} px and scaled "
@@ -95,6 +97,7 @@ def main():
                   + f" --feature-stride {tc.get('feature_stride', 4)}"
                   + (f" --hg-depth {tc['hg_depth']}" if tc.get("hg_depth", 2) != 2 else "")
                   + (f" --glare-gain {tc['glare_gain']:g} --glare-dilate {tc['glare_dilate_px']}" if "glare_gain" in pre else "")
+                  + (f" --e-input {pre['e_input']}" if "e_input" in pre else "")
                   + (" --turn-views" if tc.get("turn_views") else "")
                   + (" --canonical-turn" if tc.get("canonical_turn") else "") + f" --max-minutes {tc.get('max_minutes') or 85:g}`",
                   *_turn_refit(v, card["sha256"], dname), ""]
