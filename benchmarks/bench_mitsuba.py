@@ -1,7 +1,7 @@
 """Benchmark: labkit's renderer against Mitsuba 3 (a physically based path tracer) on the same scenes.
 
 Each scene (a drop shape, the rig's lights, the substrate) is rendered by labkit (noise-free
-radiance, 4 spp) and by Mitsuba 3's `scalar_rgb` path tracer (needs no LLVM; `pip install
+radiance, `--labkit-spp` samples per pixel, jittered in their cells) and by Mitsuba 3's `scalar_rgb` path tracer (needs no LLVM; `pip install
 labkit[mitsuba]`), with one colour per light (red LED, green LED, blue backlight) so that each
 channel holds one light's radiance. The Mitsuba scene is built independently of labkit's tracer:
 
@@ -24,7 +24,7 @@ threshold on both sides is printed too). Printed per scene and colour: the large
 labkit / Mitsuba inside the silhouette near the base (z < 0.25 mm) and over the whole silhouette.
 Side-by-side PNGs go to benchmarks/results/mitsuba/, the table to benchmarks/results/mitsuba.json.
 
-    python benchmarks/bench_mitsuba.py [--size 160] [--spp 512] [--labkit-spp 16] [--scenes spheroid,...]
+    python benchmarks/bench_mitsuba.py [--size 160] [--spp 1024] [--labkit-spp 256] [--scenes spheroid,...]
         [--reflectance 0.0,0.3] [--baseline 8150e3a]
 """
 
@@ -271,9 +271,10 @@ def compare(name: str, shape, desc: str, size: int, spp: int, reflectance: float
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=int, default=160)
-    ap.add_argument("--spp", type=int, default=512, help="Mitsuba's samples per pixel")
+    ap.add_argument("--spp", type=int, default=1024, help="Mitsuba's samples per pixel")
     ap.add_argument("--scenes", default=",".join(scenes()))
-    ap.add_argument("--labkit-spp", type=int, default=16, help="labkit's samples per pixel (1, 4, 16, 64)")
+    ap.add_argument("--labkit-spp", type=int, default=256,
+                    help="labkit's samples per pixel (1, 4, 16, 64, 256); a 4 spp row is added for comparison")
     ap.add_argument("--baseline", default=None,
                     help="also compare labkit's renderer at this git revision (e.g. 8150e3a, before the fixes)")
     ap.add_argument("--reflectance", default="0.0,0.3", help="substrate reflectances to run, comma-separated")

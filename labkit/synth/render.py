@@ -36,11 +36,11 @@ try:  # embreex is the fast path; trimesh falls back to its pure-Python intersec
 except ImportError:  # pragma: no cover
     from trimesh.ray.ray_triangle import RayMeshIntersector
 
-#: Stratified sub-pixel cells: the centres of a k x k grid for spp = k^2 (1, 4, 16, 64). For spp > 1
+#: Stratified sub-pixel cells: the centres of a k x k grid for spp = k^2 (1, 4, 16, 64, 256). For spp > 1
 #: each pixel's sample is jittered within its cell (`render`), so that a feature thinner than a
 #: cell is hit in proportion to its area instead of all or nothing.
 _SPP = {k * k: [(((i + 0.5) / k - 0.5), ((j + 0.5) / k - 0.5)) for j in range(k) for i in range(k)]
-        for k in (1, 2, 4, 8)}
+        for k in (1, 2, 4, 8, 16)}
 
 
 @dataclass
@@ -335,7 +335,7 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
         The drop in world mm (see labkit.synth.shapes).
     optics : RigOptics
         Camera, lights, sensor and substrate.
-    spp : {1, 4, 16, 64}
+    spp : {1, 4, 16, 64, 256}
         Samples per pixel. 1: the pixel centre (the training datasets and the simulated camera).
         More: one sample in each cell of a k x k grid, jittered within its cell per pixel (seeded by
         `seed`, so deterministic). Jitter matters at the contact line: a path there (LED -> drop ->
