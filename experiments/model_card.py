@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 import torch
@@ -37,7 +38,18 @@ def _turn_refit(variant: str, run_sha: str, dname: str) -> list[str]:
                if tt.get("val_accuracy_glare_blanked") is not None
                and {"red", "green"} & set(tt["channel_names"]) else ""),
             f"- bundled file sha256: `{file_sha256(bundled)}`",
-            f"- command: `{tt.get('command') or 'labkit train-turn ...'}`"]
+            f"- command: `{_relative_runs(tt.get('command'), variant) or 'labkit train-turn ...'}`"]
+
+
+def _relative_runs(command: str | None, variant: str) -> str | None:
+    """The recorded command with this machine's absolute run folder written as ``runs/`` (as the card's
+    training commands are), so a reader can type it in a checkout. A refit started from the bundled file
+    names the training run's model instead: the caller has checked that its occupancy network is that
+    run's (``base_model_sha256``), and the bundled file is the refit's output now."""
+    if not command:
+        return command
+    command = re.sub(r"(?<!\S)/\S*?/runs/", "runs/", command)
+    return command.replace(f"labkit/recon/models/pifu_small_{variant}.pt ", f"runs/train_{variant}/model.pt ", 1)
 
 
 def main():
