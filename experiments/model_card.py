@@ -103,7 +103,7 @@ def main():
                      f"x{pre['glare_gain']:g} (`preprocess.network_input`; stored in the model, applied to real frames "
                      "alike)"] if "glare_gain" in pre else []),
                   f"- sha256: `{card['sha256']}`",
-                  f"- command: `labkit train runs/{dname} --variant {v} --out runs/train_{v} --threads 1 "
+                  f"- command: `labkit train runs/{dname} --variant {v} --out runs/{run.name} --threads 1 "
                   f"--epochs {tc['epochs']} --milestones {','.join(str(m) for m in tc['milestones'])} "
                   f"--points {tc['points_per_sample']} --rotation-stride {tc['rotation_stride']}"
                   + f" --feature-stride {tc.get('feature_stride', 4)}"
