@@ -23,6 +23,7 @@ from pathlib import Path
 import serial
 
 from ..errors import DeviceError
+from .errors import IncompleteReply, LinkLost, ReplyTimeout
 
 
 @dataclass
@@ -72,7 +73,7 @@ class SerialLink:
             port.rts = False
             port.open()
         except (serial.SerialException, ValueError, OSError) as exc:
-            raise DeviceError(f"{self.name}: cannot open {self.url} ({exc})") from None
+            raise LinkLost(f"{self.name}: cannot open {self.url} ({exc})") from None
         self._port = port
         self._rx.clear()
         if self.log_path and self._logf is None:
@@ -100,7 +101,7 @@ class SerialLink:
             except DeviceError as exc:
                 last = exc
                 time.sleep(wait_s)
-        raise DeviceError(f"{self.name}: reconnect to {self.url} failed after {attempts} attempts ({last})")
+        raise LinkLost(f"{self.name}: reconnect to {self.url} failed after {attempts} attempts ({last})")
 
     @property
     def is_open(self) -> bool:
@@ -138,13 +139,13 @@ class SerialLink:
             n = port.in_waiting
             chunk = port.read(n if n else 1)
         except (serial.SerialException, OSError) as exc:
-            raise DeviceError(f"{self.name}: connection lost on {self.url} ({exc})") from None
+            raise LinkLost(f"{self.name}: connection lost on {self.url} ({exc})") from None
         self._rx += chunk
         return bool(chunk)
 
     def _need_port(self) -> serial.SerialBase:
         if self._port is None:
-            raise DeviceError(f"{self.name}: port {self.url} is not open")
+            raise LinkLost(f"{self.name}: port {self.url} is not open")
         return self._port
 
     def write(self, data: bytes) -> None:
@@ -155,7 +156,7 @@ class SerialLink:
                 port.write(data)
                 port.flush()
             except (serial.SerialException, serial.SerialTimeoutException, OSError) as exc:
-                raise DeviceError(f"{self.name}: write to {self.url} failed ({exc})") from None
+                raise LinkLost(f"{self.name}: write to {self.url} failed ({exc})") from None
             self._record("TX", data)
 
     def read_until(self, terminator: bytes, timeout_s: float | None = None) -> bytes:
@@ -180,11 +181,9 @@ class SerialLink:
                         buf = bytes(self._rx)
                         self._rx.clear()
                         self._record("RX", buf)
-                        err = DeviceError(f"{self.name}: incomplete reply {buf!r} (no {terminator!r} "
-                                          f"within {limit} s)")
-                        err.partial = buf  # the bytes that did arrive
-                        raise err
-                    raise DeviceError(f"{self.name}: no reply within {limit} s")
+                        raise IncompleteReply(f"{self.name}: incomplete reply {buf!r} (no {terminator!r} "
+                                              f"within {limit} s)", partial=buf)
+                    raise ReplyTimeout(f"{self.name}: no reply within {limit} s")
 
     def read_exact(self, n: int, timeout_s: float | None = None) -> bytes:
         """Read exactly `n` bytes (length-framed protocols); fewer within the timeout is an error."""
@@ -199,7 +198,10 @@ class SerialLink:
                     self._rx.clear()
                     if buf:
                         self._record("RX", buf)
-                    raise DeviceError(f"{self.name}: {len(buf)} of {n} bytes within {limit} s ({buf!r})")
+                    if buf:
+                        raise IncompleteReply(f"{self.name}: {len(buf)} of {n} bytes within {limit} s ({buf!r})",
+                                              partial=buf)
+                    raise ReplyTimeout(f"{self.name}: no reply within {limit} s (0 of {n} bytes)")
             out = bytes(self._rx[:n])
             del self._rx[:n]
             self._record("RX", out)
@@ -216,7 +218,7 @@ class SerialLink:
                 if n:
                     self._rx += port.read(n)
             except (serial.SerialException, OSError) as exc:
-                raise DeviceError(f"{self.name}: connection lost on {self.url} ({exc})") from None
+                raise LinkLost(f"{self.name}: connection lost on {self.url} ({exc})") from None
             data = bytes(self._rx)
             self._rx.clear()
             if data:
