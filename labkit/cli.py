@@ -1,11 +1,15 @@
 """labkit's command line: the root click group and the console entry point `main`.
 
 The commands live in `labkit.commands.<area>`, one line each below registers them. A LabkitError
-is printed as one clear line (no traceback) and the command exits with status 1.
+is printed as one clear line (no traceback) and the command exits with status 1. Ctrl-C prints
+"aborted" and exits with status 130; once it is being handled, further Ctrl-Cs are ignored (a
+second one must not turn the shutdown into a traceback). An OSError that escaped a command (a file
+system refusal no check foresaw) is printed as one line naming the file, not as a traceback.
 """
 
 from __future__ import annotations
 
+import signal
 import sys
 
 import click
@@ -41,19 +45,38 @@ cli.add_command(rig.run_cmd)
 cli.add_command(calib_admin.calibrations)
 
 
+def _aborted():
+    """Ctrl-C: ignore any further SIGINT first (also during interpreter shutdown), then say so."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.stderr.write("aborted\n")
+    sys.stderr.flush()
+    sys.exit(130)
+
+
+def _os_error(exc: OSError) -> str:
+    where = exc.filename if exc.filename is not None else ""
+    shown = str(where) if len(str(where)) <= 80 else f"{str(where)[:40]}...{str(where)[-20:]}"
+    return f"{shown}: {exc.strerror or exc}" if shown else str(exc.strerror or exc)
+
+
 def main(argv=None):
     """Console entry point: run the CLI, turning LabkitErrors into one-line messages."""
     try:
-        cli.main(args=argv, standalone_mode=False)
-    except click.exceptions.Abort:
-        err_console.print("aborted")
-        sys.exit(130)
-    except click.ClickException as exc:
-        exc.show()
-        sys.exit(exc.exit_code)
-    except LabkitError as exc:
-        err_console.print(f"[red]error:[/] {plain(exc)}", highlight=False, soft_wrap=True)
-        sys.exit(1)
+        try:
+            cli.main(args=argv, standalone_mode=False)
+        except (click.exceptions.Abort, KeyboardInterrupt):
+            _aborted()
+        except click.ClickException as exc:
+            exc.show()
+            sys.exit(exc.exit_code)
+        except LabkitError as exc:
+            err_console.print(f"[red]error:[/] {plain(exc)}", highlight=False, soft_wrap=True)
+            sys.exit(1)
+        except OSError as exc:
+            err_console.print(f"[red]error:[/] {plain(_os_error(exc))}", highlight=False, soft_wrap=True)
+            sys.exit(1)
+    except KeyboardInterrupt:  # a second Ctrl-C while the first (or an error) was being reported
+        _aborted()
 
 
 if __name__ == "__main__":

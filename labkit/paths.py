@@ -5,6 +5,9 @@
 - `read_regular_file(path, limit_bytes)` reads a file only if it is a regular file (no FIFO, device
   or folder, which would hang or fail) and not larger than the limit.
 - `printable(text)` escapes control characters (ESC, NUL, ...) so header text cannot drive a terminal.
+- `check_path_length(path, what)` refuses a path the operating system cannot take (a component over
+  NAME_MAX bytes, the whole over PATH_MAX) with one clear error, before any work is done on it;
+  `reserve` leaves room for the hidden temporary name an atomic write adds beside the target.
 """
 
 from __future__ import annotations
@@ -19,6 +22,9 @@ from .errors import LabkitError
 
 #: Characters kept in a file-name component; everything else becomes "_".
 _UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
+#: Bytes one file-name component and one whole path may have (Linux's NAME_MAX and PATH_MAX).
+NAME_MAX = 255
+PATH_MAX = 4096
 #: C0 and C1 control characters and DEL (tab and newline are handled by the callers that allow them).
 _CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
 
@@ -34,13 +40,44 @@ def safe_name(text: str, default: str = "unnamed", max_len: int = 100) -> str:
     'PDMS_orientation_campaign'
     >>> safe_name("../../..")
     'unnamed'
+    >>> safe_name("../../../tmp/x")
+    'tmp_x'
     """
     ascii_text = unicodedata.normalize("NFKD", str(text)).encode("ascii", "ignore").decode("ascii")
-    name = _UNSAFE.sub("_", ascii_text).lstrip(".")
-    name = name[:max_len].strip("_") or ""
+    # leading dots and underscores both go: "../x" becomes "_.._x" -> "x", never ".._x" (hidden)
+    name = _UNSAFE.sub("_", ascii_text).lstrip("._")
+    name = name[:max_len].lstrip("._").rstrip("_")
     if not name or set(name) <= {".", "_"}:
         return default
     return name
+
+
+def check_path_length(path: str | Path, what: str = "path", error: type[LabkitError] = LabkitError,
+                      reserve: int = 0) -> Path:
+    """`path` if the operating system can take it, else `error` naming it (shortened) and the limit.
+
+    Each component may have at most NAME_MAX bytes (the last one `reserve` fewer: room for a
+    temporary name written beside it), the whole path at most PATH_MAX bytes (as absolute path).
+    """
+    path = Path(path)
+    shown = str(path) if len(str(path)) <= 80 else f"{str(path)[:40]}...{str(path)[-20:]}"
+    try:
+        full = os.fsencode(os.path.abspath(path))
+    except (ValueError, UnicodeError) as exc:
+        raise error(f"{shown}: not a usable {what} ({exc})") from None
+    if b"\x00" in full:
+        raise error(f"{shown}: a {what} cannot hold a NUL character")
+    if len(full) >= PATH_MAX:
+        raise error(f"{shown}: {what} is {len(full)} bytes long; paths may have at most {PATH_MAX - 1}")
+    parts = path.parts
+    for k, part in enumerate(parts):
+        limit = NAME_MAX - (reserve if k == len(parts) - 1 else 0)
+        size = len(os.fsencode(part))
+        if size > limit:
+            extra = f" (less {reserve} for the temporary name written beside it)" if k == len(parts) - 1 and reserve else ""
+            raise error(f"{shown}: {what} has a name of {size} bytes ({part[:24]}...); file names may have at "
+                        f"most {NAME_MAX} bytes{extra}")
+    return path
 
 
 def printable(text: str) -> str:

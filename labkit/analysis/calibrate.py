@@ -8,6 +8,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..errors import LabkitError
@@ -23,8 +25,8 @@ def calibrate_scale(session: Session, mm_per_px: float | None = None, cannula_od
     if (mm_per_px is None) == (cannula_od_mm is None):
         raise LabkitError("give exactly one of --mm-per-px or --cannula-od-mm")
     if mm_per_px is not None:
-        if mm_per_px <= 0:
-            raise LabkitError(f"--mm-per-px must be positive, got {mm_per_px}")
+        if not (isinstance(mm_per_px, (int, float)) and math.isfinite(mm_per_px) and mm_per_px > 0):
+            raise LabkitError(f"--mm-per-px must be a positive finite number (mm per pixel), got {mm_per_px}")
         attrs = {"mm_per_px": mm_per_px, "source": source}
     else:
         from ..calib.scale import scale_from_cannula

@@ -73,9 +73,9 @@ def scale_with_source(session: Session, override: float | None = None,
     """(mm per pixel, where it came from): the override, else the recording's own (an image
     folder's sidecar), else /calibration/scale, else the rig file's camera.mm_per_px stored in the
     session. CalibrationError naming the fixes otherwise."""
-    if override:
-        if override <= 0:
-            raise CalibrationError(f"--mm-per-px must be positive, got {override}")
+    if override is not None:
+        if not (np.isfinite(override) and override > 0):
+            raise CalibrationError(f"--mm-per-px must be a positive finite number, got {override}")
         return float(override), "given (--mm-per-px)"
     if rec_id is not None:
         own = getattr(open_export(session, rec_id), "mm_per_px", None)
@@ -83,7 +83,11 @@ def scale_with_source(session: Session, override: float | None = None,
             return float(own), "the image folder's labkit_images.json"
     try:
         _, attrs = session.read_group("calibration/scale")
-        return float(attrs["mm_per_px"]), f"calibration/scale ({attrs.get('source', 'unknown')})"
+        stored = float(attrs["mm_per_px"])
+        if not (np.isfinite(stored) and stored > 0):
+            raise CalibrationError(f"{session.path}: calibration/scale holds mm_per_px = {stored}; store a positive "
+                                   f"finite scale with 'labkit calibrate scale {session.path} --mm-per-px X'")
+        return stored, f"calibration/scale ({attrs.get('source', 'unknown')})"
     except SessionError:
         pass
     rig = _rig(session)

@@ -1,4 +1,5 @@
-"""click parameter types for labkit's option syntaxes: `A:B` ranges, `K/N` parts, grid resolutions.
+"""click parameter types for labkit's option syntaxes: `A:B` ranges, `K/N` parts, grid resolutions,
+finite number ranges and Dask scheduler addresses.
 
 A value that does not fit is a usage error naming the option and what was expected (exit 2).
 """
@@ -62,6 +63,41 @@ class Resolution(click.ParamType):
             self.fail(str(exc), param, ctx)
 
 
+class FiniteRange(click.FloatRange):
+    """A finite float in [min, max] (click's FloatRange lets nan through, and every bound compares false)."""
+
+    def convert(self, value, param, ctx):
+        import math
+
+        v = super().convert(value, param, ctx)
+        if v is not None and not math.isfinite(v):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return v
+
+
+class SchedulerAddress(click.ParamType):
+    """A Dask scheduler address: `[tcp|tls|ws|wss|ucx]://HOST:PORT` (or `HOST:PORT`, meaning tcp).
+
+    HOST is a host name, an IPv4 address or a bracketed IPv6 address; PORT is 1-65535. Anything
+    else is refused here, before any connection is tried.
+    """
+
+    name = "ADDRESS"
+    _RE = r"^(?:(tcp|tls|ws|wss|ucx)://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]{0,252}))(?::(\d{1,5}))$"
+
+    def convert(self, value, param, ctx):
+        import re
+
+        if value is None:
+            return value
+        m = re.match(self._RE, str(value))
+        if not m or not 1 <= int(m.group(3)) <= 65535:
+            self.fail(f"{value!r} is not a scheduler address; expected e.g. tcp://host:8786 "
+                      "(protocol tcp, tls, ws, wss or ucx; a host name or IP address; a port 1-65535)", param, ctx)
+        return value if m.group(1) else f"tcp://{value}"
+
+
 FRAME_RANGE = FrameRange()
 RESOLUTION = Resolution()
 PART = Part()
+SCHEDULER = SchedulerAddress()

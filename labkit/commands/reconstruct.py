@@ -59,7 +59,10 @@ def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, 
     """Reconstruct every frame of a SESSION, EXPORT or image FOLDER in 3D; metrics go to the session file."""
     from ..analysis.reconstruct import count_frames, reconstruct
     from ..analysis.session_ops import session_for
+    from ..fileutil import check_output_folder
 
+    if out is not None:
+        check_output_folder(out, "--out folder")  # before minutes of work, not after
     s, ids = session_for(target, out, fps, mm_per_px)
     if recording:
         ids = [s.recording(recording)["id"]]

@@ -20,8 +20,13 @@ from ._common import console, plain
 def report_cmd(session_paths, out, html_out, run):
     """Tabulate delta_V, sigma_V and 3D-IoU per substrate and orientation of SESSION... (campaign report)."""
     from ..campaign.report import write_report
+    from ..fileutil import check_output_folder, check_output_path
     from ..io.session import Session
 
+    # both outputs checked before any session is read or any figure drawn
+    check_output_folder(out or session_paths[0].parent / "report", "report folder")
+    if html_out:
+        check_output_path(html_out, "HTML page")
     sessions = [Session(p) for p in session_paths]
     first = session_paths[0]
     groups, csv_path, png = write_report(sessions, out or first.parent / "report", run)

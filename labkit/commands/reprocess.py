@@ -9,14 +9,14 @@ from rich.table import Table
 
 from ..errors import LabkitError
 from ._common import console, print_json, progress_bar
-from .params import FRAME_RANGE
+from .params import FRAME_RANGE, SCHEDULER
 
 
 @click.command("reprocess")
 @click.argument("session_paths", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--workers", type=click.IntRange(1, 1024), help="Local worker processes, one thread each "
               "(default: one per core).")
-@click.option("--scheduler", metavar="ADDRESS", help="A running Dask scheduler, e.g. tcp://host:8786 (instead of "
+@click.option("--scheduler", type=SCHEDULER, help="A running Dask scheduler, e.g. tcp://host:8786 (instead of "
               "local workers).")
 @click.option("--model", "model", help="Model file, or bundled-C / bundled-E (default: bundled of --variant).")
 @click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)

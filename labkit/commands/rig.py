@@ -101,7 +101,18 @@ def run_cmd(protocol_file, rig_file, session_path, simulate, dry_run, resume, ye
     proto = load_protocol(protocol_file)
     cfg = load_rig(rig_file, simulate)
     r = open_rig(cfg)
+    from ..errors import ConfigError
+    from ..fileutil import check_output_path
+
+    folder = Path(r.export_folder)
+    if folder.exists() and not folder.is_dir():
+        r.close()
+        raise ConfigError(f"{rig_file}: camera.export_folder {folder} is not a folder (a file or device); "
+                          "give the folder the camera software writes its exports into")
     session_path = session_path or default_session_path(proto, r)
+
+    if not Path(session_path).is_file():  # an existing session is appended to; a new one is made atomically
+        check_output_path(session_path, "session file")
     if dry_run:
         units = plan(proto, r)
         t = Table(title=f"plan of {plain(repr(proto.name))} ({len(units)} units)")

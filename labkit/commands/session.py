@@ -8,6 +8,7 @@ import click
 from rich.table import Table
 
 from ._common import console, plain, print_json, progress_bar
+from .params import FiniteRange
 
 
 @click.group()
@@ -22,8 +23,10 @@ def session():
 def session_new(path: Path, name: str | None, rig: Path | None):
     """Create a new, empty session file (its folder must exist)."""
     from ..errors import SessionError
+    from ..fileutil import check_output_path
     from ..io.session import Session
 
+    check_output_path(path, "session file")
     if not path.parent.is_dir():
         raise SessionError(f"{path}: folder {path.parent} does not exist; create it first (mkdir -p {path.parent})")
     s = Session.create(path, name=name, rig_yaml=rig.read_text() if rig else "")
@@ -70,10 +73,17 @@ def session_ingest(session_path, folder, substrate, alpha, copy_frames, fps, mm_
         raise LabkitError(f"{folder}: export folder not found")
     if not capture.find_headers(folder):
         raise LabkitError(f"{folder}: holds no Photron export (.cih/.cihx) and no numbered TIFF/PNG/JPEG/BMP frames")
-    with progress_bar() as bar:
+    from ..interrupts import deferred_interrupt
+
+    # Ctrl-C is acted on between exports: one raised inside an h5py callback could be swallowed there
+    with progress_bar() as bar, deferred_interrupt() as stop:
         task = bar.add_task("ingest", total=None)
-        rep = capture.ingest(s, folder, _defaults(substrate, alpha), copy_frames,
-                             progress=lambda k, n: bar.update(task, completed=k, total=n))
+
+        def progress(k, n):
+            bar.update(task, completed=k, total=n)
+            stop.check()
+
+        rep = capture.ingest(s, folder, _defaults(substrate, alpha), copy_frames, progress=progress)
     console.print(f"added {len(rep.added)}, already registered {len(rep.known)}, incomplete {len(rep.incomplete)}")
     for name, why in rep.incomplete.items():
         console.print(f"  [yellow]skipped[/] {plain(name)}: {plain(why)}")
@@ -84,10 +94,12 @@ def session_ingest(session_path, folder, substrate, alpha, copy_frames, fps, mm_
 @session.command("watch")
 @click.argument("session_path", type=click.Path(path_type=Path))
 @click.argument("folder", type=click.Path(path_type=Path))
-@click.option("--poll", default=0.5, show_default=True, help="Seconds between folder scans.")
-@click.option("--settle", default=1.0, show_default=True, help="Seconds an export must stay unchanged.")
-@click.option("--timeout", type=float, help="Stop after this many seconds (default: run until Ctrl-C).")
-@click.option("--count", type=int, help="Stop after this many new exports.")
+@click.option("--poll", default=0.5, show_default=True, type=FiniteRange(0.01, 3600),
+              help="Seconds between folder scans.")
+@click.option("--settle", default=1.0, show_default=True, type=FiniteRange(0, 3600),
+              help="Seconds an export must stay unchanged.")
+@click.option("--timeout", type=FiniteRange(0, 10**7), help="Stop after this many seconds (default: run until Ctrl-C).")
+@click.option("--count", type=click.IntRange(1), help="Stop after this many new exports.")
 @click.option("--substrate", help="Substrate name for exports without queued metadata.")
 @click.option("--alpha", type=float, help="Orientation angle alpha in deg for such exports.")
 def session_watch(session_path, folder, poll, settle, timeout, count, substrate, alpha):
