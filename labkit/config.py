@@ -47,10 +47,24 @@ class RigStrict(Strict):
 
 
 class SyringeSpec(RigStrict):
+    """The syringe on the dispenser (mm, uL/s, motor steps per mm of plunger travel).
+
+    `push_direction` is how the plunger is wired: "+Z" (the default) if a move toward +Z pushes
+    liquid out, "-Z" if -Z does. It never follows a firmware setting; with GRBL homing on
+    (`$22=1`) the driver refuses, at connect, a direction that points at the home switch (the
+    switch sits at the retracted end, so a rig that homes toward +Z pushes -Z).
+    """
+
     inner_diameter_mm: float = Field(4.61, gt=0, le=50)
     travel_mm: float = Field(60.0, gt=0)
     max_flow_ul_s: float = Field(20.0, gt=0)
     steps_per_mm: float = Field(250.0, gt=0)
+    push_direction: Literal["+Z", "-Z"] = Field("+Z", description="the Z direction that pushes the plunger in")
+
+    @property
+    def push_sign(self) -> int:
+        """+1 if +Z pushes the plunger in, -1 if -Z does."""
+        return 1 if self.push_direction == "+Z" else -1
 
 
 class DropSpec(RigStrict):

@@ -10,6 +10,8 @@ dispenser:
     inner_diameter_mm: 4.61   # 1 mL glass syringe: 16.69 uL per mm of plunger travel
     travel_mm: 60
     max_flow_ul_s: 20
+    push_direction: +Z        # the Z direction that pushes the plunger in (+Z or -Z: the wiring);
+                              # with homing on ($22=1) it must point away from the home switch
   drop:
     step_ul: 0.2              # jog size while the pendant drop grows
     rate_ul_s: 5.0

@@ -4,22 +4,27 @@ Follows the replies recorded from real firmware (tests/data/grbl-1.1h-transcript
 `error:N` per line; `?` answers a status report with no `ok`; `!` feed hold, `~` resume, 0x18
 soft reset (modal state back to G21 G90), 0x85 jog cancel; `$J=` jogs past soft limits give
 error:15 while G-code moves alarm (ALARM:2) and leave the firmware silent until a soft reset.
-Motion follows the commanded feed with the `$120` acceleration, capped by `$110`.
+Motion follows the commanded feed with the `$120` acceleration, capped by `$110` and never
+slower than MINIMUM_FEED_RATE (1 mm/min); targets are rounded to whole steps (`$100`-`$102`)
+from the parser's unrounded position, as the planner rounds them.
 
 Timing and state as the 1.1h firmware has them (DESIGN.md section 4):
 - status reports follow `$10` (bit 0: MPos, else WPos; bit 1: `Bf:`), carry `WCO:` every 10
   (idle) or 30 (busy) reports and `Ov:` on the report after it and then every 10/20; `Pn:` is
   the live level of the probe input (the light barrier: blocked for `barrier_s` after a drop
   detaches, as a pulse-stretching light-barrier module holds it);
-- after ALARM:N it waits 500 ms (a reset meanwhile is discarded), then `[MSG:Reset to
-  continue]` for ALARM:1/2; a reset in motion answers ALARM:3 and its banner ~1 s later and locks;
+- after ALARM:N it waits `alarm_window_s` (500 ms; longer on a loaded host; a reset meanwhile
+  is discarded), then `[MSG:Reset to continue]` for ALARM:1/2; a reset in motion answers
+  ALARM:3 and its banner ~1 s later and locks;
   a reset in a completed feed hold gives Idle;
 - a dwell `G4 Pn` is answered once all earlier motion is done and n s have passed (later lines
   wait in the serial buffer); G-code during a jog is error:9;
 - `$22=1` at power-up starts in Alarm; `$H` homes (error:5 with homing off; MPos = -$27 after
   it); `$20=1` without homing is error:10; `$#`, `$N`, `$C` answer data;
 - `start_delay_s` (default 0) delays the planner's start of a move queued while idle: `?`
-  then answers Idle although `ok` came, the race the real firmware shows 0-2 times in 30 moves.
+  then answers Idle although `ok` came, the race the real firmware shows 0-2 times in 30 moves;
+- `garble_reports` (default 0): that many of the next status reports arrive garbled (a doubled
+  decimal point, `0..068`, as line noise on the real link gave).
 
 The Z axis pushes the plunger of a syringe: volume = travel x pi d^2 / 4. Liquid collects as a
 pendant drop at the cannula and detaches when it reaches Tate's law volume
@@ -43,6 +48,7 @@ DEFAULT_SETTINGS = {
     31: "0", 32: "0", 100: "250.000", 101: "250.000", 102: "250.000", 110: "500.000", 111: "500.000",
     112: "500.000", 120: "10.000", 121: "10.000", 122: "10.000", 130: "200.000", 131: "200.000", 132: "200.000",
 }
+MINIMUM_FEED_RATE = 1.0  # mm/min (config.h): no move is planned slower
 _BOOLEAN_SETTINGS = {2, 3, 4, 5, 6, 13, 20, 21, 22, 23, 32}
 _AXES = "XYZ"
 
@@ -119,7 +125,8 @@ class GrblSim(DeviceSim):
     """See the module docstring. `on_drop(volume_ul)` is called when a drop detaches."""
 
     def __init__(self, faults=None, syringe: Syringe | None = None, on_drop=None, settings: dict | None = None,
-                 start_delay_s: float = 0.0, barrier_s: float = 0.25, **kw):
+                 start_delay_s: float = 0.0, barrier_s: float = 0.25, alarm_window_s: float = 0.5,
+                 garble_reports: int = 0, **kw):
         super().__init__(faults, **kw)
         self.settings = dict(DEFAULT_SETTINGS)
         for k, v in (settings or {}).items():  # as stored in EEPROM before power-up
@@ -128,7 +135,10 @@ class GrblSim(DeviceSim):
         self.on_drop = on_drop
         self.start_delay_s = start_delay_s
         self.barrier_s = barrier_s
+        self.alarm_window_s = alarm_window_s  # report_alarm_message's delay: resets meanwhile are discarded
+        self.garble_reports = garble_reports
         self.pos = (0.0, 0.0, 0.0)
+        self.gc_pos = None  # the parser's position (unrounded targets); None: the machine position
         self.g92 = (0.0, 0.0, 0.0)  # work coordinate offset (G92), reported as WCO
         self.queue: list[Move] = []
         self.state = "Idle"
@@ -176,6 +186,7 @@ class GrblSim(DeviceSim):
             if done["kind"] == "home":
                 pulloff = float(self.settings[27])
                 self.pos = tuple(-pulloff for _ in range(3))
+                self.gc_pos = None
                 self.locked = False
                 self.state = "Idle"
             self.reply("ok")
@@ -226,8 +237,8 @@ class GrblSim(DeviceSim):
         for byte in data:
             b = bytes([byte])
             if b == b"\x18":
-                if time.monotonic() - self.alarm_t < 0.5:
-                    continue  # report_alarm_message's 500 ms delay: this reset is discarded
+                if time.monotonic() - self.alarm_t < self.alarm_window_s:
+                    continue  # report_alarm_message's delay: this reset is discarded
                 self._soft_reset()
                 continue
             if self.alarm_silent:
@@ -250,6 +261,7 @@ class GrblSim(DeviceSim):
                     self._freeze()
                     self.queue = [m for m in self.queue if not m.jog]
                     self.state = "Idle"
+                    self.gc_pos = None  # the parser takes the machine position again
             elif byte >= 0x80:
                 continue  # other real-time overrides are accepted silently
             elif b in (b"\n", b"\r"):
@@ -282,6 +294,8 @@ class GrblSim(DeviceSim):
         self.waiting.clear()
         self.sync = None
         self._reset_modal()
+        self.pos = self._steps(self.pos)  # the step counters: a stop mid-move ends on a whole step
+        self.gc_pos = None
         was_silent = self.alarm_silent
         self.alarm_silent = False
         delay = 0.0
@@ -309,7 +323,7 @@ class GrblSim(DeviceSim):
         self.alarm_silent = True
         self.reply(f"ALARM:{code}")
         self.alarm_t = time.monotonic()
-        self.reply("[MSG:Reset to continue]", delay=0.5)
+        self.reply("[MSG:Reset to continue]", delay=self.alarm_window_s)
 
     def _status(self):
         mask = int(float(self.settings[10]))
@@ -317,7 +331,11 @@ class GrblSim(DeviceSim):
         running = self.queue and not self.hold and self.state in ("Run", "Jog") and self.queue[0].t0 is not None \
             and time.monotonic() >= self.queue[0].t0
         fs = int(self.queue[0].feed) if running else 0
-        report = f"<{self.state}|{'MPos' if mask & 1 else 'WPos'}:{pos[0]:.3f},{pos[1]:.3f},{pos[2]:.3f}"
+        z = f"{pos[2]:.3f}"
+        if self.garble_reports > 0:  # line noise: a doubled decimal point in Z
+            self.garble_reports -= 1
+            z = z.replace(".", "..", 1)
+        report = f"<{self.state}|{'MPos' if mask & 1 else 'WPos'}:{pos[0]:.3f},{pos[1]:.3f},{z}"
         if mask & 2:
             report += f"|Bf:{15 - min(len(self.queue), 15)},128"
         report += f"|FS:{fs},0"
@@ -440,8 +458,20 @@ class GrblSim(DeviceSim):
         rest = re.sub(r"([A-Z])([-+]?\d*\.?\d+)", "", text.replace(" ", ""))
         return words, rest
 
+    def _gc(self) -> tuple:
+        """The parser's position: the last target as sent (unrounded), else the machine position."""
+        return self.gc_pos if self.gc_pos is not None else self._last_end()
+
+    def _steps(self, target) -> tuple:
+        """A target rounded to whole steps per axis ($100-$102), as the planner does (lround)."""
+        out = []
+        for i, v in enumerate(target):
+            spm = float(self.settings[100 + i])
+            out.append(math.floor(v * spm + 0.5) / spm if spm > 0 else v)
+        return tuple(out)
+
     def _targets(self, words, absolute: bool):
-        target = list(self.queue[-1].end if self.queue else self.pos)
+        target = list(self._gc())
         base = list(target)
         seen = set()
         for letter, val in words:
@@ -490,8 +520,9 @@ class GrblSim(DeviceSim):
             return self.reply("error:15")
         if self._hard_limit():
             return
-        feed = min(feed, float(self.settings[112]))
-        self._enqueue(Move(self._last_end(), target, feed, jog=True))
+        feed = max(min(feed, float(self.settings[112])), MINIMUM_FEED_RATE)
+        self.gc_pos = target
+        self._enqueue(Move(self._last_end(), self._steps(target), feed, jog=True))
         if not self.hold and self._started():
             self.state = "Jog"
         self.reply("ok")
@@ -550,7 +581,7 @@ class GrblSim(DeviceSim):
             self.sync = {"kind": "dwell", "dwell_s": dwell}  # ok once the planner is empty + dwell
             return self.advance()
         if motion == 92:
-            cur = self._last_end()
+            cur = self._gc()
             off = list(self.g92)
             for letter, val in axis_words:
                 i = _AXES.index(letter)
@@ -571,11 +602,12 @@ class GrblSim(DeviceSim):
             return self._alarm(2)
         if self._hard_limit():
             return
+        self.gc_pos = target
         if self.check_mode:
             return self.reply("ok")
         rate = float(self.settings[112])
         feed = rate if motion in (0, None) and not self.feed_rate else (rate if motion == 0 else min(self.feed_rate, rate))
-        self._enqueue(Move(self._last_end(), target, feed))
+        self._enqueue(Move(self._last_end(), self._steps(target), max(feed, MINIMUM_FEED_RATE)))
         if not self.hold and self._started():
             self.state = "Run"
         self.reply("ok")

@@ -23,11 +23,13 @@ TRANSCRIPTS = Path(__file__).parent / "data" / "grbl-1.1h-transcripts.txt"
 _n = iter(range(10 ** 6))
 
 
-def _grbl(faults=(), **kw):
+def _grbl(faults=(), push_sign=1, **kw):
+    """A simulated GRBL controller and a driver on it; `push_sign` is the rig file's push direction."""
     name = f"g{next(_n)}"
     sim = simulators.instance("grbl", name, set(faults), **kw)
     sim.clear_output()  # the power-up banner (the driver resets first anyway)
-    return sim, GrblDispenser(SerialLink(f"sim://grbl/{name}", "dispenser", timeout_s=0.5), SyringeConfig())
+    return sim, GrblDispenser(SerialLink(f"sim://grbl/{name}", "dispenser", timeout_s=0.5),
+                              SyringeConfig(push_sign=push_sign))
 
 
 def _tx(link):
@@ -520,31 +522,32 @@ def test_early_idle_race_does_not_end_a_move():
     sim, d = _grbl(start_delay_s=0.08)
     d.connect()
     n = len(d.link.log)
-    d.command(f"G1 Z0.0500 F{5.0 / d.syringe.ul_per_mm * 60:.3f}")
+    d.command(f"G1 Z0.0480 F{5.0 / d.syringe.ul_per_mm * 60:.3f}")  # 12 steps
     assert d.status().state == "Idle" and sim.pos[2] == 0.0  # the race, reproduced
     d.wait_idle()
-    assert sim.pos[2] == pytest.approx(0.05) and not sim.queue
-    d.dispense(d.syringe.ul_per_mm * 0.05, 5.0)
-    assert sim.pos[2] == pytest.approx(0.1) and not sim.queue  # done when dispense() returns
+    assert sim.pos[2] == pytest.approx(0.048) and not sim.queue
+    d.dispense(d.syringe.ul_per_mm * 0.048, 5.0)
+    assert sim.pos[2] == pytest.approx(0.096) and not sim.queue  # done when dispense() returns
     assert b"G4 P0\n" in _tx(type("L", (), {"log": d.link.log[n:]})())
 
 
 def test_homing_enabled_starts_in_alarm_and_is_reported():
-    sim, d = _grbl(settings={22: 1})
+    sim, d = _grbl(settings={22: 1}, push_sign=-1)
     d.connect()
     assert d.needs_homing and d.state == "Alarm" and sim.locked  # no silent $X
     assert b"$X\n" not in _tx(d.link)
-    with pytest.raises(DeviceError, match=r"homing is enabled \(\$22=1\).*home it first"):
+    with pytest.raises(DeviceError, match=r"homing is enabled \(\$22=1\).*home it first: labkit rig home "
+                                          r"RIG_FILE \(or unlock without homing: labkit rig unlock RIG_FILE\)"):
         d.dispense(1.0, 5.0)
     st = d.home()
     assert not d.needs_homing and st.state == "Idle" and st.z_mm == pytest.approx(-1.0)
 
 
 def test_soft_limits_push_into_negative_machine_space_and_check_travel():
-    sim, d = _grbl(settings={22: 1, 20: 1, 132: 3.0}, syringe=_SimSyringe(push_sign=-1))
+    sim, d = _grbl(settings={22: 1, 20: 1, 132: 3.0}, syringe=_SimSyringe(push_sign=-1), push_sign=-1)
     d.connect()
     d.home()
-    assert d.push_sign == -1  # away from the home switch at the retracted end
+    assert d.push_sign == -1  # the rig file's push direction: away from the home switch
     d.dispense(d.syringe.ul_per_mm * 0.5, 10.0)
     assert sim.pos[2] == pytest.approx(-1.5) and not sim.alarm_silent  # no ALARM:2
     n = len(d.link.log)
@@ -618,8 +621,10 @@ def test_rig_check_reports_alarm_and_needs_homing(tmp_path):
 
     p = tmp_path / "rig.yaml"
     p.write_text(yaml.safe_dump({"simulated": True, "camera": {"export_folder": "exports"},
+                                 "dispenser": {"syringe": {"push_direction": "-Z"}},
                                  "simulation": {"camera_mode": "fast"}}))
     rig = open_rig(load_rig(p))
+    assert rig.dispenser.push_sign == -1  # the rig file's push_direction reaches the driver
     homed = GrblSim(settings={22: 1})  # this controller has homing enabled: power-up in Alarm
     simulators.put("grbl", f"{rig.simulation.name}-dispenser", homed)
     rig.connect()
@@ -659,3 +664,255 @@ def test_serial_link_reads_in_chunks_and_keeps_its_log_file_open(tmp_path):
     assert link._logf is logf  # one open file for the whole connection
     link.close()
     assert (tmp_path / "x.log").read_text().count(" RX ") == 41
+
+
+# ------------------------------------------------------------------ GRBL: what the real firmware still caught
+def _sent(d, n):
+    """The bytes the driver wrote since log entry `n`."""
+    return [e.data for e in d.link.log[n:] if e.direction == "TX"]
+
+
+def test_garbled_status_report_is_polled_again_then_a_device_error():
+    from labkit.hardware.errors import GarbledReply
+
+    sim, d = _grbl()
+    d.connect()
+    sim.garble_reports = 1  # '<Idle|MPos:0.000,0.000,0..000|...>': line noise
+    n = len(d.link.log)
+    assert d.status().z_mm == 0.0
+    assert _sent(d, n) == [b"?", b"?"]  # polled again
+    sim.garble_reports = 3
+    with pytest.raises(GarbledReply, match=r"garbled status report '<Idle\|MPos:0\.000,0\.000,0\.\.000") as exc:
+        d.status()
+    assert isinstance(exc.value, DeviceError) and not isinstance(exc.value, ValueError)
+    assert exc.value.reply.startswith("<Idle|MPos:")
+    for bad in ("<Idle|MPos:0.000,0.000|FS:0,0>", "<Idle|MPos:0.000,0.000,1.0.0|FS:0,0>",
+                "<Idel|MPos:0.000,0.000,0.000|FS:0,0>", "<Idle|MPos:0.000,0.000,0.000|FS:0,x>",
+                "<Idle|MPos:0.000,0.000,0.000|FS:0,0|Zz:1>", "<Run|MPos:0.000,0.000,0.000|FS:0,0"):
+        with pytest.raises(GarbledReply):
+            d._status_line(bad)
+    sim.garble_reports = 2  # during a move: skipped, the move finishes
+    d.dispense(d.syringe.ul_per_mm * 0.2, 10.0)
+    assert sim.pos[2] == pytest.approx(0.2) and d.position_mm == pytest.approx(0.2)
+
+
+def test_move_timeout_follows_the_moves_own_length_and_feed():
+    sim, d = _grbl()
+    d.connect()
+    # a 70 uL prime at 1 uL/s (the 60 s fixed timeout stopped it): 4.19 mm at 3.6 mm/min = 70 s
+    mm = 70.0 / d.syringe.ul_per_mm
+    assert 70.0 < d.move_duration_s(mm, 1.0 / d.syringe.ul_per_mm * 60) < 70.5
+    assert d.move_duration_s(0.5, 60.0) == pytest.approx(0.5 + 0.1)  # 0.5 mm at 1 mm/s, $122 = 10 mm/s^2
+    d.move_margin_s = 0.4
+    d.dispense(d.syringe.ul_per_mm * 1.5, d.syringe.ul_per_mm)  # 1.6 s: longer than the margin alone
+    assert sim.pos[2] == pytest.approx(1.5)
+    sim.settings[122] = "0.500"  # the motor accelerates slower than the controller said: 2 s, not 0.6 s
+    t0 = time.monotonic()
+    with pytest.raises(DeviceError, match=r"move did not finish within 1\.0 s \(its own 0\.6 s at the commanded "
+                                          r"feed \+ 0\.4 s\); stopped"):
+        d.dispense(d.syringe.ul_per_mm * 0.5, d.syringe.ul_per_mm)
+    assert time.monotonic() - t0 < 2.5 and not sim.queue
+    assert d.position_mm == pytest.approx(sim.pos[2], abs=0.004)  # re-read from MPos after the stop
+
+
+def test_time_in_a_resumed_hold_does_not_count_and_a_hold_never_resumed_is_named():
+    import threading
+
+    sim, d = _grbl()
+    d.connect()
+    d.move_margin_s = 0.3
+
+    def hold_then(resume_after):
+        time.sleep(0.2)
+        sim.feed(b"!")
+        if resume_after is not None:
+            time.sleep(resume_after)
+            sim.feed(b"~")
+    t = threading.Thread(target=hold_then, args=(0.8,))
+    t.start()
+    d.dispense(d.syringe.ul_per_mm * 0.6, d.syringe.ul_per_mm)  # 0.7 s of motion + 0.8 s held
+    t.join()
+    assert sim.pos[2] == pytest.approx(0.6)  # finished although 1.5 s > 0.7 s + 0.3 s margin
+    d.hold_timeout_s = 0.5
+    t = threading.Thread(target=hold_then, args=(None,))
+    t.start()
+    with pytest.raises(DeviceError, match=r"feed hold \(Hold:0\) at Z=0\.\d+ mm not resumed within 0\.5 s "
+                                          r"\(a hold button, or '!' from another program\?\); motion stopped"):
+        d.dispense(d.syringe.ul_per_mm * 2.0, d.syringe.ul_per_mm)
+    t.join()
+    assert not sim.queue and sim.state == "Idle"  # reset in the completed hold
+    assert 0.6 < d.position_mm < 2.6 and d.position_mm == pytest.approx(sim.pos[2])
+
+
+def test_a_rate_below_grbls_minimum_feed_is_refused_naming_the_minimum():
+    sim, d = _grbl()
+    d.connect()
+    assert d.syringe.min_flow_ul_s == pytest.approx(d.syringe.ul_per_mm / 60)  # 1 mm/min: 0.278 uL/s
+    n = len(d.link.log)
+    with pytest.raises(SafetyLimitError, match=r"flow 0\.05 uL/s is below GRBL's minimum feed of 1 mm/min = "
+                                               r"0\.2782 uL/s for this syringe \(4\.61 mm bore\)"):
+        d.dispense(1.0, 0.05)
+    d.position_mm = 1.0
+    with pytest.raises(SafetyLimitError, match="below GRBL's minimum feed"):
+        d.retract(1.0, 0.2)
+    d.position_mm = 0.0
+    assert len(d.link.log) == n  # nothing sent
+    d.dispense(0.1, 0.3)  # just above the minimum: accepted
+    assert sim.queue == [] and sim.pos[2] > 0
+
+
+def test_moves_are_whole_steps_as_the_firmware_moves():
+    sim, d = _grbl()
+    d.connect()
+    n = len(d.link.log)
+    d.dispense(0.12, 5.0)  # 0.12 uL = 0.0072 mm = 1.8 steps: the firmware moves 2 steps = 0.008 mm
+    assert _sent(d, n)[0].startswith(b"G1 Z0.0080 F")
+    assert sim.pos[2] == pytest.approx(0.008) and d.position_mm == pytest.approx(0.008)
+    with pytest.raises(SafetyLimitError, match=r"0\.02 uL is 1\.20 um of plunger travel, which rounds to no motor "
+                                               r"step \(one step: 4\.00 um = 0\.0668 uL\)"):
+        d.dispense(0.02, 5.0)
+    pushed = d.dispense_drop(step_ul=0.25, rate_ul_s=10.0)  # 0.25 uL = 3.7 steps: 4 steps = 0.267 uL each
+    assert pushed == pytest.approx(round(pushed / (4 / 250 * d.syringe.ul_per_mm)) * 4 / 250 * d.syringe.ul_per_mm)
+    assert d.position_mm == pytest.approx(sim.pos[2])
+    # the simulator rounds as the planner does: from the parser's unrounded position
+    raw = simulators.make("grbl")
+    raw.clear_output()
+    raw.feed(b"G91 G1 Z0.005 F600\nG1 Z0.005\nG4 P0\n")  # 1.25 steps, then 2.5 steps in all
+    time.sleep(0.1)
+    assert raw.read(100) == b"ok\r\nok\r\nok\r\n" and raw.pos[2] == pytest.approx(0.012)  # 1 + 2 steps
+
+
+def test_push_direction_is_the_rig_files_and_toward_the_home_switch_is_refused_at_connect():
+    sim, d = _grbl(settings={22: 1})  # homes toward +Z, the retracted end: pushing is -Z
+    with pytest.raises(DeviceError, match=r"dispenser.syringe.push_direction \+Z points at the home switch: with "
+                                          r"homing on \(\$22=1\) Z homes to its \+ end \(\$23=0\).*set push_direction: "
+                                          r"-Z \(nothing was moved\)"):
+        d.connect()
+    assert b"G1" not in b"".join(_tx(d.link))
+    sim, d = _grbl(settings={22: 1, 20: 1, 23: 4}, push_sign=-1)  # $23 inverts Z: homes to the - end
+    with pytest.raises(DeviceError, match=r"push_direction -Z points at the home switch: with homing on \(\$22=1\) "
+                                          r"machine space \[-200, 0\] mm \(\$20=1\), Z homes to its - end \(\$23=4\)"
+                                          r".*set push_direction: \+Z"):
+        d.connect()
+    sim, d = _grbl(settings={22: 1, 23: 4}, push_sign=1)
+    d.connect()
+    sim, d = _grbl(push_sign=-1, syringe=_SimSyringe(push_sign=-1))  # homing off: any wiring; the same both ways
+    d.connect()
+    d.dispense(d.syringe.ul_per_mm * 0.2, 10.0)
+    assert sim.pos[2] == pytest.approx(-0.2) and d.position_mm == pytest.approx(0.2)
+    assert sim.syringe.pendant_ul == pytest.approx(0.2 * d.syringe.ul_per_mm)
+
+
+def test_push_direction_in_the_rig_file(tmp_path):
+    from labkit.config import load_rig
+    from labkit.errors import ConfigError
+    from labkit.hardware.rig import open_rig
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = load_rig(root / "protocols" / "rig_simulated.yaml")
+    assert cfg.dispenser.syringe.push_direction == "+Z"
+    p = tmp_path / "rig.yaml"
+    p.write_text("dispenser:\n  syringe:\n    push_direction: -Z\n")
+    rig = open_rig(load_rig(p))
+    assert rig.dispenser.syringe.push_sign == -1
+    p.write_text("dispenser:\n  syringe:\n    push_direction: down\n")
+    with pytest.raises(ConfigError, match=r"dispenser\.syringe\.push_direction: Input should be '\+Z' or '-Z'"):
+        load_rig(p)
+
+
+def test_reset_waits_for_reset_to_continue_and_resets_again_when_discarded(monkeypatch):
+    import labkit.hardware.grbl as grbl
+
+    sim, d = _grbl(["alarm"], alarm_window_s=1.0)  # a loaded host: the alarm window lasts 1 s
+    d.connect()
+    n = len(d.link.log)
+    t0 = time.monotonic()
+    with pytest.raises(GrblError, match=r"ALARM:1 .*motion stopped and controller reset"):
+        d.dispense(1.0, 5.0)
+    assert time.monotonic() - t0 >= 1.0 and not sim.alarm_silent
+    assert _sent(d, n).count(b"\x18") == 1  # one reset, right after [MSG:Reset to continue]
+    assert d.command("$I")
+    # a driver that stops waiting for the message too early: its reset is discarded; the message
+    # then shows the window has ended and the reset is sent again
+    monkeypatch.setattr(grbl, "ALARM_MESSAGE_WAIT_S", 0.6)
+    sim.faults.add("alarm")
+    n = len(d.link.log)
+    with pytest.raises(GrblError, match=r"ALARM:1 .*motion stopped and controller reset"):
+        d.dispense(1.0, 5.0)
+    assert _sent(d, n).count(b"\x18") == 2 and not sim.alarm_silent
+    assert d.command("$I")
+
+
+def test_connect_to_a_controller_left_silent_by_an_alarm():
+    """`rig check` right after a firmware ALARM:2: the first reset lands in the alarm window."""
+    sim, d = _grbl(alarm_window_s=0.8)
+    sim._alarm(2)  # another program drove it past a soft limit just now
+    sim.clear_output()
+    d.connect()
+    assert d.firmware.startswith("[VER:1.1h") and not sim.alarm_silent
+    assert _tx(d.link).count(b"\x18") == 2
+
+
+def test_position_is_resynchronised_from_mpos_after_a_stop_and_carried_over():
+    import threading
+
+    sim, d = _grbl()
+    d.connect()
+    t = threading.Thread(target=lambda: (time.sleep(0.3), d.stop()))
+    t.start()
+    with pytest.raises(DeviceError, match="stopped on request"):
+        d.dispense(d.syringe.ul_per_mm * 5.0, 10.0)
+    t.join()
+    assert 0 < d.position_mm < 5.0 and d.position_mm == pytest.approx(sim.pos[2])
+    state = d.plunger_state()
+    d.close()
+    d2 = GrblDispenser(SerialLink(d.link.url, "dispenser", timeout_s=0.5), SyringeConfig())
+    d2.restore_plunger(state)  # the next process, same power cycle: MPos kept
+    d2.connect()
+    assert d2.position_mm == pytest.approx(state["position_mm"])
+    left = d2.syringe.travel_mm - d2.position_mm
+    with pytest.raises(SafetyLimitError, match="are left; refill"):
+        d2.dispense((left + 0.1) * d2.syringe.ul_per_mm, 10.0)
+    sim.pos = (0.0, 0.0, 0.0)  # a power cycle: MPos back at 0, the stored travel is kept
+    d2.restore_plunger(state)
+    assert d2.position_mm == pytest.approx(state["position_mm"])
+
+
+def test_rig_unlock_asks_refuses_without_a_terminal_and_sends_x(tmp_path, monkeypatch):
+    import yaml
+    from click.testing import CliRunner
+
+    import labkit.hardware.rig as hw_rig
+    from labkit.cli import cli
+    from labkit.errors import LabkitError
+    from simulators.grbl import GrblSim
+
+    p = tmp_path / "rig.yaml"
+    p.write_text(yaml.safe_dump({"simulated": True, "camera": {"export_folder": "exports"},
+                                 "dispenser": {"syringe": {"push_direction": "-Z"}},
+                                 "simulation": {"camera_mode": "fast"}}))
+    (tmp_path / "exports").mkdir()
+    homed = []
+    real_open_rig = hw_rig.open_rig
+
+    def open_rig(cfg, *a, **kw):  # this controller has homing on: power-up in Alarm
+        rig = real_open_rig(cfg, *a, **kw)
+        homed.append(GrblSim(settings={22: 1}))
+        simulators.put("grbl", f"{rig.simulation.name}-dispenser", homed[-1])
+        return rig
+    monkeypatch.setattr(hw_rig, "open_rig", open_rig)
+    r = CliRunner().invoke(cli, ["rig", "unlock", str(p)])  # stdin is no terminal here
+    assert isinstance(r.exception, LabkitError) and not homed  # refused before any device was built
+    assert "stdin is not a terminal; pass --yes" in str(r.exception) and "$X" in str(r.exception)
+    r = CliRunner().invoke(cli, ["rig", "unlock", str(p), "--yes"])
+    assert r.exit_code == 0, r.output
+    assert "unlocked without homing (Alarm -> Idle)" in r.output
+    assert not homed[-1].locked and b"$X\n" in b"".join(homed[-1].rx_log)
+    # the driver call behind it
+    sim, d = _grbl(settings={22: 1}, push_sign=-1)
+    d.connect()
+    assert d.needs_homing
+    st = d.unlock()
+    assert st.state == "Idle" and not d.needs_homing and not sim.locked
+    d.dispense(d.syringe.ul_per_mm * 0.1, 5.0)
+    assert sim.pos[2] == pytest.approx(-0.1)

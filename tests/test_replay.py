@@ -40,15 +40,17 @@ def test_transcripts_parse():
 def test_grbl_connect_on_real_firmware_bytes_after_a_reset_in_motion():
     """Transcript 1: 0x18 during a move answers ALARM:3 + banner + unlock message; the driver reads
     $$ to learn whether homing is on (it is off: $22=0), unlocks with $X, re-sends its preamble and
-    reads $I and $$ exactly as the firmware answered."""
+    reads $I and $$ exactly as the firmware answered, then one status report (the MPos the plunger
+    position is counted from)."""
     t1 = "grbl_transcript"
     pairs = [_pair(t1, b"\x18", 0), _pair(t1, b"$$\n"), _pair(t1, b"$X\n", 0), _pair(t1, b"G21 G91\n"),
-             _pair(t1, b"$I\n"), _pair(t1, b"$$\n")]
+             _pair(t1, b"$I\n"), _pair(t1, b"$$\n"), _pair(t1, b"?", 0)]
     script, link = _port(pairs)
     d = GrblDispenser(link, SyringeConfig()).connect()
     assert script.done, script.remaining()
     assert d.firmware == "[VER:1.1h.20190830:]" and d.settings[130] == 200.0 and d.settings[10] == 1.0
     assert not d.needs_homing and d.state == "Idle"
+    assert d.origin_z_mm == 0.0 and d.position_mm == 0.0
 
 
 def test_grbl_status_reports_of_the_real_firmware():
@@ -106,12 +108,16 @@ def test_grbl_alarm2_waits_out_the_500ms_window_then_needs_the_banner():
 
 
 def test_grbl_alarm_without_banner_raises():
-    """The same alarm, but the reset goes unanswered (as when it lands in the 500 ms window)."""
+    """The same alarm, but every reset goes unanswered: the driver resets `reset_attempts` times,
+    then says the controller stayed silent (the alarm already stopped motion) and how to recover."""
     t2 = "grbl_transcript2"
-    script, link = _port([_pair(t2, b"G90 G0 X5\n"), (b"\x18", b"")])
-    d = GrblDispenser(link.open())
-    with pytest.raises(GrblError, match="did not come back after a soft reset"):
+    script, link = _port([_pair(t2, b"G90 G0 X5\n")] + [(b"\x18", b"")] * 3)
+    d = GrblDispenser(link.open(), reset_attempts=3, banner_wait_s=0.2)
+    with pytest.raises(GrblError, match=r"did not come back after a soft reset \(.*stayed silent after ALARM:2: no "
+                                        r"GRBL banner after 3 soft resets.*labkit rig home / labkit rig unlock") as exc:
         d.command("G90 G0 X5")
+    assert script.done  # three resets, no more
+    assert "may still be moving" not in str(exc.value)
 
 
 def test_grbl_homing_disabled_and_jog_limit_bytes():

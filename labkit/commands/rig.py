@@ -1,4 +1,4 @@
-"""`labkit rig check` and `labkit run`: the rig file's devices, and protocols run on them."""
+"""`labkit rig check|home|unlock` and `labkit run`: the rig file's devices, and protocols run on them."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from ._common import console, plain, print_json, progress_bar
 
 @click.group()
 def rig():
-    """Rig files: check that every device answers."""
+    """Rig files: check that every device answers; home or unlock the dispenser."""
 
 
 @rig.command("check")
@@ -71,6 +71,53 @@ def rig_home(rig_file, simulate, yes):
         st = d.home()
         console.print(f"dispenser homed ({plain(was)} -> {plain(st.state)}), plunger at MPos "
                       f"{st.z_mm:.3f} mm", soft_wrap=True)
+    finally:
+        rep = r.safe_stop()
+        r.close()
+        for p in rep.problems:
+            console.print(f"[yellow]{plain(p)}[/]", soft_wrap=True)
+
+
+@rig.command("unlock")
+@click.argument("rig_file", type=click.Path(path_type=Path))
+@click.option("--simulate", is_flag=True, help="Use the simulated devices whatever the file says.")
+@click.option("--yes", is_flag=True, help="Do not ask before unlocking.")
+def rig_unlock(rig_file, simulate, yes):
+    """Leave the dispenser's alarm lock without homing ($X on GRBL), e.g. when homing is impossible.
+
+    Nothing moves, but GRBL's machine position is then taken on trust: the plunger may not be
+    where the controller thinks (prefer `labkit rig home`). Asks first; without a terminal it
+    needs --yes. The LEDs stay off.
+    """
+    import sys
+
+    from ..config import load_rig
+    from ..errors import LabkitError
+    from ..hardware.grbl import GrblDispenser
+    from ..hardware.rig import open_rig
+
+    question = ("Unlock the dispenser without homing ($X)? Its position is then taken on trust and may be "
+                "wrong after an alarm.")
+    interactive = sys.stdin is not None and not sys.stdin.closed and sys.stdin.isatty()
+    if not yes and not interactive:  # refused before any device is touched
+        raise LabkitError(f"labkit rig unlock asks before it sends $X ({question}) but stdin is not a terminal; "
+                          "pass --yes to unlock without asking")
+    cfg = load_rig(rig_file, simulate)
+    r = open_rig(cfg)
+    try:
+        d = r.dispenser
+        if not isinstance(d, GrblDispenser):
+            raise LabkitError(f"{rig_file}: the {cfg.dispenser.backend} dispenser has no alarm lock to unlock")
+        r.connect()
+        if not d.needs_homing:
+            console.print(f"dispenser not locked (state {plain(d.state)}); nothing sent", soft_wrap=True)
+            return
+        if not yes and not click.confirm(question, default=False):
+            console.print("not unlocked", soft_wrap=True)
+            return
+        st = d.unlock()
+        console.print(f"dispenser unlocked without homing (Alarm -> {plain(st.state)}), plunger at MPos "
+                      f"{st.z_mm:.3f} mm, taken on trust", soft_wrap=True)
     finally:
         rep = r.safe_stop()
         r.close()

@@ -9,17 +9,29 @@ answered `ok` or `error:N`; `?` is answered by a status report and no `ok`; `!` 
 resumes, 0x18 soft-resets (modal state is lost: the preamble G21 G91 is re-sent after every
 reset), 0x85 cancels a jog; after ALARM:1/2 the firmware is silent until 0x18.
 
-What the real firmware needs from a driver (issue 15):
+What the real firmware needs from a driver:
 - status reports are in MPos or WPos after `$10`; WPos is turned into machine position with the
   last `WCO:` (read from `$#` at connect, updated whenever a report carries it);
 - a move is done when the `ok` of a `G4 P0` dwell sent after it arrives (the planner is then
   empty); a `?` right after `ok` may still say Idle before the move starts;
 - with `$22=1` the controller starts in Alarm: reported as such (`needs_homing`), never unlocked
   silently; `home()` runs `$H` with a timeout long enough for the cycle;
-- with `$20=1` machine space is [-$13x, 0]: the plunger is pushed away from the home switch and
-  every target is checked against `$132` before anything moves;
-- after ALARM:N the firmware discards a reset for 500 ms: the driver waits that out, resets and
-  requires the banner, else raises;
+- the dispense direction is the rig file's `dispenser.syringe.push_direction` (+Z or -Z: the
+  wiring, never a firmware setting); with homing on (`$22=1`) the home switch must sit at the
+  plunger's retracted end and Z homes to + (to - with `$23` inverting Z), so a push direction
+  toward the switch is refused at connect; with `$20=1` machine space is [-$132, 0] and every
+  target is checked against it before anything moves;
+- after ALARM:N the firmware discards a reset for 500 ms (longer on a loaded host) and then
+  prints `[MSG:Reset to continue]` (ALARM:1/2): the driver waits for that line (or the window),
+  resets, and re-sends the reset until the banner arrives, else raises;
+- GRBL never moves slower than 1 mm/min (MINIMUM_FEED_RATE): a slower flow is refused, naming
+  the minimum in uL/s; moves are rounded to whole steps ($102) as the firmware rounds them;
+- a move's timeout follows from its own length and feed (plus acceleration and a margin); a
+  feed hold (`!`, a hold button) that is not resumed within `hold_timeout_s` is stopped and named;
+- status reports are parsed strictly: a garbled report raises GarbledReply and is polled again;
+- the plunger position (`position_mm`) follows the controller's MPos from an origin (the MPos
+  at connect or after homing), to the step: after any stop it is re-read from the controller,
+  and `plunger_state()`/`restore_plunger()` carry it from one process to the next;
 - `$13=1` (inches) and a `$102` that disagrees with the rig file are refused at connect;
 - `stop()` from another thread writes the real-time bytes at once and lets the thread that
   owns the replies (a move in progress) do the reset, so two readers never race.
@@ -34,6 +46,7 @@ import time
 from dataclasses import dataclass, field
 
 from ..errors import DeviceError, SafetyLimitError
+from .errors import GarbledReply, IncompleteReply, LinkLost, ReplyTimeout
 from .serial_link import SerialLink
 
 ERRORS = {
@@ -85,8 +98,17 @@ ALARMS = {
     8: "homing fail: cycle failed to clear the limit switch",
     9: "homing fail: could not find the limit switch",
 }
-_STATUS = re.compile(r"<([A-Za-z]+)(?::(\d))?\|(MPos|WPos):([-\d.]+),([-\d.]+),([-\d.]+)(.*)>")
+_NUM = r"-?\d+(?:\.\d+)?"
+_STATUS = re.compile(rf"<(Idle|Run|Hold|Jog|Alarm|Door|Check|Home|Sleep)(?::(\d))?\|(MPos|WPos):({_NUM}),({_NUM}),({_NUM})"
+                     r"((?:\|[A-Za-z]+:[^|<>]*)*)>")
+_FIELDS = {"Bf": re.compile(r"\d+,\d+"), "Ln": re.compile(r"\d+"), "F": re.compile(_NUM),
+           "FS": re.compile(rf"{_NUM},{_NUM}"), "WCO": re.compile(rf"{_NUM},{_NUM},{_NUM}"),
+           "Pn": re.compile(r"[XYZPDHRS]*"), "Ov": re.compile(r"\d+,\d+,\d+"), "A": re.compile(r"[SCFM]*")}
 ALARM_WINDOW_S = 0.5  # report_alarm_message's delay: a reset sent sooner is discarded
+#: how long after an ALARM line the driver waits for `[MSG:Reset to continue]` before resetting anyway, s
+ALARM_MESSAGE_WAIT_S = 2.5
+#: GRBL's MINIMUM_FEED_RATE (config.h): no move runs slower, mm/min
+MIN_FEED_MM_MIN = 1.0
 
 
 @dataclass
@@ -106,6 +128,7 @@ class SyringeConfig:
     travel_mm: float = 60.0
     max_flow_ul_s: float = 20.0
     steps_per_mm: float = 250.0
+    push_sign: int = 1  # +1: +Z pushes the plunger in, -1: -Z does (the rig file's push_direction)
 
     @property
     def ul_per_mm(self) -> float:
@@ -114,6 +137,11 @@ class SyringeConfig:
     @property
     def capacity_ul(self) -> float:
         return self.travel_mm * self.ul_per_mm
+
+    @property
+    def min_flow_ul_s(self) -> float:
+        """The slowest flow GRBL runs: MINIMUM_FEED_RATE (1 mm/min) of plunger travel, uL/s."""
+        return MIN_FEED_MM_MIN / 60.0 * self.ul_per_mm
 
 
 class GrblError(DeviceError):
@@ -135,11 +163,15 @@ class GrblDispenser:
     link: SerialLink
     syringe: SyringeConfig = field(default_factory=SyringeConfig)
     poll_s: float = 0.02
-    move_timeout_s: float = 60.0
+    move_margin_s: float = 5.0  # added to a move's own duration (length / feed + acceleration) for its timeout
+    hold_timeout_s: float = 30.0  # a feed hold not resumed within this is stopped and reported
     stall_s: float = 1.0
+    banner_wait_s: float = 1.5  # per soft reset (+1.5 s after an ALARM:3: the banner follows the stop)
+    reset_attempts: int = 3  # soft resets sent before the controller counts as silent
     firmware: str = ""
     settings: dict = field(default_factory=dict)
     position_mm: float = 0.0  # plunger travel used, mm (0 = full syringe)
+    origin_z_mm: float | None = None  # controller MPos Z where position_mm is 0 (None: not yet read)
     state: str = ""  # controller state after connect/reset/home
     needs_homing: bool = False
     wco: tuple = (0.0, 0.0, 0.0)  # work coordinate offset, mm (MPos = WPos + WCO)
@@ -161,6 +193,10 @@ class GrblDispenser:
         self._check_settings()
         if not int(self.settings.get(10, 1)) & 1:
             self._read_wco()
+        if self.origin_z_mm is None:
+            self.resync_position()  # position_mm (0: a full syringe) is counted from the MPos now
+        else:
+            self._reconcile_plunger()  # a restored plunger_state() against the controller's MPos
         max_rate = float(self.settings.get(112, 0.0))  # Z max rate, mm/min
         if max_rate and self.syringe.max_flow_ul_s > max_rate / 60 * self.syringe.ul_per_mm:
             self.syringe.max_flow_ul_s = max_rate / 60 * self.syringe.ul_per_mm
@@ -176,6 +212,22 @@ class GrblDispenser:
             raise DeviceError(f"{self.link.name}: the controller's $102 = {spm:g} steps/mm disagrees with the rig "
                               f"file's dispenser.syringe.steps_per_mm = {self.syringe.steps_per_mm:g}; volumes would "
                               "be wrong (fix one of them)")
+        if self.homing:
+            # homing puts the plunger at its switch, which must be the retracted end (a full syringe):
+            # Z homes toward + (MPos -$27 after it, machine space [-$132, 0]) unless $23 inverts Z
+            # (then it homes to the - end), so every push must point away from the switch
+            inverted = bool(int(st.get(23, 0)) & 4)
+            away = 1 if inverted else -1
+            if self.push_sign != away:
+                travel = float(st.get(132, 0.0))
+                side = "- end" if inverted else "+ end"
+                space = f"machine space [-{travel:g}, 0] mm ($20=1), " if self.soft_limits else ""
+                raise DeviceError(
+                    f"{self.link.name}: the rig file's dispenser.syringe.push_direction "
+                    f"{'+Z' if self.push_sign > 0 else '-Z'} points at the home switch: with homing on ($22=1) "
+                    f"{space}Z homes to its {side} ($23={int(st.get(23, 0))}), which must be the plunger's "
+                    f"retracted end (a full syringe), so a push must go {'+Z' if away > 0 else '-Z'}: set "
+                    f"push_direction: {'+Z' if away > 0 else '-Z'} (nothing was moved)")
 
     @property
     def homing(self) -> bool:
@@ -187,11 +239,8 @@ class GrblDispenser:
 
     @property
     def push_sign(self) -> int:
-        """+1 if +Z pushes the plunger in. With homing on, pushing moves away from the home switch
-        (which sits at the plunger's retracted end): -Z unless $23 inverts Z's homing direction."""
-        if not self.homing:
-            return 1
-        return 1 if int(self.settings.get(23, 0)) & 4 else -1
+        """+1 if +Z pushes the plunger in: the rig file's push_direction (the wiring), whatever $22 says."""
+        return 1 if self.syringe.push_sign >= 0 else -1
 
     def _read_wco(self) -> None:
         g54 = g92 = (0.0, 0.0, 0.0)
@@ -206,39 +255,47 @@ class GrblDispenser:
                 tlo = float(m.group(1))
         self.wco = (g54[0] + g92[0], g54[1] + g92[1], g54[2] + g92[2] + tlo)
 
-    def reset(self, alarm_at: float | None = None, preamble: bool = True) -> None:
-        """Soft reset (0x18) and require the banner; re-send the preamble unless homing is needed.
+    def reset(self, alarm_at: float | None = None, preamble: bool = True, alarm: str = "") -> None:
+        """Soft reset (0x18) until the banner arrives; re-send the preamble unless homing is needed.
 
-        `alarm_at` (time.monotonic() when an ALARM line arrived): wait out the firmware's 500 ms
-        window first, in which a reset is discarded. An alarm lock left after the reset is
-        unlocked with $X only when homing is off (position known); with `$22=1` it stays, and
-        `needs_homing` says so.
+        `alarm_at` (time.monotonic() when an ALARM line arrived, `alarm` that line): the firmware
+        discards a reset for 500 ms (stretched on a loaded host) and then prints `[MSG:Reset to
+        continue]` for ALARM:1/2, so the first reset waits for that line (at most
+        ALARM_MESSAGE_WAIT_S) and never goes inside the window; a reset that brings no banner
+        within `banner_wait_s` is sent again (`reset_attempts` in all), at once when the message
+        line shows up. An alarm lock left after the reset is unlocked with $X only when homing is
+        off (position known); with `$22=1` it stays, and `needs_homing` says so.
         """
         with self.link.transaction():
-            if alarm_at is not None:
+            lines: list[str] = []
+            if alarm_at is not None and alarm.strip() in ("ALARM:1", "ALARM:2"):
+                self._await_reset_message(alarm_at, lines)  # only these two print the message
+            elif alarm_at is not None:
                 time.sleep(max(0.0, alarm_at + ALARM_WINDOW_S + 0.05 - time.monotonic()))
-            self.link.drain()
-            self.link.write(b"\x18")
-            deadline = time.monotonic() + 3.0  # the banner comes ~1 s after a reset in motion
-            lines = []
-            while time.monotonic() < deadline:
-                try:
-                    line = self.link.read_until(b"\r\n", timeout_s=0.3).decode(errors="replace")
-                except DeviceError as exc:
-                    partial = getattr(exc, "partial", b"")
-                    if partial:
-                        lines.append(partial.decode(errors="replace"))
-                        if b"Grbl " in partial:  # the banner arrived, only its line end is missing
-                            break
-                    continue
-                lines.append(line)
-                if line.startswith("Grbl "):
-                    break
+                self.link.drain()
             else:
-                raise DeviceError(f"{self.link.name}: no GRBL banner within 3 s of a soft reset (got {lines[-4:]!r}); "
-                                  "the controller may still be moving: switch its power off")
+                self.link.drain()
+            got = False
+            for attempt in range(max(1, self.reset_attempts)):
+                self.link.write(b"\x18")
+                got = self._await_banner(lines)
+                if got:
+                    break
+            if not got:
+                shown = [ln if len(ln) <= 30 else ln[:27] + "..." for ln in lines if ln][-2:]
+                seen = repr(shown) if shown else "nothing"
+                alarm = alarm or next((ln for ln in lines if ln.startswith("ALARM:")), "")
+                if alarm_at is not None or alarm:
+                    raise DeviceError(
+                        f"{self.link.name}: the controller stayed silent after {alarm or 'an alarm'}: no GRBL banner "
+                        f"after {self.reset_attempts} soft resets (got {seen}); the alarm has already stopped "
+                        "motion: check the USB cable, then power-cycle the controller and home or unlock it "
+                        "(labkit rig home / labkit rig unlock)")
+                raise DeviceError(f"{self.link.name}: no GRBL banner after {self.reset_attempts} soft resets "
+                                  f"({self.banner_wait_s:g} s each, got {seen}); the controller may still be "
+                                  "moving: switch its power off")
             rest = self.link.read_available(0.03).decode(errors="replace")
-            locked = "'$X' to unlock" in rest or any(ln.startswith("ALARM") for ln in lines)
+            locked = "'$X' to unlock" in rest or any(ln.startswith("ALARM") or "'$X' to unlock" in ln for ln in lines)
             if locked and not self.settings:
                 self.settings = self._read_settings()  # is homing on? ($$ answers in Alarm too)
             if locked and self.homing:
@@ -251,6 +308,50 @@ class GrblDispenser:
                 self.command("$X")
             if preamble:
                 self._preamble()
+
+    def _await_reset_message(self, alarm_at: float, lines: list) -> None:
+        """After an ALARM line: wait for `[MSG:Reset to continue]` (or ALARM_MESSAGE_WAIT_S), never
+        less than the firmware's 500 ms window."""
+        earliest = alarm_at + ALARM_WINDOW_S + 0.05
+        deadline = alarm_at + ALARM_MESSAGE_WAIT_S
+        while time.monotonic() < deadline:
+            try:
+                line = self.link.read_until(b"\r\n", timeout_s=0.1).decode(errors="replace").strip()
+            except IncompleteReply as exc:
+                lines.append(exc.partial.decode(errors="replace"))
+                continue
+            except ReplyTimeout:
+                continue
+            lines.append(line)
+            if line == "[MSG:Reset to continue]":
+                break
+        time.sleep(max(0.0, earliest - time.monotonic()))
+
+    def _await_banner(self, lines: list) -> bool:
+        """Read lines for `banner_wait_s`: True once the banner came; False without it (a reset
+        discarded: the `[MSG:Reset to continue]` line then ends the wait early)."""
+        deadline = time.monotonic() + self.banner_wait_s
+        extended = False
+        while time.monotonic() < deadline:
+            try:
+                line = self.link.read_until(b"\r\n", timeout_s=0.1).decode(errors="replace")
+            except IncompleteReply as exc:
+                partial = exc.partial.decode(errors="replace")
+                lines.append(partial)
+                if "Grbl " in partial:  # the banner arrived, only its line end is missing
+                    return True
+                continue
+            except ReplyTimeout:
+                continue
+            lines.append(line.strip())
+            if line.startswith("Grbl "):
+                return True
+            if line.startswith("ALARM:") and not extended:  # a reset in motion: the banner follows the stop
+                deadline += 1.5
+                extended = True
+            if line.strip() == "[MSG:Reset to continue]":
+                return False  # the alarm window just ended: reset again now
+        return False
 
     def _preamble(self) -> None:
         self.command("G21 G91")  # mm, relative: re-sent after every reset
@@ -268,7 +369,9 @@ class GrblDispenser:
         self.state = "Idle"
         self._preamble()
         self.position_mm = 0.0
-        return self.status()
+        st = self.status()
+        self.origin_z_mm = st.z_mm  # the home switch is the retracted end: a full syringe
+        return st
 
     def close(self) -> None:
         self.link.close()
@@ -292,13 +395,13 @@ class GrblDispenser:
             while True:
                 try:  # read in slices so that a long wait ($H) still sees a stop() request
                     raw = self.link.read_until(b"\r\n", min(self.link.timeout_s, total))
-                except DeviceError as exc:
-                    if "no reply" not in str(exc):
-                        raise
+                except IncompleteReply:
+                    raise
+                except ReplyTimeout:
                     if time.monotonic() < deadline - 1e-3:
                         self._check_stop()
                         continue
-                    raise DeviceError(f"{self.link.name}: no reply within {total:g} s (to {line!r})") from None
+                    raise ReplyTimeout(f"{self.link.name}: no reply within {total:g} s (to {line!r})") from None
                 reply = raw.decode(errors="replace").strip()
                 if reply == "ok":
                     return got
@@ -309,67 +412,107 @@ class GrblDispenser:
                 if reply.startswith("ALARM:"):
                     self._raise_alarm(reply, f"after {line!r}")
                 if reply.startswith("<"):
-                    self._status_line(reply)  # a late status report (keeps the WCO current)
+                    try:
+                        self._status_line(reply)  # a late status report (keeps the WCO current)
+                    except GarbledReply:
+                        pass  # not this command's reply; the next report is read afresh
                     continue
                 if reply:
                     got.append(reply)
 
     def _raise_alarm(self, reply: str, where: str) -> None:
-        """An ALARM line arrived: wait out the 500 ms window, reset (banner required), raise."""
+        """An ALARM line arrived: wait for the firmware's window, reset until the banner, raise."""
         at = time.monotonic()
         code = _code(reply[6:])
         what = f"{self.link.name}: {reply} {where} ({ALARMS.get(code, 'unknown alarm')})"
         try:
-            self.reset(alarm_at=at)
+            self.reset(alarm_at=at, alarm=reply)
         except DeviceError as exc:
             raise GrblError(f"{what}; the controller did not come back after a soft reset ({exc})") from None
         extra = "; homing needed before the next move" if self.needs_homing else ""
         raise GrblError(f"{what}; motion stopped and controller reset{extra}")
 
     def _status_line(self, line: str) -> Status | None:
-        m = _STATUS.fullmatch(line)
-        if not m:
+        """Parse a status report strictly; None for a line that is no report, GarbledReply for a
+        report that does not parse (line noise: '<Run|MPos:0.000,0.000,0..68|...')."""
+        if not line.startswith("<"):
             return None
-        fields = dict(f.split(":", 1) for f in m.group(7).strip("|").split("|") if ":" in f)
+        m = _STATUS.fullmatch(line)
+        fields = {}
+        if m:
+            for f in m.group(7).strip("|").split("|") if m.group(7) else ():
+                key, _, val = f.partition(":")
+                pattern = _FIELDS.get(key)
+                if pattern is None or not pattern.fullmatch(val) or key in fields:
+                    m = None
+                    break
+                fields[key] = val
+        if not m:
+            raise GarbledReply(f"{self.link.name}: garbled status report {line!r}", reply=line)
         if "WCO" in fields:
             self.wco = tuple(float(v) for v in fields["WCO"].split(","))
         z = float(m.group(6))
         if m.group(3) == "WPos":
             z += self.wco[2]
-        fs = float(fields.get("FS", "0,0").split(",")[0])
+        fs = float(fields.get("FS", fields.get("F", "0")).split(",")[0])
         state = m.group(1) + (f":{m.group(2)}" if m.group(2) else "")
         return Status(state, z, fs, fields.get("Pn", ""), time.time())
 
-    def status(self, timeout_s: float | None = None) -> Status:
-        """Poll `?` and parse the report (no `ok` follows it)."""
+    def status(self, timeout_s: float | None = None, attempts: int = 3) -> Status:
+        """Poll `?` and parse the report (no `ok` follows it); a garbled report is polled again
+        (`attempts` in all) before GarbledReply is raised."""
         with self.link.transaction():
-            self.link.write(b"?")
-            deadline = time.monotonic() + (self.link.timeout_s if timeout_s is None else timeout_s)
-            while True:
-                line = self.link.read_until(b"\r\n", timeout_s).decode(errors="replace").strip()
-                st = self._status_line(line)
-                if st:
-                    return st
-                if line.startswith("ALARM:"):
-                    self._raise_alarm(line, "during a status poll")
-                if time.monotonic() > deadline:
-                    raise DeviceError(f"{self.link.name}: no status report (last reply {line!r})")
+            for attempt in range(attempts):
+                self.link.write(b"?")
+                deadline = time.monotonic() + (self.link.timeout_s if timeout_s is None else timeout_s)
+                while True:
+                    line = self.link.read_until(b"\r\n", timeout_s).decode(errors="replace").strip()
+                    try:
+                        st = self._status_line(line)
+                    except GarbledReply:
+                        if attempt == attempts - 1:
+                            raise
+                        break  # poll again
+                    if st:
+                        return st
+                    if line.startswith("ALARM:"):
+                        self._raise_alarm(line, "during a status poll")
+                    if time.monotonic() > deadline:
+                        raise ReplyTimeout(f"{self.link.name}: no status report (last reply {line!r})")
+            raise AssertionError("unreachable")  # pragma: no cover
 
-    def wait_idle(self, on_status=None) -> Status:
+    def move_duration_s(self, mm: float, feed_mm_min: float) -> float:
+        """How long GRBL takes for a move of `mm` at `feed_mm_min` (at least MIN_FEED_MM_MIN, at
+        most the $112 max rate): length / feed plus the time to accelerate and decelerate at $122
+        (mm/s^2), s."""
+        feed = max(feed_mm_min, MIN_FEED_MM_MIN)
+        if self.settings.get(112):
+            feed = min(feed, float(self.settings[112]))
+        v = feed / 60.0
+        accel = float(self.settings.get(122, 10.0)) or 10.0
+        return abs(mm) / v + v / accel
+
+    def wait_idle(self, on_status=None, expected_s: float = 0.0) -> Status:
         """Wait until every move sent so far is done: send `G4 P0` and poll `?` until its `ok`.
 
         The dwell's ok is GRBL's own "all earlier motion finished"; a `?` Idle alone is not
-        trusted (right after `ok` it can precede the move's start). A move that makes no progress
-        for `stall_s` is stopped as a stall; a `stop()` from another thread ends it too.
+        trusted (right after `ok` it can precede the move's start). The timeout is the moves' own
+        duration (`expected_s`, s: `move_duration_s` of what was sent) plus `move_margin_s`, not
+        counting time in a feed hold; a hold longer than `hold_timeout_s` is stopped and reported.
+        A move that makes no progress for `stall_s` is stopped as a stall; a `stop()` from another
+        thread ends it too. A garbled report is skipped and polled again (5 in a row raise).
         """
+        limit = expected_s + self.move_margin_s
         with self.link.transaction():
             self.link.write(b"G4 P0\n")
             t0 = time.monotonic()
             last_z, last_change = None, time.monotonic()
             pins, done, st = "", False, None
+            hold_since, held_s, garbled = None, 0.0, 0
             while True:
                 self._check_stop()
                 self.link.write(b"?")
+                st = None
                 while True:  # read up to and including the status report for this `?`
                     line = self.link.read_until(b"\r\n").decode(errors="replace").strip()
                     if line == "ok":
@@ -380,9 +523,20 @@ class GrblDispenser:
                         raise GrblError(f"{self.link.name}: dwell refused: error:{code} ({ERRORS.get(code, '')})")
                     if line.startswith("ALARM:"):
                         self._raise_alarm(line, "during a move")
-                    st = self._status_line(line)
+                    try:
+                        st = self._status_line(line)
+                    except GarbledReply:
+                        garbled += 1
+                        if garbled >= 5:
+                            self._stop_and_reset()
+                            raise
+                        break  # poll again
                     if st:
+                        garbled = 0
                         break
+                if st is None:
+                    time.sleep(self.poll_s)
+                    continue
                 pins += st.pins
                 if on_status:
                     on_status(st)
@@ -391,15 +545,29 @@ class GrblDispenser:
                     return st
                 if st.state == "Alarm":
                     self._raise_alarm("ALARM:?", "(controller in Alarm during a move)")
+                now = time.monotonic()
+                if st.state.startswith("Hold"):
+                    hold_since = now if hold_since is None else hold_since
+                    if now - hold_since > self.hold_timeout_s:
+                        self._stop_and_reset()
+                        raise DeviceError(f"{self.link.name}: feed hold ({st.state}) at Z={st.z_mm:.3f} mm not resumed "
+                                          f"within {self.hold_timeout_s:g} s (a hold button, or '!' from another "
+                                          "program?); motion stopped")
+                elif hold_since is not None:
+                    held_s += now - hold_since
+                    hold_since = None
                 if last_z is None or abs(st.z_mm - last_z) > 1e-4 or st.state.startswith("Hold"):
-                    last_z, last_change = st.z_mm, time.monotonic()
-                elif time.monotonic() - last_change > self.stall_s:
+                    last_z, last_change = st.z_mm, now
+                elif now - last_change > self.stall_s:
                     self._stop_and_reset()
                     raise DeviceError(f"{self.link.name}: plunger stalled at Z={st.z_mm:.3f} mm "
                                       f"(no progress for {self.stall_s} s); motion stopped")
-                if time.monotonic() - t0 > self.move_timeout_s:
+                in_hold = now - hold_since if hold_since is not None else 0.0
+                if now - t0 - held_s - in_hold > limit:
                     self._stop_and_reset()
-                    raise DeviceError(f"{self.link.name}: move did not finish within {self.move_timeout_s} s; stopped")
+                    raise DeviceError(f"{self.link.name}: move did not finish within {limit:.1f} s (its own "
+                                      f"{expected_s:.1f} s at the commanded feed + {self.move_margin_s:g} s); "
+                                      "stopped")
                 time.sleep(self.poll_s)
 
     def _check_stop(self) -> None:
@@ -431,15 +599,19 @@ class GrblDispenser:
                 try:
                     self.link.write(b"?")
                     line = self.link.read_until(b"\r\n", timeout_s=0.2).decode(errors="replace").strip()
-                except DeviceError as exc:
-                    if "connection lost" in str(exc):
-                        raise
+                except LinkLost:
+                    raise
+                except DeviceError:
                     continue
-                st = self._status_line(line)
+                try:
+                    st = self._status_line(line)
+                except GarbledReply:
+                    continue
                 if st and st.state in ("Hold:0", "Idle", "Alarm", "Door:0", "Check"):
                     break
                 time.sleep(0.01)
             self.reset(preamble=False)  # the banner confirms the stop; G21 G91 goes before the next move
+            self.resync_position(quiet=True)
 
     def abort(self) -> None:
         """Stop now: feed hold, jog cancel, soft reset (flushes the planner), preamble again.
@@ -488,16 +660,35 @@ class GrblDispenser:
     def _ready(self) -> None:
         if self.needs_homing:
             raise DeviceError(f"{self.link.name}: controller in Alarm: homing is enabled ($22=1) and the plunger "
-                              "has not been homed; home it first (GrblDispenser.home)")
+                              "has not been homed; home it first: labkit rig home RIG_FILE (or unlock without "
+                              "homing: labkit rig unlock RIG_FILE)")
+
+    def _check_rate(self, rate_ul_s: float) -> None:
+        s = self.syringe
+        if not (math.isfinite(rate_ul_s) and 0 < rate_ul_s <= s.max_flow_ul_s):
+            raise SafetyLimitError(f"flow {rate_ul_s} uL/s is outside (0, {s.max_flow_ul_s:.3f}] uL/s "
+                                   "(syringe.max_flow_ul_s and the firmware's $112 max rate)")
+        if rate_ul_s < s.min_flow_ul_s - 1e-12:
+            raise SafetyLimitError(f"flow {rate_ul_s} uL/s is below GRBL's minimum feed of {MIN_FEED_MM_MIN:g} mm/min "
+                                   f"= {s.min_flow_ul_s:.4f} uL/s for this syringe ({s.inner_diameter_mm:g} mm bore): "
+                                   "the firmware would run it faster; use a narrower syringe or a higher rate")
+
+    def _steps(self, mm: float, volume_ul: float) -> float:
+        """`mm` rounded to whole motor steps ($102, half a step up), as the firmware moves, mm;
+        a volume of less than half a step is refused."""
+        spm = self.syringe.steps_per_mm
+        n = math.floor(mm * spm + 0.5)
+        if n == 0:
+            raise SafetyLimitError(f"{volume_ul} uL is {mm * 1e3:.2f} um of plunger travel, which rounds to no motor "
+                                   f"step (one step: {1e3 / spm:.2f} um = {self.syringe.ul_per_mm / spm:.4f} uL)")
+        return n / spm
 
     def _check(self, volume_ul: float, rate_ul_s: float) -> float:
         s = self.syringe
         if not math.isfinite(volume_ul) or volume_ul <= 0:
             raise SafetyLimitError(f"dispense volume must be a positive number of uL, got {volume_ul}")
-        if not 0 < rate_ul_s <= s.max_flow_ul_s:
-            raise SafetyLimitError(f"flow {rate_ul_s} uL/s is outside (0, {s.max_flow_ul_s:.3f}] uL/s "
-                                   "(syringe.max_flow_ul_s and the firmware's $112 max rate)")
-        mm = volume_ul / s.ul_per_mm
+        self._check_rate(rate_ul_s)
+        mm = self._steps(volume_ul / s.ul_per_mm, volume_ul)
         if self.position_mm + mm > s.travel_mm + 1e-9:
             left = (s.travel_mm - self.position_mm) * s.ul_per_mm
             raise SafetyLimitError(f"dispensing {volume_ul} uL needs {mm:.3f} mm of plunger travel, but only "
@@ -515,24 +706,95 @@ class GrblDispenser:
             raise SafetyLimitError(f"{self.link.name}: moving the plunger {dz_mm:+.4f} mm from MPos Z={z:.3f} leaves "
                                    f"GRBL's machine space [-{travel:g}, 0] mm ($20=1, $132={travel:g}); nothing sent")
 
+    # ------------------------------------------------------------ plunger position
+    def _travel_from_mpos(self, z_mm: float) -> float:
+        """Plunger travel used (mm) at machine Z `z_mm`, in whole motor steps as the firmware counts."""
+        spm = self.syringe.steps_per_mm
+        return round((z_mm - self.origin_z_mm) * self.push_sign * spm) / spm
+
+    def resync_position(self, quiet: bool = False) -> bool:
+        """Re-read the plunger position from the controller's MPos (after a stop, an alarm, a
+        resume): position_mm = (MPos - origin_z_mm) x push direction, mm. Without an origin yet
+        the current MPos becomes it (position_mm kept). True if the controller answered.
+
+        With `quiet`, a controller that does not answer leaves position_mm as it is (False)."""
+        try:
+            z = self.status().z_mm
+        except DeviceError:
+            if quiet:
+                return False
+            raise
+        if self.origin_z_mm is None:
+            self.origin_z_mm = z - self.position_mm * self.push_sign
+        self.position_mm = self._travel_from_mpos(z)
+        return True
+
+    def plunger_state(self) -> dict:
+        """What a session stores to carry the plunger position to the next process: travel used
+        (mm), the MPos origin (mm) and the syringe's uL per mm."""
+        return {"position_mm": self.position_mm, "origin_z_mm": self.origin_z_mm,
+                "ul_per_mm": self.syringe.ul_per_mm}
+
+    def restore_plunger(self, state: dict) -> None:
+        """Take a stored `plunger_state()` (before `connect()`, or on a connected dispenser).
+
+        If the controller kept its MPos (same power cycle), the position is re-read from it;
+        if MPos shows less travel than stored (a power cycle puts MPos back at 0), the stored
+        travel is kept and the origin moved to match, so the travel check never allows more than
+        is left."""
+        self.position_mm = float(state.get("position_mm", 0.0))
+        origin = state.get("origin_z_mm")
+        self.origin_z_mm = None if origin is None else float(origin)
+        if self.settings and self.link.is_open:  # connected: reconcile now (connect() does it otherwise)
+            self._reconcile_plunger()
+
+    def _reconcile_plunger(self) -> None:
+        if self.origin_z_mm is None:
+            return
+        z = self.status().z_mm
+        stored = self.position_mm
+        from_mpos = self._travel_from_mpos(z)
+        if from_mpos >= stored - 0.5 / self.syringe.steps_per_mm:  # MPos kept (or moved on): its word
+            self.position_mm = from_mpos
+        else:  # MPos lost: keep the stored travel used
+            self.origin_z_mm = z - stored * self.push_sign
+
+    def unlock(self) -> Status:
+        """`$X`: leave the alarm lock without homing (the plunger position is then taken on trust)."""
+        self.command("$X")
+        self.needs_homing = False
+        self.state = "Idle"
+        self._preamble()
+        return self.status()
+
     def _move(self, mm: float, rate_ul_s: float) -> Status:
-        """Push (mm > 0) or pull (mm < 0) the plunger and wait for the dwell's ok."""
+        """Push (mm > 0) or pull (mm < 0) the plunger and wait for the dwell's ok.
+
+        position_mm then follows the controller's MPos (to the step). After any failure it is
+        re-read from the controller; if nothing answers, a push counts as done in full (the
+        travel check then never allows more than is left)."""
         self._ready()
         if self._preamble_due:
             self._preamble()
         dz = mm * self.push_sign
         self._check_travel(dz)
         feed = rate_ul_s / self.syringe.ul_per_mm * 60.0
-        self.command(f"G1 Z{dz:.4f} F{feed:.3f}")
+        if self.origin_z_mm is None:
+            self.resync_position()  # the first move: MPos now is position_mm (0: a full syringe)
+        before = self.position_mm
         try:
-            st = self.wait_idle()
-        finally:
-            pass
-        self.position_mm += mm
+            self.command(f"G1 Z{dz:.4f} F{feed:.3f}")
+            st = self.wait_idle(expected_s=self.move_duration_s(mm, feed))
+        except BaseException:
+            if not self.resync_position(quiet=True) and mm > 0:
+                self.position_mm = max(self.position_mm, before + mm)  # nobody answers: assume the worst
+            raise
+        self.position_mm = self._travel_from_mpos(st.z_mm)
         return st
 
     def dispense(self, volume_ul: float, rate_ul_s: float) -> Status:
-        """Push `volume_ul` at `rate_ul_s` and wait until the plunger stops."""
+        """Push `volume_ul` (uL, rounded to whole motor steps) at `rate_ul_s` (uL/s, at least
+        `syringe.min_flow_ul_s`) and wait until the plunger stops."""
         mm = self._check(volume_ul, rate_ul_s)
         return self._move(mm, rate_ul_s)
 
@@ -543,13 +805,14 @@ class GrblDispenser:
     def retract(self, volume_ul: float, rate_ul_s: float = 5.0) -> Status:
         """Pull the plunger back by `volume_ul` (draws the pendant liquid back in)."""
         s = self.syringe
+        if not math.isfinite(volume_ul) or volume_ul <= 0:
+            raise SafetyLimitError(f"retract volume must be a positive number of uL, got {volume_ul}")
         mm = volume_ul / s.ul_per_mm
-        if mm > self.position_mm + 1e-9:
+        if mm > self.position_mm + 0.5 / s.steps_per_mm:
             raise SafetyLimitError(f"retracting {volume_ul} uL would move the plunger past its start "
                                    f"({self.position_mm * s.ul_per_mm:.2f} uL dispensed so far)")
-        if not 0 < rate_ul_s <= s.max_flow_ul_s:
-            raise SafetyLimitError(f"flow {rate_ul_s} uL/s is outside (0, {s.max_flow_ul_s:.3f}] uL/s")
-        return self._move(-mm, rate_ul_s)
+        self._check_rate(rate_ul_s)
+        return self._move(-min(self._steps(mm, volume_ul), self.position_mm), rate_ul_s)
 
     def barrier_clear(self, wait_s: float = 1.0) -> None:
         """Raise unless the light barrier on the probe pin (`Pn:P`) is clear within `wait_s`."""
@@ -577,7 +840,7 @@ class GrblDispenser:
         while pushed < max_ul:
             mm = self._check(step_ul, rate_ul_s)
             st = self._move(mm, rate_ul_s)
-            pushed += step_ul
+            pushed += mm * self.syringe.ul_per_mm  # whole steps: what the plunger really pushed
             if (detached() if detached else "P" in st.pins):
                 return pushed
         self._abort_quietly()
@@ -601,4 +864,5 @@ class GrblDispenser:
         return {"backend": "grbl", "port": self.link.url, "firmware": self.firmware,
                 "steps_per_mm": self.settings.get(102), "max_travel_mm": self.settings.get(132),
                 "homing": self.homing, "soft_limits": self.soft_limits,
+                "push_direction": "+Z" if self.push_sign > 0 else "-Z",
                 "ul_per_mm": self.syringe.ul_per_mm, "max_flow_ul_s": self.syringe.max_flow_ul_s}

@@ -129,6 +129,7 @@ class Rig:
             state = st.state + (" (needs homing: $22=1)" if d.needs_homing else "")
             out["dispenser"] = {"backend": "grbl", "port": d.link.url, "firmware": d.firmware, "state": state,
                                 "needs_homing": d.needs_homing,
+                                "push_direction": "+Z" if d.push_sign > 0 else "-Z",
                                 "z_mm": st.z_mm, "max_rate_mm_min": d.settings.get(112),
                                 "max_travel_mm": d.settings.get(132), "steps_per_mm": d.settings.get(102),
                                 "syringe_ul_per_mm": round(d.syringe.ul_per_mm, 4),
@@ -177,7 +178,8 @@ def open_rig(config: RigConfig, log_dir: Path | None = None) -> Rig:
     if ds.backend == "grbl":
         sy = ds.syringe
         dispenser = GrblDispenser(SerialLink(d_url, "dispenser", ds.baudrate, ds.timeout_s, log_path=log("dispenser")),
-                                  SyringeConfig(sy.inner_diameter_mm, sy.travel_mm, sy.max_flow_ul_s, sy.steps_per_mm))
+                                  SyringeConfig(sy.inner_diameter_mm, sy.travel_mm, sy.max_flow_ul_s, sy.steps_per_mm,
+                                                push_sign=sy.push_sign))
     else:
         dispenser = NE1000Pump(SerialLink(d_url, "pump", 9600, ds.timeout_s, log_path=log("pump")),
                                diameter_mm=ds.syringe.inner_diameter_mm, max_flow_ul_s=ds.syringe.max_flow_ul_s)
