@@ -215,11 +215,12 @@ def test_view_scales_with_the_drop_and_size_flags():
 
 def test_c_model_refused_on_mono(tmp_path, tiny_model):
     from labkit.recon.infer import load_model
+    from labkit.recon.options import ReconOptions
     from labkit.recon.pipeline import reconstruct_recording
 
     hp, _ = _export(tmp_path)
     with pytest.raises(ModelError, match="mono|one-plane"):
-        reconstruct_recording(hp, load_model(tiny_model), 0.01, 32)
+        reconstruct_recording(hp, load_model(tiny_model), 0.01, ReconOptions(resolution=32))
 
 
 def test_carving_keeps_the_field_inside_the_silhouette():

@@ -23,7 +23,9 @@ from scipy import ndimage
 from skimage import measure
 
 from ..errors import ModelError
+from ..fileutil import file_sha256
 from .data import View
+from .device import denormals_flushed, pick_device
 from .model import PIFu, PIFuConfig
 
 BUNDLED = Path(__file__).parent / "models"
@@ -56,12 +58,9 @@ def resolve_model(name: str | Path | None, variant: str = "C") -> Path:
 
 def load_model(name: str | Path | None = None, variant: str = "C", device: torch.device | None = None) -> LoadedModel:
     """Load a model file written by labkit.recon.train.save_model (a LoadedModel is passed through)."""
-    from .train import file_sha256, flush_denormals, pick_device
-
     if isinstance(name, LoadedModel):
         return name
     path = resolve_model(name, variant)
-    flush_denormals()
     device = device or pick_device()
     try:
         # weights_only: tensors and plain containers only, so a crafted file cannot run code on load.
@@ -92,14 +91,14 @@ def network_field(model: LoadedModel, net_input: np.ndarray, chunk: int | None =
     # 65536 made every layer's concatenation and activation memory-bound
     # (benchmarks/bench_reconstruct_profile.py)
     chunk = chunk or (1 << 18 if dev.type == "cuda" else 1 << 13)
-    with torch.no_grad():
+    with torch.no_grad(), denormals_flushed():
         img = torch.from_numpy(np.ascontiguousarray(net_input))[None].float().to(dev)
         feats = model.net.features(img)[-1]
         logit = model.net.turn_logit(img)
 
     def f(points: np.ndarray) -> np.ndarray:
         out = np.empty(len(points), np.float32)
-        with torch.no_grad():
+        with torch.no_grad(), denormals_flushed():
             for s in range(0, len(points), chunk):
                 p = torch.from_numpy(np.ascontiguousarray(points[s:s + chunk], np.float32)).to(dev)[None]
                 out[s:s + chunk] = model.net.query_turned(feats, p, logit)[0].float().cpu().numpy()

@@ -20,9 +20,10 @@ import torch
 
 from .. import __version__
 from ..errors import ModelError
-from ..fileutil import atomic_path, file_sha256  # file_sha256: also imported from here by infer
+from ..fileutil import atomic_path, file_sha256
 from ..synth.optics import Sensor
 from .data import SplitData, View, load_split
+from .device import flush_denormals, pick_device  # noqa: F401  (pick_device: also used by turn)
 from .model import PIFu, PIFuConfig, count_parameters
 from .preprocess import E_INPUTS, blank_glare_points
 
@@ -81,22 +82,6 @@ def footprint_axes(grid_packed: np.ndarray, g: int, chunk: int = 256) -> np.ndar
         out[s:s + chunk, 0] = (ixx - iyy) / tr  # e cos 2 theta
         out[s:s + chunk, 1] = 2 * ixy / tr  # e sin 2 theta
     return out
-
-
-def pick_device() -> torch.device:
-    """CUDA when present, else CPU."""
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def flush_denormals() -> None:
-    """Treat denormal floats as zero on the CPU.
-
-    Training on from trained weights produces many values below float32's normal range (in the
-    gradients and activations, not the weights themselves), and x86 cores compute on those in
-    microcode, several times slower (measured by `benchmarks/bench_denormal.py`, figures in
-    BENCHMARKS.md). The values lost are below 1.2e-38.
-    """
-    torch.set_flush_denormal(True)
 
 
 def _grid_subset(cfg_dataset: dict, stride: int) -> tuple[np.ndarray, np.ndarray]:

@@ -109,7 +109,9 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
     Resumable: a checkpoint (`out` + '.turn-ckpt') is written after every epoch and read back
     with `resume`. Returns the `turn_training` record stored in the new file.
     """
-    from .train import _atomic_torch_save, file_sha256, pick_device
+    from ..fileutil import file_sha256
+    from .device import pick_device
+    from .train import _atomic_torch_save
 
     cfg = cfg or TurnTrainConfig()
     out = Path(out)
