@@ -135,6 +135,7 @@ def write_export(folder: Path, name: str, frames01, camera: str, fps: float) -> 
 
 def run_case(tmp: Path, case: dict, resolution: int, models: dict) -> dict:
     from labkit.io import photron
+    from labkit.recon.options import ReconOptions
     from labkit.recon.pipeline import reconstruct_recording
 
     D0, mpp = case["D0_mm"], case["mm_per_px"]
@@ -150,8 +151,8 @@ def run_case(tmp: Path, case: dict, resolution: int, models: dict) -> dict:
     if variant == "C":
         T = np.array([[1.0, 0.10, CROSS_BLUE[0]], [0.12, 1.0, CROSS_BLUE[1]], [0.02, 0.09, CROSS_BLUE[2]]])
     t0 = time.perf_counter()
-    res = reconstruct_recording(hp, models[variant], mpp, resolution, crosstalk=T, rec=rec,
-                                carve=case.get("carve", True), scale_free=case.get("scale_free", True))
+    opts = ReconOptions(resolution=resolution, carve=case.get("carve", True), scale_free=case.get("scale_free", True))
+    res = reconstruct_recording(rec, models[variant], mpp, opts, crosstalk=T)
     secs = time.perf_counter() - t0
     true_V = info[1]["volume_px3"] * mpp ** 3
     rows = []

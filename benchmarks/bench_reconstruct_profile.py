@@ -37,6 +37,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from labkit.recon import infer, pipeline
+    from labkit.recon.options import ReconOptions
     from labkit.synth.camera import CameraSettings, record_impact
     from labkit.synth.impact import sequence_for
 
@@ -51,7 +52,8 @@ def main() -> None:
     def run(chunk: int) -> list[float]:
         pipeline.network_field = lambda m, x: original(m, x, chunk=chunk)
         try:
-            res = pipeline.reconstruct_recording(hp, model, st.mm_per_px, a.resolution, frames)
+            res = pipeline.reconstruct_recording(hp, model, st.mm_per_px, ReconOptions(resolution=a.resolution),
+                                                 frames=frames)
         finally:
             pipeline.network_field = original
         return [f.seconds for f in res.frames if f.ok]

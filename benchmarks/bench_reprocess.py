@@ -52,7 +52,7 @@ def run(session_path: Path, workers: int, resolution: int, frames: tuple[int, in
         cluster.close()
     t_start = stamps[0]
     phase = stamps[-1] - t_start
-    return {"workers": workers, "frames": res.stored, "startup_s": startup, "frame_phase_s": phase,
+    return {"workers": workers, "frames": res.stored, "run": res.jobs[0].run, "startup_s": startup, "frame_phase_s": phase,
             "frames_per_s": res.stored / phase, "worker_cpu_s_per_frame": cpu / res.stored}
 
 
@@ -86,8 +86,8 @@ def main() -> None:
         s.write_group("calibration/scale", {}, {"mm_per_px": st.mm_per_px})
         s.add_recording(hp)
         results.append(run(s.path, workers, a.resolution, frames, a.chunk))
-    va = Session(tmp / "a.h5").read_group(f"reconstruction/rec_00001/{_run_name(a.resolution)}")[0]
-    vb = Session(tmp / "b.h5").read_group(f"reconstruction/rec_00001/{_run_name(a.resolution)}")[0]
+    va = Session(tmp / "a.h5").read_group(f"reconstruction/rec_00001/{results[0].pop('run')}")[0]
+    vb = Session(tmp / "b.h5").read_group(f"reconstruction/rec_00001/{results[1].pop('run')}")[0]
     oa, ob = np.argsort(va["frame"]), np.argsort(vb["frame"])
     same = bool(np.allclose(va["volume_mm3"][oa], vb["volume_mm3"][ob], equal_nan=True))
     ratio = results[1]["frames_per_s"] / results[0]["frames_per_s"]
@@ -106,14 +106,6 @@ def main() -> None:
            "same_volumes": same, "machine": f"{os.cpu_count()} cores, shared with other work (ratios only)"}
     (HERE / "results").mkdir(exist_ok=True)
     (HERE / "results" / "reprocess.json").write_text(json.dumps(out, indent=1))
-
-
-def _run_name(resolution: int) -> str:
-    from labkit.campaign.reprocess import run_name
-    from labkit.recon.infer import load_model
-
-    m = load_model(None, "C")
-    return run_name(m.variant, m.sha256, resolution)
 
 
 if __name__ == "__main__":

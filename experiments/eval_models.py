@@ -94,7 +94,7 @@ def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tu
     anisotropy, and with `aspects` = (aspect_eq, aspect_spread) the grooved ones once more at that."""
     from labkit.analysis.reconstruct import reconstruct
     from labkit.io.session import Session
-    from labkit.synth.camera import CameraSettings, record_impact
+    from labkit.synth.camera import CameraSettings, record_impact, truth_path_for
     from labkit.synth.impact import sequence_for
 
     import hashlib
@@ -129,7 +129,7 @@ def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tu
         s.write_group("calibration/scale", {}, {"mm_per_px": 0.02, "source": "simulated camera"})
         rid, _ = s.add_recording(header, {"substrate": case, "alpha_deg": alpha})
         for variant, model in models.items():
-            summ = reconstruct(s, [rid], model, variant, resolution)[rid]
+            summ = reconstruct(s, [rid], model, variant, resolution, truth=truth_path_for(header))[rid]
             rows.append({"case": case, **extra, "alpha_deg": alpha, "variant": variant, "delta_V": summ["delta_V"],
                          "sigma_V": summ["sigma_V"], "mean_iou": summ["mean_iou"],
                          "frames": summ["reconstructed"], "seconds_per_frame": summ["seconds_per_frame"]})

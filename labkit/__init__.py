@@ -38,7 +38,7 @@ __getattr__, __dir__, __all__ = lazy_names(__name__, {
     "measure_each": ".analysis.measure:measure_each",
     "read_measurement": ".analysis.measure:read_measurement",
     "reconstruct": ".analysis.reconstruct:reconstruct",
-    "read_reconstruction": ".analysis.reconstruct:read_reconstruction",
+    "read_reconstruction": ".analysis.runs:read_run",
     "load_model": ".recon.infer:load_model",
     "volume_plot": ".plotting:volume_plot",
     "contour_plot": ".plotting:contour_plot",

@@ -15,8 +15,8 @@ import sys
 import click
 
 from . import __version__
-from .commands import (calib_admin, calibrate, demo, inspect, measure, reconstruct, report, reprocess, rig, session,
-                       synth, train)
+from .commands import (calib_admin, calibrate, demo, evaluate, inspect, measure, reconstruct, report, reprocess, rig,
+                       session, synth, train)
 from .commands._common import console, err_console, plain, print_json, progress_bar
 from .errors import LabkitError
 
@@ -37,6 +37,7 @@ cli.add_command(train.train_turn)
 cli.add_command(calibrate.calibrate)
 cli.add_command(measure.measure_cmd)
 cli.add_command(reconstruct.reconstruct_cmd)
+cli.add_command(evaluate.evaluate_cmd)
 cli.add_command(demo.demo_cmd)
 cli.add_command(report.report_cmd)
 cli.add_command(reprocess.reprocess_cmd)
@@ -77,6 +78,9 @@ def main(argv=None):
             sys.exit(1)
     except KeyboardInterrupt:  # a second Ctrl-C while the first (or an error) was being reported
         _aborted()
+    # the command is done (a Ctrl-C it handled itself, like `session watch`'s stop, included): a
+    # further Ctrl-C during interpreter shutdown must not kill the process by the signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 if __name__ == "__main__":

@@ -76,8 +76,12 @@ def run_demo(out: str | Path, case: str = "flat", alpha_deg: float = 0.0, frames
         if progress:
             progress("reconstruct", fr.index + 1, frames)
 
+    # the simulated camera wrote the drop's true shapes beside the export: evaluate against them
+    from .synth.camera import truth_path_for
+
+    truth = truth_path_for(session.export_path(session.recording(rid)))
     summ = reconstruct(session, [rid], model, variant, resolution, out_dir=out / "meshes",
-                       on_frame=on_frame)[rid]
+                       truth=truth if truth.exists() else None, on_frame=on_frame)[rid]
     summ["plot"] = str(volume_plot(session, rid, summ["run"], out / "volume.png"))
     summ["recording"] = rid
     summ["session"] = str(session.path)

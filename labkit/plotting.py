@@ -22,17 +22,26 @@ def volume_plot(session: Session, rec_id: str, run: str, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     arrays, attrs = session.read_group(f"reconstruction/{rec_id}/{run}")
+    if "ok" not in arrays:
+        raise LabkitError(f"{rec_id}/{run}: no frame stored yet to plot")
     ok = arrays["ok"].astype(bool)
-    V = float(attrs["V_GT_mm3"])
+    V = float(attrs.get("V_GT_mm3", float("nan")))
     t = arrays["t_s"] * 1e3
     fig, ax = plt.subplots(figsize=(6, 3.2))
-    ax.plot(t[ok], arrays["volume_mm3"][ok] / V, "o-", ms=3, label="reconstruction $V_R/V_{GT}$")
-    if np.isfinite(arrays["true_volume_mm3"]).any():
-        ax.plot(t, arrays["true_volume_mm3"] / V, "k--", lw=1, label="true volume / $V_{GT}$")
-    ax.axhline(1.0, color="grey", lw=0.5)
-    ax.set_xlabel("t after contact (ms)")
-    ax.set_ylabel("volume / $V_{GT}$")
-    ax.set_title(f"{rec_id}: $\\delta_V$ = {100 * attrs['delta_V']:.1f} %, $\\sigma_V$ = {100 * attrs['sigma_V']:.1f} %")
+    if np.isfinite(V) and V > 0:  # the paper's ratio to the falling drop's volume
+        scale, ylabel, ref = 1.0 / V, "volume / $V_{GT}$", 1.0
+        ax.set_title(f"{rec_id}: $\\delta_V$ = {100 * attrs.get('delta_V', float('nan')):.1f} %, "
+                     f"$\\sigma_V$ = {100 * attrs.get('sigma_V', float('nan')):.1f} %")
+    else:  # no V_GT measured: the volume itself
+        scale, ylabel, ref = 1.0, "volume (uL)", None
+        ax.set_title(f"{rec_id}: no V_GT measured (volume in uL)")
+    ax.plot(t[ok], arrays["volume_mm3"][ok] * scale, "o-", ms=3, label="reconstruction")
+    if "true_volume_mm3" in arrays and np.isfinite(arrays["true_volume_mm3"]).any():
+        ax.plot(t, arrays["true_volume_mm3"] * scale, "k--", lw=1, label="true volume")
+    if ref is not None:
+        ax.axhline(ref, color="grey", lw=0.5)
+    ax.set_xlabel("t after trigger (ms)")
+    ax.set_ylabel(ylabel)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from labkit.io.photron_write import MrawWriter
-from labkit.synth.camera import CameraSettings, record_impact
+from labkit.synth.camera import SIMULATED_CAMERA, CameraSettings, record_impact
 from labkit.synth.impact import SUBSTRATES, ImpactSequence
 from labkit.synth.optics import Sensor
 from labkit.synth.render import sensor_counts
@@ -95,7 +95,7 @@ class SimulatedCamera:
         st = self.settings
         return MrawWriter(stem, st.width, st.height, bit_depth=36 if st.color else st.bits,
                           color="Color" if st.color else "Mono", fps=st.fps, start_frame=-st.pre_trigger_frames,
-                          trigger_frame=0, camera="labkit simulated Nova R2")
+                          trigger_frame=0, camera=SIMULATED_CAMERA)
 
     def _out(self, radiance):
         counts = sensor_counts(radiance, _Optics(), noise=True, seed=self.count)

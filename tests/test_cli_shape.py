@@ -123,7 +123,8 @@ def test_real_colour_frames_are_not_unmixed_with_the_renderers_matrix(photron_di
 
 # ------------------------------------------------------------------ bad input, clear messages
 def test_bad_resolution_frames_and_demo_frames_are_usage_errors(export):
-    from labkit.analysis.reconstruct import check_frames, check_resolution
+    from labkit.analysis.reconstruct import check_frames
+    from labkit.recon.options import check_resolution
 
     r = _invoke("reconstruct", export, "--resolution", "100")
     assert r.exit_code == 2 and "32 x a power of two" in r.output and "Traceback" not in r.output

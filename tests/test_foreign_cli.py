@@ -63,7 +63,7 @@ def test_mirror_sequence_reconstructs_with_no_options(tmp_path):
     assert summ["variant"] == "E" and summ["reconstructed"] >= 1
     assert summ["setup"]["view"]["fov_mm"] == pytest.approx(4.8 * 1.0 / 2.1, rel=0.05)  # scale-free view
     _, attrs = Session(out / "session.h5").read_group(f"reconstruction/rec_00001/{summ['run']}")
-    assert json.loads(attrs["setup"])["substrate_line"]["kind"] == "mirror"
+    assert attrs["setup"]["substrate_line"]["kind"] == "mirror"
 
 
 def test_liquid_and_substrate_overrides_are_stored(tmp_path):

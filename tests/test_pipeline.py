@@ -15,7 +15,7 @@ from labkit.io.session import Session
 from labkit.recon.data import View
 from labkit.recon.pipeline import make_crop
 from labkit.recon.preprocess import shadow_mask, unmix
-from labkit.synth.camera import CameraSettings, record_impact
+from labkit.synth.camera import CameraSettings, record_impact, truth_path_for
 from labkit.synth.impact import sequence_for
 from labkit.synth.optics import Camera, RigOptics, Sensor
 from labkit.synth.render import render
@@ -57,18 +57,19 @@ def test_reconstruct_flags_rows_and_resume(export, tiny_model, tmp_path):
     s = Session.create(tmp_path / "s.h5")
     s.write_group("calibration/scale", {}, {"mm_per_px": st.mm_per_px})
     rid, _ = s.add_recording(hp)
-    summ = reconstruct(s, [rid], tiny_model, "C", 32, frames=(0, 58), out_dir=tmp_path / "m")[rid]
+    summ = reconstruct(s, [rid], tiny_model, "C", 32, frames=(0, 58), out_dir=tmp_path / "m",
+                       truth=truth_path_for(hp))[rid]
     arrays, attrs = s.read_group(f"reconstruction/{rid}/{summ['run']}")
     assert len(arrays["frame"]) == 58 and sorted(arrays["frame"]) == list(range(58))
     # the drop is above the view in the first frames and enters through its top border
-    assert summ["flag_reasons"][0] == "no drop in the view"
+    assert summ["flag_reasons"]["0"] == "no drop in the view"  # keyed by frame, as text (JSON)
     assert any("touches the border" in r for r in summ["flag_reasons"].values())
     # provenance names this very model file and this labkit (not merely some non-empty strings)
     assert attrs["model_sha256"] == hashlib.sha256(Path(tiny_model).read_bytes()).hexdigest()
     assert attrs["labkit_version"] == labkit.__version__ and attrs["resolution"] == 32
-    assert np.isfinite(arrays["true_volume_mm3"][arrays["ok"] == 1]).all()  # evaluation read the sidecar
+    assert np.isfinite(arrays["true_volume_mm3"][arrays["ok"] == 1]).all()  # evaluated against the truth given
     assert summ["V_GT_mm3"] == pytest.approx(sequence_for("flat").volume_mm3, rel=0.01)
-    again = reconstruct(s, [rid], tiny_model, "C", 32, frames=(0, 58))[rid]
+    again = reconstruct(s, [rid], tiny_model, "C", 32, frames=(0, 58), truth=truth_path_for(hp))[rid]
     arrays2, _ = s.read_group(f"reconstruction/{rid}/{summ['run']}")
     assert len(arrays2["frame"]) == 58  # resumed: nothing redone
     # delta_V must be a number here (frames were reconstructed, V_GT is known): NaN == NaN proves nothing

@@ -12,7 +12,7 @@ pytest.importorskip("plotly", reason="plotly is not installed (pip install labki
 import trimesh  # noqa: E402
 
 from labkit.campaign.html import write_html  # noqa: E402
-from labkit.campaign.reprocess import finish_run  # noqa: E402
+from labkit.analysis.runs import write_summary  # noqa: E402
 from labkit.io import photron  # noqa: E402
 from labkit.io.session import Session  # noqa: E402
 from labkit.recon.infer import contours  # noqa: E402
@@ -58,7 +58,7 @@ def _session(tmp_path, drop_contours_of=None, name="s.h5"):
                       # no contours: the partial frame a kill between row and contours left in format 1
                       None if k == drop_contours_of else contours(mesh), mesh=p,
                       run_attrs={"variant": "C", "geometry": GEOM, "frames_requested": [0, N], "V_GT_mm3": 4.19})
-    finish_run(s, where, 4.19)
+    write_summary(s, where)
     return s
 
 

@@ -55,7 +55,7 @@ def _frames(s, where):
 @pytest.mark.slow
 def test_reprocess_two_sessions_resumable_and_idempotent(export, tiny_model, tmp_path, client):
     a, b = _session(tmp_path, export, "a.h5"), _session(tmp_path, export, "b.h5")
-    jobs, _ = plan([a.path, b.path], tiny_model, "C", RES, FRAMES)
+    jobs = plan([a.path, b.path], tiny_model, "C", RES, FRAMES)
     assert [len(j.todo) for j in jobs] == [8, 8]
     seen = []
     res = reprocess([a.path, b.path], tiny_model, "C", RES, frames=FRAMES, chunk=4, client=client,
@@ -68,7 +68,8 @@ def test_reprocess_two_sessions_resumable_and_idempotent(export, tiny_model, tmp
         assert st.clean and st.complete == set(range(*FRAMES))
         arrays, attrs = s.read_group(where)
         assert arrays["ok"].dtype == bool and arrays["ok"].any()
-        assert all(r == "" for r, ok in zip(arrays["reason"], arrays["ok"]) if ok)
+        # a reconstructed frame has a reason only when a check against the camera failed (suspect)
+        assert all((r != "") == bool(c) for r, ok, c in zip(arrays["reason"], arrays["ok"], arrays["checks"]) if ok)
         assert all(r for r, ok in zip(arrays["reason"], arrays["ok"]) if not ok)
         assert np.isfinite(attrs["delta_V"]) and attrs["resolution"] == RES
         with h5py.File(s.path, "r") as f:  # every ok frame has its contours and an existing mesh
@@ -91,7 +92,7 @@ def test_partial_frame_is_redone_and_dry_run_counts_it(export, tiny_model, tmp_p
     victim = int(arrays["frame"][arrays["ok"]][0])
     with h5py.File(s.path, "r+") as f:  # what a kill between row and contours did to format 1 files
         del f[f"{where}_contours/frame_{victim:05d}"]
-    jobs, _ = plan([s.path], tiny_model, "C", RES, FRAMES)
+    jobs = plan([s.path], tiny_model, "C", RES, FRAMES)
     assert jobs[0].todo == [victim] and jobs[0].partial == [victim]
     est = estimate(jobs, RES, 2)
     assert est["frames"] == 1 and est["seconds"] > 0 and "earlier frames" in est["source"]
@@ -174,3 +175,41 @@ def test_reconstruct_repairs_a_partial_frame_and_report_says_so(export, tiny_mod
     reconstruct(s, ["rec_00001"], tiny_model, "C", RES, frames=FRAMES)
     assert s.frame_status(where).clean and _frames(s, where) == list(range(*FRAMES))
     assert collect(s)[0]["complete"]
+
+
+def test_reprocess_stores_what_reconstruct_stores(export, tiny_model, tmp_path, client):
+    """The same recording and settings through both commands: the same run name, rows (timing aside),
+    set-up, geometry and summary, and the carve and view settings honoured by the workers."""
+    from labkit.analysis.reconstruct import reconstruct
+
+    frames = (50, 53)
+    a, b = _session(tmp_path, export, "a.h5"), _session(tmp_path, export, "b.h5")
+    ra = reconstruct(a, ["rec_00001"], tiny_model, "C", RES, frames=frames, carve=False)["rec_00001"]
+    res = reprocess([b.path], tiny_model, "C", RES, frames=frames, client=client, mesh_root=None, carve=False)
+    rb = res.summaries[str(b.path)]["rec_00001"]
+    assert rb["run"] == ra["run"] and res.jobs[0].options.carve is False
+    rows_a, attrs_a = a.read_group(ra["where"])
+    rows_b, attrs_b = b.read_group(rb["where"])
+    # workers run torch on one thread, this process on two: sums differ in the last bits, nothing more
+    for k in rows_a:
+        if k != "seconds" and rows_a[k].dtype.kind == "f":
+            np.testing.assert_allclose(rows_a[k], rows_b[k], rtol=1e-6, equal_nan=True, err_msg=k)
+        elif k != "seconds":
+            np.testing.assert_array_equal(rows_a[k], rows_b[k], err_msg=k)
+    for k in ("spec", "spec_digest", "setup", "view", "geometry", "frames_requested", "mm_per_px_source",
+              "crosstalk_source", "dark_source", "V_GT_mm3"):
+        assert attrs_a.get(k) == attrs_b.get(k), k
+    timing = {"seconds_per_frame", "where"}
+    assert _rounded({k: v for k, v in ra.items() if k in rb and k not in timing}) == \
+        _rounded({k: v for k, v in rb.items() if k in ra and k not in timing})
+
+
+def _rounded(obj):
+    """`obj` with every float rounded to 5 significant digits (for comparing summaries)."""
+    if isinstance(obj, float):
+        return float(f"{obj:.5g}")
+    if isinstance(obj, dict):
+        return {k: _rounded(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_rounded(v) for v in obj]
+    return obj

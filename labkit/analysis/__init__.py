@@ -20,7 +20,7 @@ __getattr__, __dir__, __all__ = lazy_names(__name__, {
     "measure_each": ".measure:measure_each",
     "read_measurement": ".measure:read_measurement",
     "count_frames": ".reconstruct:count_frames",
-    "check_resolution": ".reconstruct:check_resolution",
-    "runs_of": ".reconstruct:runs_of",
-    "read_reconstruction": ".reconstruct:read_reconstruction",
+    "check_resolution": "..recon.options:check_resolution",
+    "runs_of": ".runs:runs_of",
+    "read_reconstruction": ".runs:read_run",
 })

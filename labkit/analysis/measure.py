@@ -23,7 +23,7 @@ import json
 
 from ..errors import LabkitError
 from ..io.session import Session
-from .session_ops import calibration_for, dark_level, liquid_of, named, open_export, store_settings
+from .session_ops import inputs_for, named, open_export
 
 
 def measure_recording(session: Session, rec_id: str, mm_per_px: float | None = None, substrate_kind: str | None = None,
@@ -33,13 +33,10 @@ def measure_recording(session: Session, rec_id: str, mm_per_px: float | None = N
     `liquid`: a labkit.liquids.Liquid (default: the recording's stored one, the rig file's, water);
     `dark`: the camera's dark level in counts (default: calibrated, else from the data).
     """
-    from ..recon.pipeline import calibrate
+    from ..recon.sequence import calibrate
 
-    st = store_settings(session, rec_id, substrate_kind=substrate_kind, line_row=line_row,
-                        liquid=liquid.to_dict() if liquid is not None else None)
-    liq = liquid_of(session, rec_id, liquid)
-    cal = calibration_for(session, rec_id, mm_per_px)
-    dk, dk_src = dark_level(cal, dark)
+    inp = inputs_for(session, rec_id, "measure", mm_per_px, dark, substrate_kind, line_row, liquid)
+    st, liq, cal, dk, dk_src = inp.settings, inp.liquid, inp.calibration, inp.dark, inp.dark_source
     rec = open_export(session, rec_id)
     c = calibrate(rec, cal.mm_per_px, cal.crosstalk, dk, substrate_kind=st.get("substrate_kind", "auto"),
                   line_row=st.get("line_row"), liquid=liq)

@@ -11,8 +11,8 @@ fixes it, or (only where it is the truth) taken from the simulation and recorded
   camera.mm_per_px as stored in the session (by `labkit run` only where the rig file sets it, or
   the rig is simulated: the simulated camera renders at that scale). Otherwise CalibrationError.
 - Crosstalk matrix and dark level: /calibration/crosstalk; else, for a recording made by labkit's
-  simulated camera (header camera "labkit simulated ...") or in a session of a simulated rig, the
-  synthetic sensor's, which is what rendered it; a mono recording needs no matrix and, without a
+  simulated camera (its header names exactly labkit.synth.camera.SIMULATED_CAMERA; decided per
+  recording, not by the session's rig file), the synthetic sensor's, which is what rendered it; a mono recording needs no matrix and, without a
   dark calibration, is taken with a dark level of 0 counts (recorded so). Otherwise
   CalibrationError: real colour frames unmixed with the renderer's matrix would look plausible
   and be wrong, and nothing downstream could tell. `dark_level` turns a mono recording's
@@ -21,8 +21,10 @@ fixes it, or (only where it is the truth) taken from the simulation and recorded
   mm_per_px in its sidecar; its mm_per_px comes before /calibration/scale.
 
 Per-recording analysis settings live in `/settings/<rec_id>` (attrs: substrate_kind, line_row,
-liquid as JSON); a command given `--substrate-kind`, `--line-row` or a liquid stores them there,
-so later commands on the session use them without being told again (`recording_settings`).
+liquid, mm_per_px, dark_counts, each present only when given, with `<name>_source` saying which
+command was given it); a command given `--substrate-kind`, `--line-row`, a liquid, `--mm-per-px`
+or `--dark` stores them there, so later commands on the session use them without being told
+again (`recording_settings`). A scale stored with the recording comes before the session's.
 """
 
 from __future__ import annotations
@@ -38,7 +40,6 @@ from ..errors import CalibrationError, LabkitError, SessionError
 from ..io import images, photron
 from ..io.session import Session
 
-SIMULATED_CAMERA_PREFIX = "labkit simulated"
 
 
 @dataclass
@@ -62,10 +63,14 @@ def _rig(session: Session) -> dict:
 
 
 def is_simulated(session: Session, rec_id: str) -> bool:
-    """Whether a recording comes from labkit's simulated camera (its header says so, or the
-    session's rig file is a simulated rig)."""
+    """Whether a recording comes from labkit's simulated camera: its Photron header names exactly
+    that camera (SIMULATED_CAMERA, written only by labkit.synth.camera and the simulated rig's
+    camera; labkit's public writer names itself "labkit photron writer"). Decided per recording:
+    a real export or image folder in a simulated rig's session is not simulated."""
+    from ..synth.camera import SIMULATED_CAMERA
+
     camera = str(session.recording(rec_id).get("header", {}).get("camera", ""))
-    return camera.startswith(SIMULATED_CAMERA_PREFIX) or bool(_rig(session).get("simulated"))
+    return camera == SIMULATED_CAMERA
 
 
 def scale_with_source(session: Session, override: float | None = None,
@@ -78,6 +83,9 @@ def scale_with_source(session: Session, override: float | None = None,
             raise CalibrationError(f"--mm-per-px must be a positive finite number, got {override}")
         return float(override), "given (--mm-per-px)"
     if rec_id is not None:
+        st = recording_settings(session, rec_id)
+        if "mm_per_px" in st:
+            return float(st["mm_per_px"]), st.get("mm_per_px_source", "stored with the recording")
         own = getattr(open_export(session, rec_id), "mm_per_px", None)
         if own:
             return float(own), "the image folder's labkit_images.json"
@@ -198,32 +206,52 @@ def open_export(session: Session, rec_id: str):
     return photron.open(session.export_path(session.recording(rec_id)))
 
 
+SETTINGS = ("substrate_kind", "line_row", "liquid", "mm_per_px", "dark_counts")
+
+
 def recording_settings(session: Session, rec_id: str) -> dict:
-    """Stored analysis settings of a recording: substrate_kind, line_row, liquid (dict); {} if none."""
+    """Stored analysis settings of a recording: substrate_kind, line_row, liquid (dict), mm_per_px,
+    dark_counts and their `<name>_source`, each only where stored; {} if none."""
     try:
         _, attrs = session.read_group(f"settings/{rec_id}")
     except SessionError:
         return {}
-    out = {k: attrs[k] for k in ("substrate_kind", "line_row") if k in attrs and attrs[k] not in ("", None)}
-    if attrs.get("liquid"):
-        out["liquid"] = json.loads(attrs["liquid"]) if isinstance(attrs["liquid"], str) else attrs["liquid"]
-    if "line_row" in out:
-        out["line_row"] = float(out["line_row"])
-        if not np.isfinite(out["line_row"]):
-            del out["line_row"]
+    out = {}
+    for k in SETTINGS:
+        v = attrs.get(k)
+        if v is None or (isinstance(v, str) and v == ""):
+            continue
+        if k == "liquid":
+            v = json.loads(v) if isinstance(v, str) else v
+        elif k != "substrate_kind":
+            v = float(v)
+            if not np.isfinite(v):  # written by an older labkit for "not set"
+                continue
+        out[k] = v
+        if f"{k}_source" in attrs:
+            out[f"{k}_source"] = attrs[f"{k}_source"]
     return out
 
 
-def store_settings(session: Session, rec_id: str, **changes) -> dict:
-    """Merge `changes` (None values ignored) into the recording's stored settings; returns them."""
+def store_settings(session: Session, rec_id: str, command: str = "", **changes) -> dict:
+    """Merge `changes` (None values ignored) into the recording's stored settings; returns them.
+
+    `command` (e.g. "reconstruct --mm-per-px") names where the values were given; it is stored as
+    each changed setting's `<name>_source`.
+    """
     changes = {k: v for k, v in changes.items() if v is not None}
+    unknown = set(changes) - set(SETTINGS)
+    if unknown:
+        raise LabkitError(f"unknown recording settings: {', '.join(sorted(unknown))}")
     cur = recording_settings(session, rec_id)
-    if not changes:
+    if not changes or all(cur.get(k) == v for k, v in changes.items()):
         return cur
-    cur.update(changes)
-    attrs = {"substrate_kind": cur.get("substrate_kind", ""), "line_row": float(cur.get("line_row", float("nan"))),
-             "liquid": json.dumps(cur["liquid"]) if "liquid" in cur else ""}
-    session.write_group(f"settings/{rec_id}", {}, attrs)
+    from ..io.session import now_iso
+
+    for k, v in changes.items():
+        cur[k] = v
+        cur[f"{k}_source"] = f"given to labkit {command or 'directly'} ({now_iso()})"
+    session.write_group(f"settings/{rec_id}", {}, cur)
     return cur
 
 
@@ -240,10 +268,55 @@ def liquid_of(session: Session, rec_id: str, override=None):
     return from_config(rig.get("liquid"))
 
 
-def dark_level(cal: Calibration, override: float | None = None) -> tuple[float | None, str]:
-    """(dark level in counts or None = from the data, where it comes from) for a recording."""
+def dark_level(cal: Calibration, override: float | None = None,
+               stored: dict | None = None) -> tuple[float | None, str]:
+    """(dark level in counts or None = from the data, where it comes from) for a recording:
+    the override, else the recording's stored setting (`stored`: recording_settings), else the
+    calibration's (a mono recording without dark calibration: from the data)."""
     if override is not None:
         return float(override), "given (--dark)"
+    if stored and "dark_counts" in stored:
+        return float(stored["dark_counts"]), stored.get("dark_counts_source", "stored with the recording")
     if cal.crosstalk_source.startswith("none needed"):  # mono, no dark calibration: the data's own
         return None, "from the data (darkest region; no dark calibration)"
     return cal.dark_counts, cal.crosstalk_source
+
+
+@dataclass
+class RecordingInputs:
+    """What one recording is analysed with: calibration, stored settings, liquid, dark level."""
+
+    calibration: Calibration
+    settings: dict            # recording_settings after this command's changes
+    liquid: object            # labkit.liquids.Liquid
+    dark: float | None        # counts; None: from the data
+    dark_source: str
+
+    def options(self, resolution: int = 128, carve: bool = True, scale_free: bool = True,
+                mesh_format: str = "ply"):
+        """The ReconOptions of reconstructing this recording (its stored substrate kind, line row,
+        liquid and dark level, with the command's grid and view rules)."""
+        from ..recon.options import ReconOptions
+
+        st = self.settings
+        return ReconOptions(resolution=resolution, carve=carve, scale_free=scale_free,
+                            substrate_kind=st.get("substrate_kind") or "auto", line_row=st.get("line_row"),
+                            liquid=self.liquid, dark=self.dark, mesh_format=mesh_format)
+
+
+def inputs_for(session: Session, rec_id: str, command: str, mm_per_px: float | None = None,
+               dark: float | None = None, substrate_kind: str | None = None, line_row: float | None = None,
+               liquid=None) -> RecordingInputs:
+    """Store what the command was given for the recording (module docstring), then resolve everything
+    the recording is analysed with. Bad values are refused before anything is stored."""
+    for name, v in (("--mm-per-px", mm_per_px), ("--dark", dark), ("--line-row", line_row)):
+        if v is not None and not np.isfinite(float(v)):
+            raise CalibrationError(f"{name} must be a finite number, got {v}")
+    if mm_per_px is not None and mm_per_px <= 0:
+        raise CalibrationError(f"--mm-per-px must be positive (mm per pixel), got {mm_per_px}")
+    st = store_settings(session, rec_id, command, substrate_kind=substrate_kind, line_row=line_row,
+                        liquid=liquid.to_dict() if liquid is not None else None, mm_per_px=mm_per_px,
+                        dark_counts=dark)
+    cal = calibration_for(session, rec_id)
+    dk, dk_src = dark_level(cal, None, st)
+    return RecordingInputs(cal, st, liquid_of(session, rec_id, liquid), dk, dk_src)

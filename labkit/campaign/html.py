@@ -170,7 +170,7 @@ def _strip(s: Session, rec: dict, rid: str, run: str, d) -> str:
     import cv2
 
     from ..io import photron
-    from .reprocess import world_to_frame
+    from ..recon.sequence import world_to_frame
 
     geom = d["attrs"].get("geometry")
     rows = d["rows"]

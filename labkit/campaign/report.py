@@ -17,39 +17,34 @@ import numpy as np
 
 from .. import jsonutil
 from ..errors import SessionError
-from ..io.session import Session, attrs_dict
+from ..io.session import Session
 
 
 def collect(session: Session, run: str | None = None) -> list[dict]:
-    """One row per (recording, run) with its sequence metrics and its completeness."""
-    from ..io.session import _frame_status
+    """One row per (recording, run): its sequence metrics (None where unknown: no V_GT measured,
+    no truth evaluated) and its completeness, from the stored rows (labkit.analysis.runs.summarize_run),
+    so an interrupted or partial run is listed as such, never dropped and never shown as done."""
+    from ..analysis.runs import RUNS, runs_of, summarize_run
 
     rows = []
     recs = {r["id"]: r for r in session.recordings()}
     with session.read() as f:
-        if "reconstruction" not in f:
-            return rows
-        for rid, g in f["reconstruction"].items():
-            for name, run_g in g.items():
-                if name.endswith("_contours") or (run and name != run):
-                    continue
-                a = attrs_dict(run_g)
-                if "delta_V" not in a:
-                    continue
-                r = recs.get(rid, {})
-                st = _frame_status(f, f"reconstruction/{rid}/{name}")
-                first, last = a.get("frames_requested") or (0, int((r.get("header") or {}).get("frames", 0)))
-                expected = set(range(int(first), int(last)))
-                missing = sorted(expected - st.complete)
-                rows.append({"session": str(session.path), "recording": rid, "run": name,
-                             "variant": a.get("variant", ""),
-                             "substrate": r.get("substrate", ""), "alpha_deg": r.get("alpha_deg", float("nan")),
-                             "V_GT_mm3": a.get("V_GT_mm3"), "delta_V": a["delta_V"], "sigma_V": a["sigma_V"],
-                             "mean_iou": a.get("mean_iou", float("nan")),
-                             "frames_ok": int(np.sum(run_g["ok"][()])) if "ok" in run_g else 0,
-                             "frames_stored": len(st.complete), "frames_expected": len(expected),
-                             "partial_frames": sorted(st.partial), "missing_frames": len(missing),
-                             "complete": bool(expected) and not missing and st.clean})
+        rec_ids = list(f[RUNS]) if RUNS in f else []
+    for rid in rec_ids:
+        for name in runs_of(session, rid):
+            if run and name != run:
+                continue
+            d = summarize_run(session, f"{RUNS}/{rid}/{name}")
+            r = recs.get(rid, {})
+            st = session.frame_status(f"{RUNS}/{rid}/{name}")
+            rows.append({"session": str(session.path), "recording": rid, "run": name,
+                         "variant": d.get("variant") or "",
+                         "substrate": r.get("substrate", ""), "alpha_deg": r.get("alpha_deg", float("nan")),
+                         "V_GT_mm3": d["V_GT_mm3"], "delta_V": d["delta_V"], "sigma_V": d["sigma_V"],
+                         "mean_iou": d["mean_iou"], "frames_ok": d["reconstructed"],
+                         "frames_stored": len(st.complete), "frames_expected": d["frames_expected"],
+                         "partial_frames": sorted(st.partial), "missing_frames": d["frames_missing"],
+                         "complete": d["complete"]})
     return rows
 
 
@@ -78,7 +73,7 @@ def write_report(session: Session | list[Session], out: Path, run: str | None = 
     rows = [r for s in sessions for r in collect(s, run)]
     if not rows:
         names = ", ".join(str(s.path) for s in sessions)
-        raise SessionError(f"{names}: no reconstruction runs with sequence metrics; run 'labkit reconstruct'")
+        raise SessionError(f"{names}: no reconstruction runs; run 'labkit reconstruct'")
     groups = group(rows)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "report.csv"
@@ -96,7 +91,7 @@ def write_report(session: Session | list[Session], out: Path, run: str | None = 
     for (variant, sub) in sorted({(g["variant"], g["substrate"]) for g in groups}):
         gs = [g for g in groups if g["variant"] == variant and g["substrate"] == sub]
         x = [g["alpha_deg"] for g in gs]
-        ax[0].plot(x, [100 * g["delta_V"] for g in gs], "o-", label=f"{sub} ({variant})")
+        ax[0].plot(x, [100 * g["delta_V"] for g in gs], "o-", label=f"{sub} ({variant})")  # NaN: not drawn
         ax[1].plot(x, [100 * g["sigma_V"] for g in gs], "o-", label=f"{sub} ({variant})")
     for a, name in zip(ax, ("bias $\\delta_V$ (%)", "uncertainty $\\sigma_V$ (%)")):
         a.set_xlabel("orientation alpha (deg)")

@@ -40,19 +40,29 @@ DEFAULT_SECONDS_PER_FRAME_128 = 1.0  # s per frame at 128^3, one core, when no e
 
 @dataclass
 class Job:
-    """The frames of one recording of one session that a reprocess call would (re)do."""
+    """The frames of one recording of one session that a reprocess call would (re)do, and how."""
 
     session: Path
     rec_id: str
     header: Path
-    run: str
+    spec: Any                       # labkit.analysis.runs.RunSpec: names the run
+    options: Any                    # labkit.recon.options.ReconOptions
+    model_path: Path
     frames: int                     # frames in the recording (or in the requested range)
     todo: list[int]                 # frame indices to (re)do
     partial: list[int] = field(default_factory=list)   # frames stored incompletely (to be redone)
     mesh_dir: Path | None = None
     first: int = 0                  # first frame of the requested range
-    calibration: Any = None         # analysis.session_ops.Calibration: scale, crosstalk, dark level, sources
-    settings: dict = field(default_factory=dict)  # the recording's stored options: substrate kind, line, liquid, dark
+    calibration: Any = None         # analysis.session_ops.Calibration: scale, crosstalk, sources
+    dark_source: str = ""
+
+    @property
+    def run(self) -> str:
+        return self.spec.name
+
+    @property
+    def variant(self) -> str:
+        return self.spec.variant
 
     @property
     def where(self) -> str:
@@ -64,33 +74,34 @@ class ReprocessResult:
     jobs: list[Job]
     stored: int                      # frames stored by this call
     seconds: float                   # wall time of this call
-    summaries: dict[str, dict[str, dict]]   # session path -> rec_id -> sequence summary
+    summaries: dict[str, dict[str, dict]]   # session path -> rec_id -> run summary (runs.summarize_run)
     workers: int
+    notes: list[str] = field(default_factory=list)  # runs started beside runs of other settings
 
 
-def run_name(variant: str, model_sha256: str, resolution: int) -> str:
-    """The run group's name, `VARIANT_MODELHASH_rRESOLUTION` (as `labkit reconstruct` names it)."""
-    return f"{variant}_{model_sha256[:10]}_r{resolution}"
+def plan(sessions: list[str | Path], model: str | Path | None = None, variant: str | None = None,
+         resolution: int = 128, frames: tuple[int, int] | None = None, mesh_root: str | Path | None = "auto",
+         repair: bool = False, carve: bool = True, scale_free: bool = True,
+         mesh_format: str = "ply") -> list[Job]:
+    """What a reprocess of `sessions` would do: one Job per recording, with the frames left.
 
-
-def plan(sessions: list[str | Path], model: str | Path | None = None, variant: str = "C", resolution: int = 128,
-         frames: tuple[int, int] | None = None, mesh_root: str | Path | None = "auto",
-         repair: bool = False) -> tuple[list[Job], Any]:
-    """What a reprocess of `sessions` would do: one Job per recording with frames left; and the model.
-
-    `mesh_root` "auto": meshes go to SESSION_STEM.meshes/<rec_id>/<run>/ beside each session file;
-    None: no meshes. With `repair`, partial frames are dropped from the files now (one transaction
-    per run); without, they are only counted (a dry run changes nothing).
+    Each recording is reconstructed as `labkit reconstruct` would: `variant` None picks E for a
+    mono recording and C for a colour one (runs.default_variant); its stored settings (scale,
+    dark level, substrate kind and line, liquid) and `carve`/`scale_free` make the run's spec,
+    which names the run. `mesh_root` "auto": meshes go to SESSION_STEM.meshes/<rec_id>/<run>/
+    beside each session file; None: no meshes. With `repair`, partial frames are dropped from the
+    files now (one transaction per run); without, they are only counted (a dry run changes
+    nothing: settings are resolved without being stored).
     """
-    from ..io import photron
+    from ..analysis.reconstruct import check_frames
+    from ..analysis.runs import RunSpec, default_variant
+    from ..analysis.session_ops import inputs_for, named, open_export
     from ..recon.infer import load_model
-
-    from ..analysis.reconstruct import check_resolution
-    from ..analysis.session_ops import calibration_for, named
+    from ..recon.levels import is_mono
+    from ..recon.options import check_resolution
 
     check_resolution(resolution)
-    m = load_model(model, variant)
-    run = run_name(m.variant, m.sha256, resolution)
+    models: dict[str, Any] = {}
     jobs = []
     for sp in sessions:
         s = Session(sp)
@@ -98,20 +109,25 @@ def plan(sessions: list[str | Path], model: str | Path | None = None, variant: s
         if not recs:
             raise SessionError(f"{s.path}: no recordings registered; run 'labkit session ingest' first")
         for r in recs:
-            header = s.export_path(r)
+            rid = r["id"]
             try:
-                n = len(photron.open(header))
+                rec = open_export(s, rid)
+                n = len(rec)
+                check_frames(frames, n, rid)
+                inp = inputs_for(s, rid, "reprocess")  # checked before anything is computed
+                v = variant or (None if model is not None else default_variant(rec))
+                key = f"{model}|{v}"
+                if key not in models:
+                    models[key] = load_model(model, v or "C")
+                m = models[key]
+                options = inp.options(resolution, carve, scale_free, mesh_format)
+                spec = RunSpec.build(m, options, inp.calibration, is_mono(rec), inp.dark_source,
+                                     relpath=s.relpath)
             except LabkitError as exc:
-                raise SessionError(f"{s.path}: {r['id']}: its export cannot be read ({exc})") from None
+                raise named(exc, rid) from None
             a, b = frames or (0, n)
-            if not 0 <= a < n or b <= a:
-                raise LabkitError(f"{header}: frames {a}:{b} are outside the recording's {n} frames")
             b = min(b, n)
-            try:
-                cal = calibration_for(s, r["id"])  # checked before anything is computed
-            except LabkitError as exc:
-                raise named(exc, r["id"]) from None
-            where = f"reconstruction/{r['id']}/{run}"
+            where = f"reconstruction/{rid}/{spec.name}"
             st = s.frame_status(where)
             partial = sorted(st.partial)
             if repair and not st.clean:
@@ -119,25 +135,12 @@ def plan(sessions: list[str | Path], model: str | Path | None = None, variant: s
             todo = [i for i in range(a, b) if i not in st.complete]
             mesh_dir = None
             if mesh_root == "auto":
-                mesh_dir = s.path.with_suffix(".meshes") / r["id"] / run
+                mesh_dir = s.path.with_suffix(".meshes") / rid / spec.name
             elif mesh_root is not None:
-                mesh_dir = Path(mesh_root) / s.path.stem / r["id"] / run
-            jobs.append(Job(s.path, r["id"], header, run, b - a, todo, partial, mesh_dir, a, cal,
-                            _worker_settings(s, r["id"], cal)))
-    return jobs, m
-
-
-def _worker_settings(s: Session, rec_id: str, cal) -> dict[str, Any]:
-    """What `labkit reconstruct` would use for this recording beyond the calibration: the stored
-    substrate kind and line row (--substrate-kind/--line-row), its liquid, and the dark level."""
-    from ..analysis.session_ops import dark_level, liquid_of, recording_settings
-
-    st = recording_settings(s, rec_id)
-    dark, _ = dark_level(cal)
-    line_row = st.get("line_row")
-    return {"substrate_kind": st.get("substrate_kind") or "auto",
-            "line_row": None if line_row is None or not math.isfinite(float(line_row)) else float(line_row),
-            "liquid": liquid_of(s, rec_id).to_dict(), "dark": dark}
+                mesh_dir = Path(mesh_root) / s.path.stem / rid / spec.name
+            jobs.append(Job(s.path, rid, Path(rec.header_path), spec, options, Path(m.path), b - a, todo, partial,
+                            mesh_dir, a, inp.calibration, inp.dark_source))
+    return jobs
 
 
 def estimate(jobs: list[Job], resolution: int, workers: int) -> dict[str, float]:
@@ -180,53 +183,26 @@ def _worker_model(path: str, variant: str, threads: int):
     return _MODELS[key]
 
 
-def reconstruct_chunk(header: str, model_path: str, variant: str, resolution: int, mm_per_px: float,
-                      crosstalk: np.ndarray, dark: float, frames: list[int], mesh_dir: str | None,
-                      evaluate: bool = True, threads: int = 1, mesh_format: str = "ply",
-                      settings: dict | None = None) -> dict[str, Any]:
-    """Worker task: reconstruct `frames` (consecutive indices) of one export; returns plain results.
+def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_per_px: float,
+                      crosstalk: np.ndarray | None, frames: list[int], mesh_dir: str | None,
+                      threads: int = 1) -> dict[str, Any]:
+    """Worker task: reconstruct `frames` (consecutive indices) of one export with `options`
+    (labkit.recon.options.ReconOptions); returns plain results.
 
-    Returns {"frames": [FrameResult, ...], "V_GT_mm3": float, "pid": int}. Writes nothing but the
-    meshes (one file per frame, named by frame, so a redone frame overwrites its own file).
-    `settings`: the recording's substrate_kind, line_row, liquid (dict) and dark (None: from the data).
+    Returns {"frames": [FrameResult, ...], "described": PreparedSequence.describe(), "pid": int}.
+    Writes nothing but the meshes (one file per frame, named by frame, so a redone frame
+    overwrites its own file).
     """
-    from ..liquids import Liquid
     from ..recon.pipeline import reconstruct_recording
-    from ..synth.camera import load_truth
-
-    st = dict(settings or {})
-    if "dark" in st:
-        dark = st["dark"]
 
     model = _worker_model(model_path, variant, threads)
     a, b = min(frames), max(frames) + 1
     skip = set(range(a, b)) - set(frames)
-    truth = load_truth(header) if evaluate and Path(header).is_file() else None
-    res = reconstruct_recording(header, model, mm_per_px, resolution, (a, b), mesh_dir, crosstalk, dark,
-                                truth=truth, done=skip, mesh_format=mesh_format,
-                                substrate_kind=st.get("substrate_kind", "auto"), line_row=st.get("line_row"),
-                                **({"liquid": Liquid(**st["liquid"])} if st.get("liquid") else {}))
-    meas = res.measurement.to_dict() if res.measurement else {}
-    return {"frames": res.frames, "V_GT_mm3": meas.get("V_GT_mm3", float("nan")), "measurement": meas,
-            "geometry": crop_geometry(res.crop) if res.crop is not None else {}, "pid": os.getpid()}
-
-
-def crop_geometry(crop) -> dict[str, float]:
-    """Where the model's world (x, z) in mm lies in a camera frame: the run attribute `geometry`.
-
-    frame (col, row) = (axis_col, row0) + [[cos t, sin t], [sin t, -cos t]] @ (x, z) / mm_per_px,
-    t = atan(slope) of the substrate line (x along it, z up from it).
-    """
-    return {"axis_col": float(crop.axis_col), "row0": float(crop.line.row_at(crop.axis_col)),
-            "slope": float(crop.line.slope), "mm_per_px": float(crop.mm_per_px)}
-
-
-def world_to_frame(geometry: dict[str, float], xz_mm: np.ndarray) -> np.ndarray:
-    """(k, 2) world (x, z) mm -> (k, 2) frame (col, row) px with a run's `geometry` attribute."""
-    t = math.atan(geometry["slope"])
-    c, si = math.cos(t), math.sin(t)
-    A = np.array([[c, si], [si, -c]]) / geometry["mm_per_px"]
-    return np.asarray(xz_mm, float) @ A.T + np.array([geometry["axis_col"], geometry["row0"]])
+    described: dict = {}
+    res = reconstruct_recording(header, model, mm_per_px, options, crosstalk=crosstalk, frames=(a, b),
+                                out_dir=mesh_dir, done=skip,
+                                on_setup=lambda prep: described.update(prep.describe()))
+    return {"frames": res.frames, "described": described, "pid": os.getpid()}
 
 
 # ------------------------------------------------------------------ client side
@@ -238,60 +214,6 @@ def _chunks(todo: list[int], size: int) -> list[list[int]]:
             cur = []
         cur.append(i)
     return out + ([cur] if cur else [])
-
-
-def frame_row(fr) -> dict[str, Any]:
-    """One FrameResult as the row stored in the session (units in the names; reason as text)."""
-    return {"frame": int(fr.index), "t_s": float(fr.t_s), "ok": bool(fr.ok), "reason": str(fr.reason),
-            "volume_mm3": float(fr.volume_mm3), "area_mm2": float(fr.area_mm2), "iou": float(fr.iou),
-            "true_volume_mm3": float(fr.true_volume_mm3), "queries": int(fr.queries), "seconds": float(fr.seconds),
-            "checks": int(fr.checks),
-            **{k: float(fr.checks_values.get(k, float("nan"))) for k in ("reproj_iou", "depth_ratio", "volume_ratio")}}
-
-
-def _store_measurement(session: Session, rec_id: str, meas: dict[str, Any], mm_per_px: float) -> None:
-    """Write /measurements/<rec_id> from a worker's calibration when `labkit measure` has not."""
-    if not meas:
-        return
-    try:
-        session.read_group(f"measurements/{rec_id}")
-        return
-    except SessionError:
-        pass
-    arrays = {"beta": np.array(meas.get("beta", []), float).reshape(-1, 2),
-              "contact_angles_deg": np.array(meas.get("contact_angles_deg", []), float).reshape(-1, 3)}
-    attrs = {k: v for k, v in meas.items() if k not in ("beta", "contact_angles_deg")}
-    attrs["mm_per_px"] = mm_per_px
-    attrs["source"] = "labkit reprocess (calibration of the reconstruction)"
-    session.write_group(f"measurements/{rec_id}", arrays, attrs)
-
-
-def finish_run(session: Session, where: str, V_GT_mm3: float) -> dict[str, Any]:
-    """Sequence metrics over every stored frame of a run, written to the run's attributes; returns them.
-
-    delta_V = |V_GT - mean V| / V_GT and sigma_V = std(V) / V_GT over the reconstructed frames
-    (the paper's definitions), mean 3D-IoU where truth existed.
-    """
-    from .. import jsonutil
-
-    arrays, attrs = session.read_group(where)
-    ok = arrays["ok"].astype(bool)
-    vols = arrays["volume_mm3"][ok]
-    V = float(V_GT_mm3) if V_GT_mm3 == V_GT_mm3 else float(attrs.get("V_GT_mm3", float("nan")))
-    delta = float(abs(V - vols.mean()) / V) if len(vols) and np.isfinite(V) else float("nan")
-    sigma = float(vols.std() / V) if len(vols) and np.isfinite(V) else float("nan")
-    ious = arrays["iou"][ok] if "iou" in arrays else np.array([])
-    ious = ious[np.isfinite(ious)]
-    summary = {"frames": int(len(ok)), "reconstructed": int(ok.sum()), "flagged": int((~ok).sum()),
-               "V_GT_mm3": V, "delta_V": delta, "sigma_V": sigma,
-               "mean_iou": float(ious.mean()) if len(ious) else float("nan"),
-               "seconds_per_frame": float(np.mean(arrays["seconds"][ok])) if ok.any() else float("nan")}
-    with session.transaction() as f:
-        g = f[where]
-        for k in ("delta_V", "sigma_V", "mean_iou", "V_GT_mm3"):
-            g.attrs[k] = summary[k]
-        g.attrs["summary"] = jsonutil.dumps(summary)
-    return summary
 
 
 def _client(workers: int | None, scheduler: str | None):
@@ -308,75 +230,97 @@ def _client(workers: int | None, scheduler: str | None):
     return Client(cluster), cluster
 
 
-def reprocess(sessions: list[str | Path], model: str | Path | None = None, variant: str = "C",
+def reprocess(sessions: list[str | Path], model: str | Path | None = None, variant: str | None = None,
               resolution: int = 128, workers: int | None = None, scheduler: str | None = None,
               frames: tuple[int, int] | None = None, chunk: int | None = None,
-              mesh_root: str | Path | None = "auto", evaluate: bool = True,
-              progress: Callable[[int, int], None] | None = None, client=None) -> ReprocessResult:
+              mesh_root: str | Path | None = "auto", progress: Callable[[int, int], None] | None = None,
+              client=None, carve: bool = True, scale_free: bool = True,
+              mesh_format: str = "ply") -> ReprocessResult:
     """Reconstruct every frame not yet stored in `sessions` on a Dask cluster (see the module docstring).
 
-    `progress(done, total)` is called as frames are stored (total over all sessions). `client`: an
-    existing `distributed.Client` to use (then `workers`/`scheduler` are ignored and it is kept open).
+    Each run is stored through labkit.analysis.runs.RunWriter, as `labkit reconstruct` stores it:
+    the same spec gives the same run, rows, attributes and summary. `progress(done, total)` is
+    called as frames are stored (total over all sessions). `client`: an existing
+    `distributed.Client` to use (then `workers`/`scheduler` are ignored and it is kept open).
+    Ctrl-C stores what had arrived, writes every touched run's summary and raises
+    labkit.analysis.reconstruct.RunInterrupted.
     """
     from distributed import as_completed
 
+    from ..analysis.reconstruct import RunInterrupted
+    from ..analysis.runs import RunWriter
+
     t0 = time.perf_counter()
-    jobs, m = plan(sessions, model, variant, resolution, frames, mesh_root, repair=True)
+    jobs = plan(sessions, model, variant, resolution, frames, mesh_root, repair=True, carve=carve,
+                scale_free=scale_free, mesh_format=mesh_format)
     total = sum(len(j.todo) for j in jobs)
+    per_session = {p: Session(p) for p in {j.session for j in jobs}}
+    writers: dict[int, RunWriter] = {}
+    notes: list[str] = []
+    for k, j in enumerate(jobs):
+        if not j.todo:
+            continue
+        w = RunWriter(per_session[j.session], j.rec_id, j.spec, (j.first, j.first + j.frames))
+        w.begin()
+        notes += [f"{j.session.name} {j.rec_id}: {n}" for n in w.notes]
+        writers[k] = w
     opened = []
     stored = 0
-    v_gt: dict[tuple[Path, str], float] = {}
-    measured: set[tuple[Path, str]] = set()
+    described: set[int] = set()
+    interrupted = False
+    nworkers = workers or 1
     if progress:
         progress(0, total)
-    if total:
-        if client is None:
-            client, cluster = _client(workers, scheduler)
-            opened = [client] + ([cluster] if cluster is not None else [])
-        nworkers = len(client.scheduler_info()["workers"]) or 1
-        size = chunk or max(1, min(16, math.ceil(total / (4 * nworkers))))
-        per_session = {p: Session(p) for p in {j.session for j in jobs}}
-        futures = {}
-        try:
-            for j in jobs:
+    try:
+        if total:
+            if client is None:
+                client, cluster = _client(workers, scheduler)
+                opened = [client] + ([cluster] if cluster is not None else [])
+            nworkers = len(client.scheduler_info()["workers"]) or 1
+            size = chunk or max(1, min(16, math.ceil(total / (4 * nworkers))))
+            futures = {}
+            for k, j in enumerate(jobs):
                 cal = j.calibration
+                ct = None if j.spec.crosstalk is None else cal.crosstalk
                 for part in _chunks(j.todo, size):
-                    fut = client.submit(reconstruct_chunk, str(j.header), str(m.path), m.variant, resolution,
-                                        cal.mm_per_px, cal.crosstalk, cal.dark_counts, part,
-                                        str(j.mesh_dir) if j.mesh_dir else None, evaluate,
-                                        settings=j.settings, pure=False, retries=2)
-                    futures[fut] = j
-            from ..recon.pipeline import provenance as run_provenance
-
+                    fut = client.submit(reconstruct_chunk, str(j.header), str(j.model_path), j.variant, j.options,
+                                        cal.mm_per_px, ct, part, str(j.mesh_dir) if j.mesh_dir else None,
+                                        pure=False, retries=2)
+                    futures[fut] = k
             for fut in as_completed(list(futures)):
-                j = futures[fut]
+                k = futures[fut]
                 out = fut.result()
-                s = per_session[j.session]
-                v_gt[(j.session, j.rec_id)] = out["V_GT_mm3"]
-                if (j.session, j.rec_id) not in measured:
-                    measured.add((j.session, j.rec_id))
-                    _store_measurement(s, j.rec_id, out["measurement"], j.calibration.mm_per_px)
-                attrs = {**run_provenance(m, resolution, relpath=s.relpath), **j.calibration.to_dict(),
-                         "V_GT_mm3": out["V_GT_mm3"], "geometry": out["geometry"],
-                         "frames_requested": [j.first, j.first + j.frames]}
+                w = writers[k]
+                if k not in described:
+                    described.add(k)
+                    w.describe(out["described"])
                 # one transaction for the task's frames: each frame whole, and one file copy per task
-                s.store_frames(j.where, [(frame_row(fr), fr.contours if fr.ok else None, fr.mesh_path or None)
-                                         for fr in out["frames"]], run_attrs=attrs)
+                w.store(out["frames"])
                 stored += len(out["frames"])
                 if progress:
                     progress(stored, total)
-        finally:
-            for obj in opened:
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        for obj in opened:
+            try:
                 obj.close()
-    else:
-        nworkers = workers or 1
-    summaries: dict[str, dict[str, dict]] = {}
-    for j in jobs:
-        s = Session(j.session)
-        try:
-            s.read_group(j.where)
-        except SessionError:
-            continue
-        V = v_gt.get((j.session, j.rec_id), float("nan"))
-        summaries.setdefault(str(j.session), {})[j.rec_id] = {"run": j.run, **finish_run(s, j.where, V)}
-    return ReprocessResult(jobs, stored, time.perf_counter() - t0, summaries, nworkers)
+            except Exception:  # noqa: BLE001  (closing a cluster after Ctrl-C may fail; the data is stored)
+                pass
+        summaries: dict[str, dict[str, dict]] = {}
+        for k, j in enumerate(jobs):
+            s = per_session[j.session]
+            if k in writers:
+                summary = writers[k].finish()
+            else:
+                try:
+                    s.read_group(j.where)
+                except SessionError:
+                    continue
+                from ..analysis.runs import summarize_run
+
+                summary = summarize_run(s, j.where)
+            summaries.setdefault(str(j.session), {})[j.rec_id] = summary
+    if interrupted:
+        raise RunInterrupted({f"{Path(sp).name} {rid}": d for sp, recs in summaries.items() for rid, d in recs.items()})
+    return ReprocessResult(jobs, stored, time.perf_counter() - t0, summaries, nworkers, notes)

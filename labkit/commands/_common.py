@@ -19,6 +19,25 @@ def progress_bar() -> Progress:
                     TimeRemainingColumn(), console=err_console, transient=False)
 
 
+def report_interrupted(kept: dict[str, dict], again: str) -> None:
+    """After Ctrl-C in a reconstruction: say on stderr what each touched run holds and how to go
+    on (`again`: the command that resumes it); the caller then re-raises (labkit exits 130)."""
+    for name, d in kept.items():
+        err_console.print(plain(f"interrupted: {name}: {d.get('frames', 0)} frame(s) stored in {d.get('run')}, "
+                                f"{d.get('frames_missing', '?')} of {d.get('frames_expected', '?')} requested still "
+                                "missing"), highlight=False, soft_wrap=True)
+    err_console.print(plain(f"nothing stored is lost; to continue: {again}"), highlight=False, soft_wrap=True)
+
+
+def fmt(value, spec: str = ".4f", scale: float = 1.0, unit: str = "", missing: str = "n/a") -> str:
+    """`value * scale` formatted with `spec` and `unit`, or `missing` when it is None or not finite."""
+    import math
+
+    if value is None or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return missing
+    return f"{value * scale:{spec}}{unit}"
+
+
 def print_json(obj) -> None:
     """Print `obj` as indented, strict JSON on stdout (NaN/inf as null, numpy as numbers; see labkit.jsonutil)."""
     click.echo(jsonutil.dumps(obj, indent=2))

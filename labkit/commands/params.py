@@ -52,7 +52,7 @@ class Resolution(click.ParamType):
     name = "N"
 
     def convert(self, value, param, ctx):
-        from ..analysis.reconstruct import check_resolution
+        from ..recon.options import check_resolution
         from ..errors import LabkitError
 
         try:

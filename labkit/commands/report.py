@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from ._common import console, plain
+from ._common import console, fmt, plain
 
 
 @click.command("report")
@@ -36,8 +36,7 @@ def report_cmd(session_paths, out, html_out, run):
         t.add_column(col)
     for g in groups:
         t.add_row(plain(g["variant"]), plain(g["substrate"]), f"{g['alpha_deg']:g}", str(g["recordings"]),
-                  f"{100 * g['delta_V']:.2f}", f"{100 * g['sigma_V']:.2f}",
-                  f"{g['mean_iou']:.4f}" if g["mean_iou"] == g["mean_iou"] else "n/a",
+                  fmt(g["delta_V"], ".2f", 100), fmt(g["sigma_V"], ".2f", 100), fmt(g["mean_iou"]),
                   "complete" if g["complete"] else f"[red]{g['incomplete_recordings']} incomplete[/]")
     console.print(t)
     if not all(g["complete"] for g in groups):

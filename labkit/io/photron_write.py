@@ -60,7 +60,7 @@ class MrawWriter:
 
     def __init__(self, path, width: int, height: int, *, bit_depth: int = 12, color: str = "Mono",
                  fps: float = 7500.0, shutter_s: float | None = None, start_frame: int = 0,
-                 trigger_frame: int = 0, header: str = "cihx", camera: str = "labkit simulated camera",
+                 trigger_frame: int = 0, header: str = "cihx", camera: str = "labkit photron writer",
                  effective_bit_depth: int | None = None, overwrite: bool = False):
         if header not in ("cihx", "cih"):
             raise PhotronFormatError(f"header format {header!r} is not 'cihx' or 'cih'")
@@ -163,7 +163,7 @@ def write(path, frames: np.ndarray | Iterable[np.ndarray], *, fps: float, bit_de
 
 def write_sequence(path, frames: np.ndarray, *, fps: float, fmt: str = "tiff", bit_depth: int = 16,
                    start_frame: int = 0, trigger_frame: int = 0, shutter_s: float | None = None,
-                   camera: str = "labkit simulated camera") -> Path:
+                   camera: str = "labkit photron writer") -> Path:
     """Write an image-sequence export: `NAME000001.tif` ... plus `NAME.cih`. Returns the header path.
 
     `frames` is (N, H, W) or (N, H, W, 3) RGB; `bit_depth` is 8 or 16 per channel (PNG/TIFF hold

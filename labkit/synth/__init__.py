@@ -15,7 +15,7 @@ __getattr__, __dir__, __all__ = lazy_names(__name__, {
     "Sensor": ".optics:Sensor",
     "CameraSettings": ".camera:CameraSettings",
     "record_impact": ".camera:record_impact",
-    "load_truth": ".camera:load_truth",
+    "truth_path_for": ".camera:truth_path_for",
     "DatasetConfig": ".dataset:DatasetConfig",
     "build_dataset": ".dataset:build_dataset",
     "shape_from_spec": ".files:shape_from_spec",

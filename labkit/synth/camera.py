@@ -21,6 +21,10 @@ from .impact import ImpactSequence
 from .optics import Camera, RigOptics, Sensor
 from .render import render
 
+#: the camera name in every export labkit's simulated camera writes: how a recording is known to be
+#: simulated (labkit.analysis.session_ops.is_simulated), so no other writer may use it
+SIMULATED_CAMERA = "labkit simulated Nova R2"
+
 
 @dataclass
 class CameraSettings:
@@ -67,13 +71,13 @@ def record_impact(path: str | Path, seq: ImpactSequence, settings: CameraSetting
                              groove_depth_mm=s.groove_depth_mm, alpha_deg=seq.alpha_deg,
                              sensor=Sensor(bits=st.bits))
     top_mm = st.substrate_row * st.mm_per_px
-    truth = {"sequence": {"D0_mm": seq.D0_mm, "U0_m_s": seq.U0_m_s, "case": s.name, "alpha_deg": seq.alpha_deg,
+    truth = {"format": "labkit-truth", "format_version": 1, "sequence": {"D0_mm": seq.D0_mm, "U0_m_s": seq.U0_m_s, "case": s.name, "alpha_deg": seq.alpha_deg,
                           "liquid": asdict(seq.liquid), "oscillation": seq.oscillation, "phase": seq.phase},
              "camera": asdict(st), "frames": []}
     start = -st.pre_trigger_frames
     with MrawWriter(stem, st.width, st.height, bit_depth=36 if st.color else st.bits,
                     color="Color" if st.color else "Mono", fps=st.fps, shutter_s=st.shutter_s,
-                    start_frame=start, trigger_frame=0, camera="labkit simulated Nova R2") as w:
+                    start_frame=start, trigger_frame=0, camera=SIMULATED_CAMERA) as w:
         for i in range(st.frames):
             t = (start + i) / st.fps
             shape = seq.shape_at(t)
@@ -104,10 +108,3 @@ def sequence_from_truth(truth: dict) -> ImpactSequence:
     return ImpactSequence(D0_mm=q["D0_mm"], U0_m_s=q["U0_m_s"], liquid=Liquid(**q["liquid"]),
                           substrate=SUBSTRATES[q["case"]], alpha_deg=q["alpha_deg"],
                           oscillation=q["oscillation"], phase=q["phase"])
-
-
-def load_truth(header: str | Path) -> dict | None:
-    p = truth_path_for(header)
-    return json.loads(p.read_text()) if p.exists() else None
-
-

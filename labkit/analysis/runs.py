@@ -1,0 +1,352 @@
+"""Reconstruction runs in a session: a run is its settings, and one writer stores every run.
+
+    spec = RunSpec.build(model, options, calibration, relpath=session.relpath)
+    writer = RunWriter(session, rec_id, spec, frames_requested=(0, n))
+    done = writer.begin()                    # frames already stored whole (skipped on resume)
+    writer.describe(prep.describe())         # the sequence's set-up, geometry and measurement
+    writer.store(frame_results)              # one transaction per call: each frame whole
+    summary = writer.finish()                # from the stored rows, whatever stored them
+
+A `RunSpec` holds everything that changes what a frame gives: the model file's digest, variant
+and training view, the reconstruction options (resolution, carving, view rule, substrate kind and
+line, liquid, dark level, gain, coarse grid), the pixel scale and crosstalk in force, and the
+version of labkit's reconstruction code. Its digest names the run
+(`VARIANT_MODELSHA10_rRES_DIGEST8`), so resuming with other settings never adds frames to a run
+made with different ones: it starts a new run, and `RunWriter.notes` names the settings in which
+it differs from the recording's other runs. Where each value came from (scale source, crosstalk
+source, dark source, the model's path) is stored beside it but does not name the run.
+
+`labkit reconstruct` and `labkit reprocess` both store through `RunWriter`: for the same spec they
+write the same rows, attributes and summary (timing aside). The summary is computed from the
+stored rows by `summarize_run` alone, so an interrupted run's summary is as honest as a whole one.
+
+Run group attributes (JSON where structured): spec, spec_digest, variant, resolution,
+model_sha256, model_path, labkit_version, frames_requested [A, B), setup, view, model_view,
+geometry, V_GT_mm3 (when the drop was measured), summary, and the sources (mm_per_px_source,
+crosstalk_source, dark_source).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from .. import __version__, jsonutil
+from ..errors import SessionError
+from ..io.session import Session
+
+RUNS = "reconstruction"
+
+
+def default_variant(rec) -> str:
+    """The variant a recording is reconstructed with when none is named: E (silhouette and
+    backlight, one plane) for a mono recording, C (colour glare points) for a colour one."""
+    from ..recon.levels import is_mono
+
+    return "E" if is_mono(rec) else "C"
+
+
+def _canonical(value: Any) -> Any:
+    """`value` with floats rounded to 9 significant digits (digest stable across float noise)."""
+    if isinstance(value, float):
+        return float(f"{value:.9g}") if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): _canonical(v) for k, v in sorted(value.items())}
+    if isinstance(value, (list, tuple)):
+        return [_canonical(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _canonical(value.tolist())
+    if isinstance(value, np.generic):
+        return _canonical(value.item())
+    return value
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything that changes a run's results (see the module docstring); `sources` does not."""
+
+    variant: str
+    model_sha256: str
+    model_view: dict                     # the model's training view (View.to_dict)
+    options: dict                        # ReconOptions.to_dict() without mesh_format
+    mm_per_px: float                     # mm per camera pixel
+    crosstalk: list | None               # (3, 3) unmixing matrix, None for a mono recording
+    code_version: int                    # labkit.recon.pipeline.RECON_CODE_VERSION
+    sources: dict = field(default_factory=dict, compare=False)  # where each value came from
+
+    @classmethod
+    def build(cls, model, options, calibration, mono: bool, dark_source: str = "",
+              relpath: Callable | None = None) -> "RunSpec":
+        """The spec of reconstructing with `model` (LoadedModel), `options` (ReconOptions, with the
+        dark level already resolved) and `calibration` (analysis.session_ops.Calibration)."""
+        from ..recon.pipeline import RECON_CODE_VERSION, model_reference
+
+        opts = options.to_dict()
+        opts.pop("mesh_format", None)
+        ct = None if mono else np.asarray(calibration.crosstalk, float).tolist()
+        return cls(model.variant, model.sha256, model.view.to_dict(), _canonical(opts),
+                   float(calibration.mm_per_px), _canonical(ct), RECON_CODE_VERSION,
+                   {"mm_per_px_source": calibration.scale_source,
+                    "crosstalk_source": "none needed (mono)" if mono else calibration.crosstalk_source,
+                    "dark_source": dark_source, "model_path": model_reference(model.path, relpath)})
+
+    def identity(self) -> dict:
+        """The fields that name the run (everything but `sources`), canonical."""
+        return _canonical({"variant": self.variant, "model_sha256": self.model_sha256,
+                           "model_view": self.model_view, "options": self.options, "mm_per_px": self.mm_per_px,
+                           "crosstalk": self.crosstalk, "code_version": self.code_version})
+
+    @property
+    def digest(self) -> str:
+        """SHA-256 of the canonical identity, hex."""
+        return hashlib.sha256(json.dumps(self.identity(), sort_keys=True).encode()).hexdigest()
+
+    @property
+    def resolution(self) -> int:
+        return int(self.options["resolution"])
+
+    @property
+    def name(self) -> str:
+        """The run's group name: VARIANT_MODELSHA10_rRES_DIGEST8."""
+        return f"{self.variant}_{self.model_sha256[:10]}_r{self.resolution}_{self.digest[:8]}"
+
+    def to_dict(self) -> dict:
+        return {**self.identity(), "sources": dict(self.sources)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RunSpec":
+        return cls(d["variant"], d["model_sha256"], d["model_view"], d["options"], d["mm_per_px"],
+                   d.get("crosstalk"), d["code_version"], d.get("sources", {}))
+
+
+def differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """The settings in which two spec identities differ, as 'name: A -> B' lines (flattened keys)."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        name = f"{prefix}{k}"
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += differences(va, vb, name + ".")
+        elif va != vb:
+            out.append(f"{name}: {_short(vb)} -> {_short(va)}")
+    return out
+
+
+def _short(v: Any) -> str:
+    text = json.dumps(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def frame_row(fr) -> dict[str, Any]:
+    """One FrameResult as the row stored in a run (units in the names; reason as text)."""
+    return {"frame": int(fr.index), "t_s": float(fr.t_s), "ok": bool(fr.ok), "reason": str(fr.reason),
+            "volume_mm3": float(fr.volume_mm3), "area_mm2": float(fr.area_mm2), "iou": float(fr.iou),
+            "true_volume_mm3": float(fr.true_volume_mm3), "queries": int(fr.queries), "seconds": float(fr.seconds),
+            "checks": int(fr.checks),
+            **{k: float(fr.checks_values.get(k, float("nan"))) for k in ("reproj_iou", "depth_ratio", "volume_ratio")}}
+
+
+def runs_of(session: Session, rec_id: str) -> list[str]:
+    """The reconstruction runs stored for a recording, sorted by name."""
+    with session.read() as f:
+        g = f.get(f"{RUNS}/{rec_id}")
+        return sorted(k for k in g if not k.endswith("_contours")) if g is not None else []
+
+
+def stored_spec(session: Session, rec_id: str, run: str) -> dict | None:
+    """The spec dict a run was stored with (None for runs written before runs had specs)."""
+    _, attrs = session.read_group(f"{RUNS}/{rec_id}/{run}")
+    spec = attrs.get("spec")
+    if isinstance(spec, str):
+        spec = json.loads(spec)
+    return spec if isinstance(spec, dict) else None
+
+
+class RunWriter:
+    """Stores one run of one recording (see the module docstring)."""
+
+    def __init__(self, session: Session, rec_id: str, spec: RunSpec, frames_requested: tuple[int, int]):
+        self.session, self.rec_id, self.spec = session, rec_id, spec
+        self.where = f"{RUNS}/{rec_id}/{spec.name}"
+        self.frames_requested = (int(frames_requested[0]), int(frames_requested[1]))
+        self.notes: list[str] = []
+        self.stored = 0  # frames stored by this writer
+        self._attrs: dict[str, Any] = {}
+        self._measurement: dict = {}
+
+    def begin(self) -> set[int]:
+        """Prepare the run: drop partial frames, record the spec and the requested span, and note how
+        it differs from the recording's other runs. Returns the frames already stored whole."""
+        s = self.session
+        mine = self.spec.identity()
+        for other in runs_of(s, self.rec_id):
+            if other == self.spec.name:
+                continue
+            theirs = stored_spec(s, self.rec_id, other)
+            if theirs is None:
+                self.notes.append(f"{other} was written without a spec (an older labkit); it is left as it is")
+            else:
+                diff = differences(mine, {k: v for k, v in theirs.items() if k != "sources"})
+                if diff:
+                    self.notes.append(f"a new run beside {other}, which differs in " + "; ".join(diff))
+        exists = self.where in self._groups()
+        if exists:
+            s.repair_run(self.where)
+        done = s.frame_status(self.where).complete
+        a, b = self.frames_requested
+        if exists:
+            _, attrs = s.read_group(self.where)
+            before = attrs.get("frames_requested")
+            if before:  # the span of every call so far: a gap between two calls' ranges is incomplete
+                a, b = min(a, int(before[0])), max(b, int(before[1]))
+        self.frames_requested = (a, b)
+        self._attrs = {"spec": self.spec.to_dict(), "spec_digest": self.spec.digest, "variant": self.spec.variant,
+                       "resolution": self.spec.resolution, "model_sha256": self.spec.model_sha256,
+                       "model_view": self.spec.model_view, "labkit_version": __version__,
+                       "frames_requested": [a, b], **self.spec.sources}
+        s.store_frames(self.where, [], run_attrs=self._attrs)
+        return done
+
+    def _groups(self) -> set[str]:
+        with self.session.read() as f:
+            g = f.get(f"{RUNS}/{self.rec_id}")
+            return {f"{RUNS}/{self.rec_id}/{k}" for k in g} if g is not None else set()
+
+    def describe(self, described: dict) -> None:
+        """Record the prepared sequence (`PreparedSequence.describe()`: setup, geometry, measurement);
+        written with the next frames stored."""
+        setup = described.get("setup") or {}
+        self._attrs.update({"setup": setup, "view": setup.get("view"), "geometry": described.get("geometry")})
+        self._measurement = described.get("measurement") or {}
+        V = self._measurement.get("V_GT_mm3")
+        if V is not None and math.isfinite(float(V)):
+            self._attrs["V_GT_mm3"] = float(V)
+
+    def store(self, frames: Iterable) -> None:
+        """Store FrameResults in one transaction (each frame with its row, contours and mesh)."""
+        frames = list(frames)
+        self.session.store_frames(self.where, [(frame_row(fr), fr.contours if fr.ok else None, fr.mesh_path or None)
+                                               for fr in frames], run_attrs=self._attrs)
+        self.stored += len(frames)
+
+    def finish(self) -> dict:
+        """Write the run's summary (from its stored rows) and the drop measurement if the session has
+        none; returns the summary. Safe to call after an interruption."""
+        if self._measurement:
+            store_measurement(self.session, self.rec_id, self._measurement, self.spec.mm_per_px)
+        return write_summary(self.session, self.where, self._attrs)
+
+
+def write_summary(session: Session, where: str, attrs: dict | None = None) -> dict:
+    """Compute a run's summary from its stored rows (`summarize_run`) and write it, with the known
+    scalar metrics and `attrs`, to the run's attributes in one transaction; returns it."""
+    if attrs:
+        session.store_frames(where, [], run_attrs=attrs)  # V_GT_mm3 and the set-up first: the summary reads them
+    summary = summarize_run(session, where)
+    session.store_frames(where, [], run_attrs={**_metric_attrs(summary), "summary": summary})
+    return summary
+
+
+def _metric_attrs(summary: dict) -> dict:
+    """The scalar sequence metrics as attributes, only where they are known."""
+    return {k: summary[k] for k in ("delta_V", "sigma_V", "mean_iou")
+            if summary.get(k) is not None and math.isfinite(summary[k])}
+
+
+def summarize_run(session: Session, where: str) -> dict:
+    """A run's summary from its stored rows and attributes: counts, completeness, V_GT, delta_V =
+    |V_GT - mean V| / V_GT and sigma_V = std(V) / V_GT over the reconstructed frames (the paper's
+    definitions), mean 3D-IoU where a truth was evaluated, time and queries per frame, the
+    calibration's sources. Unknown values are None."""
+    arrays, attrs = session.read_group(where)
+    st = session.frame_status(where)
+    frames = arrays.get("frame", np.zeros(0, int)).astype(int)
+    ok = arrays.get("ok", np.zeros(len(frames), bool)).astype(bool)
+    checks = arrays.get("checks", np.zeros(len(frames), int)).astype(int)
+    vols = arrays.get("volume_mm3", np.zeros(len(frames)))[ok]
+    V = attrs.get("V_GT_mm3")
+    V = float(V) if V is not None and math.isfinite(float(V)) else None
+    delta = float(abs(V - vols.mean()) / V) if V and len(vols) else None
+    sigma = float(vols.std() / V) if V and len(vols) else None
+    ious = arrays.get("iou", np.full(len(frames), np.nan))[ok]
+    ious = ious[np.isfinite(ious)]
+    a, b = attrs.get("frames_requested") or (0, 0)
+    expected = set(range(int(a), int(b)))
+    missing = sorted(expected - st.complete)
+    secs = arrays.get("seconds", np.zeros(len(frames)))[ok]
+    queries = arrays.get("queries", np.zeros(len(frames)))[ok]
+    reasons = arrays.get("reason", np.array([""] * len(frames)))
+    spec = attrs.get("spec") or {}
+    if isinstance(spec, str):
+        spec = json.loads(spec)
+    setup = attrs.get("setup") or {}
+    if isinstance(setup, str):
+        setup = json.loads(setup)
+    return jsonutil.jsonable({
+        "run": where.rsplit("/", 1)[-1], "where": where, "variant": attrs.get("variant"),
+        "resolution": attrs.get("resolution"), "model_sha256": attrs.get("model_sha256"),
+        "spec_digest": attrs.get("spec_digest"),
+        "frames": int(len(frames)), "reconstructed": int(ok.sum()), "flagged": int((~ok).sum()),
+        "suspect": int(((checks != 0) & ok).sum()),
+        "frames_requested": [int(a), int(b)], "frames_expected": len(expected), "frames_missing": len(missing),
+        "complete": bool(expected) and not missing and st.clean,
+        "V_GT_mm3": V, "delta_V": delta, "sigma_V": sigma,
+        "mean_iou": float(ious.mean()) if len(ious) else None,
+        "seconds_per_frame": float(secs.mean()) if len(secs) else None,
+        "queries_per_frame": float(queries.mean()) if len(queries) else None,
+        "mm_per_px": spec.get("mm_per_px"), "mm_per_px_source": attrs.get("mm_per_px_source"),
+        "crosstalk_source": attrs.get("crosstalk_source"), "dark_source": attrs.get("dark_source"),
+        "dark_counts": _dark_of(setup), "substrate_line": setup.get("substrate_line"), "setup": setup,
+        "flag_reasons": {int(i): str(r) for i, r, g in zip(frames, reasons, ok) if not g},
+        "check_reasons": {int(i): str(r) for i, r, g, c in zip(frames, reasons, ok, checks) if g and c},
+    })
+
+
+def _dark_of(setup: dict) -> float | None:
+    dark = (setup.get("levels") or {}).get("dark")
+    if dark is None:
+        return None
+    return float(np.mean(dark))
+
+
+def store_measurement(session: Session, rec_id: str, meas: dict[str, Any], mm_per_px: float) -> None:
+    """Write /measurements/<rec_id> from the reconstruction's calibration when `labkit measure` has not."""
+    try:
+        session.read_group(f"measurements/{rec_id}")
+        return
+    except SessionError:
+        pass
+    arrays = {"beta": np.array(meas.get("beta", []), float).reshape(-1, 2),
+              "contact_angles_deg": np.array(meas.get("contact_angles_deg", []), float).reshape(-1, 3)}
+    attrs = {k: v for k, v in meas.items() if k not in ("beta", "contact_angles_deg")}
+    attrs["mm_per_px"] = mm_per_px
+    attrs["source"] = "the reconstruction's calibration (labkit reconstruct / reprocess)"
+    session.write_group(f"measurements/{rec_id}", arrays, attrs)
+
+
+def read_run(session: Session, rec_id: str, run: str | None = None) -> tuple[dict, dict]:
+    """(rows, summary) of a recording's run (default: its only run, or the newest with a spec).
+
+    rows: {column: (n,) array} in the order stored: frame, t_s, ok, reason, volume_mm3, area_mm2,
+    iou, true_volume_mm3, queries, seconds, checks, ... summary: `summarize_run`'s dict.
+    """
+    runs = runs_of(session, rec_id)
+    if run is None:
+        if len(runs) != 1:
+            raise SessionError(f"{session.path}: {rec_id} has {len(runs)} reconstruction runs "
+                               f"({', '.join(runs) or 'none'}); name one")
+        run = runs[0]
+    elif run not in runs:
+        raise SessionError(f"{session.path}: {rec_id} has no reconstruction run {run!r} "
+                           f"(stored: {', '.join(runs) or 'none'})")
+    where = f"{RUNS}/{rec_id}/{run}"
+    rows, attrs = session.read_group(where)
+    summary = attrs.get("summary")
+    if isinstance(summary, str):
+        summary = json.loads(summary)
+    return rows, summary if isinstance(summary, dict) else summarize_run(session, where)
