@@ -7,6 +7,10 @@ Each generator writes mutated copies of a real input into a folder and returns `
   plus image-sequence exports whose images disagree with the header, and non-regular files.
 - `protocol_cases`: the protocols/*.yaml files, mutated in their values, structure and bytes.
 - `rig_cases`: protocols/rig_simulated.yaml, mutated likewise.
+- `path_cases`: `labkit` command lines whose output paths or option values are hostile: names
+  over the file system's limit (ASCII and multi-byte), special files as outputs (/dev/full, a
+  FIFO, a symbolic link, a folder where a file goes and the reverse), and non-finite or
+  out-of-range option values. Each is a `CliCase` naming what the one-line error must say.
 
 Every case carries the class of bad input it stands for (`kind`), so that a failure names which
 class still breaks. The same seed gives the same cases.
@@ -331,6 +335,111 @@ def rig_cases(folder: Path, n: int, seed: int = 0) -> list[Case]:
     folder.mkdir(parents=True, exist_ok=True)
     cases = _yaml_cases(rng, folder, n, [PROTOCOLS / RIG_FILE], "rig", False)
     return cases + _special_yaml_cases(folder, "rig")
+
+
+# ------------------------------------------------------------------ command-line paths and option values
+@dataclasses.dataclass
+class CliCase:
+    kind: str                 # class of bad input: "long_name", "special_file", "option_value"
+    args: list[str]           # the `labkit` arguments
+    expect: str               # a regular expression the error output must match
+    rc: int = 1               # 1: a LabkitError, 2: a click usage error
+    note: str = ""
+    untouched: list[Path] = dataclasses.field(default_factory=list)  # paths that must not appear
+
+
+def _long_name(rng: random.Random) -> str:
+    """A file-name component over NAME_MAX (255) bytes: ASCII, or multi-byte characters under 255 characters."""
+    if rng.random() < 0.5:
+        return "".join(rng.choice("abcxyz_-0129") for _ in range(rng.randint(256, 400)))
+    return "".join(rng.choice("éüßøå") for _ in range(rng.randint(130, 250)))  # 2 bytes each
+
+
+def path_cases(folder: Path, n: int, seed: int = 0) -> list[CliCase]:
+    """`n` seeded long-name cases plus every special-file and option-value case, under `folder`.
+
+    `folder` gets a real (empty) session `s.h5`, an export folder `exports/`, a FIFO, a symbolic
+    link to the session and a plain file; outputs named after them must be refused before work.
+    """
+    from labkit.io.session import Session
+
+    rng = random.Random(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    session = folder / "s.h5"
+    if not session.exists():
+        Session.create(session, name="fuzz")
+    (folder / "exports").mkdir(exist_ok=True)
+    fifo, link, plain = folder / "pipe.html", folder / "link.html", folder / "plain.txt"
+    if not fifo.exists():
+        os.mkfifo(fifo)
+    if not link.is_symlink():
+        os.symlink(session, link)
+    plain.write_text("a file\n")
+    s = str(session)
+    too_long = r"name of \d+ bytes .*at most 255 bytes"
+    cases: list[CliCase] = []
+    for k in range(n):
+        name = _long_name(rng)
+        which = k % 4
+        if which == 0:
+            target = folder / f"{name}.h5"
+            cases.append(CliCase("long_name", ["session", "new", str(target)], "session file has a " + too_long,
+                                 note=f"session new, {len(os.fsencode(name))} bytes"))
+        elif which == 1:
+            out = folder / name
+            cases.append(CliCase("long_name", ["report", s, "--out", str(out)], "report folder has a " + too_long,
+                                 note=f"report --out, {len(os.fsencode(name))} bytes",
+                                 untouched=[folder / "report"]))
+        elif which == 2:
+            # just under NAME_MAX: fits as a name, but not once the temporary prefix is added
+            name = name[:rng.randint(248, 255)] if name.isascii() else name[:rng.randint(124, 127)]
+            html = folder / name
+            cases.append(CliCase("long_name", ["report", s, "--html", str(html)],
+                                 "HTML page has a " + too_long, note=f"report --html, {len(os.fsencode(name))} bytes",
+                                 untouched=[folder / "report"]))
+        else:
+            out = folder / name
+            cases.append(CliCase("long_name", ["reconstruct", s, "--out", str(out)],
+                                 "--out folder has a " + too_long, note=f"reconstruct --out, {len(os.fsencode(name))} bytes"))
+    specials = {"/dev/full": ("/dev/full", "is a device"), "FIFO": (str(fifo), r"is a FIFO \(named pipe\)"),
+                "symlink": (str(link), "is a symbolic link"), "folder": (str(folder / "exports"), "is a folder")}
+    for note, (target, says) in specials.items():
+        if note == "folder":  # click's own check of --html (dir_okay=False) comes first: a usage error
+            cases.append(CliCase("special_file", ["report", s, "--html", target], "is a directory", rc=2,
+                                 note="report --html folder", untouched=[folder / "report"]))
+        else:
+            cases.append(CliCase("special_file", ["report", s, "--html", target], rf"{re.escape(target)}: {says}; "
+                                 "the HTML page is written only as a regular file", note=f"report --html {note}",
+                                 untouched=[folder / "report"]))
+        cases.append(CliCase("special_file", ["session", "new", target], rf"{re.escape(target)}: {says}; the "
+                             "session file is written only", note=f"session new {note}"))
+    for cmd in (["report", s, "--out"], ["reconstruct", s, "--out"]):
+        for target in ("/dev/full", str(plain)):
+            cases.append(CliCase("special_file", [*cmd, target], rf"{re.escape(target)}: the .*is a file \(or device\)",
+                                 note=f"{cmd[0]} --out {Path(target).name}", untouched=[folder / "report"]))
+    rig_text = (PROTOCOLS / RIG_FILE).read_text()
+    for target in ("/dev/null", str(plain)):
+        rig = folder / f"rig_{Path(target).name}.yaml"
+        rig.write_text(re.sub(r"^(\s*export_folder:).*$", lambda m: f"{m.group(1)} {target}", rig_text, count=1,
+                              flags=re.M))
+        cases.append(CliCase("special_file", ["run", str(PROTOCOLS / "drop_series.yaml"), "--rig", str(rig), "--yes"],
+                             rf"camera.export_folder {re.escape(target)} is not a folder",
+                             note=f"export_folder {Path(target).name}"))
+    for value in ("-1", "0", "nan", "inf", "-inf", "1e400"):
+        cases.append(CliCase("option_value", ["session", "watch", s, str(folder / "exports"), "--poll", value],
+                             "Invalid value for '--poll'", rc=2, note=f"--poll {value}"))
+    for value in ("nan", "-1", "abc"):
+        cases.append(CliCase("option_value", ["session", "watch", s, str(folder / "exports"), "--settle", "1",
+                                              "--timeout", value], "Invalid value for '--timeout'", rc=2,
+                             note=f"--timeout {value}"))
+    for value in ("éé://::", "tcp://", "tcp://host:0", "tcp://host:99999", "ftp://host:1", "host", "a b:1",
+                  "tcp://[::1:1", "tcp://-x:1"):
+        cases.append(CliCase("option_value", ["reprocess", s, "--scheduler", value], "is not a scheduler address",
+                             rc=2, note=f"--scheduler {value!r}"))
+    for value in ("nan", "inf", "-inf", "-0.01", "0"):
+        cases.append(CliCase("option_value", ["calibrate", "scale", s, "--mm-per-px", value],
+                             "--mm-per-px must be a positive finite number", note=f"--mm-per-px {value}"))
+    return cases
 
 
 # ------------------------------------------------------------------ what a user does with them

@@ -46,8 +46,11 @@ def test_count_with_the_camera_and_a_dispense_as_a_set(tmp_path):
     assert len(events) == 3
     assert [e["data"]["camera_recordings"] for e in events[:2]] == [1, 2]  # one export per trigger
     assert len(capture.find_headers(tmp_path / "exports")) == 2
-    assert events[2]["data"]["dispenser_dispensed_ul"] == pytest.approx(1.5)
-    assert sim.grbl.pos[2] - z0 == pytest.approx(1.5 / rig.dispenser.syringe.ul_per_mm, rel=1e-3)
+    # the firmware moves whole motor steps: 1.5 uL is 22.47 steps, so 22 steps (1.469 uL) are pushed
+    sy = rig.dispenser.syringe
+    step_ul = sy.ul_per_mm / sy.steps_per_mm
+    assert events[2]["data"]["dispenser_dispensed_ul"] == pytest.approx(1.5, abs=0.5 * step_ul)
+    assert sim.grbl.pos[2] - z0 == pytest.approx(1.5 / sy.ul_per_mm, abs=0.5 / sy.steps_per_mm)
     desc = [d for n, d in docs if n == "descriptor"][0]
     assert desc["data_keys"]["dispenser_z_mm"]["dtype"] == "number"
     assert [d["exit_status"] for n, d in docs if n == "stop"] == ["success", "success"]

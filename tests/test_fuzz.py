@@ -198,3 +198,135 @@ def test_cli_prints_bracketed_names_as_text(tmp_path):
     assert procs[0].returncode == 0 and "[/]" in out0 and "x[b]y.cihx" in out0, err0
     assert procs[1].returncode == 0 and "[bold]x[/]" in out1 and "[/]" in out1, err1
     assert procs[2].returncode == 1 and err2.count("\n") == 1 and "bad[i].yaml: steps" in err2, err2
+
+
+def _run_all(cases, cwd, timeout_s=60, parallel=2):
+    """(case, returncode, stdout, stderr, seconds) of each CliCase as a real `labkit` process, `parallel` at a time."""
+    import time
+
+    results = []
+    for i in range(0, len(cases), parallel):
+        batch = [(c, time.perf_counter(), _labkit(*c.args, cwd=cwd)) for c in cases[i:i + parallel]]
+        for c, t0, p in batch:
+            try:
+                out, err = p.communicate(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                out, err = p.communicate()
+                results.append((c, "timeout", out, err, time.perf_counter() - t0))
+                continue
+            results.append((c, p.returncode, out, err, time.perf_counter() - t0))
+    return results
+
+
+def test_paths_and_options_refused_before_work(tmp_path):
+    """Over-long names, special files as outputs and non-finite options: refused by name in one line.
+
+    Real `labkit` processes; each refusal comes before any work (no report folder appears, a
+    reconstruction does not start), so each process ends within seconds.
+    """
+    import re
+    import stat
+
+    cases = fuzzing.path_cases(tmp_path, 16, seed=4)
+    kinds = Counter(c.kind for c in cases)
+    assert kinds["long_name"] == 16 and kinds["special_file"] >= 10 and kinds["option_value"] >= 20
+    failures = []
+    for c, rc, out, err, seconds in _run_all(cases, tmp_path):
+        text = err.strip()
+        problems = []
+        if rc != c.rc:
+            problems.append(f"rc {rc}, expected {c.rc}")
+        if "Traceback" in err:
+            problems.append("traceback")
+        if c.rc == 1 and len(text.splitlines()) != 1:
+            problems.append(f"{len(text.splitlines())} lines on stderr")
+        if not re.search(c.expect, " ".join(text.split())):
+            problems.append(f"does not say {c.expect!r}")
+        if seconds > 30:
+            problems.append(f"took {seconds:.0f} s")
+        problems += [f"{p} was written" for p in c.untouched if p.exists()]
+        if problems:
+            failures.append(f"{c.kind} [{c.note}]: {'; '.join(problems)}: {text[-300:]!r}")
+    assert not failures, "\n".join(failures)
+    # nothing written through the special files, and no long-named file or folder appeared
+    assert stat.S_ISCHR(os.stat("/dev/full").st_mode)
+    assert stat.S_ISFIFO(os.lstat(tmp_path / "pipe.html").st_mode)
+    assert os.readlink(tmp_path / "link.html") == str(tmp_path / "s.h5")
+    assert (tmp_path / "plain.txt").read_text() == "a file\n"
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith("rig_")) == [
+        "exports", "link.html", "pipe.html", "plain.txt", "s.h5"]
+
+
+def test_a_refused_scale_is_not_stored(tmp_path):
+    """`calibrate scale --mm-per-px nan` stores nothing: a later command still asks for a scale."""
+    from labkit.errors import LabkitError
+    from labkit.io.session import Session
+
+    s = Session.create(tmp_path / "s.h5", name="x")
+    for value in ("nan", "inf"):
+        p = _labkit("calibrate", "scale", s.path, "--mm-per-px", value, cwd=tmp_path)
+        _, err = p.communicate(timeout=60)
+        assert p.returncode == 1 and "positive finite number" in err, err
+    with pytest.raises(LabkitError):
+        s.read_group("calibration/scale")
+
+
+@pytest.mark.parametrize("name,expected", [
+    ("../../../tmp/x", "tmp_x"), ("./.x", "x"), ("_.._.hidden", "hidden"), (".", "unnamed"), ("a/../b", "a_.._b"),
+])
+def test_safe_name_is_never_hidden(name, expected):
+    got = safe_name(name)
+    assert got == expected and not got.startswith((".", "_"))
+
+
+def test_safe_name_seeded_never_hidden_or_escaping(tmp_path):
+    import random
+
+    rng = random.Random(5)
+    alphabet = "./_\\x\x00é-"
+    for _ in range(500):
+        name = "".join(rng.choice(alphabet) for _ in range(rng.randint(0, 30)))
+        got = safe_name(name)
+        assert got and not got.startswith((".", "_")) and "/" not in got and "\\" not in got, (name, got)
+        assert (tmp_path / got).resolve().parent == tmp_path.resolve()
+
+
+def test_double_ctrl_c_is_one_line_not_a_traceback(tmp_path):
+    """Two SIGINTs in quick succession while `session watch` runs: no traceback and no death by the
+    signal. Ctrl-C is how a watch is stopped: either the watch stops ("stopped", exit 0, the second
+    Ctrl-C ignored) or, when the second one lands while the first is being handled, "aborted" (130)."""
+    import signal
+    import time
+
+    from labkit.io.session import Session
+
+    Session.create(tmp_path / "s.h5", name="x")
+    (tmp_path / "exports").mkdir()
+    p = _labkit("session", "watch", tmp_path / "s.h5", tmp_path / "exports", "--poll", "0.05", cwd=tmp_path)
+    assert p.stdout.readline().startswith("watching")  # started: the Ctrl-Cs reach labkit, not the imports
+    time.sleep(0.2)
+    p.send_signal(signal.SIGINT)
+    time.sleep(0.01)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert "Traceback" not in err, err
+    assert (p.returncode == 0 and "stopped" in out and not err.strip()) or \
+        (p.returncode == 130 and err.strip().splitlines()[-1] == "aborted"), (p.returncode, out, err)
+
+
+def test_deferred_interrupt_acts_at_the_check():
+    """A first Ctrl-C inside the block is recorded and raised only at `check()`; the unit in progress finishes."""
+    import signal
+
+    from labkit.interrupts import deferred_interrupt
+
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with deferred_interrupt() as stop:
+            os.kill(os.getpid(), signal.SIGINT)
+            done.append("unit finished")  # not cut short by the signal
+            assert stop.pressed == 1
+            stop.check()
+    assert done == ["unit finished"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

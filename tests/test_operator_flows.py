@@ -113,7 +113,8 @@ def test_rig_home_runs_the_homing_cycle_and_refuses_without_homing(tmp_path):
         simulators.put("grbl", name, simulators.make("grbl", settings=settings))
         simulators.put("pulsegen", name, simulators.make("pulsegen"))
         p = tmp_path / f"{name}.yaml"
-        p.write_text(yaml.safe_dump({"name": name, "dispenser": {"port": f"sim://grbl/{name}", "timeout_s": 0.5},
+        p.write_text(yaml.safe_dump({"name": name, "dispenser": {"port": f"sim://grbl/{name}", "timeout_s": 0.5,
+                                                                 "syringe": {"push_direction": "-Z"}},
                                      "leds": {"port": f"sim://pulsegen/{name}", "timeout_s": 0.5}}))
         return p
 
