@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import numpy as np
 
-import json
-
 from ..errors import LabkitError
 from ..io.session import Session
 from .session_ops import inputs_for, named, open_export
@@ -46,7 +44,7 @@ def measure_recording(session: Session, rec_id: str, mm_per_px: float | None = N
     d.update(cal.to_dict())
     d["dark_counts"] = float(sum(c.levels.dark) / 3) if hasattr(c.levels.dark, "__len__") else float(c.levels.dark)
     d["dark_source"] = dk_src if dk is not None else c.levels.source.get("dark", dk_src)
-    d["camera_levels"] = json.dumps(c.levels.to_dict())
+    d["camera_levels"] = c.levels.to_dict()  # stored as a json: attribute like every structured value
     arrays = {"beta": np.array(m.beta, float).reshape(-1, 2),
               "contact_angles_deg": np.array(m.contact_angles_deg, float).reshape(-1, 3)}
     attrs = {k: v for k, v in d.items() if k not in ("beta", "contact_angles_deg")}

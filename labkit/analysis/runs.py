@@ -177,6 +177,7 @@ class RunWriter:
         self.notes: list[str] = []
         self.stored = 0  # frames stored by this writer
         self._attrs: dict[str, Any] = {}
+        self._attrs_dirty = False
         self._measurement: dict = {}
 
     def begin(self) -> set[int]:
@@ -226,12 +227,15 @@ class RunWriter:
         V = self._measurement.get("V_GT_mm3")
         if V is not None and math.isfinite(float(V)):
             self._attrs["V_GT_mm3"] = float(V)
+        self._attrs_dirty = True
 
     def store(self, frames: Iterable) -> None:
         """Store FrameResults in one transaction (each frame with its row, contours and mesh)."""
         frames = list(frames)
+        attrs = self._attrs if self._attrs_dirty else None  # attributes only when they changed
         self.session.store_frames(self.where, [(frame_row(fr), fr.contours if fr.ok else None, fr.mesh_path or None)
-                                               for fr in frames], run_attrs=self._attrs)
+                                               for fr in frames], run_attrs=attrs)
+        self._attrs_dirty = False
         self.stored += len(frames)
 
     def finish(self) -> dict:

@@ -39,7 +39,7 @@ def collect(session: Session, run: str | None = None) -> list[dict]:
             st = session.frame_status(f"{RUNS}/{rid}/{name}")
             rows.append({"session": str(session.path), "recording": rid, "run": name,
                          "variant": d.get("variant") or "",
-                         "substrate": r.get("substrate", ""), "alpha_deg": r.get("alpha_deg", float("nan")),
+                         "substrate": r.get("substrate", ""), "alpha_deg": r.get("alpha_deg"),
                          "V_GT_mm3": d["V_GT_mm3"], "delta_V": d["delta_V"], "sigma_V": d["sigma_V"],
                          "mean_iou": d["mean_iou"], "frames_ok": d["reconstructed"],
                          "frames_stored": len(st.complete), "frames_expected": d["frames_expected"],
@@ -54,7 +54,12 @@ def group(rows: list[dict]) -> list[dict]:
     for r in rows:
         groups[(r["variant"], r["substrate"], r["alpha_deg"])].append(r)
     out = []
-    for (variant, sub, alpha), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2])):
+
+    def order(kv):  # unknown orientation (None) after the known ones
+        variant, sub, alpha = kv[0]
+        return (variant, sub, alpha is None, alpha if alpha is not None else 0.0)
+
+    for (variant, sub, alpha), rs in sorted(groups.items(), key=order):
         out.append({"variant": variant, "substrate": sub, "alpha_deg": alpha, "recordings": len(rs),
                     **{k: _nanmean([r[k] for r in rs]) for k in ("delta_V", "sigma_V", "mean_iou")},
                     "complete": all(r.get("complete", False) for r in rs),
@@ -90,7 +95,7 @@ def write_report(session: Session | list[Session], out: Path, run: str | None = 
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
     for (variant, sub) in sorted({(g["variant"], g["substrate"]) for g in groups}):
         gs = [g for g in groups if g["variant"] == variant and g["substrate"] == sub]
-        x = [g["alpha_deg"] for g in gs]
+        x = [np.nan if g["alpha_deg"] is None else g["alpha_deg"] for g in gs]
         ax[0].plot(x, [100 * g["delta_V"] for g in gs], "o-", label=f"{sub} ({variant})")  # NaN: not drawn
         ax[1].plot(x, [100 * g["sigma_V"] for g in gs], "o-", label=f"{sub} ({variant})")
     for a, name in zip(ax, ("bias $\\delta_V$ (%)", "uncertainty $\\sigma_V$ (%)")):

@@ -35,7 +35,7 @@ def report_cmd(session_paths, out, html_out, run):
     for col in ("model", "substrate", "alpha", "recordings", "delta_V %", "sigma_V %", "3D-IoU", "status"):
         t.add_column(col)
     for g in groups:
-        t.add_row(plain(g["variant"]), plain(g["substrate"]), f"{g['alpha_deg']:g}", str(g["recordings"]),
+        t.add_row(plain(g["variant"]), plain(g["substrate"]), fmt(g["alpha_deg"], "g"), str(g["recordings"]),
                   fmt(g["delta_V"], ".2f", 100), fmt(g["sigma_V"], ".2f", 100), fmt(g["mean_iou"]),
                   "complete" if g["complete"] else f"[red]{g['incomplete_recordings']} incomplete[/]")
     console.print(t)

@@ -126,16 +126,65 @@ def session_list(session_path, as_json):
     """List the recordings of a session."""
     from ..io.session import Session
 
-    recs = Session(session_path).recordings()
+    from ..analysis.runs import RUNS, runs_of, summarize_run
+
+    s = Session(session_path)
+    recs = s.recordings()
+    for r in recs:  # each run with its completeness: frames stored of those requested
+        r["runs"] = [{k: d[k] for k in ("run", "frames", "frames_expected", "frames_missing", "complete")}
+                     for d in (summarize_run(s, f"{RUNS}/{r['id']}/{name}") for name in runs_of(s, r["id"]))]
     if as_json:
         print_json(recs)
         return
     t = Table(title=plain(session_path))
-    for col in ("id", "export", "frames", "size", "fps", "substrate", "alpha", "drop", "step"):
-        t.add_column(col)
+    any_runs = any(r["runs"] for r in recs)  # the runs column only where there is something to show
+    for col in ("id", "export", "frames", "size", "fps", "substrate", "alpha", "drop", "step") + \
+            (("runs",) if any_runs else ()):
+        t.add_column(col, overflow="fold")
     for r in recs:
         h = r["header"]
+        runs = "\n".join(f"{d['run']}: " + ("complete" if d["complete"] else
+                                            f"{d['frames']}/{d['frames_expected']} (incomplete)")
+                         for d in r["runs"]) or "-"
         t.add_row(*map(plain, (r["id"], Path(r["header_path"]).name, h["frames"], f"{h['width']}x{h['height']}",
-                               f"{h['fps']:g}", r["substrate"], f"{r['alpha_deg']:g}", r["drop_index"],
-                               r["protocol_step"])))
+                               f"{h['fps']:g}", r["substrate"], "" if r["alpha_deg"] is None else f"{r['alpha_deg']:g}",
+                               "" if r["drop_index"] is None else r["drop_index"], r["protocol_step"])
+                           + ((runs,) if any_runs else ())))
     console.print(t)
+
+
+@session.command("check")
+@click.argument("session_path", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the problems as JSON.")
+def session_check(session_path, as_json):
+    """Validate a session file and name what is wrong (exit 1 on errors; warnings only: exit 0).
+
+    Opening it also replays (or drops) a commit that a killed writer left, which is said here.
+    """
+    from ..analysis.session_check import check_session, summary_line
+    from ..errors import SessionError
+    from ..io import store
+    from ..io.session import Session
+
+    recovered = store.ensure_recovered(session_path)
+    problems = check_session(Session(session_path))
+    if as_json:
+        print_json({"recovered": recovered, "problems": [p.__dict__ for p in problems]})
+    else:
+        if recovered:
+            console.print(f"recovered: a commit a killed writer left was {recovered}")
+        for p in problems:
+            console.print(plain(str(p)), soft_wrap=True)
+        console.print(f"{plain(session_path)}: {summary_line(problems)}", soft_wrap=True)
+    if any(p.level == "error" for p in problems):
+        raise SessionError(f"{session_path}: {summary_line(problems)}")
+
+
+@session.command("compact")
+@click.argument("session_path", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+def session_compact(session_path):
+    """Rewrite a session file without its free space (atomically; waits for a writer to finish)."""
+    from ..io.session import Session
+
+    before, after = Session(session_path).compact()
+    console.print(f"{plain(session_path)}: {before / 1e6:.2f} MB -> {after / 1e6:.2f} MB")

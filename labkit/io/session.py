@@ -23,15 +23,15 @@ Every dataset carries `units` (a string; for 2-D tables one string per column) a
 `description`; 2-D tables carry `columns` (one name per column). A dimensionless quantity has
 units "1"; text datasets have units "".
 
-Crash safety: every change is a transaction. The file is copied to a hidden temporary beside it,
-changed there, flushed, fsynced and renamed over the original (`os.replace` is atomic), so the
-file at the session path is at every instant a complete, closed HDF5 file holding every completed
-record; a writer killed mid-transaction loses only that transaction. One reconstructed frame (its
-row, its contours and its mesh reference) is one transaction (`store_frame`), so a frame is either
+Crash safety: every change is a transaction (labkit.io.store): HDF5 writes go to pages in memory,
+a commit journals them (fsynced, with a commit marker), then writes them in place; a writer
+killed before the marker changes nothing, one killed after has its commit replayed by the next
+open. A commit costs what it changes, not the file's size. Readers see whole commits (a shared
+lock the writer takes exclusively only while it writes pages). One reconstructed frame (its row,
+its contours and its mesh reference) is one transaction (`store_frame`), so a frame is either
 wholly stored or not at all; `frame_status`/`repair_run` find and drop the partial frames that
-format_version 1 files could hold (row without contours), so that a resume redoes them. Session
-files hold metadata and metrics only (kilobytes to a few MB), so the copy is cheap; frame copies
-go to external files for that reason. A lock file keeps two writers from interleaving.
+format_version 1 files could hold (row without contours), so that a resume redoes them. A lock
+file keeps two writers from interleaving and names the one that holds it.
 
 format_version 1 files (absolute `header_path_abs`, `ok` as int, no units) are read as before.
 """
@@ -40,11 +40,9 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
-import fcntl
 import json
 import os
 import shlex
-import shutil
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,6 +55,7 @@ from .. import __version__
 from .. import jsonutil
 from ..errors import SessionError
 from ..fileutil import atomic_path, file_sha256
+from . import store
 
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
@@ -193,11 +192,6 @@ def _from_attr(value: Any):
     return value
 
 
-def _float_or_nan(v: Any) -> float:
-    """JSON null (how strict JSON writes NaN) back to NaN."""
-    return float("nan") if v is None else float(v)
-
-
 def attrs_dict(obj: h5py.HighLevelObject) -> dict[str, Any]:
     """An HDF5 object's attributes as plain Python values (JSON attrs decoded)."""
     return {k: _from_attr(v) for k, v in obj.attrs.items()}
@@ -225,7 +219,7 @@ class Session:
         if not self.path.exists():
             raise SessionError(f"{self.path}: session file not found (create it with 'labkit session new')")
         try:
-            with h5py.File(self.path, "r") as f:
+            with self.read() as f:
                 version = f.attrs.get("format_version")
         except OSError as exc:
             raise SessionError(f"{self.path}: not a readable HDF5 file ({exc})") from None
@@ -246,7 +240,9 @@ class Session:
                 return cls(path)
             raise SessionError(f"{path}: already exists; open it, or choose another name")
         path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        # the persistent free-space manager: space freed by rewritten attributes is reused
+        with atomic_path(path) as tmp, h5py.File(tmp, "w", fs_strategy="fsm", fs_persist=True,
+                                                 libver=("v110", "latest")) as f:
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["labkit_version"] = __version__
             f.attrs["name"] = name or path.stem
@@ -259,34 +255,39 @@ class Session:
         return cls(path)
 
     @contextlib.contextmanager
-    def transaction(self) -> Iterator[h5py.File]:
+    def transaction(self, lock_timeout_s: float | None = None) -> Iterator[h5py.File]:
         """Open the session for writing; all changes land together when the block ends.
 
-        An exception inside the block (or a killed process) leaves the file as it was before.
+        An exception inside the block (or a killed process) leaves the file as it was before
+        (labkit.io.store: the changes are journaled, then applied in place). Another writer
+        holding the file is waited for up to `lock_timeout_s` (default LABKIT_LOCK_TIMEOUT_S,
+        600 s), then SessionError names it.
         """
-        lock_path = self.path.with_name(f".{self.path.name}.lock")
-        tmp = self.path.with_name(f".{self.path.name}.txn")
-        with open(lock_path, "a") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
+        with store.writer_lock(self.path, lock_timeout_s):
+            store.recover(self.path)
+            pf = store.PagedFile(self.path)
             try:
-                shutil.copyfile(self.path, tmp)
-                try:
-                    with h5py.File(tmp, "r+") as f:
-                        yield f
-                        f.flush()
-                    with open(tmp, "rb+") as fh:
-                        os.fsync(fh.fileno())
-                    os.replace(tmp, self.path)
-                finally:
-                    tmp.unlink(missing_ok=True)
+                with h5py.File(pf, "r+") as f:
+                    yield f
+                    f.flush()
+                pf.commit(lock_timeout_s)
             finally:
-                fcntl.flock(lock, fcntl.LOCK_UN)
+                pf.close()
 
     @contextlib.contextmanager
     def read(self) -> Iterator[h5py.File]:
-        """Open the session read-only (a consistent snapshot, even while a writer commits)."""
-        with h5py.File(self.path, "r") as f:
+        """Open the session read-only: a consistent file, even while a writer commits (a commit
+        being applied in place is waited for; what a killed writer left is recovered first)."""
+        store.ensure_recovered(self.path)
+        with store.reader_lock(self.path), h5py.File(self.path, "r") as f:
             yield f
+
+    def compact(self) -> tuple[int, int]:
+        """Rewrite the file without its free space; returns (bytes before, bytes after)."""
+        with store.writer_lock(self.path):
+            store.recover(self.path)
+            with store.reader_lock(self.path, exclusive=True):
+                return store.compact(self.path)
 
     @property
     def info(self) -> dict[str, Any]:
@@ -311,7 +312,13 @@ class Session:
             return self._rec_dict(rec_id, f["recordings"][rec_id])
 
     def _rec_dict(self, rec_id: str, g: h5py.Group) -> dict[str, Any]:
+        """A recording's attributes; alpha_deg and drop_index are None when unknown (absent; files
+        written before stored NaN and -1 for that)."""
         d = {"id": rec_id, **attrs_dict(g)}
+        a = d.get("alpha_deg")
+        d["alpha_deg"] = None if a is None or (isinstance(a, float) and a != a) else float(a)
+        k = d.get("drop_index")
+        d["drop_index"] = None if k is None or int(k) < 0 else int(k)
         if "header_path_abs" not in d and "header_path" in d:
             d["header_path_abs"] = str(self.resolve(d["header_path"]).resolve())
         return d
@@ -378,8 +385,8 @@ class Session:
                 "header": rec.header.summary(),
                 "registered_at": now_iso(),
                 "substrate": str(meta.pop("substrate", "")),
-                "alpha_deg": _float_or_nan(meta.pop("alpha_deg", None)),
-                "drop_index": int(meta.pop("drop_index", -1)),
+                "alpha_deg": meta.pop("alpha_deg", None),     # None: unknown, not stored
+                "drop_index": meta.pop("drop_index", None),
                 "protocol_step": str(meta.pop("protocol_step", "")),
                 "leds": meta.pop("leds", {}),
                 "recorded_at": str(meta.pop("recorded_at", None) or camera_time_iso(rec.header.date, rec.header.time)),
@@ -391,8 +398,13 @@ class Session:
                 n += 1
                 rec_id = f"rec_{n + 1:05d}"
             g = f["recordings"].create_group(rec_id)
+            if attrs["alpha_deg"] is not None:
+                attrs["alpha_deg"] = float(attrs["alpha_deg"])
+            if attrs["drop_index"] is not None:
+                attrs["drop_index"] = int(attrs["drop_index"])
             for k, v in attrs.items():
-                g.attrs[k] = _to_attr(v)
+                if v is not None:  # absent means unknown: no NaN or -1 stands in
+                    g.attrs[k] = _to_attr(v)
             if copy_frames:
                 ext = self._copy_frames(rec, rec_id)
                 g.attrs["frames_file"] = os.path.relpath(ext, self.path.parent)
@@ -497,7 +509,8 @@ class Session:
                 raise SessionError(f"{self.path}: store_frame at {where}: the row has no 'frame'")
         with self.transaction() as f:
             g = f.require_group(where)
-            _set_attrs(g, run_attrs)
+            if run_attrs is not None or "written_at" not in g.attrs:
+                _set_attrs(g, run_attrs)
             n = len(g["frame"]) if "frame" in g else 0
             for row, contours, mesh in frames:
                 frame = int(row["frame"])
@@ -578,12 +591,33 @@ def _frame_status(f: h5py.File, where: str) -> FrameStatus:
     return st
 
 
-def _set_attrs(g: h5py.Group, attrs: dict[str, Any] | None) -> None:
-    prov = provenance()
-    items = {"written_at": prov["written_at"], "labkit_version": __version__, **(attrs or {})}
+def _set_attrs(g: h5py.Group, attrs: dict[str, Any] | None, stamp: bool = True) -> None:
+    """Write `attrs` (and, with `stamp`, written_at, labkit_version and provenance) to `g`; an
+    attribute whose stored value is already the same is not rewritten (HDF5 does not reliably reuse
+    the space a rewritten attribute frees, so a commit writes only what changed)."""
+    items = dict(attrs or {})
+    changed = False
     for k, v in items.items():
-        g.attrs[k] = _to_attr(v)
-    g.attrs["provenance"] = _to_attr(prov)
+        new = _to_attr(v)
+        old = g.attrs.get(k)
+        if isinstance(old, bytes):
+            old = old.decode()
+        if old is not None and type(old) is type(new) and _same(old, new):
+            continue
+        g.attrs[k] = new
+        changed = True
+    if stamp and (changed or "written_at" not in g.attrs):
+        prov = provenance()
+        g.attrs["written_at"] = prov["written_at"]
+        g.attrs["labkit_version"] = __version__
+        g.attrs["provenance"] = _to_attr(prov)
+
+
+def _same(a: Any, b: Any) -> bool:
+    try:
+        return bool(np.all(np.asarray(a) == np.asarray(b))) and np.shape(a) == np.shape(b)
+    except (TypeError, ValueError):
+        return False
 
 
 def _default_for(dtype: np.dtype):

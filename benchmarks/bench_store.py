@@ -1,0 +1,136 @@
+"""Session store: commit time per frame as a run grows, against the copy-on-commit reference.
+
+    python benchmarks/bench_store.py                      # 10 ... 50,000 frames, prints a table
+    python benchmarks/bench_store.py --sizes 10 1000      # quicker
+
+For each size N a run is filled with N frames (row + in-plane and out-of-plane sections, as a
+reconstruction stores them; built in batches of 1,000 frames per commit), then `--commits`
+single-frame commits are timed (`Session.store_frame`: one transaction each, fsync included).
+The reference in the same run is what labkit did before the page journal: copy the whole file,
+change the copy, fsync, rename over the original; its time is measured on the same file right
+after. The store's share of a reprocess is the commit time at 20,000 frames over the measured
+time of reconstructing one frame at 128^3 with the bundled C model on this machine.
+Writes benchmarks/results/store.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+WHERE = "reconstruction/rec_00001/C_bench_r128"
+
+
+def _frame(i: int):
+    rng = np.random.default_rng(i)
+    row = {"frame": i, "t_s": i / 7500, "ok": True, "reason": "", "volume_mm3": 4.7 + 0.01 * rng.standard_normal(),
+           "area_mm2": 14.0, "iou": np.nan, "true_volume_mm3": np.nan, "queries": 145000, "seconds": 1.4,
+           "checks": 0, "reproj_iou": 0.97, "depth_ratio": 1.0, "volume_ratio": 1.0}
+    contours = {"in_plane_xz": rng.random((80, 2)), "out_of_plane_yz": rng.random((80, 2))}
+    return row, contours, None
+
+
+def _copy_commit(path: Path, i: int) -> None:
+    """The reference: one frame committed by copying the whole file (labkit's earlier transaction)."""
+    from labkit.io.session import _label, _put_row
+
+    tmp = path.with_name(f".{path.name}.txn")
+    shutil.copyfile(path, tmp)
+    with h5py.File(tmp, "r+") as f:
+        row, contours, _ = _frame(i)
+        g = f.require_group(WHERE)
+        _put_row(g, row, i)
+        cg = f.require_group(f"{WHERE}_contours/frame_{i:05d}")
+        for k, v in contours.items():
+            _label(cg.create_dataset(k, data=v))
+        cg.attrs["mesh"] = ""
+    with open(tmp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _recon_seconds_per_frame() -> float:
+    """Seconds to reconstruct one frame at 128^3 with the bundled C model (median of 3 frames)."""
+    from labkit.recon.infer import load_model
+    from labkit.recon.options import ReconOptions
+    from labkit.recon.pipeline import reconstruct_recording
+    from labkit.synth.camera import CameraSettings, record_impact
+    from labkit.synth.impact import sequence_for
+
+    tmp = Path(tempfile.mkdtemp(prefix="labkit_bench_store_recon_"))
+    st = CameraSettings(width=160, height=128, mm_per_px=0.04, substrate_row=112.0, frames=55, pre_trigger_frames=50)
+    hp = record_impact(tmp / "drop", sequence_for("flat"), st, seed=1)
+    res = reconstruct_recording(hp, load_model(None, "C"), st.mm_per_px, ReconOptions(resolution=128), frames=(51, 55))
+    secs = [f.seconds for f in res.frames if f.ok][1:]  # the first one warms up
+    shutil.rmtree(tmp, ignore_errors=True)
+    return statistics.median(secs)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[10, 1000, 10000, 20000, 50000])
+    ap.add_argument("--commits", type=int, default=20, help="Single-frame commits timed per size.")
+    ap.add_argument("--reference-commits", type=int, default=5, help="Copy-on-commit commits timed per size.")
+    a = ap.parse_args()
+    from labkit.io.session import Session
+
+    tmp = Path(tempfile.mkdtemp(prefix="labkit_bench_store_"))
+    s = Session.create(tmp / "s.h5")
+    s.store_frames(WHERE, [], run_attrs={"variant": "C", "resolution": 128})
+    stored, rows = 0, []
+    for n in sorted(a.sizes):
+        while stored < n:  # fill in batches (one commit per 1,000 frames)
+            k = min(1000, n - stored)
+            s.store_frames(WHERE, [_frame(i) for i in range(stored, stored + k)])
+            stored += k
+        times = []
+        for j in range(a.commits):
+            t0 = time.perf_counter()
+            s.store_frame(WHERE, *_frame(stored)[:2])
+            times.append(time.perf_counter() - t0)
+            stored += 1
+        ref = []
+        for j in range(a.reference_commits):
+            t0 = time.perf_counter()
+            _copy_commit(s.path, stored)
+            ref.append(time.perf_counter() - t0)
+            stored += 1
+        size = s.path.stat().st_size
+        rows.append({"frames": n, "commit_ms": 1e3 * statistics.median(times), "commit_ms_max": 1e3 * max(times),
+                     "copy_commit_ms": 1e3 * statistics.median(ref), "file_MB": size / 1e6})
+        r = rows[-1]
+        print(f"{n:>7} frames: commit {r['commit_ms']:7.2f} ms (max {r['commit_ms_max']:6.1f}), copy-on-commit "
+              f"{r['copy_commit_ms']:8.1f} ms, file {r['file_MB']:7.1f} MB", flush=True)
+    assert s.frame_status(WHERE).clean
+    before, after = s.compact()
+    recon = _recon_seconds_per_frame()
+    base = rows[0]["commit_ms"]
+    at = {r["frames"]: r for r in rows}
+    share = at[20000]["commit_ms"] / 1e3 / recon if 20000 in at else None
+    print()
+    print(f"{'frames':>7} {'commit ms':>10} {'x of 10':>8} {'copy ms':>9} {'copy / journal':>15} {'file MB':>8}")
+    for r in rows:
+        print(f"{r['frames']:>7} {r['commit_ms']:>10.2f} {r['commit_ms'] / base:>8.2f} {r['copy_commit_ms']:>9.1f} "
+              f"{r['copy_commit_ms'] / r['commit_ms']:>15.1f} {r['file_MB']:>8.1f}")
+    print(f"compact: {before / 1e6:.1f} MB -> {after / 1e6:.1f} MB; reconstruction at 128^3: {recon:.2f} s/frame"
+          + (f"; store's share at 20,000 frames: {100 * share:.2f} %" if share is not None else ""))
+    out = {"rows": rows, "compact_MB": [before / 1e6, after / 1e6], "recon_s_per_frame_128": recon,
+           "store_share_at_20000": share, "flat_ratio_max_over_10": max(r["commit_ms"] for r in rows) / base,
+           "machine": f"{os.cpu_count()} cores, shared (ratios only)"}
+    (HERE / "results").mkdir(exist_ok=True)
+    (HERE / "results" / "store.json").write_text(json.dumps(out, indent=1))
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
