@@ -78,9 +78,11 @@ def main(argv=None):
             sys.exit(1)
     except KeyboardInterrupt:  # a second Ctrl-C while the first (or an error) was being reported
         _aborted()
-    # the command is done (a Ctrl-C it handled itself, like `session watch`'s stop, included): a
-    # further Ctrl-C during interpreter shutdown must not kill the process by the signal
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # as the program (not called from Python with `argv`): the command is done, a Ctrl-C it handled
+    # itself (`session watch`'s stop) included, so a further Ctrl-C during interpreter shutdown must
+    # not kill the process by the signal (SIG_IGN is inherited by children: never set in-process)
+    if argv is None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 if __name__ == "__main__":

@@ -254,7 +254,8 @@ def test_paths_and_options_refused_before_work(tmp_path):
     assert stat.S_ISFIFO(os.lstat(tmp_path / "pipe.html").st_mode)
     assert os.readlink(tmp_path / "link.html") == str(tmp_path / "s.h5")
     assert (tmp_path / "plain.txt").read_text() == "a file\n"
-    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith("rig_")) == [
+    # (the session store's lock files, .s.h5.lock and .s.h5.rlock, are hidden beside the file)
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(("rig_", "."))) == [
         "exports", "link.html", "pipe.html", "plain.txt", "s.h5"]
 
 

@@ -330,12 +330,19 @@ def keep_flush_denormal():
     assert _flushing() == before
 
 
-def test_flush_denormals_is_switched_on_by_loading_a_model(keep_flush_denormal):
+def test_denormals_are_flushed_inside_inference_only(keep_flush_denormal):
+    """Loading a model leaves the process's torch state alone; inference flushes denormals (a
+    30x slowdown of the MLP otherwise) inside its own block and switches it back after."""
+    from labkit.recon.device import denormals_flushed
+
     torch.set_flush_denormal(False)
     tiny = torch.tensor([1e-39], dtype=torch.float32)
     assert float(tiny * 1.0) != 0.0  # a denormal survives arithmetic by default
     infer.load_model(None, "E")
-    assert float(tiny * 1.0) == 0.0
+    assert float(tiny * 1.0) != 0.0  # loading changed nothing global
+    with denormals_flushed():
+        assert float(tiny * 1.0) == 0.0
+    assert float(tiny * 1.0) != 0.0
 
 
 def test_dataset_parts_are_disjoint_and_complete(tmp_path):

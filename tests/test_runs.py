@@ -141,3 +141,38 @@ def test_simulated_is_decided_per_recording_from_the_camera_name(export, tmp_pat
     assert is_simulated(s, sim) and not is_simulated(s, other)
     assert crosstalk_with_source(s, sim)[2] == "synthetic sensor (simulated camera)"
     assert "synthetic" not in crosstalk_with_source(s, other)[2]  # a mono export: no matrix, no synthetic dark
+
+
+def test_a_killed_reconstruct_resumes_with_nothing_lost_or_doubled(export, tiny_model, tmp_path):
+    """kill -9 a reconstruction at seeded moments (between and inside frame commits), then resume:
+    every frame stored once, each whole, and the run's summary counts them all."""
+    import random
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from killing import kill_writer
+
+    s, rid = _session(tmp_path, export)
+    frames = (48, 56)
+    script = textwrap.dedent(f"""
+        from labkit.analysis.reconstruct import reconstruct
+        from labkit.io.session import Session
+        reconstruct(Session({str(s.path)!r}), [{rid!r}], {str(tiny_model)!r}, "C", {RES}, frames={frames},
+                    on_frame=lambda r, fr: print(fr.index, flush=True))
+        """)
+    rng = random.Random(7)
+    stored_before = 0
+    for _ in range(3):
+        kill_writer(script, rng.uniform(0.0, 0.6))
+        runs = runs_of(s, rid)
+        if runs:
+            st = s.frame_status(f"reconstruction/{rid}/{runs[0]}")
+            assert st.clean, st  # never half a frame, never a frame twice
+            assert len(st.complete) >= stored_before
+            stored_before = len(st.complete)
+    summ = reconstruct(s, [rid], tiny_model, "C", RES, frames=frames)[rid]
+    st = s.frame_status(summ["where"])
+    assert st.clean and st.complete == set(range(*frames))
+    assert summ["complete"] and summ["frames"] == 8 and summ["stored_now"] == 8 - stored_before
