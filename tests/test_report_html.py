@@ -1,5 +1,11 @@
-"""The offline HTML campaign report: content, completeness, and a real headless Chromium loading it."""
+"""The offline HTML campaign report: content, completeness, a real headless Chromium loading it, and
+a page built from a hostile session (markup in every stored string) that shows it as text and runs
+nothing of it."""
 
+import base64
+import contextlib
+import hashlib
+import html.parser
 import os
 import re
 import shutil
@@ -32,20 +38,23 @@ def _frames():
     return out
 
 
-def _session(tmp_path, drop_contours_of=None, name="s.h5"):
-    hp = photron.write(tmp_path / "drop", _frames(), fps=10000, bit_depth=12)
+def _session(tmp_path, drop_contours_of=None, name="s.h5", substrate="PDMS", reason="no drop in the view",
+             run="C_test_r32", export="drop", rec_id=None):
+    """A session with one recording and one run of N frames (frame 0 flagged with `reason`);
+    `rec_id` renames the recording's groups afterwards (labkit names recordings rec_NNNNN itself)."""
+    hp = photron.write(tmp_path / export, _frames(), fps=10000, bit_depth=12)
     s = Session.create(tmp_path / name)
-    rid, _ = s.add_recording(hp, {"substrate": "PDMS", "alpha_deg": 45.0})
+    rid, _ = s.add_recording(hp, {"substrate": substrate, "alpha_deg": 45.0})
     s.write_group(f"measurements/{rid}", {"beta": np.array([[2, 1.0], [3, 1.2], [4, 1.4], [5, 1.5]]),
                                           "contact_angles_deg": np.array([[2, 150, 148], [3, 120, 121], [4, 95, 97],
                                                                           [5, 80, 82]])},
                   {"V_GT_mm3": 4.19, "V_GT_std_mm3": 0.05, "contact_frame": 2})
-    where = f"reconstruction/{rid}/C_test_r32"
+    where = f"reconstruction/{rid}/{run}"
     (tmp_path / "meshes").mkdir()
     for k in range(N):
         t = (k - 2) / 10000
         if k == 0:
-            s.store_frame(where, {"frame": k, "t_s": t, "ok": False, "reason": "no drop in the view",
+            s.store_frame(where, {"frame": k, "t_s": t, "ok": False, "reason": reason,
                                   "volume_mm3": np.nan, "iou": np.nan, "seconds": 0.01})
             continue
         mesh = trimesh.creation.icosphere(3, radius=1.0)
@@ -59,6 +68,10 @@ def _session(tmp_path, drop_contours_of=None, name="s.h5"):
                       None if k == drop_contours_of else contours(mesh), mesh=p,
                       run_attrs={"variant": "C", "geometry": GEOM, "frames_requested": [0, N], "V_GT_mm3": 4.19})
     write_summary(s, where)
+    if rec_id is not None:
+        with s.transaction() as f:
+            for top in ("recordings", "measurements", "reconstruction"):
+                f.move(f"{top}/{rid}", f"{top}/{rec_id}")
     return s
 
 
@@ -125,41 +138,196 @@ def _bluish(png: bytes) -> float:
     return float(((im[..., 0] - im[..., 2]) > 50).mean())
 
 
-def test_page_in_headless_chromium(tmp_path):
+_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--enable-unsafe-swiftshader"]
+
+
+@contextlib.contextmanager
+def _chromium():
     exe, sync_playwright = _browser()
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=exe, args=_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+def _open(browser, out, problems, remote):
+    """Load the page `out`; console errors, page errors and CSP violations go to `problems`,
+    requests for anything but the file itself and data:/blob: URIs to `remote`. Returns the page
+    once the 3D view has its canvas (plotly.js ran and drew the figures)."""
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: problems.append(str(e)))
+    page.on("request", lambda r: remote.append(r.url) if not r.url.startswith(("file:", "data:", "blob:"))
+            else None)
+    page.add_init_script("""window.__violations = [];
+        document.addEventListener('securitypolicyviolation',
+            e => window.__violations.push(e.violatedDirective + ' ' + e.blockedURI));""")
+    page.goto(out.as_uri(), wait_until="load")
+    page.wait_for_function("document.querySelectorAll('.surface3d canvas').length > 0", timeout=60000)
+    return page
+
+
+def _surface_shot(page, path):
+    view = page.locator(".surface3d").first
+    view.scroll_into_view_if_needed()
+    page.wait_for_timeout(1000)
+    return view.screenshot(path=str(path))
+
+
+def test_page_in_headless_chromium(tmp_path):
     s = _session(tmp_path)
     out = write_html([s], tmp_path / "report.html")
     problems, remote = [], []
-    args = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-            "--disable-component-update", "--disable-sync", "--enable-unsafe-swiftshader"]
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=exe, args=args)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
-            page.on("pageerror", lambda e: problems.append(str(e)))
-            page.on("request", lambda r: remote.append(r.url) if not r.url.startswith(("file:", "data:", "blob:"))
-                    else None)
-            page.goto(out.as_uri(), wait_until="load")
-            page.wait_for_function("document.querySelectorAll('.surface3d canvas').length > 0", timeout=60000)
-            view = page.locator(".surface3d").first
-            view.scroll_into_view_if_needed()
-            page.wait_for_timeout(1000)
-            first = view.screenshot(path=str(tmp_path / "surface_first.png"))
-            # the time slider: jump to the last frame and the surface must change
-            page.evaluate("""() => { const g = document.querySelector('.surface3d .js-plotly-plot');
-                                     const names = g._transitionData._frames.map(f => f.name);
-                                     return Plotly.animate(g, [names[names.length - 1]],
-                                         {mode: 'immediate', frame: {duration: 0, redraw: true}}); }""")
-            page.wait_for_timeout(1000)
-            last = view.screenshot(path=str(tmp_path / "surface_last.png"))
-        finally:
-            browser.close()
+    with _chromium() as browser:
+        page = _open(browser, out, problems, remote)
+        first = _surface_shot(page, tmp_path / "surface_first.png")
+        # the time slider: jump to the last frame and the surface must change
+        page.evaluate("""() => { const g = document.querySelector('.surface3d .js-plotly-plot');
+                                 const names = g._transitionData._frames.map(f => f.name);
+                                 return Plotly.animate(g, [names[names.length - 1]],
+                                     {mode: 'immediate', frame: {duration: 0, redraw: true}}); }""")
+        page.wait_for_timeout(1000)
+        last = page.locator(".surface3d").first.screenshot(path=str(tmp_path / "surface_last.png"))
+        violations = page.evaluate("window.__violations")
     assert not problems, problems
     assert not remote, remote
+    assert not violations, violations  # plotly.js renders under the policy (no eval, no remote source)
     assert _bluish(first) > 0.005 and _bluish(last) > 0.005  # the surface is drawn, not a blank canvas
     import cv2
 
     a = cv2.imdecode(np.frombuffer(first, np.uint8), cv2.IMREAD_GRAYSCALE).astype(int)
     b = cv2.imdecode(np.frombuffer(last, np.uint8), cv2.IMREAD_GRAYSCALE).astype(int)
     assert a.shape == b.shape and (np.abs(a - b) > 30).mean() > 0.002  # another time step, another surface
+
+
+# ------------------------------------------------------------------ hostile strings and the policy
+# Markup that runs a script when it is parsed as HTML; an HDF5 name cannot hold "/", so the
+# recording id, run name and file names carry the first, the attributes both.
+IMG = '<img src=x onerror="window.__pwned=1">'
+CLOSE = '</script><script>window.__pwned=2</script>'
+HOSTILE = CLOSE + IMG + "'&\""
+SESSION_NAME = "<b onmouseover=window.__pwned=4>s.h5"
+EXPORT = '<svg onload="__pwned=3">'  # no dot: the export's stem is its header's file name'
+
+
+def _hostile(tmp_path):
+    s = _session(tmp_path, name=SESSION_NAME, substrate=HOSTILE, reason=HOSTILE, run=IMG, export=EXPORT,
+                 rec_id=IMG)
+    assert s.recordings()[0]["id"] == IMG and s.recordings()[0]["substrate"] == HOSTILE
+    return write_html([s], tmp_path / "report.html")
+
+
+class _Scripts(html.parser.HTMLParser):
+    """The page's <script> elements (their attributes and exact text) and its <meta> elements,
+    read with the standard library's HTML tokenizer (script content is raw text there too)."""
+
+    def __init__(self):
+        super().__init__(convert_charrefs=True)
+        self.scripts, self.metas, self.head_tags, self._in, self._head = [], [], [], None, False
+
+    def handle_starttag(self, tag, attrs):
+        if tag == "head":
+            self._head = True
+        elif self._head:
+            self.head_tags.append(tag)
+        if tag == "script":
+            self.scripts.append([dict(attrs), ""])
+            self._in = self.scripts[-1]
+        if tag == "meta":
+            self.metas.append(dict(attrs))
+
+    def handle_endtag(self, tag):
+        if tag == "script":
+            self._in = None
+        if tag == "head":
+            self._head = False
+
+    def handle_data(self, data):
+        if self._in is not None:
+            self._in[1] += data
+
+
+def _policy(text):
+    p = _Scripts()
+    p.feed(text)
+    csp = [m["content"] for m in p.metas if m.get("http-equiv", "").lower() == "content-security-policy"]
+    assert len(csp) == 1, csp
+    directives = {d.split()[0]: d.split()[1:] for d in csp[0].split(";") if d.strip()}
+    return p, directives
+
+
+def test_hostile_strings_are_shown_as_text(tmp_path):
+    text = _hostile(tmp_path).read_text()
+    for raw in (IMG, CLOSE, EXPORT, "<b onmouseover", "<script>window.__pwned", "onerror=\"window",
+                "</script><script>window"):
+        assert raw not in text, raw
+    markup = re.sub(r"<script[^>]*>.*?</script>", "", text, flags=re.S)
+    esc = "&lt;img src=x onerror=&#34;window.__pwned=1&#34;&gt;"
+    assert f"&lt;b onmouseover=window.__pwned=4&gt;s.h5 / {esc} (" in markup  # session file name, recording id
+    assert f"run {esc};" in markup
+    assert "&lt;/script&gt;&lt;script&gt;window.__pwned=2&lt;/script&gt;" + esc + "&#x27;&amp;&#34;" in markup
+    assert "&lt;svg onload=&#34;__pwned=3&#34;&gt;.cihx" in markup  # the export's file name
+    assert re.findall(r"<img\b[^>]*>", markup) == re.findall(r'<img alt="frame \d+" src="data:image/png;base64,'
+                                                             r'[A-Za-z0-9+/=]+">', markup)
+    assert len(re.findall(r"<img\b", markup)) == N - 1  # the strip is still there
+    p, _ = _policy(text)
+    # the hostile strings reach scripts only inside a figure's JSON, with < and > as \\u003c, \\u003e
+    carriers = [body for _, body in p.scripts if "__pwned" in body]
+    assert carriers and all("Plotly.newPlot" in b and "<" not in b and "\\u003c" in b for b in carriers)
+
+
+def test_policy_lists_exactly_the_inline_scripts(tmp_path):
+    text = _hostile(tmp_path).read_text()
+    p, d = _policy(text)
+    assert p.head_tags[:2] == ["meta", "meta"] and p.metas[0] == {"charset": "utf-8"}  # the policy before the rest
+    assert p.metas[1]["http-equiv"] == "Content-Security-Policy"
+    assert d["default-src"] == ["'none'"] and d["img-src"] == ["data:"] and d["style-src"] == ["'unsafe-inline'"]
+    assert len(p.scripts) >= 4 and not any("src" in attrs for attrs, _ in p.scripts)
+    want = {"'sha256-" + base64.b64encode(hashlib.sha256(body.encode()).digest()).decode() + "'"
+            for _, body in p.scripts}
+    assert set(d["script-src"]) == want  # no 'unsafe-inline', 'unsafe-eval', host or scheme source
+    assert not re.search(r"https?:|\*", ";".join(" ".join(v) for v in d.values()))
+
+
+def test_hostile_page_runs_nothing_in_chromium(tmp_path):
+    out = _hostile(tmp_path)
+    problems, remote = [], []
+    with _chromium() as browser:
+        page = _open(browser, out, problems, remote)
+        page.hover("h2 >> nth=1")  # the session file name's onmouseover, were it markup
+        page.wait_for_timeout(500)
+        pwned = page.evaluate("typeof window.__pwned")
+        shown = page.inner_text("body")
+        violations = page.evaluate("window.__violations")
+        shot = _surface_shot(page, tmp_path / "surface.png")
+    assert pwned == "undefined"
+    assert IMG in shown and HOSTILE in shown and SESSION_NAME in shown and EXPORT in shown  # as text
+    assert not problems and not violations, (problems, violations)  # nothing needed blocking: all escaped
+    assert not remote, remote
+    assert _bluish(shot) > 0.005  # the plots rendered
+
+
+def test_policy_blocks_markup_that_escaping_missed(tmp_path):
+    """Markup planted in the written page (as a missed escape would leave it) does not run, and the
+    page's own scripts still do."""
+    out = write_html([_session(tmp_path)], tmp_path / "report.html")
+    planted = (IMG + CLOSE.split("</script>", 1)[1] + '<a id=planted href="javascript:window.__pwned=5">x</a>'
+               + "<iframe srcdoc=\"<script>parent.__pwned=6</script>\"></iframe>")
+    text = out.read_text()
+    out.write_text(text.replace("<h1>", planted + "<h1>", 1))
+    problems, remote = [], []
+    with _chromium() as browser:
+        page = _open(browser, out, problems, remote)
+        page.click("#planted")
+        page.wait_for_timeout(500)
+        pwned = page.evaluate("typeof window.__pwned")
+        violations = page.evaluate("window.__violations")
+        shot = _surface_shot(page, tmp_path / "surface.png")
+    assert pwned == "undefined"
+    blocked = " ".join(violations + problems)
+    assert "script-src" in blocked and ("img-src" in blocked or "onerror" in blocked), (violations, problems)
+    assert not remote, remote
+    assert _bluish(shot) > 0.005  # the page's own scripts ran and drew the surface

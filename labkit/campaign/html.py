@@ -10,6 +10,11 @@ What is on the page:
   angles; a strip of camera frames with the reconstructed in-plane contour drawn over them; an
   interactive 3D view of the reconstructed surface with a time slider.
 
+Every string that reaches the page (ids, names, metadata, reasons, paths, error messages) goes
+through `_esc`, and the page carries a Content-Security-Policy that lets only its own inline
+scripts run (listed by SHA-256), so markup planted in a session file is shown as text and a
+string that escaping missed still cannot run a script.
+
 Plots are plotly figures. plotly.js (about 4.5 MB) is embedded once, inline
 (`include_plotlyjs=True` on the first figure), and every image is a data: URI, so the page needs
 no network when it is viewed; numpy arrays are written as plotly's base64 typed arrays, which
@@ -20,8 +25,10 @@ from __future__ import annotations
 
 import base64
 import datetime as _dt
+import hashlib
 import html
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +51,18 @@ def _plotly():
     except ImportError:
         raise LabkitError("labkit report --html needs plotly: pip install 'labkit[report]'") from None
     return go
+
+
+def _esc(value: Any) -> str:
+    """The one escape for every string that reaches the page, in element text, in attribute values
+    and in plotly's hover and label text: HTML-escaped with quotes (html.escape, quote=True), with
+    the double quote written as the numeric entity &#34; (plotly's text renderer decodes numeric
+    entities and &lt; &gt; &amp;, not &quot;), so the text shows as written and never as markup.
+
+    Figure data reaches the page as JSON inside a <script>; plotly's serialiser writes <, > and /
+    there as \u003c, \u003e and \u002f, so a string in a figure cannot close that script.
+    """
+    return html.escape(str(value), quote=True).replace("&quot;", "&#34;")
 
 
 def _fmt(v: Any, scale: float = 1.0, digits: int = 2) -> str:
@@ -116,7 +135,8 @@ def _volume_figure(go, rec, d):
         base = float(np.nanmin(rows["volume_mm3"][ok])) * 0.97 if ok.any() else (V if math.isfinite(V) else 0.0)
         fig.add_trace(go.Scatter(x=t_ms[~ok], y=np.full(int((~ok).sum()), base), mode="markers",
                                  marker={"symbol": "x", "color": "crimson", "size": 7}, name="flagged frame",
-                                 text=[f"frame {f}: {r}" for f, r in zip(rows["frame"][~ok], rows["reason"][~ok])],
+                                 text=[f"frame {int(f)}: {_esc(r)}"
+                                       for f, r in zip(rows["frame"][~ok], rows["reason"][~ok])],
                                  hovertemplate="%{text}<extra></extra>"))
     cf = meas.get("contact_frame")
     if cf is not None and int(cf) >= 0:
@@ -182,7 +202,7 @@ def _strip(s: Session, rec: dict, rid: str, run: str, d) -> str:
     try:
         export = photron.open(s.export_path(rec))
     except LabkitError as exc:
-        return f"<p>Camera frames unavailable: {html.escape(str(exc))}</p>"
+        return f"<p>Camera frames unavailable: {_esc(exc)}</p>"
     out = []
     for k in _pick(ok_idx, STRIP_FRAMES):
         fr = int(rows["frame"][k])
@@ -273,10 +293,25 @@ figcaption{font-size:0.8em;color:#555} .meta{color:#555;font-size:0.9em}
 """
 
 
+_SCRIPT = re.compile(r"<script\b[^>]*>(.*?)</script\s*>", re.S | re.I)
+
+
+def _csp(page: str) -> str:
+    """The page's Content-Security-Policy: scripts only the inline ones in `page` (each by the
+    SHA-256 of its exact text, so no other inline script, event-handler attribute, javascript: URL
+    or script file runs), inline styles (plotly sets its own), images only as data: URIs, and
+    nothing fetched. plotly.js renders under it without 'unsafe-eval'."""
+    hashes = dict.fromkeys("'sha256-" + base64.b64encode(hashlib.sha256(body.encode("utf-8")).digest()).decode() + "'"
+                           for body in _SCRIPT.findall(page))
+    scripts = " ".join(hashes) or "'none'"
+    return (f"default-src 'none'; script-src {scripts}; "
+            "style-src 'unsafe-inline'; img-src data:; base-uri 'none'; form-action 'none'")
+
+
 def _status(r: dict) -> str:
     if r.get("complete"):
         return '<span class="good">complete</span>'
-    bits = [f"{r['frames_stored']} of {r['frames_expected']} frames stored"]
+    bits = [f"{_esc(r['frames_stored'])} of {_esc(r['frames_expected'])} frames stored"]
     if r.get("partial_frames"):
         bits.append(f"{len(r['partial_frames'])} partial")
     return f'<span class="bad">incomplete: {", ".join(bits)}</span>'
@@ -288,9 +323,9 @@ def _group_table(groups: list[dict]) -> str:
     body = []
     for g in groups:
         st = ('<span class="good">complete</span>' if g["complete"]
-              else f'<span class="bad">{g["incomplete_recordings"]} incomplete</span>')
-        body.append(f"<tr><td class=l>{html.escape(str(g['variant']))}</td><td class=l>{html.escape(str(g['substrate']))}"
-                    f"</td><td>{_fmt(g['alpha_deg'], 1, 0)}</td><td>{g['recordings']}</td>"
+              else f'<span class="bad">{_esc(g["incomplete_recordings"])} incomplete</span>')
+        body.append(f"<tr><td class=l>{_esc(g['variant'])}</td><td class=l>{_esc(g['substrate'])}"
+                    f"</td><td>{_fmt(g['alpha_deg'], 1, 0)}</td><td>{_esc(g['recordings'])}</td>"
                     f"<td>{_fmt(g['delta_V'], 100)}</td><td>{_fmt(g['sigma_V'], 100)}</td>"
                     f"<td>{_fmt(g['mean_iou'], 1, 4)}</td><td class=l>{st}</td></tr>")
     return "<table>" + head + "".join(body) + "</table>"
@@ -316,11 +351,11 @@ def write_html(sessions: list[Session] | Session, out: str | Path, run: str | No
         s = by_path[r["session"]]
         rec = s.recording(r["recording"])
         d = _run_data(s, r["recording"], r["run"])
-        parts.append(f"<h2>{html.escape(s.path.name)} / {r['recording']} ({html.escape(str(r['substrate']) or 'substrate ?')}, "
+        parts.append(f"<h2>{_esc(s.path.name)} / {_esc(r['recording'])} ({_esc(str(r['substrate']) or 'substrate ?')}, "
                      f"alpha {_fmt(r['alpha_deg'], 1, 0)} deg)</h2>"
-                     f"<p class=meta>run {html.escape(r['run'])}; {_status(r)}; {r['frames_ok']} frames reconstructed; "
+                     f"<p class=meta>run {_esc(r['run'])}; {_status(r)}; {_esc(r['frames_ok'])} frames reconstructed; "
                      f"delta_V {_fmt(r['delta_V'], 100)} %, sigma_V {_fmt(r['sigma_V'], 100)} %, "
-                     f"3D-IoU {_fmt(r['mean_iou'], 1, 4)}; export {html.escape(rec.get('header_path', ''))}</p>")
+                     f"3D-IoU {_fmt(r['mean_iou'], 1, 4)}; export {_esc(rec.get('header_path', ''))}</p>")
         parts.append(figs.div(_volume_figure(go, rec, d)))
         flagged = [(int(f), str(x)) for f, x, ok in zip(d["rows"]["frame"], d["rows"]["reason"], d["rows"]["ok"]) if not ok]
         if flagged:
@@ -328,15 +363,21 @@ def write_html(sessions: list[Session] | Session, out: str | Path, run: str | No
             for f, x in flagged:
                 reasons.setdefault(x, []).append(f)
             parts.append("<p class=meta>flagged: " + "; ".join(
-                f"{html.escape(x)} ({len(v)} frames: {v[0]}-{v[-1]})" for x, v in reasons.items()) + "</p>")
+                f"{_esc(x)} ({len(v)} frames: {v[0]}-{v[-1]})" for x, v in reasons.items()) + "</p>")
         bf = _beta_figure(go, rec, d)
         parts.append(figs.div(bf) if bf is not None else "<p>No beta(t) or contact angles measured.</p>")
         parts.append("<h3>in-plane contour over the camera frames</h3>" + _strip(s, rec, r["recording"], r["run"], d))
         sf = _surface_figure(go, s, r["recording"], r["run"], d)
         parts.append('<div class="surface3d">' + figs.div(sf) + "</div>" if sf is not None else
                      "<p>No meshes stored for this run (reprocess with meshes for the 3D view).</p>")
-    page = ("<!DOCTYPE html><html lang=en><head><meta charset=utf-8><title>labkit campaign report</title>"
-            f"<style>{_CSS}</style></head><body>" + "\n".join(parts) + "</body></html>")
+    head = f"<title>labkit campaign report</title><style>{_CSS}</style></head><body>"
+    body = head + "\n".join(parts) + "</body></html>"
+    # a browser reads CR LF and CR as LF before it hashes a script; the file holds what it hashes
+    body = body.replace("\r\n", "\n").replace("\r", "\n")
+    # the charset comes first (it must lie in the first 1024 bytes; it runs nothing), then the
+    # policy, before any element it governs
+    page = ('<!DOCTYPE html><html lang=en><head><meta charset=utf-8>'
+            f'<meta http-equiv="Content-Security-Policy" content="{_esc(_csp(body))}">' + body)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, page)
