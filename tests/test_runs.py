@@ -119,9 +119,13 @@ def test_evaluate_a_stored_run_later(export, tiny_model, tmp_path):
     assert 0.0 <= res["mean_iou"] <= 1.0 and res["mean_abs_volume_error"] >= 0
     rows, attrs = s.read_group(res["where"])
     assert list(rows["frame"]) == list(range(*FRAMES)) and attrs["truth_sha256"] == res["truth_sha256"]
-    # the run itself is unchanged: evaluation is a separate group
+    # the run itself is unchanged: evaluation is a separate group, which the run's summary reads
     run_rows, _ = s.read_group(f"reconstruction/{rid}/{summ['run']}")
     assert np.isnan(run_rows["true_volume_mm3"]).all()
+    from labkit.analysis.runs import summarize_run
+
+    later = summarize_run(s, summ["where"])
+    assert later["mean_iou"] == pytest.approx(res["mean_iou"]) and "labkit evaluate" in later["iou_source"]
 
 
 def test_simulated_is_decided_per_recording_from_the_camera_name(export, tmp_path):

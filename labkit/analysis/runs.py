@@ -279,6 +279,16 @@ def summarize_run(session: Session, where: str) -> dict:
     sigma = float(vols.std() / V) if V and len(vols) else None
     ious = arrays.get("iou", np.full(len(frames), np.nan))[ok]
     ious = ious[np.isfinite(ious)]
+    iou_source = "reconstruction (--truth)" if len(ious) else None
+    if not len(ious):  # evaluated afterwards (labkit evaluate): /evaluation/<rec>/<run>
+        try:
+            ev_rows, ev_attrs = session.read_group(where.replace(f"{RUNS}/", "evaluation/", 1))
+        except SessionError:
+            pass
+        else:
+            ious = ev_rows.get("iou", np.zeros(0))
+            ious = ious[np.isfinite(ious)]
+            iou_source = f"labkit evaluate ({ev_attrs.get('truth', '?')})" if len(ious) else None
     a, b = attrs.get("frames_requested") or (0, 0)
     expected = set(range(int(a), int(b)))
     missing = sorted(expected - st.complete)
@@ -300,7 +310,7 @@ def summarize_run(session: Session, where: str) -> dict:
         "frames_requested": [int(a), int(b)], "frames_expected": len(expected), "frames_missing": len(missing),
         "complete": bool(expected) and not missing and st.clean,
         "V_GT_mm3": V, "delta_V": delta, "sigma_V": sigma,
-        "mean_iou": float(ious.mean()) if len(ious) else None,
+        "mean_iou": float(ious.mean()) if len(ious) else None, "iou_source": iou_source,
         "seconds_per_frame": float(secs.mean()) if len(secs) else None,
         "queries_per_frame": float(queries.mean()) if len(queries) else None,
         "mm_per_px": spec.get("mm_per_px"), "mm_per_px_source": attrs.get("mm_per_px_source"),
