@@ -23,10 +23,10 @@ from scipy import ndimage
 from skimage import measure
 
 from ..errors import ModelError
-from ..fileutil import file_sha256
 from .data import View
 from .device import denormals_flushed, pick_device
-from .model import PIFu, PIFuConfig
+from .model import PIFu
+from .modelfile import validate_model_file
 
 BUNDLED = Path(__file__).parent / "models"
 
@@ -43,7 +43,10 @@ class LoadedModel:
 
 
 def resolve_model(name: str | Path | None, variant: str = "C") -> Path:
-    """A model path: an explicit file, 'bundled-C'/'bundled-E', or (None) the bundled one of `variant`."""
+    """A model path: an explicit file, 'bundled-C'/'bundled-E', or (None) the bundled one of `variant`.
+
+    Only names are resolved here; what the file holds is checked by `load_model`.
+    """
     if name is None or str(name).lower() in ("bundled", "bundled-c", "bundled-e"):
         v = variant if name is None or str(name).lower() == "bundled" else str(name)[-1].upper()
         p = BUNDLED / f"pifu_small_{v}.pt"
@@ -57,31 +60,19 @@ def resolve_model(name: str | Path | None, variant: str = "C") -> Path:
 
 
 def load_model(name: str | Path | None = None, variant: str = "C", device: torch.device | None = None) -> LoadedModel:
-    """Load a model file written by labkit.recon.train.save_model (a LoadedModel is passed through)."""
+    """Load a model file written by labkit.recon.train.save_model (a LoadedModel is passed through).
+
+    The file is checked first (labkit.recon.modelfile.validate_model_file: regular file, size,
+    archive checksums, weights-only load, format version, required fields, tensor shapes, finite
+    weights); a fault is a one-line ModelError naming it.
+    """
     if isinstance(name, LoadedModel):
         return name
     path = resolve_model(name, variant)
     device = device or pick_device()
-    try:
-        # weights_only: tensors and plain containers only, so a crafted file cannot run code on load.
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ModelError(f"{path}: cannot be read as a labkit model (only tensors and plain data are "
-                         f"loaded, never pickled code): {first}") from None
-    if not isinstance(obj, dict) or obj.get("format") != "labkit-pifu":
-        raise ModelError(f"{path}: not a labkit PIFu model file")
-    try:
-        cfg = PIFuConfig.from_dict(obj["config"])
-        net = PIFu(cfg)
-        net.load_state_dict(obj["state_dict"])
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        first = str(exc).strip().splitlines()[0]
-        raise ModelError(f"{path}: the network in this model file does not match its config: {first}") from None
-    net.to(device).eval()
-    v = obj["view"]
-    return LoadedModel(net, View(v["fov_mm"], v["z_bottom_mm"], v["size_px"]), obj["variant"],
-                       {k: val for k, val in obj.items() if k != "state_dict"}, path, file_sha256(path), device)
+    mf = validate_model_file(path)
+    net = mf.net.to(device).eval()
+    return LoadedModel(net, mf.view, mf.variant, mf.meta, path, mf.sha256, device)
 
 
 def network_field(model: LoadedModel, net_input: np.ndarray, chunk: int | None = None) -> Callable[[np.ndarray], np.ndarray]:

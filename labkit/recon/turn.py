@@ -27,6 +27,7 @@ import torch
 from ..errors import ModelError
 from .data import load_split
 from .model import PIFu, PIFuConfig, TurnClassifier
+from .modelfile import validate_model_file
 from .preprocess import channel_names, input_options
 
 #: channel selections by name besides "all", per variant (indices into the network input, see preprocess)
@@ -123,10 +124,9 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
         raise ModelError(f"--out {out}: folder {out.parent} does not exist")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    obj = torch.load(model_file, map_location="cpu", weights_only=True)
-    if not isinstance(obj, dict) or obj.get("format") != "labkit-pifu":
-        raise ModelError(f"{model_file}: not a labkit PIFu model file")
-    mcfg = PIFuConfig.from_dict(obj["config"])
+    # checked whole (structure, shapes, finite weights, training records) before any data is read
+    base = validate_model_file(model_file, training=True)
+    obj, mcfg = base.data, base.config
     if not mcfg.canonical_turn:
         raise ModelError(f"{model_file}: not a canonical-turn model (trained without --canonical-turn): "
                          "it has no turn classifier to refit")
@@ -169,7 +169,7 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
     state = {"epoch": 0, "best": None, "history": [], "seconds": 0.0}
     # what a checkpoint must agree with to be continued
     run_id = {**{k: v for k, v in asdict(cfg).items() if k != "threads"}, "channels": channels, "min_axis": min_axis,
-              "base_model_sha256": file_sha256(model_file), "dataset": str(Path(dataset).resolve())}
+              "base_model_sha256": base.sha256, "dataset": str(Path(dataset).resolve())}
     if resume and ckpt.exists():
         try:
             c = torch.load(ckpt, map_location="cpu", weights_only=True)
@@ -228,7 +228,7 @@ def train_turn(model_file: str | Path, dataset: str | Path, out: str | Path, cfg
               "epochs": cfg.epochs, "best_epoch": best["epoch"], "val_accuracy": best["val_accuracy"],
               "val_accuracy_glare_blanked": None if va_blank is None else float((va_blank == (y_va[m_va] > 0.5)).mean()),
               "labelled_train_views": int(m_tr.sum()), "labelled_val_views": int(m_va.sum()), "min_axis": min_axis,
-              "seconds": state["seconds"], "config": asdict(cfg), "base_model_sha256": file_sha256(model_file),
+              "seconds": state["seconds"], "config": asdict(cfg), "base_model_sha256": base.sha256,
               "dataset": str(dataset), "history": state["history"], "command": command}
     new_cfg = PIFuConfig.from_dict({**obj["config"], "turn_channels": channels})
     net = PIFu(new_cfg)
