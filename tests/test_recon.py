@@ -330,10 +330,13 @@ def keep_flush_denormal():
     assert _flushing() == before
 
 
-def test_denormals_are_flushed_inside_inference_only(keep_flush_denormal):
+def test_denormals_are_flushed_inside_inference_only(keep_flush_denormal, monkeypatch):
     """Loading a model leaves the process's torch state alone; inference flushes denormals (a
     30x slowdown of the MLP otherwise) inside its own block and switches it back after."""
+    from labkit.recon import device
     from labkit.recon.device import denormals_flushed
+
+    monkeypatch.setattr(device, "_GLOBAL_FLUSH", False)  # a training test earlier in this process set it
 
     torch.set_flush_denormal(False)
     tiny = torch.tensor([1e-39], dtype=torch.float32)

@@ -240,9 +240,7 @@ class Session:
                 return cls(path)
             raise SessionError(f"{path}: already exists; open it, or choose another name")
         path.parent.mkdir(parents=True, exist_ok=True)
-        # the persistent free-space manager: space freed by rewritten attributes is reused
-        with atomic_path(path) as tmp, h5py.File(tmp, "w", fs_strategy="fsm", fs_persist=True,
-                                                 libver=("v110", "latest")) as f:
+        with atomic_path(path) as tmp, h5py.File(tmp, "w", **store.CREATE_OPTIONS) as f:
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["labkit_version"] = __version__
             f.attrs["name"] = name or path.stem
@@ -512,14 +510,17 @@ class Session:
             if run_attrs is not None or "written_at" not in g.attrs:
                 _set_attrs(g, run_attrs)
             n = len(g["frame"]) if "frame" in g else 0
+            parent = None  # the run's _contours group, looked up once (a name lookup in it is O(log n))
             for row, contours, mesh in frames:
                 frame = int(row["frame"])
                 n = _put_row(g, row, frame)
-                cpath = f"{where}_contours/frame_{frame:05d}"
-                if cpath in f:
-                    del f[cpath]
+                name = f"frame_{frame:05d}"
+                if parent is None and (contours is not None or f"{where}_contours" in f):
+                    parent = f.require_group(f"{where}_contours")
+                if parent is not None and name in parent:
+                    del parent[name]
                 if contours is not None:
-                    cg = f.require_group(cpath)
+                    cg = parent.create_group(name)
                     for k, v in contours.items():
                         _label(cg.create_dataset(k, data=np.asarray(v, float)))
                     cg.attrs["mesh"] = self.relpath(mesh) if mesh else ""
@@ -636,25 +637,25 @@ def _put_row(g: h5py.Group, row: dict[str, Any], frame: int | None) -> int:
     With `frame` given and already present, its row is overwritten; otherwise the row is appended.
     Columns missing from `row` get a default (NaN, '', 0, False) so every column keeps one length.
     """
-    cols = [d for d in g.values() if isinstance(d, h5py.Dataset) and d.ndim == 1]
-    n = g["frame"].shape[0] if "frame" in g else max((d.shape[0] for d in cols), default=0)
+    cols = {k: d for k, d in g.items() if isinstance(d, h5py.Dataset) and d.ndim == 1}  # each opened once
+    n = cols["frame"].shape[0] if "frame" in cols else max((d.shape[0] for d in cols.values()), default=0)
     idx = None
-    if frame is not None and "frame" in g and n:
-        hits = np.flatnonzero(g["frame"][()].astype(int) == frame)
+    if frame is not None and "frame" in cols and n:
+        hits = np.flatnonzero(cols["frame"][()].astype(int) == frame)
         idx = int(hits[-1]) if len(hits) else None
     for k, v in row.items():
-        if k not in g:
+        if k not in cols:
             dtype = _STR if isinstance(v, str) else np.asarray(v).dtype
-            ds = g.create_dataset(k, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(1024,))
+            ds = cols[k] = g.create_dataset(k, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(1024,))
             if n:
                 ds[...] = _default_for(ds.dtype)
             _label(ds)
     if idx is not None:
         for k, v in row.items():
-            g[k][idx] = v
+            cols[k][idx] = v
         return n
-    for k, ds in g.items():
-        if isinstance(ds, h5py.Dataset) and ds.ndim == 1 and ds.shape[0] == n:
+    for k, ds in cols.items():
+        if ds.shape[0] == n:
             ds.resize((n + 1,))
             ds[n] = row[k] if k in row else _default_for(ds.dtype)
     return n + 1

@@ -27,11 +27,11 @@ reader that finds a live writer's journal waits for it to go first, so readers n
 A plain h5py reader that bypasses labkit sees a consistent file except after a writer was killed
 in the few milliseconds of an apply, until labkit opens the file once (`labkit session check`).
 
-Space: HDF5 does not reuse all the metadata space an in-place commit frees (about 4 kB per
-commit of a frame: measured in benchmarks/bench_store.py), and rewritten attributes are not
-reused at all, so commits never rewrite an attribute whose value did not change, new files use
-the persistent free-space manager (`fs_strategy="fsm"`, `fs_persist=True`), and `compact`
-(`labkit session compact`) rewrites a file without its free space.
+Space: HDF5 does not reuse all the space an in-place commit frees (a few kB per commit of a
+frame, e.g. the global-heap collection of its text columns), and rewritten attributes are not
+reused at all, so commits never rewrite an attribute whose value did not change, and `compact`
+(`labkit session compact`) rewrites a file without its free space. HDF5's persistent free-space
+manager was measured to reuse none of it, so new files do without it (CREATE_OPTIONS).
 """
 
 from __future__ import annotations
@@ -53,6 +53,11 @@ from typing import Iterator
 from ..errors import SessionError
 
 PAGE = 4096
+#: how new session files are created (h5py.File keywords); LABKIT_STORE_FSM=1: HDF5's persistent
+#: free-space manager (measured: it reuses none of what in-place commits free, and its section
+#: list, rewritten at every close, grows with the file)
+CREATE_OPTIONS: dict = ({"fs_strategy": "fsm", "fs_persist": True, "libver": ("v110", "latest")}
+                        if os.environ.get("LABKIT_STORE_FSM") == "1" else {})
 _MAGIC = b"LKJOURN1"
 _MARK = b"COMMITTED\n"
 #: how long a writer waits for another writer, and a reader for a commit being applied, s
@@ -395,8 +400,7 @@ def compact(path: Path) -> tuple[int, int]:
 
     before = path.stat().st_size
     with atomic_path(path) as tmp:
-        with h5py.File(path, "r") as src, h5py.File(tmp, "w", fs_strategy="fsm", fs_persist=True,
-                                                    libver=("v110", "latest")) as dst:
+        with h5py.File(path, "r") as src, h5py.File(tmp, "w", **CREATE_OPTIONS) as dst:
             for k, v in src.attrs.items():
                 dst.attrs[k] = v
             for name in src:
