@@ -148,4 +148,6 @@ def build(config, folder: Path) -> SimulatedRig:
                         pre_trigger_frames=s.pre_trigger_frames, color=cam.color)
     sim = SimulatedRig(folder, s.camera_mode, st, s.fall_height_mm, s.faults)
     sim.channels = {n: c.channel for n, c in config.leds.channels.items()}
+    # the simulated syringe is wired as the rig file says: -Z pushes the plunger if it says -Z
+    sim.grbl.syringe.push_sign = config.dispenser.syringe.push_sign
     return sim

@@ -195,3 +195,21 @@ def test_rig_file_frames_are_what_a_real_camera_export_must_have(tmp_path):
     with pytest.raises(LabkitError, match=r"camera.frames = 8 but simulation.frames = 12: the simulated camera"):
         load_rig(_rig_file(tmp_path, camera={"export_folder": "exports", "width": 48, "height": 40, "frames": 8}))
     assert load_rig(p, simulate=True).simulation.frames == 8  # --simulate on the real file: the camera's count
+
+
+@pytest.mark.parametrize("direction", ["+Z", "-Z"])
+def test_the_simulated_rig_is_wired_as_the_rig_file_says(tmp_path, direction):
+    """dispenser.syringe.push_direction reaches the simulated syringe: either wiring pushes liquid out."""
+    from labkit.config import RigConfig
+    from labkit.demo import demo_rig
+    from labkit.hardware.rig import open_rig
+
+    d = demo_rig(tmp_path, 8).model_dump()
+    d["dispenser"]["syringe"]["push_direction"] = direction
+    rig = open_rig(RigConfig.model_validate(d)).connect()
+    try:
+        rig.dispenser.dispense(1.0, 2.0)
+        assert rig.simulation.grbl.syringe.push_sign == (1 if direction == "+Z" else -1)
+        assert rig.simulation.grbl.syringe.pendant_ul == pytest.approx(1.0, abs=0.01)  # pushed out, not sucked in
+    finally:
+        rig.close()
