@@ -94,20 +94,22 @@ def reconstruct(session: Session, rec_ids: list[str], model_name=None, variant: 
     if truth is not None and len(rec_ids) != 1:
         raise LabkitError(f"a truth file belongs to one recording; {len(rec_ids)} were given (name one with "
                           "--recording, or use 'labkit evaluate' per recording)")
+    models, chosen = {}, {}
+    for rid in rec_ids:  # every model file validated before anything is stored or computed
+        v = variant or (None if model_name is not None else default_variant(open_export(session, rid)))
+        if (str(model_name), v) not in models:
+            models[(str(model_name), v)] = load_model(model_name, v or "C")
+        chosen[rid] = models[(str(model_name), v)]
     inputs = {}
     for rid in rec_ids:
         try:
             inputs[rid] = inputs_for(session, rid, command, mm_per_px, dark, substrate_kind, line_row, liquid)
         except LabkitError as exc:
             raise named(exc, rid) from None
-    models = {}
     summaries: dict[str, dict] = {}
     for rid in rec_ids:
         rec = open_export(session, rid)
-        v = variant or (None if model_name is not None else default_variant(rec))
-        if (str(model_name), v) not in models:
-            models[(str(model_name), v)] = load_model(model_name, v or "C")
-        model = models[(str(model_name), v)]
+        model = chosen[rid]
         inp = inputs[rid]
         options = inp.options(resolution, carve, scale_free, mesh_format)
         try:
