@@ -40,7 +40,7 @@ def _frame(i: int):
     return row, contours, None
 
 
-def _copy_commit(path: Path, i: int) -> None:
+def _copy_commit(path: Path, i: int, where: str = WHERE) -> None:
     """The reference: one frame committed by copying the whole file (labkit's earlier transaction)."""
     from labkit.io.session import _label, _put_row
 
@@ -48,9 +48,9 @@ def _copy_commit(path: Path, i: int) -> None:
     shutil.copyfile(path, tmp)
     with h5py.File(tmp, "r+") as f:
         row, contours, _ = _frame(i)
-        g = f.require_group(WHERE)
+        g = f.require_group(where)
         _put_row(g, row, i)
-        cg = f.require_group(f"{WHERE}_contours/frame_{i:05d}")
+        cg = f.require_group(f"{where}_contours/frame_{i:05d}")
         for k, v in contours.items():
             _label(cg.create_dataset(k, data=v))
         cg.attrs["mesh"] = ""
@@ -81,28 +81,35 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[10, 1000, 10000, 20000, 50000])
     ap.add_argument("--commits", type=int, default=20, help="Single-frame commits timed per size.")
     ap.add_argument("--reference-commits", type=int, default=5, help="Copy-on-commit commits timed per size.")
+    ap.add_argument("--run-frames", type=int, default=0,
+                    help="Spread the frames over runs of this many frames each, as a campaign of many recordings "
+                         "does (default 0: all in one run, the worst case).")
     a = ap.parse_args()
     from labkit.io.session import Session
 
     tmp = Path(tempfile.mkdtemp(prefix="labkit_bench_store_"))
     s = Session.create(tmp / "s.h5")
     s.store_frames(WHERE, [], run_attrs={"variant": "C", "resolution": 128})
+
+    def where(i: int) -> str:
+        return WHERE if not a.run_frames else f"reconstruction/rec_{i // a.run_frames + 1:05d}/C_bench_r128"
+
     stored, rows = 0, []
     for n in sorted(a.sizes):
-        while stored < n:  # fill in batches (one commit per 1,000 frames)
-            k = min(1000, n - stored)
-            s.store_frames(WHERE, [_frame(i) for i in range(stored, stored + k)])
+        while stored < n:  # fill in batches (one commit per 1,000 frames, or per run)
+            k = min(1000, n - stored, (a.run_frames - stored % a.run_frames) if a.run_frames else 1000)
+            s.store_frames(where(stored), [_frame(i) for i in range(stored, stored + k)])
             stored += k
         times = []
         for j in range(a.commits):
             t0 = time.perf_counter()
-            s.store_frame(WHERE, *_frame(stored)[:2])
+            s.store_frame(where(stored), *_frame(stored)[:2])
             times.append(time.perf_counter() - t0)
             stored += 1
         ref = []
         for j in range(a.reference_commits):
             t0 = time.perf_counter()
-            _copy_commit(s.path, stored)
+            _copy_commit(s.path, stored, where(stored))
             ref.append(time.perf_counter() - t0)
             stored += 1
         size = s.path.stat().st_size
@@ -111,7 +118,7 @@ def main() -> None:
         r = rows[-1]
         print(f"{n:>7} frames: commit {r['commit_ms']:7.2f} ms (max {r['commit_ms_max']:6.1f}), copy-on-commit "
               f"{r['copy_commit_ms']:8.1f} ms, file {r['file_MB']:7.1f} MB", flush=True)
-    assert s.frame_status(WHERE).clean
+    assert s.frame_status(where(stored - 1)).clean
     before, after = s.compact()
     recon = _recon_seconds_per_frame()
     base = rows[0]["commit_ms"]
@@ -126,9 +133,10 @@ def main() -> None:
           + (f"; store's share at 20,000 frames: {100 * share:.2f} %" if share is not None else ""))
     out = {"rows": rows, "compact_MB": [before / 1e6, after / 1e6], "recon_s_per_frame_128": recon,
            "store_share_at_20000": share, "flat_ratio_max_over_10": max(r["commit_ms"] for r in rows) / base,
-           "machine": f"{os.cpu_count()} cores, shared (ratios only)"}
+           "run_frames": a.run_frames, "machine": f"{os.cpu_count()} cores, shared (ratios only)"}
     (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / "store.json").write_text(json.dumps(out, indent=1))
+    name = f"store_runs{a.run_frames}.json" if a.run_frames else "store.json"
+    (HERE / "results" / name).write_text(json.dumps(out, indent=1))
     shutil.rmtree(tmp, ignore_errors=True)
 
 
