@@ -11,7 +11,7 @@ cheap); the subpackages (`labkit.io`, `labkit.calib`, `labkit.analysis`, `labkit
 
     import labkit
 
-    rec = labkit.open_export("exports/drop_0001.cihx")        # frames: rec[i], len(rec), rec.header
+    rec = labkit.open_recording("exports/drop_0001.cihx")     # frames: rec[i], len(rec), rec.header
     s = labkit.Session.create("run1.h5")                       # or labkit.Session("run1.h5")
     rid, _ = s.add_recording(rec.header_path, {"substrate": "PLA", "alpha_deg": 45})
     labkit.calibrate_scale(s, mm_per_px=0.02)
@@ -26,7 +26,8 @@ __version__ = "0.1.0"
 
 __getattr__, __dir__, __all__ = lazy_names(__name__, {
     # files
-    "open_export": ".io.photron:open",
+    "open_recording": ".io.recording:open",   # any format: Photron, image folder, TIFF stack
+    "open_export": ".io.recording:open",      # the same (the name earlier releases used)
     "Session": ".io.session:Session",
     "LabkitError": ".errors:LabkitError",
     # a session's recordings: calibrate, measure, reconstruct, read back

@@ -1,11 +1,11 @@
 """Lazy public names for package `__init__`s, so that `import labkit` stays cheap (no torch, h5py,
 cv2 until a name that needs them is used).
 
-    __getattr__, __dir__, __all__ = lazy_names(__name__, {"open_export": ".io.photron:open", ...})
+    __getattr__, __dir__, __all__ = lazy_names(__name__, {"open_recording": ".io.recording:open", ...})
 
 Each value is "module:attribute" relative to the package (or "module" for a submodule itself).
 lazy_loader (scientific-python) does the same for names kept as they are; labkit renames some
-(`open_export` is `labkit.io.photron.open`), hence these few lines.
+(`open_recording` is `labkit.io.recording.open`), hence these few lines.
 """
 
 from __future__ import annotations

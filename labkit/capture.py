@@ -1,4 +1,4 @@
-"""Capture sessions: register Photron exports in a session file as they appear.
+"""Capture sessions: register recordings (any format labkit reads) in a session file as they appear.
 
 `ingest(session, folder)` registers every complete export in a folder (offline, idempotent);
 `watch(session, folder)` polls a camera's export folder and registers each export once it is
@@ -21,27 +21,24 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .errors import LabkitError
-from .io import photron
+from .io import recording
 from .io.session import Session
 
 
 def find_headers(folder: str | Path) -> list[Path]:
-    """Photron headers (.cihx preferred over .cih of the same name) in a folder, sorted by name."""
+    """The recordings in a camera's export folder, of every registered format, sorted by name:
+    Photron headers (.cihx preferred over .cih of the same name), TIFF stacks, image folders
+    (`labkit.io.recording.find`)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise LabkitError(f"{folder}: export folder not found")
-    by_stem: dict[str, Path] = {}
-    for p in sorted(folder.iterdir()):
-        if p.suffix.lower() in (".cihx", ".cih") and not p.name.startswith("."):
-            if p.stem not in by_stem or p.suffix.lower() == ".cihx":
-                by_stem[p.stem] = p
-    return [by_stem[k] for k in sorted(by_stem)]
+    return recording.find(folder)
 
 
 def export_state(header: Path) -> tuple[bool, str, float]:
     """(complete, reason if not, newest modification time of its files)."""
     try:
-        rec = photron.open(header)
+        rec = recording.open(header)
     except LabkitError as exc:
         return False, str(exc), time.time()
     mtime = max(p.stat().st_mtime for p in rec.files)
@@ -160,7 +157,7 @@ def await_export(session: Session, folder: str | Path, armed: Armed | None, afte
             if not ok:
                 continue  # still being written (or broken: reported once it stays so)
             try:
-                rec = photron.open(h)
+                rec = recording.open(h)
                 first = min(p.stat().st_mtime for p in rec.files)
             except (LabkitError, OSError) as exc:
                 ignored.add(key)

@@ -9,7 +9,11 @@ class LabkitError(Exception):
     """Base class of every error labkit raises on purpose."""
 
 
-class PhotronFormatError(LabkitError):
+class RecordingError(LabkitError):
+    """A recording (any format) is missing, malformed or inconsistent, or no reader takes it."""
+
+
+class PhotronFormatError(RecordingError):
     """A Photron export (.cih/.cihx/.mraw or image sequence) is missing, malformed or inconsistent."""
 
 

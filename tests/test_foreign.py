@@ -8,7 +8,7 @@ import pytest
 
 from labkit.calib.substrate import (CONTRADICTED_CONFIDENCE, detect_substrate_line, fit_mirror_line)
 from labkit.errors import CalibrationError, ConfigError, LabkitError, ModelError
-from labkit.io import images, photron
+from labkit.io import images, photron, recording
 from labkit.liquids import PRESETS, WATER, dimensionless, from_config, liquid
 
 
@@ -112,7 +112,7 @@ def test_image_folder_reads_like_an_export(tmp_path):
     with pytest.raises(images.ImageFolderError, match="frame rate"):
         images.open(d)
     images.write_sidecar(d, 5000, 0.01)
-    again = photron.open(d)  # photron.open takes the folder too, with its sidecar
+    again = recording.open(d)  # the registry opens the folder too, with its sidecar
     assert again.header.fps == 5000 and again.mm_per_px == 0.01 and again.files[0].name == images.SIDECAR
     d16 = _folder(tmp_path, ext="tif", dtype=np.uint16, scale=16)  # 12-bit data in 16-bit files
     r16 = images.open(d16, fps=100)

@@ -34,7 +34,7 @@ def test_ingest_refuses_a_folder_it_cannot_read(tmp_path):
     empty.mkdir()
     (empty / "readme.txt").write_text("no frames")
     r = CliRunner().invoke(cli, ["session", "ingest", str(s), str(empty)])
-    assert r.exit_code != 0 and isinstance(r.exception, LabkitError) and "no numbered" in str(r.exception)
+    assert r.exit_code != 0 and isinstance(r.exception, LabkitError) and "holds no recording labkit reads" in str(r.exception)
     d, _ = _mirror_folder(tmp_path)
     r = CliRunner().invoke(cli, ["session", "ingest", str(s), str(d)])
     assert isinstance(r.exception, LabkitError) and "frame rate" in str(r.exception)

@@ -21,7 +21,7 @@ def _lint(config: Path) -> subprocess.CompletedProcess:
 def test_contracts_are_kept():
     r = _lint(ROOT / "pyproject.toml")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
-    assert "3 kept, 0 broken" in r.stdout
+    assert "4 kept, 0 broken" in r.stdout
 
 
 def test_a_broken_contract_is_caught(tmp_path):
@@ -33,3 +33,13 @@ def test_a_broken_contract_is_caught(tmp_path):
                    'forbidden_modules = ["labkit.analysis"]\n')
     r = _lint(cfg)
     assert r.returncode != 0 and "BROKEN" in r.stdout, r.stdout[-2000:]
+
+
+def test_a_reader_importing_another_is_caught(tmp_path):
+    """The independence contract of the recording readers fails where one imports another."""
+    cfg = tmp_path / "readers.toml"
+    cfg.write_text('[tool.importlinter]\nroot_package = "labkit"\n\n[[tool.importlinter.contracts]]\n'
+                   'name = "readers and the session store"\ntype = "independence"\n'
+                   'modules = ["labkit.io.images", "labkit.io.imagefile"]\n')
+    r = _lint(cfg)
+    assert r.returncode != 0 and "1 broken" in r.stdout

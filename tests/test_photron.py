@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from labkit.errors import PhotronFormatError
+from labkit.errors import PhotronFormatError, RecordingError
 from labkit.io import mraw_codec, photron
 
 import pyMRAW  # test-only reference reader (pyproject: [test] extra)
@@ -105,12 +105,12 @@ def test_demosaic_phases(tmp_path):
         assert out.shape == (8, 8, 3)
         assert tuple(out[4, 4]) == rgb, phase
         assert photron.cfa_check(plane[0]) > 0.5
-    with pytest.raises(PhotronFormatError, match="CFA phase"):
+    with pytest.raises(RecordingError, match="CFA phase"):
         photron.open(hp, cfa="XYZW")
 
 
 def test_cfa_refused_on_mono(photron_dir):
-    with pytest.raises(PhotronFormatError, match="only Raw/Bayer"):
+    with pytest.raises(RecordingError, match="only Raw/Bayer"):
         photron.open(photron_dir / "beam.cihx", cfa="RGGB")
     assert photron.cfa_check(photron.open(photron_dir / "ball_12bit.cihx")[0]) < 0.02
 

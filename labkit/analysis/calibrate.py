@@ -13,8 +13,8 @@ import math
 import numpy as np
 
 from ..errors import LabkitError
-from ..io import photron
 from ..io.session import Session
+from .session_ops import open_export
 
 
 def calibrate_scale(session: Session, mm_per_px: float | None = None, cannula_od_mm: float | None = None,
@@ -33,7 +33,7 @@ def calibrate_scale(session: Session, mm_per_px: float | None = None, cannula_od
 
         if not recording:
             raise LabkitError("--cannula-od-mm needs --recording (the clip that shows the cannula)")
-        img = photron.open(session.export_path(session.recording(recording)))[frame].astype(np.float64)
+        img = open_export(session, recording)[frame].astype(np.float64)
         gray = img.mean(-1) if img.ndim == 3 else img
         attrs = scale_from_cannula(gray, cannula_od_mm, slice(rows[0], rows[1]))
         attrs["recording"], attrs["frame"] = recording, frame
@@ -46,7 +46,7 @@ def calibrate_crosstalk(session: Session, red: str, green: str, blue: str, dark:
     from ..calib.crosstalk import estimate_crosstalk
 
     def frames(rid):
-        return photron.open(session.export_path(session.recording(rid)))[:].astype(np.float64)
+        return open_export(session, rid)[:].astype(np.float64)
 
     dk = frames(dark).mean(0) if dark else 0.0
     ct = estimate_crosstalk({"red": frames(red), "green": frames(green), "blue": frames(blue)}, dark=dk)

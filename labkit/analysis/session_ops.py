@@ -17,8 +17,10 @@ fixes it, or (only where it is the truth) taken from the simulation and recorded
   CalibrationError: real colour frames unmixed with the renderer's matrix would look plausible
   and be wrong, and nothing downstream could tell. `dark_level` turns a mono recording's
   uncalibrated 0 into "from the data" (labkit.recon.pipeline.camera_levels: its darkest region).
-- An image folder (numbered frames, no Photron header; labkit.io.images) carries its own fps and
-  mm_per_px in its sidecar; its mm_per_px comes before /calibration/scale.
+- A recording whose format carries a scale (an image folder's or TIFF stack's sidecar, a TIFF
+  stack's ImageJ calibration; `Recording.mm_per_px`) has it used before /calibration/scale.
+- Mono or colour is what the frames are as read (`Recording.is_colour`; a Photron "Raw" export
+  without a CFA phase is mono frames, see labkit.io.photron), never the header's word alone.
 
 Per-recording analysis settings live in `/settings/<rec_id>` (attrs: substrate_kind, line_row,
 liquid, mm_per_px, dark_counts, each present only when given, with `<name>_source` saying which
@@ -37,9 +39,8 @@ import numpy as np
 import yaml
 
 from ..errors import CalibrationError, LabkitError, SessionError
-from ..io import images, photron
+from ..io import recording
 from ..io.session import Session
-
 
 
 @dataclass
@@ -86,9 +87,9 @@ def scale_with_source(session: Session, override: float | None = None,
         st = recording_settings(session, rec_id)
         if "mm_per_px" in st:
             return float(st["mm_per_px"]), st.get("mm_per_px_source", "stored with the recording")
-        own = getattr(open_export(session, rec_id), "mm_per_px", None)
-        if own:
-            return float(own), "the image folder's labkit_images.json"
+        rec = open_export(session, rec_id)
+        if rec.mm_per_px:
+            return float(rec.mm_per_px), f"the recording's own ({rec.format}: {_own_scale_source(rec)})"
     try:
         _, attrs = session.read_group("calibration/scale")
         stored = float(attrs["mm_per_px"])
@@ -129,8 +130,10 @@ def crosstalk_with_source(session: Session, rec_id: str) -> tuple[np.ndarray, fl
         sensor = Sensor()
         return np.asarray(sensor.crosstalk, float), float(sensor.dark_counts), "synthetic sensor (simulated camera)"
     rec = session.recording(rec_id)
-    if rec.get("header", {}).get("color") == "Mono":
-        return np.eye(3), 0.0, "none needed (mono); dark level 0 counts (default, not calibrated)"
+    color = rec.get("header", {}).get("color")
+    if color is not None and color != "Color":  # frames are read as (H, W) (no CFA phase in a session)
+        kind = "mono" if color == "Mono" else f"mono frames: a {color} export read without a CFA phase"
+        return np.eye(3), 0.0, f"none needed ({kind}); dark level 0 counts (default, not calibrated)"
     raise CalibrationError(
         f"{session.path}: {rec_id} is a colour recording and the session has no crosstalk calibration: "
         f"record the red LED, green LED and blue backlight alone and run 'labkit calibrate crosstalk "
@@ -176,34 +179,36 @@ def session_for(target: str | Path, out: str | Path | None = None, fps: float | 
         if not ids:
             raise SessionError(f"{target}: no recordings registered; run 'labkit session ingest' first")
         return s, ids
-    if images.is_image_folder(target):
-        prepare_image_folder(target, fps, mm_per_px)
-        out = Path(out or target.parent / "labkit_out")
-        s = Session.create(out / "session.h5", exist_ok=True)
-        rid, _ = s.add_recording(target)
-        return s, [rid]
-    photron.open(target)  # a clear error if it is not an export
+    rec = prepare_recording(target, fps, mm_per_px)  # a clear error if labkit cannot read it
     out = Path(out or target.parent / "labkit_out")
     s = Session.create(out / "session.h5", exist_ok=True)
-    rid, _ = s.add_recording(photron.find_partner_files(target)[0])
+    rid, _ = s.add_recording(rec.header_path)
     return s, [rid]
 
 
-def prepare_image_folder(folder: Path, fps: float | None, mm_per_px: float | None):
-    """Check an image folder opens; write its fps/mm_per_px sidecar when given. Returns the recording."""
-    side = images.read_sidecar(folder)
-    if fps is not None or (mm_per_px is not None and mm_per_px != side.get("mm_per_px")):
-        fps = fps if fps is not None else side.get("fps")
-        if fps is None:
-            raise images.ImageFolderError(f"{folder}: an image folder needs its frame rate: give --fps")
-        images.open(folder, fps, mm_per_px)  # refuse before writing anything
-        images.write_sidecar(folder, fps, mm_per_px if mm_per_px is not None else side.get("mm_per_px"))
-    return images.open(folder)
+def prepare_recording(path: Path, fps: float | None, mm_per_px: float | None):
+    """Open a recording; for a format without its own frame rate or scale (an image folder, a
+    TIFF stack), store the `fps`/`mm_per_px` given beside it first (its sidecar), refusing before
+    anything is written. A format with its own (Photron) given either is refused by name."""
+    reader = recording.reader_for(path)
+    if (fps is not None or mm_per_px is not None) and reader.store_settings is not None:
+        recording.store_settings(path, fps, mm_per_px)
+    elif fps is not None:
+        raise recording.RecordingError(f"{path}: {reader.description} carries its own frame rate; --fps is for "
+                                       "image folders and TIFF stacks")
+    return recording.open(path)
+
+
+prepare_image_folder = prepare_recording  # the name earlier callers used
+
+
+def _own_scale_source(rec) -> str:
+    return "its sidecar" if any(str(p).endswith(".json") for p in rec.files) else "its calibration"
 
 
 def open_export(session: Session, rec_id: str):
-    """The recording of a registered export (a Photron export or an image folder)."""
-    return photron.open(session.export_path(session.recording(rec_id)))
+    """The recording registered as `rec_id`, opened by the reader of its format."""
+    return recording.open(session.export_path(session.recording(rec_id)))
 
 
 SETTINGS = ("substrate_kind", "line_row", "liquid", "mm_per_px", "dark_counts")

@@ -189,7 +189,7 @@ def _strip(s: Session, rec: dict, rid: str, run: str, d) -> str:
     """Camera frames with the in-plane contour drawn over them, as <figure> elements."""
     import cv2
 
-    from ..io import photron
+    from ..analysis.session_ops import open_export
     from ..recon.sequence import world_to_frame
 
     geom = d["attrs"].get("geometry")
@@ -200,7 +200,7 @@ def _strip(s: Session, rec: dict, rid: str, run: str, d) -> str:
     if not geom:
         return "<p>This run stored no crop geometry (written before format 2); run 'labkit reprocess' for overlays.</p>"
     try:
-        export = photron.open(s.export_path(rec))
+        export = open_export(s, rec["id"])
     except LabkitError as exc:
         return f"<p>Camera frames unavailable: {_esc(exc)}</p>"
     out = []

@@ -1,4 +1,4 @@
-"""`labkit inspect`: print the header of a Photron export."""
+"""`labkit inspect`: print the header of a recording (any format labkit reads)."""
 
 from __future__ import annotations
 
@@ -14,11 +14,12 @@ from ._common import console, plain, print_json
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the header as JSON.")
 def inspect(path: Path, as_json: bool):
-    """Print the header of a Photron export (.cih, .cihx or .mraw)."""
-    from ..io import photron
+    """Print the header of a recording: a Photron export (.cih, .cihx or .mraw), an image folder
+    (numbered frames with their labkit_images.json) or a multi-page TIFF stack."""
+    from ..io import recording
 
-    rec = photron.open(path)
-    info = rec.header.summary()
+    rec = recording.open(path)
+    info = {**rec.header.summary(), "format": rec.format, "mm_per_px": rec.mm_per_px}
     if as_json:
         print_json(info)
         return

@@ -51,28 +51,32 @@ def _defaults(substrate, alpha):
 @click.option("--fps", type=float, help="Frame rate of a folder of numbered image frames (stored beside them).")
 @click.option("--mm-per-px", type=float, help="Pixel scale of such a folder, mm per pixel.")
 def session_ingest(session_path, folder, substrate, alpha, copy_frames, fps, mm_per_px):
-    """Register every complete export in FOLDER, or FOLDER itself if it holds numbered image frames (idempotent).
+    """Register every complete recording in FOLDER (idempotent), or FOLDER itself when it is one
+    recording: a folder of numbered image frames, a TIFF stack or a Photron header.
 
-    An image folder (TIFF/PNG/JPEG/BMP frames numbered in their names, no Photron header) needs its
-    frame rate (--fps) the first time; it and --mm-per-px are kept in the folder's labkit_images.json.
-    A folder with neither exports nor frames is refused.
+    Formats without a frame rate of their own (image folders: TIFF/PNG/JPEG/BMP frames numbered in
+    their names; TIFF stacks without ImageJ's frame interval) need --fps the first time; it and
+    --mm-per-px are kept beside the frames (labkit_images.json, NAME.tif.labkit.json). A folder
+    holding no recording labkit reads is refused.
     """
     from .. import capture
-    from ..analysis.session_ops import prepare_image_folder
+    from ..analysis.session_ops import prepare_recording
     from ..errors import LabkitError
     from ..io import images
     from ..io.session import Session
 
     s = Session(session_path)
-    if images.is_image_folder(folder):
-        prepare_image_folder(folder, fps, mm_per_px)
-        rid, new = s.add_recording(folder, _defaults(substrate, alpha), copy_frames=copy_frames, take_pending=True)
-        console.print(f"{'added' if new else 'already registered'} {rid} <- {plain(folder)} (image folder)")
+    if images.is_image_folder(folder) or (Path(folder).exists() and not Path(folder).is_dir()):
+        rec = prepare_recording(folder, fps, mm_per_px)
+        rid, new = s.add_recording(rec.header_path, _defaults(substrate, alpha), copy_frames=copy_frames,
+                                   take_pending=True)
+        console.print(f"{'added' if new else 'already registered'} {rid} <- {plain(folder)} ({rec.format})")
         return
     if not Path(folder).is_dir():
         raise LabkitError(f"{folder}: export folder not found")
     if not capture.find_headers(folder):
-        raise LabkitError(f"{folder}: holds no Photron export (.cih/.cihx) and no numbered TIFF/PNG/JPEG/BMP frames")
+        raise LabkitError(f"{folder}: holds no recording labkit reads (Photron .cih/.cihx exports, TIFF stacks, "
+                          "folders of numbered TIFF/PNG/JPEG/BMP frames)")
     from ..interrupts import deferred_interrupt
 
     # Ctrl-C is acted on between exports: one raised inside an h5py callback could be swallowed there

@@ -1,15 +1,18 @@
-"""File formats: Photron exports (`photron`, `photron_write`, `cih`) and the HDF5 session store (`session`).
+"""File formats: recordings (`recording`: the reader interface and registry; readers `photron`,
+`images`, `tiffstack`; `photron_write`, `cih`) and the HDF5 session store (`session`, `store`).
 
-    rec = labkit.io.open_export("drop.cihx")     # .cih/.cihx + .mraw, or an image sequence
+    rec = labkit.io.open_recording("drop.cihx")  # Photron, an image folder, a TIFF stack...
     frame = rec[0]                               # (H, W) or (H, W, 3) counts
 """
 
 from .._lazy import lazy_names
 
 __getattr__, __dir__, __all__ = lazy_names(__name__, {
-    "open_export": ".photron:open",
+    "open_recording": ".recording:open",
+    "open_export": ".recording:open",
     "find_partner_files": ".photron:find_partner_files",
-    "Recording": ".photron:Recording",
+    "Recording": ".recording:Recording",
+    "RecordingHeader": ".recording:RecordingHeader",
     "PhotronHeader": ".cih:PhotronHeader",
     "read_header": ".cih:read_header",
     "write_export": ".photron_write:write",

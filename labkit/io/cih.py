@@ -2,7 +2,7 @@
 
 The header of a Photron FASTCAM export describes the frames in its `.mraw` (or image sequence):
 size, bit depth, colour type, frame rate, shutter and trigger position. Both forms map onto one
-typed `PhotronHeader`.
+typed `RecordingHeader` (labkit.io.recording; `PhotronHeader` is the same class).
 
 Facts this rests on (checked on real exports, see tests/data/photron/README.md):
 - `.cih` text may be Shift-JIS (cp932); we decode utf-8-sig and fall back to cp932.
@@ -13,163 +13,23 @@ Facts this rests on (checked on real exports, see tests/data/photron/README.md):
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
-from typing import Any
 
-from ..errors import PhotronFormatError
+from ..errors import PhotronFormatError, RecordingError
 from ..paths import printable, read_regular_file
+from .recording import (COLOR_BITS, COLOR_TYPES, MAX_FRAMES, MAX_SIDE_PX, MONO_BITS,  # noqa: F401
+                        SEQUENCE_FORMATS, RecordingHeader)
 
-#: Colour types as Photron writes them in `colorInfo/type` / "Color Type".
-COLOR_TYPES = ("Mono", "Color", "Raw", "Bayer")
-#: Bits per stored pixel value that labkit can decode, per colour type.
-MONO_BITS = (8, 10, 12, 16)
-COLOR_BITS = (24, 36, 48)  # interleaved RGB: 8/12/16 bit per channel
-SEQUENCE_FORMATS = ("tiff", "tif", "png", "bmp", "jpg", "jpeg")
 #: Largest header file read (real ones are 1-20 KiB); a larger "header" is refused unread.
 MAX_HEADER_BYTES = 4 * 2**20
 #: Deepest XML nesting accepted in a `.cihx` (real ones nest 4 levels).
 MAX_XML_DEPTH = 32
-#: Bounds of the integer fields: no camera has a side over 2**16 px or more than 2**31 frames.
-MAX_SIDE_PX = 2**16
-MAX_FRAMES = 2**31
 
 
-@dataclasses.dataclass(frozen=True)
-class PhotronHeader:
-    """What a Photron header says about its frames.
-
-    Attributes
-    ----------
-    width, height : int
-        Frame size in pixels.
-    frames : int
-        Number of frames in the export (`totalFrame`).
-    bit_depth : int
-        Bits per stored pixel: 8/10/12/16 for Mono/Raw/Bayer, 24/36/48 for Color (all channels).
-    color : str
-        One of "Mono", "Color" (interleaved RGB), "Raw" or "Bayer" (one CFA plane).
-    effective_bit_depth : int
-        Significant bits per channel (e.g. 12 in a 16-bit export).
-    effective_bit_side : str
-        "Lower" or "Higher": where the significant bits sit in the stored value.
-    fps : float
-        Recording rate in frames per second.
-    shutter_s : float
-        Exposure time in seconds.
-    start_frame : int
-        Camera frame number of the first exported frame; negative means before the trigger.
-    trigger_frame : int
-        Camera frame number of the trigger (`correctTriggerFrame`, 0 when absent).
-    trigger_mode : str
-        Trigger mode as written by the camera software.
-    file_format : str
-        "Mraw" or an image-sequence format ("Tiff", "Png", "Bmp", "Jpeg").
-    camera : str
-        Camera model (`deviceName` / "Camera Type").
-    date, time : str
-        Recording date and time as written in the header.
-    source : str
-        Path of the header file it was read from ("" when built in memory).
-    extra : dict
-        Every other field of the header, flattened (XML paths joined with '/').
-    """
-
-    width: int
-    height: int
-    frames: int
-    bit_depth: int
-    color: str = "Mono"
-    effective_bit_depth: int = 0
-    effective_bit_side: str = "Lower"
-    fps: float = 0.0
-    shutter_s: float = 0.0
-    start_frame: int = 0
-    trigger_frame: int = 0
-    trigger_mode: str = ""
-    file_format: str = "Mraw"
-    camera: str = ""
-    date: str = ""
-    time: str = ""
-    source: str = ""
-    extra: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
-
-    def __post_init__(self):
-        where = self.source or "header"
-        if self.color not in COLOR_TYPES:
-            raise PhotronFormatError(f"{where}: colour type {self.color!r} is not one of {COLOR_TYPES}")
-        allowed = COLOR_BITS if self.color == "Color" else MONO_BITS
-        if self.bit_depth not in allowed:
-            raise PhotronFormatError(
-                f"{where}: bit depth {self.bit_depth} is not supported for colour type {self.color!r} "
-                f"(expected one of {allowed})")
-        for name in ("width", "height"):
-            if getattr(self, name) <= 0:
-                raise PhotronFormatError(f"{where}: {name} must be positive, got {getattr(self, name)}")
-        if self.frames < 0:
-            raise PhotronFormatError(f"{where}: frames must be >= 0, got {self.frames}")
-        for name, top in (("width", MAX_SIDE_PX), ("height", MAX_SIDE_PX), ("frames", MAX_FRAMES)):
-            if getattr(self, name) > top:
-                raise PhotronFormatError(f"{where}: {name} {getattr(self, name)} is larger than {top}")
-        for name in ("start_frame", "trigger_frame"):
-            if abs(getattr(self, name)) > MAX_FRAMES:
-                raise PhotronFormatError(f"{where}: {name} {getattr(self, name)} is outside +-{MAX_FRAMES}")
-        for name, unit in (("fps", "frames/s"), ("shutter_s", "s")):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise PhotronFormatError(f"{where}: {name} must be a finite number >= 0 {unit}, got {value}")
-        if self.effective_bit_depth == 0:
-            object.__setattr__(self, "effective_bit_depth", self.channel_bits)
-        if not 1 <= self.effective_bit_depth <= self.channel_bits:
-            raise PhotronFormatError(
-                f"{where}: effective bit depth {self.effective_bit_depth} must be 1..{self.channel_bits} "
-                f"(the stored bits per value at {self.bit_depth} bit {self.color})")
-
-    @property
-    def channels(self) -> int:
-        """Values per pixel in the file: 3 for Color, 1 otherwise."""
-        return 3 if self.color == "Color" else 1
-
-    @property
-    def channel_bits(self) -> int:
-        """Stored bits per value (per channel for Color)."""
-        return self.bit_depth // self.channels
-
-    @property
-    def frame_bytes(self) -> int:
-        """Bytes one frame takes in a `.mraw`."""
-        bits = self.width * self.height * self.bit_depth
-        if bits % 8:
-            raise PhotronFormatError(
-                f"{self.source or 'header'}: {self.width}x{self.height} at {self.bit_depth} bit is not a whole "
-                "number of bytes per frame")
-        return bits // 8
-
-    @property
-    def is_sequence(self) -> bool:
-        """True for an image-sequence export (TIFF/PNG/BMP/JPEG files instead of one .mraw)."""
-        return self.file_format.lower() in SEQUENCE_FORMATS
-
-    def frame_number(self, index: int) -> int:
-        """Camera frame number of export index `index` (0-based)."""
-        return self.start_frame + index
-
-    def time_s(self, index: int) -> float:
-        """Time of export index `index` relative to the trigger, in seconds."""
-        return (self.frame_number(index) - self.trigger_frame) / self.fps if self.fps else float("nan")
-
-    def summary(self) -> dict[str, Any]:
-        """The fields that matter, JSON-ready (used by `labkit inspect --json`)."""
-        return {
-            "source": self.source, "width": self.width, "height": self.height, "frames": self.frames,
-            "bit_depth": self.bit_depth, "channel_bits": self.channel_bits, "color": self.color,
-            "effective_bit_depth": self.effective_bit_depth, "effective_bit_side": self.effective_bit_side,
-            "fps": self.fps, "shutter_s": self.shutter_s, "start_frame": self.start_frame,
-            "trigger_frame": self.trigger_frame, "trigger_mode": self.trigger_mode,
-            "file_format": self.file_format, "camera": self.camera, "date": self.date, "time": self.time,
-        }
+#: the header type of every recording; a Photron header is one (the name is kept for readers of it)
+PhotronHeader = RecordingHeader
 
 
 # ---------------------------------------------------------------- parsing
@@ -315,11 +175,14 @@ def read_header(path: str | Path) -> PhotronHeader:
     path = Path(path)
     raw = read_regular_file(path, MAX_HEADER_BYTES, "header file", PhotronFormatError)
     suffix = path.suffix.lower()
-    if suffix == ".cihx":
-        return parse_cihx(path, raw)
-    if suffix == ".cih":
-        return parse_cih(path, raw)
-    raise PhotronFormatError(f"{path}: not a Photron header (expected .cih or .cihx)")
+    if suffix not in (".cih", ".cihx"):
+        raise PhotronFormatError(f"{path}: not a Photron header (expected .cih or .cihx)")
+    try:
+        return parse_cihx(path, raw) if suffix == ".cihx" else parse_cih(path, raw)
+    except RecordingError as exc:  # the header's fields, as RecordingHeader checks them
+        if isinstance(exc, PhotronFormatError):
+            raise
+        raise PhotronFormatError(str(exc)) from None
 
 
 # ---------------------------------------------------------------- writing

@@ -3,7 +3,7 @@
     rec = images.open("run7/", fps=20538, mm_per_px=0.00413)
     len(rec), rec.header.fps, rec.mm_per_px
     frame = rec[0]                            # (H, W) or (H, W, 3) uint16 counts
-    for start, block in rec.iter_chunks():    # the same interface as labkit.io.photron.open(...)
+    for start, block in rec.iter_chunks():    # every reader: labkit.io.recording.Recording
         ...
 
 Frames are the image files of the folder whose names end in a number (`drop_0001.tif`,
@@ -11,9 +11,13 @@ Frames are the image files of the folder whose names end in a number (`drop_0001
 (another set of numbered files makes the folder ambiguous: name the prefix). Unnumbered files
 are ignored. 8- and 16-bit, mono and colour are read with OpenCV; colour files whose three
 channels are equal everywhere (a mono camera saved as RGB, common for JPEG) are read as mono.
-Every file's size is checked against the first at open time (from the file headers, with
-Pillow, without decoding). The significant bits of 16-bit data are estimated from a few frames
-(10, 12, 14 or 16; "Higher"-side data, a multiple of 2^k everywhere, is recognised) unless given.
+Every file's header (size, channels, bits per sample) is checked against the first at open
+time, without decoding (`labkit.io.imagefile.probe`): a folder that mixes sizes, depths or
+channel counts is refused naming the first file that differs. The significant bits of 16-bit
+data are estimated from a few frames (10, 12, 14 or 16; "Higher"-side data, a multiple of 2^k
+everywhere, is recognised) unless given; every frame read is then checked against them, against
+its header, for completeness (a truncated file is refused by frame number) and, for colour files
+read as mono, for equal channels.
 
 An image folder has no frame rate or pixel scale of its own: give `fps` (and `mm_per_px`), or
 write them once with `write_sidecar` (`labkit session ingest --fps ... --mm-per-px ...` does),
@@ -25,28 +29,25 @@ from __future__ import annotations
 
 import builtins
 import json
-import math
 import os
 import re
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from ..errors import PhotronFormatError
-from .cih import PhotronHeader
-from .photron import Recording
+from ..errors import RecordingError
+from ..paths import read_regular_file
+from . import imagefile, recording
+from .imagefile import EXTENSIONS, MAX_FRAME_PIXELS, ImageInfo, significant_bits  # noqa: F401 (API)
+from .recording import Recording, RecordingHeader
 
-EXTENSIONS = {".tif": "Tiff", ".tiff": "Tiff", ".png": "Png", ".jpg": "Jpeg", ".jpeg": "Jpeg", ".bmp": "Bmp"}
 SIDECAR = "labkit_images.json"
-#: the largest frame read (pixels): a header claiming more is refused before anything is decoded
-#: (a crafted 10^4 x 10^4 PNG of a few kB would otherwise take 0.6 GB to decode); high-speed
-#: cameras record up to a few megapixels
-MAX_FRAME_PIXELS = 64_000_000
+#: the largest sidecar read (a real one is ~100 bytes)
+MAX_SIDECAR_BYTES = 64 * 2**10
 _NUMBERED = re.compile(r"^(.*?)(\d+)$")
 
 
-class ImageFolderError(PhotronFormatError):
+class ImageFolderError(RecordingError):
     """An image folder cannot be read as a recording (no frames, mixed sizes, no frame rate, ...)."""
 
 
@@ -80,83 +81,45 @@ def numbered_frames(folder: str | Path, prefix: str | None = None) -> list[Path]
     return [p for _, p in sorted(items)]
 
 
-def image_header(p: Path, error=None) -> tuple[int, int, str]:
-    """(width, height, Pillow mode) of one image file from its header, without decoding it.
-
-    A header claiming more than MAX_FRAME_PIXELS is refused (`error`, default ImageFolderError,
-    naming the file); so is a file Pillow cannot read.
-    """
-    import warnings
-
-    from PIL import Image
-
-    error = error or ImageFolderError
-    too_big = (f"frames up to {MAX_FRAME_PIXELS / 1e6:.0f} MP are read "
-               "(labkit.io.images.MAX_FRAME_PIXELS)")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # refused below anyway
-            with Image.open(p) as im:
-                w, h, mode = im.size[0], im.size[1], im.mode
-    except Image.DecompressionBombError:
-        raise error(f"{p}: header claims a frame of more than {Image.MAX_IMAGE_PIXELS * 2 / 1e6:.0f} MP; "
-                    f"{too_big}") from None
-    except Exception as exc:  # Pillow raises many kinds for a broken file
-        raise error(f"{p}: not a readable image ({' '.join(str(exc).split())})") from None
-    if w * h > MAX_FRAME_PIXELS:
-        raise error(f"{p}: header claims a {w}x{h} px frame ({w * h / 1e6:.0f} MP); {too_big}")
-    return w, h, mode
+def image_header(p: Path, error=None) -> tuple[int, int, int, int]:
+    """(width, height, channels, bits) of one image file from its header, without decoding it
+    (`labkit.io.imagefile.probe`; refused with `error`, default ImageFolderError)."""
+    i = imagefile.probe(p, error or ImageFolderError)
+    return i.width, i.height, i.channels, i.bits
 
 
-def _sizes(paths: list[Path]) -> tuple[int, int, str]:
-    """(width, height, Pillow mode) of the first file; every file must match (headers only)."""
+def _headers(paths: list[Path]) -> ImageInfo:
+    """The first file's header; every other file must match it (headers only, nothing decoded)."""
     first = None
-    for p in paths:
-        info = image_header(p)
+    for i, p in enumerate(paths):
+        try:
+            info = imagefile.probe(p, ImageFolderError)
+        except ImageFolderError as exc:
+            raise ImageFolderError(f"frame {i}: {exc}") from None
         if first is None:
             first = info
-        elif info[:2] != first[:2]:
-            raise ImageFolderError(f"{p}: frame is {info[0]}x{info[1]} px, but {paths[0].name} is "
-                                   f"{first[0]}x{first[1]}; all frames of a recording must have one size")
+        elif info != first:
+            raise ImageFolderError(f"frame {i}: {p}: frame is {info.describe()}, but {paths[0].name} is "
+                                   f"{first.describe()}; all frames of a recording must have one size, depth and "
+                                   "channel count")
     return first
 
 
-def _decode(p: Path) -> np.ndarray:
-    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ImageFolderError(f"{p}: image cannot be decoded")
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB if img.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
-    if img.dtype not in (np.uint8, np.uint16):
-        raise ImageFolderError(f"{p}: {img.dtype} pixels; expected 8- or 16-bit integers")
-    return img
-
-
-def significant_bits(samples: list[np.ndarray], stored: int) -> tuple[int, str]:
-    """(significant bits, side) of integer samples stored in `stored` bits."""
-    if stored == 8:
-        return 8, "Lower"
-    vals = np.concatenate([np.asarray(s).ravel() for s in samples])
-    nz = vals[vals > 0]
-    if len(nz):
-        for k in (6, 4, 2):  # all values multiples of 2^k: the data sit in the upper bits
-            if not np.any(nz % (1 << k)):
-                return stored - k, "Higher"
-    top = int(vals.max()) if len(vals) else 0
-    need = max(1, math.ceil(math.log2(top + 1)))
-    for b in (10, 12, 14, 16):
-        if need <= b:
-            return b, "Lower"
-    return 16, "Lower"
+def _decode(p: Path, info: ImageInfo, index: int) -> np.ndarray:
+    try:
+        return imagefile.decode_checked(p, info, ImageFolderError, what="the folder's first frame")
+    except ImageFolderError as exc:
+        raise ImageFolderError(f"frame {index}: {exc}") from None
 
 
 def read_sidecar(folder: Path) -> dict:
     p = Path(folder) / SIDECAR
-    if not p.exists():
+    if not p.exists() and not p.is_symlink():
         return {}
+    raw = read_regular_file(p, MAX_SIDECAR_BYTES, "image-folder settings file", ImageFolderError)
     try:
-        d = json.loads(p.read_text())
-    except (OSError, ValueError) as exc:
+        d = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
         raise ImageFolderError(f"{p}: not readable JSON ({exc})") from None
     if not isinstance(d, dict):
         raise ImageFolderError(f"{p}: expected a JSON object with fps, mm_per_px")
@@ -184,18 +147,23 @@ def write_sidecar(folder: str | Path, fps: float, mm_per_px: float | None = None
 
 
 def _check_positive(name, v, where):
-    if v is None or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-        raise ImageFolderError(f"{where}: {name} must be a positive number, got {v!r}")
+    try:
+        recording.check_positive(name, v, where)
+    except RecordingError as exc:
+        raise ImageFolderError(str(exc)) from None
 
 
 class ImageFolderRecording(Recording):
     """A folder of numbered frames; see the module docstring. Use `open()`."""
 
-    def __init__(self, folder: Path, paths: list[Path], header: PhotronHeader, mono_from_rgb: bool,
-                 mm_per_px: float | None, sidecar: Path | None):
+    format = "image-folder"
+
+    def __init__(self, folder: Path, paths: list[Path], header: RecordingHeader, info: ImageInfo,
+                 mono_from_rgb: bool, mm_per_px: float | None, sidecar: Path | None):
         super().__init__(header, folder)
         self.frame_paths = paths
         self.mm_per_px = mm_per_px
+        self._info = info
         self._mono_from_rgb = mono_from_rgb
         self._sidecar = sidecar
 
@@ -209,13 +177,17 @@ class ImageFolderRecording(Recording):
                 f"{h.file_format} {h.effective_bit_depth}-bit @ {h.fps:g} fps>")
 
     def _read(self, a: int, b: int, out: np.ndarray | None = None) -> np.ndarray:
+        h = self.header
         res = np.empty((max(0, b - a),) + self.frame_shape, np.uint16)
         for k, p in enumerate(self.frame_paths[a:b]):
-            img = _decode(p)
-            if self._mono_from_rgb and img.ndim == 3:
+            img = _decode(p, self._info, a + k)
+            if self._mono_from_rgb:
+                if np.abs(img.astype(np.int32) - img[..., :1]).max() > 2:
+                    raise ImageFolderError(f"frame {a + k}: {p}: colour frame in a folder read as mono (the "
+                                           "frames probed at open had equal channels); the folder mixes them")
                 img = img[..., 0]
-            if img.shape != self.frame_shape:
-                raise ImageFolderError(f"{p}: frame has shape {img.shape}, the recording {self.frame_shape}")
+            imagefile.check_bits(img, h.effective_bit_depth, h.effective_bit_side, f"frame {a + k}: {p}",
+                                 ImageFolderError)
             res[k] = img
         return res
 
@@ -232,39 +204,38 @@ def open(folder: str | Path, fps: float | None = None, mm_per_px: float | None =
     fps = fps if fps is not None else side.get("fps")
     mm_per_px = mm_per_px if mm_per_px is not None else side.get("mm_per_px")
     prefix = prefix if prefix is not None else side.get("prefix")
+    paths = numbered_frames(folder, prefix)
     if fps is None:
         raise ImageFolderError(f"{folder}: an image folder has no frame rate; give it (--fps) or write "
                                f"{SIDECAR} with 'labkit session ingest ... --fps'")
     _check_positive("fps", fps, folder)
     if mm_per_px is not None:
         _check_positive("mm_per_px", mm_per_px, folder)
-    paths = numbered_frames(folder, prefix)
-    w, h, _ = _sizes(paths)
-    probe = [_decode(paths[i]) for i in sorted({0, len(paths) // 2, len(paths) - 1})]
-    stored = 8 if probe[0].dtype == np.uint8 else 16
-    if any((p.dtype == np.uint8) != (stored == 8) for p in probe):
-        raise ImageFolderError(f"{folder}: frames mix 8- and 16-bit files")
-    colour = probe[0].ndim == 3
-    mono_from_rgb = colour and all(p.ndim == 3 and np.abs(p.astype(np.int32) - p[..., :1]).max() <= 2
-                                   for p in probe)
+    info = _headers(paths)
+    picks = sorted({0, len(paths) // 2, len(paths) - 1})
+    probe = [_decode(paths[i], info, i) for i in picks]
+    stored = info.bits
+    colour = info.channels == 3
+    mono_from_rgb = colour and all(np.abs(p.astype(np.int32) - p[..., :1]).max() <= 2 for p in probe)
     if mono_from_rgb:
         colour = False
         probe = [p[..., 0] for p in probe]
     if bits is None:
         eff, side_bits = significant_bits(probe, stored)
     else:
-        if not 1 <= int(bits) <= stored:
+        if isinstance(bits, bool) or not 1 <= int(bits) <= stored:
             raise ImageFolderError(f"{folder}: bits={bits} does not fit the {stored}-bit files")
         eff, side_bits = int(bits), "Lower"
     fmt = EXTENSIONS[paths[0].suffix.lower()]
-    header = PhotronHeader(width=w, height=h, frames=len(paths), bit_depth=stored * (3 if colour else 1),
-                           color="Color" if colour else "Mono", effective_bit_depth=eff,
-                           effective_bit_side=side_bits, fps=float(fps), file_format=fmt,
-                           camera="image folder", source=str(folder),
-                           extra={"mm_per_px": mm_per_px, "prefix": _NUMBERED.match(paths[0].stem).group(1),
-                                  "mono_from_rgb": mono_from_rgb})
+    header = RecordingHeader(width=info.width, height=info.height, frames=len(paths),
+                             bit_depth=stored * (3 if colour else 1),
+                             color="Color" if colour else "Mono", effective_bit_depth=eff,
+                             effective_bit_side=side_bits, fps=float(fps), file_format=fmt,
+                             camera="image folder", source=str(folder),
+                             extra={"mm_per_px": mm_per_px, "prefix": _NUMBERED.match(paths[0].stem).group(1),
+                                    "mono_from_rgb": mono_from_rgb})
     sidecar = folder / SIDECAR if (folder / SIDECAR).exists() else None
-    return ImageFolderRecording(folder, paths, header, mono_from_rgb, mm_per_px, sidecar)
+    return ImageFolderRecording(folder, paths, header, info, mono_from_rgb, mm_per_px, sidecar)
 
 
 def is_image_folder(path: str | Path) -> bool:
@@ -279,10 +250,27 @@ def is_image_folder(path: str | Path) -> bool:
     return True
 
 
-def open_recording(path: str | Path, fps: float | None = None, mm_per_px: float | None = None, **kw) -> Recording:
-    """A Photron export (header, .mraw, or a folder with one) or an image folder, opened alike."""
-    from . import photron
+def _claims(p: Path) -> bool:
+    """A folder without a Photron header (a folder of numbered frames, or one that should be)."""
+    return p.is_dir() and not any(q.suffix.lower() in (".cih", ".cihx") for q in p.iterdir())
 
-    if Path(path).is_dir() and not any(q.suffix.lower() in (".cih", ".cihx") for q in Path(path).iterdir()):
-        return open(path, fps, mm_per_px, **kw)
-    return photron.open(path)
+
+def _find(folder: Path) -> list[Path]:
+    """Image folders inside a camera's export folder: its subfolders of numbered frames."""
+    return sorted(q for q in folder.iterdir() if not q.name.startswith(".") and is_image_folder(q))
+
+
+def _store_settings(folder: Path, fps: float | None, mm_per_px: float | None) -> Path:
+    side = read_sidecar(folder)
+    fps = fps if fps is not None else side.get("fps")
+    if fps is None:
+        raise ImageFolderError(f"{folder}: an image folder needs its frame rate: give --fps")
+    mm = mm_per_px if mm_per_px is not None else side.get("mm_per_px")
+    open(folder, fps, mm)  # refuse before writing anything
+    return write_sidecar(folder, fps, mm)
+
+
+READER = recording.register(recording.Reader(
+    name="image-folder", description="folders of numbered TIFF/PNG/JPEG/BMP frames",
+    claims=_claims, open=open, find=_find, options=frozenset({"fps", "mm_per_px", "prefix", "bits"}),
+    store_settings=_store_settings))

@@ -11,42 +11,31 @@ Frames are decoded on access: the requested bytes of the `.mraw` are read in ~1 
 decoded as they arrive (`mraw_codec.unpack_file`; no map, no file handle kept open between
 reads), so memory stays bounded by the block asked for, not by the file. Nothing is read at open
 time except the header and the file sizes, which must match the header exactly (a truncated or
-over-long `.mraw` is an error, never a partial result). Raw/Bayer exports return the CFA plane unless a CFA phase is given
-(`cfa="RGGB"` etc.), in which case frames are demosaiced to RGB with OpenCV.
+over-long `.mraw` is an error, never a partial result).
+
+"Raw" and "Bayer" exports hold one value per pixel. "Raw" is Photron's word for sensor values
+without image processing (`applyImageProc` 0): from a monochrome camera (a "-M" model, such as
+the Nova S16 1100K-M of tests/data/photron/ball_12bit.cihx) these are plain mono intensities,
+and pyMRAW reads every `.cihx` export as mono (H, W) frames; only a colour sensor's Raw export
+is a Bayer plane. The header does not say which sensor it was, so frames are mono (H, W) unless
+the rig gives the CFA phase (`cfa="RGGB"` etc.), which demosaics them to RGB with OpenCV.
+Calibration follows the frames as read (`Recording.is_colour`): a Raw export without a CFA
+phase is calibrated as mono. `cfa_check` measures whether a plane shows a colour filter.
 """
 
 from __future__ import annotations
 
-import abc
-import builtins
 import os
 import re
 import stat
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from ..errors import PhotronFormatError
-from . import mraw_codec
+from . import imagefile, mraw_codec, recording
 from .cih import PhotronHeader, read_header
-
-#: CFA phases (colour of the top-left 2x2 block, row-major) -> name of the OpenCV demosaic code
-#: giving RGB (a name: cv2 is imported only when a frame is demosaiced or an image read, which
-#: keeps a mono reader's start-up short).
-#: OpenCV names Bayer codes after the second row's pattern, hence the apparent swap; the mapping is
-#: pinned by tests/test_photron.py::test_demosaic_phases.
-CFA_CODES = {
-    "RGGB": "COLOR_BayerBG2RGB",
-    "BGGR": "COLOR_BayerRG2RGB",
-    "GRBG": "COLOR_BayerGB2RGB",
-    "GBRG": "COLOR_BayerGR2RGB",
-}
-
-# 8 MiB of decoded frames per block: cache-sized blocks read fastest (benchmarks/bench_photron.py,
-# figures in BENCHMARKS.md)
-DEFAULT_CHUNK_BYTES = 8 * 2**20
-
+from .recording import CFA_CODES, DEFAULT_CHUNK_BYTES, Recording  # noqa: F401 (part of this module's API)
 
 def find_partner_files(path: str | Path) -> tuple[Path, Path | None]:
     """Resolve (header, mraw) from a path to either file of an export.
@@ -78,99 +67,10 @@ def find_partner_files(path: str | Path) -> tuple[Path, Path | None]:
     raise PhotronFormatError(f"{path}: not a Photron export (expected .cih, .cihx or .mraw)")
 
 
-class Recording(abc.ABC):
-    """One Photron export: a header and lazily decoded frames.
-
-    Use `open()` rather than constructing this directly.
-    """
-
-    def __init__(self, header: PhotronHeader, header_path: Path, cfa: str | None = None):
-        self.header = header
-        self.header_path = header_path
-        if cfa is not None:
-            cfa = cfa.upper()
-            if cfa not in CFA_CODES:
-                raise PhotronFormatError(f"CFA phase {cfa!r} is not one of {sorted(CFA_CODES)}")
-            if header.color not in ("Raw", "Bayer"):
-                raise PhotronFormatError(
-                    f"{header_path}: a CFA phase was given but the export's colour type is {header.color!r}; "
-                    "only Raw/Bayer exports are demosaiced")
-        self.cfa = cfa
-
-    # -- shape ------------------------------------------------------------
-    def __len__(self) -> int:
-        return self.header.frames
-
-    @property
-    def frame_shape(self) -> tuple[int, ...]:
-        h = self.header
-        return (h.height, h.width, 3) if (h.color == "Color" or self.cfa) else (h.height, h.width)
-
-    @property
-    @abc.abstractmethod
-    def files(self) -> list[Path]:
-        """Every file that makes up the export (header first)."""
-
-    def __repr__(self) -> str:
-        h = self.header
-        return (f"<Recording {self.header_path.name}: {h.frames} x {h.width}x{h.height} {h.color} "
-                f"{h.bit_depth}-bit @ {h.fps:g} fps>")
-
-    # -- access -----------------------------------------------------------
-    def __getitem__(self, key):
-        n = len(self)
-        if isinstance(key, (int, np.integer)):
-            i = int(key) + n if key < 0 else int(key)
-            if not 0 <= i < n:
-                raise IndexError(f"frame {key} out of range for {n} frames")
-            return self._read(i, i + 1)[0]
-        if isinstance(key, slice):
-            start, stop, step = key.indices(n)
-            if step == 1:
-                return self._read(start, max(start, stop))
-            idx = range(start, stop, step)
-            out = np.empty((len(idx),) + self.frame_shape, np.uint16)
-            for k, i in enumerate(idx):
-                out[k] = self._read(i, i + 1)[0]
-            return out
-        raise TypeError(f"frames are indexed by int or slice, not {type(key).__name__}")
-
-    def iter_chunks(self, frames: int | None = None, max_bytes: int = DEFAULT_CHUNK_BYTES,
-                    reuse: bool = False) -> Iterator[tuple[int, np.ndarray]]:
-        """Yield (first index, (k, H, W[, 3]) uint16 block) over the whole recording.
-
-        Memory stays bounded by one block: `frames` per block, or as many as fit in `max_bytes`
-        of decoded uint16 data. `reuse=True` decodes each block into the previous one's memory
-        (fresh allocations cost a page fault per 4 KiB, a third of the decode time here): then
-        keep nothing of a block, not even a view, past the next step; copy what you keep.
-        """
-        if frames is None:
-            frames = max(1, max_bytes // (int(np.prod(self.frame_shape)) * 2))
-        spare = None
-        for start in range(0, len(self), frames):
-            block = self._read(start, min(len(self), start + frames), out=spare)
-            yield start, block
-            spare = block if reuse and block.flags.c_contiguous else None
-            del block
-
-    @abc.abstractmethod
-    def _read(self, a: int, b: int, out: np.ndarray | None = None) -> np.ndarray:
-        """Decode frames a..b-1 into a (b-a, *frame_shape) uint16 array (into `out` if it fits)."""
-
-    def _demosaic(self, planes: np.ndarray) -> np.ndarray:
-        if not self.cfa:
-            return planes
-        import cv2
-
-        out = np.empty(planes.shape + (3,), np.uint16)
-        code = getattr(cv2, CFA_CODES[self.cfa])
-        for k, plane in enumerate(planes):
-            cv2.cvtColor(plane, code, dst=out[k])
-        return out
-
-
 class MrawRecording(Recording):
     """An export whose frames live in one `.mraw` file."""
+
+    format = "photron"
 
     def __init__(self, header: PhotronHeader, header_path: Path, mraw_path: Path, cfa: str | None = None):
         super().__init__(header, header_path, cfa)
@@ -217,6 +117,8 @@ class MrawRecording(Recording):
 class SequenceRecording(Recording):
     """An image-sequence export: one TIFF/PNG/BMP/JPEG per frame, numbered, beside its header."""
 
+    format = "photron"
+
     def __init__(self, header: PhotronHeader, header_path: Path, cfa: str | None = None):
         super().__init__(header, header_path, cfa)
         self.frame_paths = self._find_frames()
@@ -254,9 +156,9 @@ class SequenceRecording(Recording):
         return out if out is not None else np.empty((0,) + self.frame_shape, np.uint16)
 
     def _decode(self, p: Path) -> np.ndarray:
-        """One image file as a frame of `frame_shape`, or a PhotronFormatError naming the file."""
-        import cv2
-
+        """One image file as a frame of `frame_shape`, or a PhotronFormatError naming the file:
+        its header (size, channels, bits) is checked against the export's before it is decoded,
+        and a truncated file is refused."""
         h = self.header
         try:
             regular = stat.S_ISREG(os.stat(p).st_mode)
@@ -264,16 +166,15 @@ class SequenceRecording(Recording):
             raise PhotronFormatError(f"{p}: cannot read image ({exc.strerror})") from None
         if not regular:  # a FIFO would block the decoder forever
             raise PhotronFormatError(f"{p}: is not a regular file; expected an image of the sequence")
-        from .images import image_header  # (images builds on this module)
-
-        w, hh, _ = image_header(p, PhotronFormatError)  # sizes from the header, before any decoding
-        if (hh, w) != (h.height, h.width):
-            raise PhotronFormatError(f"{p}: image is {w}x{hh}, header says {h.width}x{h.height}")
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise PhotronFormatError(f"{p}: image cannot be decoded")
-        if img.ndim == 3 and img.shape[2] in (3, 4):
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB if img.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
+        info = imagefile.probe(p, PhotronFormatError)  # sizes from the header, before any decoding
+        if (info.height, info.width) != (h.height, h.width):
+            raise PhotronFormatError(f"{p}: image is {info.width}x{info.height}, header says {h.width}x{h.height}")
+        if info.channels != h.channels:
+            raise PhotronFormatError(
+                f"{p}: image has {info.channels} channel(s), but the header's colour type {h.color!r} means "
+                f"{h.channels}")
+        imagefile.check_complete(p, PhotronFormatError)
+        img = imagefile.decode(p, PhotronFormatError)
         if img.shape[:2] != (h.height, h.width):
             raise PhotronFormatError(f"{p}: image is {img.shape[1]}x{img.shape[0]}, header says {h.width}x{h.height}")
         channels = 1 if img.ndim == 2 else img.shape[2]
@@ -281,8 +182,6 @@ class SequenceRecording(Recording):
             raise PhotronFormatError(
                 f"{p}: image has {channels} channel(s), but the header's colour type {h.color!r} means "
                 f"{h.channels}")
-        if img.dtype not in (np.uint8, np.uint16):
-            raise PhotronFormatError(f"{p}: image samples are {img.dtype}, expected 8- or 16-bit unsigned integers")
         if self.cfa:
             img = self._demosaic(img[None].astype(np.uint16))[0]
         return img
@@ -294,8 +193,8 @@ def open(path: str | Path, cfa: str | None = None) -> Recording:  # noqa: A001 -
     Parameters
     ----------
     path : str or Path
-        The `.cih`/`.cihx` header, the `.mraw`, or a folder holding exactly one export (a folder
-        of numbered frames without a header opens as `labkit.io.images.open(folder)`).
+        The `.cih`/`.cihx` header, the `.mraw`, or a folder holding exactly one export. Other
+        formats (image folders, TIFF stacks) open through `labkit.io.recording.open`.
     cfa : {"RGGB", "BGGR", "GRBG", "GBRG"}, optional
         CFA phase of a Raw/Bayer export; given, frames are demosaiced to (H, W, 3) RGB. It is a
         property of the camera (a rig setting); left out, the raw CFA plane is returned as (H, W).
@@ -305,11 +204,6 @@ def open(path: str | Path, cfa: str | None = None) -> Recording:  # noqa: A001 -
     PhotronFormatError
         A partner file is missing, the header cannot be parsed, or the data size disagrees.
     """
-    p = Path(path)
-    if p.is_dir() and not any(q.suffix.lower() in (".cih", ".cihx") for q in p.iterdir()):
-        from . import images  # a folder of numbered frames (fps from its sidecar): labkit.io.images
-
-        return images.open(p)
     header_path, mraw_path = find_partner_files(path)
     header = read_header(header_path)
     if header.is_sequence:
@@ -334,7 +228,28 @@ def cfa_check(plane: np.ndarray) -> float:
     return float(np.ptp(means) / overall) if overall > 0 else 0.0
 
 
+def find_headers(folder: str | Path) -> list[Path]:
+    """Photron headers (.cihx preferred over .cih of the same name) in a folder, sorted by name."""
+    by_stem: dict[str, Path] = {}
+    for p in sorted(Path(folder).iterdir()):
+        if p.suffix.lower() in (".cihx", ".cih") and not p.name.startswith("."):
+            if p.stem not in by_stem or p.suffix.lower() == ".cihx":
+                by_stem[p.stem] = p
+    return [by_stem[k] for k in sorted(by_stem)]
+
+
+def _claims(p: Path) -> bool:
+    if p.suffix.lower() in (".cih", ".cihx", ".mraw"):
+        return True
+    return p.is_dir() and any(q.suffix.lower() in (".cih", ".cihx") for q in p.iterdir())
+
+
+READER = recording.register(recording.Reader(
+    name="photron", description="Photron exports (.cih/.cihx + .mraw, or an image-sequence export)",
+    claims=_claims, open=open, find=find_headers, options=frozenset({"cfa"})))
+
+
 from .photron_write import MrawWriter, write, write_sequence  # noqa: E402  (one namespace for users)
 
-__all__ = ["open", "Recording", "MrawRecording", "SequenceRecording", "PhotronHeader", "read_header",
+__all__ = ["open", "find_headers", "Recording", "MrawRecording", "SequenceRecording", "PhotronHeader", "read_header",
            "MrawWriter", "write", "write_sequence", "cfa_check", "CFA_CODES"]

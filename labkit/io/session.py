@@ -358,9 +358,10 @@ class Session:
         Idempotent: an export already registered (same header path and checksums) returns its id.
         A registered export whose files have changed since is an error (the record is kept).
         """
-        from . import photron
+        from . import recording
 
-        rec = photron.open(header_path)
+        rec = recording.open(header_path)
+        header_path = rec.header_path  # a Photron export registers by its header, given its .mraw
         files = [Path(p) for p in rec.files]
         sums = {p.name: sha256_file(p) for p in files}
         existing = self.find_recording(header_path)
@@ -381,6 +382,7 @@ class Session:
                 "sizes": {p.name: p.stat().st_size for p in files},
                 "sha256": sums,
                 "header": rec.header.summary(),
+                "format": rec.format,
                 "registered_at": now_iso(),
                 "substrate": str(meta.pop("substrate", "")),
                 "alpha_deg": meta.pop("alpha_deg", None),     # None: unknown, not stored

@@ -135,11 +135,11 @@ def reconstruct_frame(raw: np.ndarray, prep: PreparedSequence, model: LoadedMode
 
 
 def open_source(source):
-    """An open recording from a recording object or a path (a Photron header or an image folder)."""
+    """An open recording from a recording object or a path (any format `labkit.io.recording` reads)."""
     if isinstance(source, (str, Path)):
-        from ..io import photron
+        from ..io import recording
 
-        return photron.open(source)
+        return recording.open(source)
     return source
 
 
