@@ -213,3 +213,27 @@ def _rounded(obj):
     if isinstance(obj, (list, tuple)):
         return [_rounded(v) for v in obj]
     return obj
+
+
+_NO_DASK = """import sys
+sys.modules["distributed"] = None  # as after the plain install: `import distributed` fails
+from labkit.cli import main
+main(sys.argv[1:])
+"""
+
+
+@pytest.mark.parametrize("args", [["--dry-run"], ["--workers", "1"], ["--dry-run", "--json"]])
+def test_without_dask_one_line_names_the_extra_before_any_work(tmp_path, args):
+    import subprocess
+    import sys
+
+    s = Session.create(tmp_path / "s.h5")
+    before = s.path.read_bytes()
+    r = subprocess.run([sys.executable, "-c", _NO_DASK, "reprocess", str(s.path), *args], capture_output=True,
+                       text=True, timeout=120, env={**os.environ, "COLUMNS": "60"})
+    assert r.returncode == 1, r.stderr
+    assert "Traceback" not in r.stderr and r.stdout == ""
+    assert r.stderr.strip().count("\n") == 0, r.stderr  # one line, not wrapped
+    assert r.stderr.startswith("error: labkit reprocess runs on Dask's distributed scheduler")
+    assert r.stderr.strip().endswith('pip install "labkit[dask]"')
+    assert s.path.read_bytes() == before  # nothing planned, repaired or written

@@ -216,7 +216,26 @@ def _chunks(todo: list[int], size: int) -> list[list[int]]:
     return out + ([cur] if cur else [])
 
 
+DASK_EXTRA = 'pip install "labkit[dask]"'
+
+
+def require_distributed() -> None:
+    """Raise a one-line LabkitError naming the extra to install when dask.distributed cannot be
+    imported (the plain `pip install labkit` leaves it out); every reprocess needs its scheduler,
+    one local worker included."""
+    try:
+        import distributed  # noqa: F401
+    except ImportError as exc:
+        if isinstance(exc, ModuleNotFoundError) and (exc.name or "").split(".")[0] in ("distributed", "dask"):
+            raise LabkitError(f"labkit reprocess runs on Dask's distributed scheduler, which is not installed "
+                              f"(the plain install leaves it out): {DASK_EXTRA}") from None
+        # installed but broken: a dependency missing, dask and distributed of different releases
+        raise LabkitError(f"labkit reprocess: Dask's distributed does not import ({exc}); reinstall it: "
+                          f"{DASK_EXTRA}") from None
+
+
 def _client(workers: int | None, scheduler: str | None):
+    require_distributed()
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -243,8 +262,10 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
     called as frames are stored (total over all sessions). `client`: an existing
     `distributed.Client` to use (then `workers`/`scheduler` are ignored and it is kept open).
     Ctrl-C stores what had arrived, writes every touched run's summary and raises
-    labkit.analysis.reconstruct.RunInterrupted.
+    labkit.analysis.reconstruct.RunInterrupted. Without dask.distributed installed it raises a
+    LabkitError naming the extra, before any work.
     """
+    require_distributed()
     from distributed import as_completed
 
     from ..analysis.reconstruct import RunInterrupted

@@ -43,11 +43,14 @@ def reprocess_cmd(session_paths, workers, scheduler, model, variant, resolution,
     """Reconstruct every frame of SESSION... not yet stored (resumable, idempotent, one writer per file).
 
     Each recording is reconstructed with its stored settings, exactly as `labkit reconstruct`
-    would, into the same run.
+    would, into the same run. Needs Dask's distributed scheduler (pip install "labkit[dask]"),
+    also for one local worker; `labkit reconstruct` works on the plain install.
     """
     from ..analysis.reconstruct import RunInterrupted
-    from ..campaign.reprocess import estimate, plan, reprocess
+    from ..campaign.reprocess import estimate, plan, reprocess, require_distributed
 
+    # before any work, the dry run included: its plan is for workers that could not be started
+    require_distributed()
     if workers and scheduler:
         raise LabkitError("--workers and --scheduler exclude each other (the scheduler's cluster has its own workers)")
     mesh_root = None if no_meshes else (meshes or "auto")
