@@ -185,6 +185,8 @@ def _to_attr(value: Any):
 def _from_attr(value: Any):
     if isinstance(value, bytes):
         value = value.decode()
+    elif isinstance(value, str):
+        value.encode()  # h5py hands bytes that are not UTF-8 over as surrogates: UnicodeEncodeError
     if isinstance(value, str) and value.startswith("json:"):
         return json.loads(value[5:])
     if isinstance(value, np.generic):
@@ -193,8 +195,219 @@ def _from_attr(value: Any):
 
 
 def attrs_dict(obj: h5py.HighLevelObject) -> dict[str, Any]:
-    """An HDF5 object's attributes as plain Python values (JSON attrs decoded)."""
-    return {k: _from_attr(v) for k, v in obj.attrs.items()}
+    """An HDF5 object's attributes as plain Python values (JSON attrs decoded).
+
+    SessionError naming the file, the object and the attribute when one does not decode (bytes
+    that are not UTF-8, a `json:` value that is not JSON)."""
+    out = {}
+    for k, v in obj.attrs.items():
+        try:
+            out[k] = _from_attr(v)
+        except ValueError as exc:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+            name = getattr(obj, "name", None) or "/"
+            try:
+                where = f"{obj.file.filename}: "
+            except (AttributeError, ValueError, RuntimeError):
+                where = ""
+            raise SessionError(f"{where}attribute {k!r} of {name} does not decode ({exc}); the session file "
+                               f"is damaged{_check_hint(where[:-2]) if where else ''}") from None
+    return out
+
+
+def _check_hint(path: str | Path) -> str:
+    return f" (check it with 'labkit session check {path}')"
+
+
+# the types h5py raises when it reads an object the file's structure does not hold as expected
+_H5_ERRORS = (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError, OSError)
+
+
+def _raised_by_h5py(exc: BaseException) -> bool:
+    """Whether `exc` was raised inside h5py (its innermost traceback frame is h5py code), not by labkit."""
+    tb = exc.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    return str(tb.tb_frame.f_globals.get("__name__", "")).startswith("h5py")
+
+
+def _kind(obj: Any) -> str:
+    """'a group', 'a dataset', ... for messages."""
+    if isinstance(obj, h5py.Group):
+        return "a group"
+    if isinstance(obj, h5py.Dataset):
+        return "a dataset"
+    return f"a {type(obj).__name__}"
+
+
+def _link_problem(g: h5py.Group, name: str, want: type = h5py.Group) -> str | None:
+    """What is wrong with member `name` of `g` as a hard link to a `want` (group or dataset); None if fine.
+    Reads only link and object headers (no data), so it stays cheap."""
+    link = g.get(name, getlink=True)
+    label = f"'{(g.name.rstrip('/') + '/' + name).lstrip('/')}'"
+    expected = "a group" if want is h5py.Group else "a dataset"
+    if link is None:
+        return f"no {label} {'group' if want is h5py.Group else 'dataset'}"
+    if isinstance(link, h5py.SoftLink):
+        return f"{label} is a soft link to {link.path}, expected {expected}"
+    if isinstance(link, h5py.ExternalLink):
+        return f"{label} is an external link to {link.filename}:{link.path}, expected {expected}"
+    cls = g.get(name, getclass=True)
+    if cls is not want:
+        return f"{label} is {_kind_of_class(cls)}, expected {expected}"
+    return None
+
+
+def _kind_of_class(cls: Any) -> str:
+    if cls is h5py.Group:
+        return "a group"
+    if cls is h5py.Dataset:
+        return "a dataset"
+    return "a committed datatype" if cls is h5py.Datatype else f"a {getattr(cls, '__name__', cls)}"
+
+
+GROUPS = ("recordings", "calibration", "measurements", "reconstruction")
+_OPTIONAL_GROUPS = ("settings", "evaluation")
+_TEXT_LOGS = ("journal", "pending")
+# run columns labkit reads, and the dtype kinds each may have (numpy kind letters)
+_RUN_COLUMNS = {"frame": "iuf", "ok": "biuf", "reason": "OSU", "t_s": "iuf", "volume_mm3": "iuf", "iou": "iuf",
+                "true_volume_mm3": "iuf", "area_mm2": "iuf", "checks": "biu"}
+
+
+def structure_problems(f: h5py.File, first_only: bool = False) -> list[tuple[str, str]]:
+    """(where, what) for each break of the layout labkit relies on to read a session (module docstring):
+    the four top-level groups exist and are groups, /settings and /evaluation are groups when present,
+    /journal and /pending are 1-D text datasets; the members of /recordings, /calibration,
+    /measurements and /settings are groups; /reconstruction/<rec>/<run> are groups whose known
+    columns are 1-D datasets of the right kind and whose `<run>_contours` is a group.
+
+    The file's own attributes are decoded and the text ones checked to be text. Otherwise it reads
+    link and object headers only (no data, no attributes of members, not the frames of a run), so
+    opening a session with a run of 1000 frames costs about what an empty one does. `first_only`:
+    stop at the first problem.
+    """
+    out: list[tuple[str, str]] = []
+
+    def add(where: str, what: str | None) -> bool:
+        if what:
+            out.append((where, what))
+        return bool(what) and first_only
+
+    if add("/", _root_problem(f)):
+        return out
+    for name in GROUPS:
+        if add(name, _link_problem(f, name)):
+            return out
+    for name in _OPTIONAL_GROUPS:
+        if name in f or f.get(name, getlink=True) is not None:
+            if add(name, _link_problem(f, name)):
+                return out
+    for name in _TEXT_LOGS:
+        if f.get(name, getlink=True) is None:
+            continue
+        what = _link_problem(f, name, h5py.Dataset)
+        if what is None:
+            ds = f[name]
+            if ds.ndim != 1 or not h5py.check_string_dtype(ds.dtype):
+                what = f"'{name}' is a {ds.ndim}-D dataset of {ds.dtype}, expected 1-D text (one JSON object per entry)"
+        if add(name, what):
+            return out
+    top = {n for n in GROUPS + _OPTIONAL_GROUPS if not any(w == n for w, _ in out)}
+    for parent in ("recordings", "calibration", "measurements", "settings"):
+        if parent not in top or parent not in f:
+            continue
+        g = f[parent]
+        for name in g:
+            if add(f"{parent}/{name}", _link_problem(g, name)):
+                return out
+    if "reconstruction" in top:
+        recon = f["reconstruction"]
+        for rid in recon:
+            if add(f"reconstruction/{rid}", _link_problem(recon, rid)):
+                return out
+            if out and out[-1][0] == f"reconstruction/{rid}":
+                continue
+            rg = recon[rid]
+            for run in rg:
+                where = f"reconstruction/{rid}/{run}"
+                if add(where, _link_problem(rg, run)):
+                    return out
+                if out and out[-1][0] == where or run.endswith("_contours"):
+                    continue
+                g = rg[run]
+                lengths = {}
+                for col in g:
+                    kinds = _RUN_COLUMNS.get(col)
+                    if kinds is None:
+                        continue
+                    what = _link_problem(g, col, h5py.Dataset)
+                    if what is None:
+                        ds = g[col]
+                        if ds.ndim != 1 or ds.dtype.kind not in kinds or \
+                                (ds.dtype.kind == "O" and not h5py.check_string_dtype(ds.dtype)):
+                            what = (f"'{where}/{col}' is a {ds.ndim}-D dataset of {ds.dtype}, expected one "
+                                    f"{'text' if col == 'reason' else 'number'} per frame")
+                    if add(f"{where}/{col}", what):
+                        return out
+                    if what is None:
+                        lengths[col] = g[col].shape[0]
+                if lengths and "frame" not in lengths and not any(w.startswith(f"{where}/") for w, _ in out):
+                    if add(f"{where}/frame", f"'{where}' has columns ({', '.join(sorted(lengths))}) but no 'frame'"):
+                        return out
+                elif len(set(lengths.values())) > 1:
+                    if add(where, f"the columns of '{where}' differ in length ({lengths})"):
+                        return out
+    return out
+
+
+def _root_problem(f: h5py.File) -> str | None:
+    """What is wrong with the file's own attributes (they do not decode, or a text one is not text)."""
+    try:
+        d = attrs_dict(f)
+    except SessionError as exc:
+        return str(exc).split(": ", 1)[-1].split("; the session file is damaged")[0]
+    for k in ("name", "created", "rig_yaml", "labkit_version", "about"):
+        if k in d and not isinstance(d[k], str):
+            return f"attribute {k!r} of / is {_shown(d[k])}, expected text"
+    if "provenance" in d and not isinstance(d["provenance"], dict):
+        return f"attribute 'provenance' of / is {_shown(d['provenance'])}, expected a JSON object"
+    return None
+
+
+# attributes of a recording and the Python types their decoded values must have
+_REC_TYPES = (("files", list, "a JSON list of file names"), ("sizes", dict, "a JSON object (file -> bytes)"),
+              ("sha256", dict, "a JSON object (file -> checksum)"), ("header", dict, "a JSON object (the header)"),
+              ("leds", dict, "a JSON object"), ("extra", dict, "a JSON object"), ("substrate", str, "text"),
+              ("protocol_step", str, "text"), ("recorded_at", str, "text"), ("registered_at", str, "text"),
+              ("frames_file", str, "a path (text)"), ("format", str, "the reader's name (text)"))
+
+
+def _format_version(value: Any) -> int | None:
+    """format_version as an int, or None when it is not an integer-like scalar (text, array, NaN, 2.5, bool)."""
+    if isinstance(value, np.ndarray):
+        if value.shape != ():
+            return None
+        value = value[()]
+    if isinstance(value, (bool, np.bool_)):
+        return None
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)) and np.isfinite(value) and float(value).is_integer() \
+            and abs(value) < 2 ** 53:
+        return int(value)
+    return None
+
+
+def _shown(value: Any) -> str:
+    """A stored value described for a message: its type and a short repr."""
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape} ({value.dtype})"
+    if isinstance(value, h5py.Empty):
+        return "empty (no value)"
+    text = repr(value)
+    text = text if len(text) <= 40 else text[:37] + "..."
+    return f"{text} ({type(value).__name__})"
 
 
 def _append_str(f: h5py.File, name: str, text: str) -> None:
@@ -218,16 +431,48 @@ class Session:
         self.path = Path(path)
         if not self.path.exists():
             raise SessionError(f"{self.path}: session file not found (create it with 'labkit session new')")
+        self._damage: SessionError | None = None
         try:
-            with self.read() as f:
+            with self.read(check=False) as f:
                 version = f.attrs.get("format_version")
+                problems = structure_problems(f, first_only=True)
         except OSError as exc:
             raise SessionError(f"{self.path}: not a readable HDF5 file ({exc})") from None
         if version is None:
             raise SessionError(f"{self.path}: HDF5 file has no 'format_version'; not a labkit session")
-        if int(version) not in READABLE_VERSIONS and int(version) > FORMAT_VERSION:
-            raise SessionError(f"{self.path}: format_version {int(version)} is newer than this labkit "
+        number = _format_version(version)
+        if number is None:
+            raise SessionError(f"{self.path}: format_version is {_shown(version)}, expected an integer "
+                               f"({', '.join(map(str, READABLE_VERSIONS))}); not a labkit session")
+        if number > FORMAT_VERSION:
+            raise SessionError(f"{self.path}: format_version {number} is newer than this labkit "
                                f"({__version__}) understands ({FORMAT_VERSION}); upgrade labkit")
+        if number not in READABLE_VERSIONS:
+            raise SessionError(f"{self.path}: format_version {number} is not one labkit ever wrote "
+                               f"({', '.join(map(str, READABLE_VERSIONS))}); not a labkit session")
+        if problems:
+            # kept, not raised: `labkit session check` still opens the file to name every problem;
+            # every read and write through this object refuses it (read(check=False) excepted)
+            self._damage = self._damaged(problems[0][1], top=problems[0][0] in GROUPS)
+
+    def _damaged(self, what: str, top: bool = False) -> SessionError:
+        """The one-line error for a damaged file: what is wrong, and the command that lists it all."""
+        verdict = "not a labkit session" if top else "the session file is damaged"
+        return SessionError(f"{self.path}: {what}; {verdict}{_check_hint(self.path)}")
+
+    @contextlib.contextmanager
+    def _h5py_errors(self, doing: str) -> Iterator[None]:
+        """Turn an error that h5py raised (a damaged object, attribute or link) into a SessionError
+        naming the file; errors raised by labkit's own code pass through unchanged."""
+        try:
+            yield
+        except SessionError:
+            raise
+        except _H5_ERRORS as exc:
+            if not _raised_by_h5py(exc):
+                raise
+            text = str(exc).strip().strip('"') or type(exc).__name__
+            raise self._damaged(f"{doing}: h5py could not read an object ({type(exc).__name__}: {text})") from exc
 
     # ------------------------------------------------------------- create / transact
     @classmethod
@@ -261,11 +506,13 @@ class Session:
         holding the file is waited for up to `lock_timeout_s` (default LABKIT_LOCK_TIMEOUT_S,
         600 s), then SessionError names it.
         """
+        if self._damage is not None:
+            raise self._damage
         with store.writer_lock(self.path, lock_timeout_s):
             store.recover(self.path)
             pf = store.PagedFile(self.path)
             try:
-                with h5py.File(pf, "r+") as f:
+                with self._h5py_errors("writing"), h5py.File(pf, "r+") as f:
                     yield f
                     f.flush()
                 pf.commit(lock_timeout_s)
@@ -273,15 +520,33 @@ class Session:
                 pf.close()
 
     @contextlib.contextmanager
-    def read(self) -> Iterator[h5py.File]:
+    def read(self, check: bool = True) -> Iterator[h5py.File]:
         """Open the session read-only: a consistent file, even while a writer commits (a commit
-        being applied in place is waited for; what a killed writer left is recovered first)."""
+        being applied in place is waited for; what a killed writer left is recovered first).
+
+        A file whose structure is damaged (`structure_problems`, found at open) is refused with a
+        SessionError, and so is an error h5py raises while the block reads; `check=False` opens it
+        anyway (for `labkit session check`)."""
+        if check and getattr(self, "_damage", None) is not None:
+            raise self._damage
         store.ensure_recovered(self.path)
-        with store.reader_lock(self.path), h5py.File(self.path, "r") as f:
-            yield f
+        with store.reader_lock(self.path):
+            if not check:
+                with h5py.File(self.path, "r") as f:
+                    yield f
+                return
+            with self._h5py_errors("reading"):
+                try:
+                    f = h5py.File(self.path, "r")
+                except OSError as exc:
+                    raise SessionError(f"{self.path}: not a readable HDF5 file ({exc})") from None
+                with f:
+                    yield f
 
     def compact(self) -> tuple[int, int]:
         """Rewrite the file without its free space; returns (bytes before, bytes after)."""
+        if self._damage is not None:
+            raise self._damage
         with store.writer_lock(self.path):
             store.recover(self.path)
             with store.reader_lock(self.path, exclusive=True):
@@ -289,8 +554,13 @@ class Session:
 
     @property
     def info(self) -> dict[str, Any]:
+        """The file's attributes (module docstring); the text ones are checked to be text."""
         with self.read() as f:
-            return attrs_dict(f)
+            d = attrs_dict(f)
+        for k in ("name", "created", "rig_yaml", "labkit_version", "about"):
+            if k in d and not isinstance(d[k], str):
+                raise self._damaged(f"attribute {k!r} of / is {_shown(d[k])}, expected text")
+        return d
 
     # ------------------------------------------------------------- recordings
     def recordings(self) -> list[dict[str, Any]]:
@@ -313,11 +583,29 @@ class Session:
         """A recording's attributes; alpha_deg and drop_index are None when unknown (absent; files
         written before stored NaN and -1 for that)."""
         d = {"id": rec_id, **attrs_dict(g)}
+
+        def bad(key: str, expected: str) -> SessionError:
+            return self._damaged(f"attribute {key!r} of recordings/{rec_id} is {_shown(d[key])}, expected {expected}")
+
+        if not isinstance(d.get("header_path"), str):
+            if "header_path" not in d:
+                raise self._damaged(f"recordings/{rec_id} has no 'header_path' attribute")
+            raise bad("header_path", "the export's path (text)")
+        if "header_path_abs" in d and not isinstance(d["header_path_abs"], str):
+            raise bad("header_path_abs", "a path (text)")
+        for key, typ, expected in _REC_TYPES:
+            if key in d and not isinstance(d[key], typ):
+                raise bad(key, expected)
         a = d.get("alpha_deg")
-        d["alpha_deg"] = None if a is None or (isinstance(a, float) and a != a) else float(a)
+        if a is not None and not (isinstance(a, (int, float)) and not isinstance(a, bool)):
+            raise bad("alpha_deg", "a number (degrees)")
+        d["alpha_deg"] = None if a is None or a != a else float(a)
         k = d.get("drop_index")
+        if k is not None and not (isinstance(k, (int, float)) and not isinstance(k, bool)
+                                  and k == k and abs(k) < 2 ** 53 and float(k).is_integer()):
+            raise bad("drop_index", "an integer")
         d["drop_index"] = None if k is None or int(k) < 0 else int(k)
-        if "header_path_abs" not in d and "header_path" in d:
+        if "header_path_abs" not in d:
             d["header_path_abs"] = str(self.resolve(d["header_path"]).resolve())
         return d
 
@@ -474,6 +762,8 @@ class Session:
             if where not in f:
                 raise SessionError(f"{self.path}: nothing stored at {where}")
             g = f[where]
+            if not isinstance(g, h5py.Group):
+                raise self._damaged(f"'{where.strip('/')}' is {_kind(g)}, expected a group")
             arrays = {k: (v.asstr()[()] if h5py.check_string_dtype(v.dtype) else v[()])
                       for k, v in g.items() if isinstance(v, h5py.Dataset)}
             return arrays, attrs_dict(g)
