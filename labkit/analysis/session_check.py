@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import h5py
 
-from ..io.session import Session
+from ..errors import SessionError
+from ..io.session import Session, _frame_status, structure_problems
 
 
 @dataclass(frozen=True)
@@ -33,29 +34,59 @@ class Problem:
 
 
 def check_session(s: Session) -> list[Problem]:
-    """Every problem found in the session file (see the module docstring), errors first."""
+    """Every problem found in the session file (see the module docstring), errors first.
+
+    A file whose structure is damaged (labkit.io.session.structure_problems: a top-level group that
+    is a dataset or a dangling link, a recording that is not a group, a run column of the wrong
+    kind, ...) is read anyway, to name every such problem; the parts it breaks are not looked into."""
     out: list[Problem] = []
-    with s.read() as f:
+    with s.read(check=False) as f, s._h5py_errors("checking"):
+        broken = structure_problems(f)
+        out += [Problem("error", where, what) for where, what in broken]
+        bad = {where for where, _ in broken}
+
+        def ok(where: str) -> bool:  # neither it, nor anything above or in it, is damaged
+            parts = where.split("/")
+            return not any("/".join(parts[:i]) in bad for i in range(1, len(parts) + 1)) and \
+                not any(b.startswith(where + "/") for b in bad)
+
         _check_attrs(f, out)
         _check_units(f, out)
-        for rid, g in (f["recordings"].items() if "recordings" in f else []):
-            _check_recording(s, rid, g, out)
-        for rid, g in (f["reconstruction"].items() if "reconstruction" in f else []):
-            for name in g:
-                if not name.endswith("_contours"):
-                    _check_run(s, f, f"reconstruction/{rid}/{name}", out)
-        for rid, g in (f["evaluation"].items() if "evaluation" in f else []):
-            for name in g:
-                if f"reconstruction/{rid}/{name}" not in f:
-                    out.append(Problem("warning", f"evaluation/{rid}/{name}", "evaluates a run that is not stored"))
+        _check_rig(f, out)
+        if ok("recordings"):
+            for rid, g in f["recordings"].items():
+                if ok(f"recordings/{rid}"):
+                    _check_recording(s, rid, g, out)
+        if ok("reconstruction"):
+            for rid, g in f["reconstruction"].items():
+                if not ok(f"reconstruction/{rid}"):
+                    continue
+                for name in g:
+                    if not name.endswith("_contours") and ok(f"reconstruction/{rid}/{name}") \
+                            and ok(f"reconstruction/{rid}/{name}_contours"):
+                        _check_run(s, f, f"reconstruction/{rid}/{name}", out)
+        if ok("evaluation") and "evaluation" in f:
+            for rid, g in f["evaluation"].items():
+                for name in (g if isinstance(g, h5py.Group) else []):
+                    if f"reconstruction/{rid}/{name}" not in f:
+                        out.append(Problem("warning", f"evaluation/{rid}/{name}", "evaluates a run that is not stored"))
     return sorted(out, key=lambda p: (p.level != "error", p.where))
 
 
 def _check_attrs(f: h5py.File, out: list) -> None:
     def visit(name, obj):
-        for k, v in obj.attrs.items():
+        for k in obj.attrs:
+            try:
+                v = obj.attrs[k]
+            except (OSError, TypeError, ValueError, KeyError) as exc:  # a datatype h5py cannot read
+                out.append(Problem("error", f"/{name}", f"attribute {k!r} does not read ({exc})"))
+                continue
             if isinstance(v, bytes):
-                v = v.decode(errors="replace")
+                try:
+                    v = v.decode()
+                except UnicodeDecodeError:
+                    out.append(Problem("error", f"/{name}", f"attribute {k!r} is bytes that are not UTF-8 text"))
+                    continue
             if isinstance(v, str) and v.startswith("json:"):
                 try:
                     json.loads(v[5:])
@@ -63,6 +94,23 @@ def _check_attrs(f: h5py.File, out: list) -> None:
                     out.append(Problem("error", f"/{name}", f"attribute {k!r} has the json: prefix but is not JSON"))
     visit("", f)
     f.visititems(visit)
+
+
+def _check_rig(f: h5py.File, out: list) -> None:
+    """The stored rig file (attribute rig_yaml of /) is a YAML mapping (or empty)."""
+    import yaml
+
+    text = f.attrs.get("rig_yaml", "")
+    if not isinstance(text, str):
+        return  # structure_problems named it
+    try:
+        rig = yaml.safe_load(text)
+    except yaml.YAMLError:
+        out.append(Problem("error", "/", "attribute 'rig_yaml' (the stored rig file) is not YAML"))
+        return
+    if rig is not None and not isinstance(rig, dict):
+        out.append(Problem("error", "/", f"attribute 'rig_yaml' (the stored rig file) is a YAML {type(rig).__name__}, "
+                                         "expected a mapping"))
 
 
 def _check_units(f: h5py.File, out: list) -> None:
@@ -80,7 +128,7 @@ def _attrs(g: h5py.Group) -> dict:
     for k in g.attrs:
         try:
             out.update(attrs_dict(_One(g, k)))
-        except (ValueError, TypeError):
+        except (ValueError, TypeError, OSError, SessionError):
             continue
     return out
 
@@ -98,6 +146,12 @@ def _check_recording(s: Session, rid: str, g: h5py.Group, out: list) -> None:
     for key in ("header_path", "files", "sha256", "header"):
         if key not in a:
             out.append(Problem("error", where, f"no {key!r} attribute"))
+    try:
+        s._rec_dict(rid, g)  # what every command reads of a recording: its attributes of the right types
+    except SessionError as exc:
+        what = str(exc).split(": ", 1)[-1].split("; the session file is damaged")[0]
+        out.append(Problem("error", where, what))
+        return
     if "header_path" not in a:
         return
     header = s.resolve(a["header_path"])
@@ -117,7 +171,7 @@ def _check_run(s: Session, f: h5py.File, where: str, out: list) -> None:
     cols = {k: d.shape[0] for k, d in g.items() if isinstance(d, h5py.Dataset) and d.ndim == 1}
     if len(set(cols.values())) > 1:
         out.append(Problem("error", where, f"columns of different lengths: {cols}"))
-    st = s.frame_status(where)
+    st = _frame_status(f, where)
     if st.duplicates:
         out.append(Problem("error", where, f"frames stored twice: {sorted(set(st.duplicates))[:10]}"))
     if st.partial:
@@ -142,9 +196,16 @@ def _check_run(s: Session, f: h5py.File, where: str, out: list) -> None:
     cg = f.get(f"{where}_contours")
     missing = 0
     for fr_name, c in (cg.items() if cg is not None else []):
+        if not isinstance(c, h5py.Group):
+            out.append(Problem("error", f"{where}_contours/{fr_name}", "is a dataset, expected a group (the frame's "
+                                                                        "sections)"))
+            continue
         mesh = c.attrs.get("mesh", "")
         if isinstance(mesh, bytes):
-            mesh = mesh.decode()
+            mesh = mesh.decode(errors="replace")
+        if not isinstance(mesh, str):
+            out.append(Problem("error", f"{where}_contours/{fr_name}", "attribute 'mesh' is not text"))
+            continue
         if mesh and not s.resolve(mesh).exists():
             missing += 1
     if missing:
