@@ -60,7 +60,20 @@ class Calibration:
 
 
 def _rig(session: Session) -> dict:
-    return yaml.safe_load(session.info.get("rig_yaml") or "") or {}
+    """The rig file stored in the session (attribute rig_yaml) as a dict; {} when none was stored.
+    SessionError naming the file when the stored text is not a YAML mapping."""
+    text = session.info.get("rig_yaml") or ""
+    try:
+        rig = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        where = f" (line {exc.problem_mark.line + 1})" if getattr(exc, "problem_mark", None) else ""
+        raise SessionError(f"{session.path}: the stored rig file (attribute rig_yaml of /) is not YAML{where}; "
+                           f"the session file is damaged (check it with 'labkit session check {session.path}')"
+                           ) from None
+    if not isinstance(rig, dict):
+        raise SessionError(f"{session.path}: the stored rig file (attribute rig_yaml of /) is a YAML "
+                           f"{type(rig).__name__}, expected a mapping; the session file is damaged")
+    return rig
 
 
 def is_simulated(session: Session, rec_id: str) -> bool:
@@ -92,7 +105,12 @@ def scale_with_source(session: Session, override: float | None = None,
             return float(rec.mm_per_px), f"the recording's own ({rec.format}: {_own_scale_source(rec)})"
     try:
         _, attrs = session.read_group("calibration/scale")
-        stored = float(attrs["mm_per_px"])
+        stored = attrs.get("mm_per_px")
+        if isinstance(stored, bool) or not isinstance(stored, (int, float)):
+            shown = "absent" if stored is None else repr(stored)[:40]
+            raise CalibrationError(f"{session.path}: calibration/scale holds no number mm_per_px ({shown}); store "
+                                   f"the scale again with 'labkit calibrate scale {session.path} --mm-per-px X'")
+        stored = float(stored)
         if not (np.isfinite(stored) and stored > 0):
             raise CalibrationError(f"{session.path}: calibration/scale holds mm_per_px = {stored}; store a positive "
                                    f"finite scale with 'labkit calibrate scale {session.path} --mm-per-px X'")
@@ -117,7 +135,11 @@ def crosstalk_with_source(session: Session, rec_id: str) -> tuple[np.ndarray, fl
     """(crosstalk (3, 3), dark level in counts, where they came from) for a recording (module docstring)."""
     try:
         arrays, attrs = session.read_group("calibration/crosstalk")
-        dark = float(attrs.get("dark_counts", 0.0))
+        dark = attrs.get("dark_counts", 0.0)
+        if "matrix" not in arrays or isinstance(dark, bool) or not isinstance(dark, (int, float)):
+            raise CalibrationError(f"{session.path}: calibration/crosstalk holds no matrix dataset or no number "
+                                   f"dark_counts; calibrate again with 'labkit calibrate crosstalk {session.path} ...'")
+        dark = float(dark)
         from ..calib.crosstalk import check_conditioning  # a bad stored matrix: a clear error, not LinAlgError
 
         check_conditioning(arrays["matrix"], f"{session.path}: calibration/crosstalk")
@@ -269,8 +291,7 @@ def liquid_of(session: Session, rec_id: str, override=None):
     st = recording_settings(session, rec_id).get("liquid")
     if st:
         return Liquid(**st)
-    rig = yaml.safe_load(session.info.get("rig_yaml") or "") or {}
-    return from_config(rig.get("liquid"))
+    return from_config(_rig(session).get("liquid"))
 
 
 def dark_level(cal: Calibration, override: float | None = None,
