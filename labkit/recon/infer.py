@@ -25,7 +25,7 @@ from skimage import measure
 from ..errors import ModelError
 from .data import View
 from .device import denormals_flushed, pick_device
-from .model import PIFu
+from .model import TURN_CERTAIN, PIFu
 from .modelfile import validate_model_file
 
 BUNDLED = Path(__file__).parent / "models"
@@ -75,28 +75,162 @@ def load_model(name: str | Path | None = None, variant: str = "C", device: torch
     return LoadedModel(net, mf.view, mf.variant, mf.meta, path, mf.sha256, device)
 
 
-def network_field(model: LoadedModel, net_input: np.ndarray, chunk: int | None = None) -> Callable[[np.ndarray], np.ndarray]:
-    """Occupancy function of normalised points (n, 3) -> (n,) float32 for one image (C, S, S)."""
-    dev = model.device
-    # CPU: 8192 points a chunk keeps the MLP's activations (8192 x 256 float32 = 8 MB) in cache;
-    # 65536 made every layer's concatenation and activation memory-bound
-    # (benchmarks/bench_reconstruct_profile.py)
-    chunk = chunk or (1 << 18 if dev.type == "cuda" else 1 << 13)
-    with torch.no_grad(), denormals_flushed():
-        img = torch.from_numpy(np.ascontiguousarray(net_input))[None].float().to(dev)
-        feats = model.net.features(img)[-1]
-        logit = model.net.turn_logit(img)
+class NetworkField:
+    """Occupancy of one image's drop at normalised points: callable, (n, 3) float -> (n,) float32 in [0, 1].
 
-    def f(points: np.ndarray) -> np.ndarray:
-        out = np.empty(len(points), np.float32)
-        with torch.no_grad(), denormals_flushed():
-            for s in range(0, len(points), chunk):
-                p = torch.from_numpy(np.ascontiguousarray(points[s:s + chunk], np.float32)).to(dev)[None]
-                out[s:s + chunk] = model.net.query_turned(feats, p, logit)[0].float().cpu().numpy()
+    The same function as `PIFu.query_turned` on the last stack's features, computed in a cheaper
+    order (equal up to float rounding, ~1e-6):
+
+    - every MLP layer sees the point's sampled features again (PIFu's skip concatenation), and
+      that part of each layer is linear in the features, so it is applied once to the whole
+      feature map (a 1x1 projection to the 449 channels of all four layers) and sampled from
+      there: bilinear sampling commutes with a linear map. Per point only the depth term, the
+      bias and the hidden-to-hidden products remain (41 k of the 70 k multiply-adds);
+    - the two turns of a canonical-turn model, f(x, y, z) and f(x, -y, z), share that sample;
+    - on a grid (`grid`, used by the extraction) a point and its depth mirror are the same
+      canonical query seen from the two turns, so each distinct canonical point is evaluated
+      once: a front-back symmetric set of points costs one network query per point, not two.
+
+    `evaluations` counts the canonical network queries (MLP passes over one point) made so far.
+    """
+
+    nonnegative = True  # occupancies: a sigmoid, blended with weights p and 1 - p
+
+    def __init__(self, model: LoadedModel, net_input: np.ndarray, chunk: int | None = None):
+        self.device = dev = model.device
+        net = model.net
+        self.cfg = cfg = net.cfg
+        # CPU: 8192 points a chunk keeps the MLP's activations (8192 x 256 float32 = 8 MB) in cache
+        # (benchmarks/bench_reconstruct_profile.py)
+        self.chunk = chunk or (1 << 18 if dev.type == "cuda" else 1 << 13)
+        self.evaluations = 0
+        with torch.inference_mode(), denormals_flushed():
+            img = torch.from_numpy(np.ascontiguousarray(net_input))[None].float().to(dev)
+            feats = net.features(img)[-1]  # (1, C, h, w)
+            logit = net.turn_logit(img)
+            layers = net.mlp.layers
+            C = feats.shape[1]
+            widths = [layer.out_channels for layer in layers]
+            ws, wz, bias, self.hidden = [], [], [], []
+            code = net.global_code(feats.mean((2, 3)))[0] if net.global_code is not None else None
+            for i, layer in enumerate(layers):
+                W = layer.weight[:, :, 0].float()  # (out, in): [previous hidden (i > 0), features, depth, code]
+                h = widths[i - 1] if i else 0
+                Wf = W[:, h:]
+                ws.append(Wf[:, :C])
+                wz.append(Wf[:, C] * cfg.depth_scale)
+                b = layer.bias.float().clone()
+                if code is not None:
+                    b += Wf[:, C + 1:] @ code
+                bias.append(b)
+                self.hidden.append(W[:, :h].t().contiguous() if i else None)  # (in, out)
+            self.widths = widths
+            self.splits = np.cumsum([0] + widths)
+            # the feature part of every layer, applied to the whole map: (h * w, sum(widths)), pixel-major
+            self.map_hw = tuple(feats.shape[2:])
+            proj = torch.einsum("oc,chw->hwo", torch.cat(ws), feats[0]).reshape(-1, sum(widths))
+            self.proj = torch.cat([proj, torch.cat(bias)[None], torch.cat(wz)[None]]).contiguous()
+        # canonical-turn models: the classifier's logit (> 0: shown in the canonical turn), else None
+        self.turn_logit = None if logit is None else float(logit[0])
+        if logit is None:
+            self.turns = ((1.0, 1.0),)
+        else:
+            p = float(torch.sigmoid(logit.float())[0])
+            if p >= TURN_CERTAIN:
+                self.turns = ((1.0, 1.0),)
+            elif p <= 1 - TURN_CERTAIN:
+                self.turns = ((1.0, -1.0),)
+            else:  # the expectation over the two turns (PIFu.query_turned)
+                self.turns = ((p, 1.0), (1.0 - p, -1.0))
+
+    def _pre(self, points: torch.Tensor, sign: float) -> torch.Tensor:
+        """Everything but the hidden-to-hidden products of every layer at (n, 3) points, the depth
+        times `sign`: (n, sum(widths)) = sampled projected features + depth * w_depth + bias.
+
+        Bilinear sampling of the projected map as F.grid_sample(align_corners=True, zero padding)
+        does it, written as one weighted sum of map rows per point (embedding_bag): four pixels,
+        and the bias and depth-weight rows stored after the map's (weights 1 and the depth).
+        """
+        H, W = self.map_hw
+        ix = (points[:, 0] + 1) * (0.5 * (W - 1))
+        iy = (1 - points[:, 2]) * (0.5 * (H - 1))
+        x0, y0 = torch.floor(ix), torch.floor(iy)
+        fx, fy = ix - x0, iy - y0
+        idx, wts = [], []
+        for dy, wy in ((0, 1 - fy), (1, fy)):
+            for dx, wx in ((0, 1 - fx), (1, fx)):
+                xc, yc = x0 + dx, y0 + dy
+                ok = (xc >= 0) & (xc <= W - 1) & (yc >= 0) & (yc <= H - 1)
+                idx.append((yc.clamp(0, H - 1) * W + xc.clamp(0, W - 1)).long())
+                wts.append(wx * wy * ok)
+        n = len(points)
+        idx += [torch.full((n,), H * W, dtype=torch.long), torch.full((n,), H * W + 1, dtype=torch.long)]
+        wts += [torch.ones(n), points[:, 1] * sign]
+        return F.embedding_bag(torch.stack(idx, 1), self.proj, per_sample_weights=torch.stack(wts, 1), mode="sum")
+
+    def _mlp(self, pre: torch.Tensor) -> torch.Tensor:
+        """Occupancy (n,) from `_pre`'s (n, sum(widths)) per-point part of every layer."""
+        s = self.splits
+        y = None
+        for i in range(len(self.widths)):
+            a = pre[:, s[i]:s[i + 1]]
+            if i:
+                a = torch.addmm(a, y, self.hidden[i])
+            y = F.leaky_relu(a) if i < len(self.widths) - 1 else torch.sigmoid(a)
+        return y[:, 0]
+
+    def _outside(self, points: torch.Tensor) -> torch.Tensor:
+        xz = points[:, [0, 2]]
+        return ((xz >= -1) & (xz <= 1)).all(-1).float()
+
+    def _canonical(self, points: np.ndarray, signs: tuple[float, ...]) -> list[np.ndarray]:
+        """The canonical network at (n, 3) points, with depth times each of `signs`: one (n,) array each."""
+        outs = [np.empty(len(points), np.float32) for _ in signs]
+        with torch.inference_mode(), denormals_flushed():
+            for s in range(0, len(points), self.chunk):
+                p = torch.from_numpy(np.ascontiguousarray(points[s:s + self.chunk], np.float32)).to(self.device)
+                keep = self._outside(p) if self.cfg.outside_zero else None
+                for out, sign in zip(outs, signs):
+                    occ = self._mlp(self._pre(p, sign))
+                    if keep is not None:
+                        occ = occ * keep
+                    out[s:s + self.chunk] = occ.float().cpu().numpy()
+        self.evaluations += len(points) * len(signs)
+        return outs
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        points = np.asarray(points, np.float32)
+        vals = self._canonical(points, tuple(sign for _, sign in self.turns))
+        out = vals[0] * np.float32(self.turns[0][0]) if len(vals) > 1 else vals[0]
+        for (w, _), v in zip(self.turns[1:], vals[1:]):
+            out = out + np.float32(w) * v
         return out
-    # canonical-turn models: the classifier's logit (> 0: shown in the canonical turn), else None
-    f.turn_logit = None if logit is None else float(logit[0])
-    return f
+
+    def grid(self, idx: np.ndarray, n: int) -> np.ndarray:
+        """The occupancy at integer nodes `idx` (k, 3) of the (n+1)^3 grid over [-1, 1]^3: (k,) float32.
+
+        With two turns, node (i, j, k) needs the canonical network at (i, j, k) and at its depth
+        mirror (i, n - j, k); the distinct ones of both sets are evaluated once each.
+        """
+        if len(self.turns) == 1 or not len(idx):
+            return self(_grid_coords(idx, n))
+        idx = np.asarray(idx, np.int64)
+        col = idx[:, 0] * (n + 1) + idx[:, 2]
+        keys = np.concatenate([col * (n + 1) + idx[:, 1], col * (n + 1) + (n - idx[:, 1])])
+        uniq, inv = np.unique(keys, return_inverse=True)
+        nodes = np.stack([uniq // (n + 1) // (n + 1), uniq % (n + 1), uniq // (n + 1) % (n + 1)], 1)
+        c = self._canonical(_grid_coords(nodes, n), (1.0,))[0]
+        (p, _), (q, _) = self.turns
+        m = len(idx)
+        return (np.float32(p) * c[inv[:m]] + np.float32(q) * c[inv[m:]]).astype(np.float32)
+
+
+def network_field(model: LoadedModel, net_input: np.ndarray, chunk: int | None = None) -> NetworkField:
+    """Occupancy function of normalised points (n, 3) -> (n,) float32 for one image (C, S, S).
+
+    See `NetworkField`; `turn_logit` is the canonical-turn classifier's logit (None without one).
+    """
+    return NetworkField(model, net_input, chunk)
 
 
 def silhouette_field(blue: np.ndarray, background: float, mask: np.ndarray,
@@ -132,14 +266,50 @@ def silhouette_field(blue: np.ndarray, background: float, mask: np.ndarray,
     return f
 
 
-def carve_field(field: Callable, silhouette: Callable) -> Callable[[np.ndarray], np.ndarray]:
+class CarvedField:
+    """min(field, silhouette) at every point: the occupancy cut to the silhouette's cylinder.
+
+    A field that declares itself non-negative (`nonnegative`, as NetworkField does) is not asked
+    about points where the silhouette is 0: the minimum there is 0 whatever it says. On a grid
+    (`grid`) the field's own grid evaluation is used when it has one.
+    """
+
+    def __init__(self, field: Callable, silhouette: Callable):
+        self.field, self.silhouette = field, silhouette
+        self.nonnegative = bool(getattr(field, "nonnegative", False))
+        self.turn_logit = getattr(field, "turn_logit", None)
+
+    def _carve(self, points: np.ndarray, ask: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        sil = np.asarray(self.silhouette(points), np.float32)
+        if not self.nonnegative:
+            return np.minimum(ask(np.arange(len(sil))), sil)
+        out = np.zeros(len(sil), np.float32)
+        need = np.flatnonzero(sil > 0)
+        if len(need):
+            out[need] = np.minimum(ask(need), sil[need])
+        return out
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        return self._carve(points, lambda sel: self.field(points[sel]))
+
+    def grid(self, idx: np.ndarray, n: int) -> np.ndarray:
+        """The carved occupancy at integer nodes `idx` (k, 3) of the (n+1)^3 grid (see NetworkField.grid)."""
+        ask = getattr(self.field, "grid", None)
+        if ask is None:
+            return self(_grid_coords(idx, n))
+        return self._carve(_grid_coords(idx, n), lambda sel: ask(idx[sel], n))
+
+    @property
+    def evaluations(self) -> int | None:
+        return getattr(self.field, "evaluations", None)
+
+
+def carve_field(field: Callable, silhouette: Callable) -> CarvedField:
     """The occupancy cut to the silhouette's cylinder: min(network, silhouette) at every point.
 
     Under an orthographic camera no liquid can lie where the camera saw background, at any depth.
     """
-    def f(points: np.ndarray) -> np.ndarray:
-        return np.minimum(field(points), silhouette(points))
-    return f
+    return CarvedField(field, silhouette)
 
 
 def _grid_coords(idx: np.ndarray, n: int) -> np.ndarray:
@@ -154,13 +324,19 @@ class FieldResult:
     resolution: int
 
 
+def _evaluate(field: Callable, idx: np.ndarray, n: int) -> np.ndarray:
+    """`field` at integer nodes `idx` (k, 3) of the (n+1)^3 grid: its `grid` method when it has one."""
+    on_grid = getattr(field, "grid", None)
+    return on_grid(idx, n) if on_grid is not None else field(_grid_coords(idx, n))
+
+
 def extract_dense(field: Callable, resolution: int) -> FieldResult:
     """Reference: query every point of the (R+1)^3 grid."""
     n = resolution
     ax = np.arange(n + 1)
     I, J, K = np.meshgrid(ax, ax, ax, indexing="ij")
     idx = np.stack([I.ravel(), J.ravel(), K.ravel()], 1)
-    vals = field(_grid_coords(idx, n)).reshape(n + 1, n + 1, n + 1)
+    vals = _evaluate(field, idx, n).reshape(n + 1, n + 1, n + 1)
     return FieldResult(vals, idx.shape[0], n)
 
 
@@ -208,7 +384,7 @@ def extract_narrow_band(field: Callable, resolution: int, coarse: int = 32, leve
         sel[::2, ::2, ::2] = False  # known from the coarser level
         idx = np.argwhere(sel)
         if len(idx):
-            fine[idx[:, 0], idx[:, 1], idx[:, 2]] = field(_grid_coords(idx, nf))
+            fine[idx[:, 0], idx[:, 1], idx[:, 2]] = _evaluate(field, idx, nf)
         queries += len(idx)
         vals, n = fine, nf
     return FieldResult(vals, queries, n)
