@@ -16,19 +16,23 @@ from typing import Callable
 import yaml
 
 from .config import RigConfig
+from .errors import LabkitError
 from .hardware.rig import open_rig
 from .io.session import Session
 from .protocol.runner import Runner
 from .protocol.schema import Protocol
 
 
-def demo_rig(out: Path, frames: int) -> RigConfig:
+def demo_rig(out: Path, frames: int, pre_trigger_frames: int = 50) -> RigConfig:
+    """The simulated rig of the demo, its files under `out`: `frames` frames per export, of which
+    `pre_trigger_frames` come before the drop touches the substrate."""
     return RigConfig.model_validate({
         "name": "simulated rig (labkit demo)", "simulated": True, "base_dir": str(out),
         "dispenser": {"drop": {"step_ul": 0.25, "rate_ul_s": 5.0, "max_ul": 15}},
         "camera": {"export_folder": "exports", "mm_per_px": 0.02, "fps": 7500, "width": 320, "height": 256,
                    "settle_s": 0.2, "export_timeout_s": 300},
-        "simulation": {"camera_mode": "render", "frames": frames, "pre_trigger_frames": 50, "fall_height_mm": 25.0},
+        "simulation": {"camera_mode": "render", "frames": frames, "pre_trigger_frames": pre_trigger_frames,
+                        "fall_height_mm": 25.0},
     })
 
 
@@ -41,8 +45,12 @@ def demo_protocol(substrate: str, alpha_deg: float) -> Protocol:
 
 def run_demo(out: str | Path, case: str = "flat", alpha_deg: float = 0.0, frames: int = 110,
              resolution: int = 128, variant: str = "C", model=None, log: Callable[[str], None] = print,
-             progress: Callable[[str, int, int], None] | None = None) -> dict:
-    """Run the demo into folder `out`; returns the reconstruction summary of the recording."""
+             progress: Callable[[str, int, int], None] | None = None, pre_trigger_frames: int = 50) -> dict:
+    """Run the demo into folder `out`; returns the reconstruction summary of the recording.
+
+    `frames` frames are recorded, `pre_trigger_frames` of them before contact (the measurement
+    averages the last complete ones in flight), and reconstructed on a `resolution`^3 grid.
+    """
     from .analysis.measure import measure
     from .analysis.reconstruct import reconstruct
     from .plotting import volume_plot
@@ -50,15 +58,23 @@ def run_demo(out: str | Path, case: str = "flat", alpha_deg: float = 0.0, frames
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     substrate = {"flat": "SiOx"}.get(case, case)
-    cfg = demo_rig(out, frames)
+    cfg = demo_rig(out, frames, pre_trigger_frames)
     session = Session.create(out / "session.h5", name="labkit demo", rig_yaml=yaml.safe_dump(cfg.model_dump()),
                              exist_ok=True)
     proto = demo_protocol(substrate, alpha_deg)
-    if not session.recordings():
+    held = session.recordings()
+    if held:
+        # a folder of an earlier demo: its recording is continued, so it must be the one asked for
+        h = held[0].get("header", {})
+        if (h.get("frames"), h.get("start_frame")) != (frames, -pre_trigger_frames):
+            raise LabkitError(f"{out} holds a demo recording of {h.get('frames')} frames "
+                              f"({-(h.get('start_frame') or 0)} before contact), not {frames} ({pre_trigger_frames} "
+                              "before contact): give another --out, or the settings of that demo")
+    else:
         rig = open_rig(cfg)
         rig.stage.set(substrate, alpha_deg).wait()
         log(f"simulated rig: forming a drop and recording its impact on {substrate} at {cfg.camera.fps:g} fps "
-            f"({frames} frames, rendered) ...")
+            f"({frames} frames, {pre_trigger_frames} before contact, rendered) ...")
         runner = Runner(proto, rig, session, resume=True, confirm=lambda m: log(f"operator: {m} (auto-confirmed)"),
                         log=log, progress=(lambda k, n, u: progress("protocol", k, n)) if progress else None,
                         resume_hint=f"Run `labkit demo` again with the same output folder ({out}) to continue.")
@@ -80,6 +96,9 @@ def run_demo(out: str | Path, case: str = "flat", alpha_deg: float = 0.0, frames
     from .synth.camera import truth_path_for
 
     truth = truth_path_for(session.export_path(session.recording(rid)))
+    which = ("the bundled model" if model is None else f"model {model}" if isinstance(model, (str, Path))
+             else "the given model")
+    log(f"reconstructing {frames} frames on a {resolution}^3 grid with {which}, variant {variant} ...")
     summ = reconstruct(session, [rid], model, variant, resolution, out_dir=out / "meshes",
                        truth=truth if truth.exists() else None, on_frame=on_frame)[rid]
     summ["plot"] = str(volume_plot(session, rid, summ["run"], out / "volume.png"))

@@ -1,7 +1,12 @@
-"""`labkit demo`: the main job on the embedded default (simulated rig, bundled model)."""
+"""`labkit demo`: the main job on the embedded default (simulated rig, bundled model).
+
+`labkit demo --quick` runs the same steps on fewer frames and a coarser grid (QUICK), into its
+own folder so that it never continues a full demo's recording.
+"""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import click
@@ -11,25 +16,50 @@ from .measure import measure_table
 from .params import RESOLUTION
 from .reconstruct import recon_table
 
-# the simulated camera records 50 frames before contact; measuring the impact needs some after it
-MIN_FRAMES = 60
+# the full demo: 50 frames in flight, 60 of the impact (8 ms at 7500 fps), a 128^3 grid
+FULL = {"frames": 110, "pre_trigger_frames": 50, "resolution": 128}
+# --quick: the same steps in about a minute on 2 cores: 15 frames in flight (the measurement
+# averages the last 11 complete ones), 25 of the impact (3.3 ms: the spreading), a 64^3 grid
+QUICK = {"frames": 40, "pre_trigger_frames": 15, "resolution": 64}
+# measuring the impact needs some frames after contact
+MIN_AFTER_CONTACT = 10
+MIN_FRAMES = FULL["pre_trigger_frames"] + MIN_AFTER_CONTACT
 
 
 @click.command("demo")
-@click.option("--out", type=click.Path(path_type=Path), default=Path("labkit_demo"), show_default=True)
+@click.option("--out", type=click.Path(path_type=Path), default=None,
+              help="Output folder  [default: labkit_demo, labkit_demo_quick with --quick]")
+@click.option("--quick", is_flag=True, help=f"A first run in about a minute: {QUICK['frames']} frames "
+              f"({QUICK['pre_trigger_frames']} before contact) on a {QUICK['resolution']}^3 grid, the same steps; "
+              "--frames/--resolution still override.")
 @click.option("--case", type=click.Choice(["flat", "PLA", "PDMS"]), default="flat", show_default=True,
               help="Substrate: flat SiOx, grooved PLA or grooved PDMS.")
 @click.option("--alpha", default=0.0, show_default=True, help="Orientation angle alpha of the grooves, deg.")
-@click.option("--frames", type=click.IntRange(min=MIN_FRAMES), default=110, show_default=True,
-              help=f"Frames to record: 50 before contact and the rest after (at least {MIN_FRAMES}).")
-@click.option("--resolution", type=RESOLUTION, default=128, show_default=True,
-              help="Reconstruction grid: 32 x a power of two (32 ... 1024).")
+@click.option("--frames", type=int, default=None,
+              help=f"Frames to record: {FULL['pre_trigger_frames']} before contact and the rest after (at least "
+              f"{MIN_FRAMES}; with --quick {QUICK['pre_trigger_frames']} before, at least "
+              f"{QUICK['pre_trigger_frames'] + MIN_AFTER_CONTACT})  [default: {FULL['frames']}, {QUICK['frames']} with "
+              "--quick]")
+@click.option("--resolution", type=RESOLUTION, default=None,
+              help="Reconstruction grid: 32 x a power of two (32 ... 1024)  "
+              f"[default: {FULL['resolution']}, {QUICK['resolution']} with --quick]")
 @click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)
 @click.option("--model", help="Model file instead of the bundled one.")
-def demo_cmd(out, case, alpha, frames, resolution, variant, model):
+def demo_cmd(out, quick, case, alpha, frames, resolution, variant, model):
     """The main job on the embedded default: simulated rig, bundled model, no hardware."""
     from ..demo import run_demo
 
+    t0 = time.perf_counter()
+    settings = QUICK if quick else FULL
+    pre = settings["pre_trigger_frames"]
+    if frames is None:
+        frames = settings["frames"]
+    elif frames < pre + MIN_AFTER_CONTACT:
+        raise click.BadParameter(f"{frames} is not in the range x>={pre + MIN_AFTER_CONTACT}: {pre} frames come before "
+                                 f"contact and measuring the impact needs {MIN_AFTER_CONTACT} after it",
+                                 param_hint="'--frames'")
+    resolution = resolution or settings["resolution"]
+    out = out or Path("labkit_demo_quick" if quick else "labkit_demo")
     with progress_bar() as bar:
         tasks = {}
 
@@ -39,7 +69,15 @@ def demo_cmd(out, case, alpha, frames, resolution, variant, model):
             bar.update(tasks[name], completed=k, total=n)
 
         summ = run_demo(out, case, alpha, frames, resolution, variant, model,
-                        log=lambda m: bar.console.print(plain(m), highlight=False), progress=progress)
+                        log=lambda m: bar.console.print(plain(m), highlight=False), progress=progress,
+                        pre_trigger_frames=pre)
     console.print(measure_table("measurement", summ["measurement"]))
     console.print(recon_table(summ["recording"], summ))
-    console.print(f"session: {summ['session']}\nplot:    {summ['plot']}\nmeshes:  {Path(out) / 'meshes'}", markup=False)
+    console.print(f"session: {summ['session']}\nplot:    {summ['plot']}\n"
+                  f"meshes:  {Path(summ['session']).parent / 'meshes'}", markup=False)
+    took = time.perf_counter() - t0
+    console.print(f"{'quick demo' if quick else 'demo'} done in {took:.0f} s ({frames} frames at {resolution}^3)",
+                  markup=False, highlight=False)
+    if quick:
+        console.print(f"the full demo ({FULL['frames']} frames at {FULL['resolution']}^3, several minutes): "
+                      "labkit demo", markup=False, highlight=False)
