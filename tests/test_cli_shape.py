@@ -103,12 +103,26 @@ def test_the_rig_files_default_scale_is_not_passed_off_as_a_calibration(tmp_path
     assert scale_with_source(s2) == (0.013, "rig file camera.mm_per_px")
 
 
+def _colour_export(photron_dir, tmp_path):
+    """A colour export of a real camera's frames (the ball fixture's, as three channels), named
+    as a colour camera (a "-C" model) would write it."""
+    from labkit.io import photron
+
+    ball = photron.open(photron_dir / "ball_12bit.cihx")[:4].astype(np.uint16)
+    rgb = np.stack([ball, (ball * 0.8).astype(np.uint16), (ball * 0.6).astype(np.uint16)], axis=-1)
+    return photron.write(tmp_path / "colour" / "drop", rgb, fps=30000, bit_depth=36,
+                         camera="FASTCAM Mini AX200 type 900K-C-16GB")
+
+
 def test_real_colour_frames_are_not_unmixed_with_the_renderers_matrix(photron_dir, export, tmp_path):
     from labkit.analysis.session_ops import crosstalk_with_source
 
+    colour = _colour_export(photron_dir, tmp_path)
     s = Session.create(tmp_path / "s.h5")
     sim, _ = s.add_recording(export)
-    real, _ = s.add_recording(photron_dir / "ball_12bit.cihx")  # a real FASTCAM Nova export (Raw colour)
+    real, _ = s.add_recording(colour)
+    mono_raw, _ = s.add_recording(photron_dir / "ball_12bit.cihx")  # Raw from a mono camera: no matrix
+    assert "none needed" in crosstalk_with_source(s, mono_raw)[2]
     assert crosstalk_with_source(s, sim)[2] == "synthetic sensor (simulated camera)"
     with pytest.raises(CalibrationError, match=f"{real} is a colour recording.*labkit calibrate crosstalk"):
         crosstalk_with_source(s, real)
@@ -153,7 +167,7 @@ def test_session_new_refuses_a_missing_folder(tmp_path):
 def test_measure_names_the_bad_recording_measures_the_others_and_exits_1(photron_dir, export, tmp_path):
     s = Session.create(tmp_path / "s.h5")
     good, _ = s.add_recording(export)
-    bad, _ = s.add_recording(photron_dir / "ball_12bit.cihx")
+    bad, _ = s.add_recording(_colour_export(photron_dir, tmp_path))  # colour, and no crosstalk calibrated
     s.write_group("calibration/scale", {}, {"mm_per_px": MM_PER_PX, "source": "test"})
     r = CliRunner().invoke(cli, ["measure", str(s.path), "--json"])
     assert r.exit_code == 1

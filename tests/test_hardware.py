@@ -77,7 +77,7 @@ def test_simulator_status_and_hold_format():
     out = sim.read(1000)
     assert out.startswith(b"ok\r\nok\r\n<Run|MPos:0.000,0.000,0.")
     sim.feed(b"!")
-    time.sleep(0.05)
+    time.sleep(0.15)  # the firmware decelerates first (Hold:1): 1 mm/s at $122 = 10 mm/s^2 takes 0.1 s
     sim.feed(b"?")
     assert re.fullmatch(rb"<Hold:0\|MPos:0\.000,0\.000,0\.\d{3}\|FS:0,0(\|WCO:[-\d.,]+)?(\|Ov:100,100,100)?>\r\n",
                         sim.read(1000))

@@ -258,3 +258,25 @@ def test_syringe_capacity_comes_from_the_syringe_config(tmp_path):
     with pytest.raises(SafetyLimitError, match=f"the syringe holds {cap:.0f} uL"):
         runner.check_limits()
     rig.close()
+
+
+def test_rates_the_dispenser_cannot_run_are_refused_before_anything_moves(tmp_path):
+    """GRBL never moves slower than 1 mm/min: 0.278 uL/s of a 4.61 mm bore. A slower prime, or
+    drops at a slower rate, are refused by the plan with the minimum named, not run faster."""
+    from labkit.protocol.plan import plan
+
+    rig = open_rig(load_rig(_rig_file(tmp_path)))
+    slow = _protocol(tmp_path, "name: slow\nsteps:\n  - prime: {volume_ul: 1, rate_ul_s: 0.05}\n")
+    with pytest.raises(SafetyLimitError, match=r"prime.*flow 0\.05 uL/s is below GRBL's minimum feed of 1 mm/min "
+                                               r"= 0\.2782 uL/s"):
+        plan(slow, rig)
+    f = _rig_file(tmp_path)
+    data = yaml.safe_load(f.read_text())
+    data["dispenser"]["drop"]["rate_ul_s"] = 0.1
+    f.write_text(yaml.safe_dump(data))
+    drops = _protocol(tmp_path, "name: d\nsteps:\n  - drop_series: {drops: 1}\n")
+    with pytest.raises(SafetyLimitError, match=r"drops \(the rig file's dispenser.drop.rate_ul_s\): flow 0\.1 uL/s "
+                                               r"is below"):
+        plan(drops, open_rig(load_rig(f)))
+    ok = _protocol(tmp_path, "name: ok\nsteps:\n  - prime: {volume_ul: 1, rate_ul_s: 0.5}\n")
+    assert [u.kind for u in plan(ok, rig)] == ["prime"]

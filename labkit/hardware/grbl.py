@@ -663,6 +663,12 @@ class GrblDispenser:
                               "has not been homed; home it first: labkit rig home RIG_FILE (or unlock without "
                               "homing: labkit rig unlock RIG_FILE)")
 
+    def check_rate(self, rate_ul_s: float) -> None:
+        """SafetyLimitError unless GRBL runs `rate_ul_s` as given: above syringe.max_flow_ul_s, or
+        below its minimum feed (MIN_FEED_MM_MIN of plunger travel, which it would silently run
+        faster). Touches no device: a protocol is checked with it before anything moves."""
+        self._check_rate(rate_ul_s)
+
     def _check_rate(self, rate_ul_s: float) -> None:
         s = self.syringe
         if not (math.isfinite(rate_ul_s) and 0 < rate_ul_s <= s.max_flow_ul_s):

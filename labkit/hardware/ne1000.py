@@ -125,12 +125,16 @@ class NE1000Pump:
             raise DeviceError(f"{self.link.name}: {cmd!r} refused: {data} ({ERRORS[data]})")
         return Reply(addr, status, data)
 
+    def check_rate(self, rate_ul_s: float) -> None:
+        """SafetyLimitError unless 0 < rate_ul_s <= max_flow_ul_s; touches no device."""
+        if not (math.isfinite(rate_ul_s) and 0 < rate_ul_s <= self.max_flow_ul_s):
+            raise SafetyLimitError(f"flow {rate_ul_s} uL/s is outside (0, {self.max_flow_ul_s}] uL/s")
+
     def dispense(self, volume_ul: float, rate_ul_s: float, timeout_s: float = 120.0) -> float:
         """Infuse `volume_ul` at `rate_ul_s` and wait; returns the infused volume reported (uL)."""
         if not (math.isfinite(volume_ul) and volume_ul > 0):
             raise SafetyLimitError(f"dispense volume must be positive, got {volume_ul} uL")
-        if not 0 < rate_ul_s <= self.max_flow_ul_s:
-            raise SafetyLimitError(f"flow {rate_ul_s} uL/s is outside (0, {self.max_flow_ul_s}] uL/s")
+        self.check_rate(rate_ul_s)
         self.send("CLD INF")
         self.send("DIR INF")
         self.send(f"RAT {rate_ul_s * 60:.4g}UM")

@@ -160,6 +160,10 @@ class Runner:
                 if u.params["rate_ul_s"] > cap.max_flow_ul_s:
                     raise SafetyLimitError(f"{u.id}: rate {u.params['rate_ul_s']} uL/s exceeds the rig's "
                                            f"max_flow_ul_s {cap.max_flow_ul_s}")
+                self._check_rate(u.id, u.params["rate_ul_s"])
+        if any(u.kind == "drop" for u in self.units):
+            self._check_rate("drops (the rig file's dispenser.drop.rate_ul_s)",
+                             self.rig.config.dispenser.drop.rate_ul_s)
         drops = sum(u.kind == "drop" for u in self.units)
         sy = self.rig.config.dispenser.syringe
         cap_ul = SyringeConfig(sy.inner_diameter_mm, sy.travel_mm).capacity_ul
@@ -167,6 +171,14 @@ class Runner:
         if need > cap_ul:
             raise SafetyLimitError(f"the protocol needs about {need:.0f} uL ({drops} drops of ~5 uL) but the syringe "
                                    f"holds {cap_ul:.0f} uL; split it or add refill prompts")
+
+    def _check_rate(self, what: str, rate_ul_s: float) -> None:
+        check = getattr(self.rig.dispenser, "check_rate", None)  # the dispenser's own range, no I/O
+        if check is not None:
+            try:
+                check(rate_ul_s)
+            except SafetyLimitError as exc:
+                raise SafetyLimitError(f"{what}: {exc}") from None
 
     def plan(self) -> list[tuple[Unit, bool]]:
         done = self.done_units() if self.resume else set()
