@@ -8,10 +8,17 @@ non-regular files (FIFO, /dev/urandom, folders), unknown simulator faults, NUL i
 protocols that expand into millions of units. Most cases run in this process under a wall-clock
 alarm; the classes that used to hang or exhaust memory run in a child process with an address-space
 limit. A few cases run as real `labkit` processes.
+
+Hostile session files (TestHostileSessionFiles): copies of a valid session made with labkit's API,
+damaged with h5py (top-level groups as datasets, missing or dangling links, format_version of
+the wrong type, attributes of the wrong type, recordings as datasets, run columns of the wrong
+kind, contours as datasets, and seeded random deletions and replacements), each through every
+command that reads a session, via labkit's console entry point in child processes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -331,3 +338,445 @@ def test_deferred_interrupt_acts_at_the_check():
             stop.check()
     assert done == ["unit finished"]
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+# ----------------------------------------------------------------------------- hostile session files
+# Session files that h5py still opens but whose structure labkit's writer never produces: every
+# command that reads a session refuses them in one line naming the file, and changes nothing.
+
+SESSION_COMMANDS = {  # name -> arguments after the session path ({out}: a folder of the case's own)
+    "session list": ["session", "list", "{s}"],
+    "session check": ["session", "check", "{s}"],
+    "calibrations list": ["calibrations", "list", "{s}"],
+    "report": ["report", "{s}", "--out", "{out}"],
+    "measure": ["measure", "{s}", "--recording", "rec_00001"],
+    "evaluate": ["evaluate", "{s}", "--truth", "{truth}"],
+    "calibrate scale": ["calibrate", "scale", "{s}", "--mm-per-px", "0.02"],
+    "session compact": ["session", "compact", "{s}"],
+}
+WRITERS = ("measure", "calibrate scale", "session compact", "evaluate")
+
+
+@dataclasses.dataclass
+class SessionCase:
+    kind: str
+    note: str
+    path: Path
+    corrupt: bool = True   # the commands in `refused_by` must refuse it, `session check` naming what is wrong
+    check_says: str = ""   # a word `session check`'s output must contain
+    refused_by: tuple = tuple(SESSION_COMMANDS)  # the others may succeed: what they read is not damaged
+
+
+def _base_session(folder: Path) -> Path:
+    """A valid small session made with labkit's API: one Photron recording (tests/data/photron/beam),
+    a scale calibration, stored settings, a journal and a 3-frame reconstruction run with contours."""
+    import shutil
+
+    import numpy as np
+
+    from labkit.analysis.session_ops import store_settings
+    from labkit.io.session import Session
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in ("beam.cihx", "beam.mraw"):
+        shutil.copy(fuzzing.PHOTRON / name, folder / name)
+    s = Session.create(folder / "base.h5", name="fuzz", rig_yaml="camera: {mm_per_px: 0.01}\n")
+    rid, _ = s.add_recording(folder / "beam.cihx", {"substrate": "PDMS", "alpha_deg": 30.0, "drop_index": 1})
+    s.write_group("calibration/scale", {}, {"mm_per_px": 0.01, "source": "given"})
+    store_settings(s, rid, "test", substrate_kind="dark")
+    s.journal_append({"event": "fuzz base"})
+    for i in range(3):
+        s.store_frame(f"reconstruction/{rid}/run_a", {"frame": i, "t_s": i * 1e-4, "ok": True, "reason": "",
+                                                       "volume_mm3": 1.0 + i},
+                      {"in_plane_xz": np.zeros((4, 2)), "out_of_plane_yz": np.zeros((4, 2))})
+    (folder / "truth.json").write_text("{}")
+    return folder / "base.h5"
+
+
+def _replace(f, name, data=None):
+    """Replace object `name` of the open file `f` by a dataset (default: a small float array)."""
+    import numpy as np
+
+    del f[name]
+    f[name] = np.arange(3.0) if data is None else data
+
+
+def _structure_mutations():
+    """(kind, note, mutate(f), check_says) for each structure class; `f` is the open h5py.File."""
+    import h5py
+    import numpy as np
+
+    R = "recordings/rec_00001"
+    RUN = "reconstruction/rec_00001/run_a"
+    out = []
+    for g in ("recordings", "calibration", "measurements", "reconstruction"):
+        out.append(("top_dataset", f"{g} is a dataset", lambda f, g=g: _replace(f, g), g))
+        out.append(("top_missing", f"{g} is missing", lambda f, g=g: f.__delitem__(g), g))
+    out.append(("top_link", "recordings is a soft link to nothing",
+                lambda f: (f.__delitem__("recordings"), f.__setitem__("recordings", h5py.SoftLink("/gone"))),
+                "recordings"))
+    out.append(("top_link", "reconstruction is an external link to a missing file",
+                lambda f: (f.__delitem__("reconstruction"),
+                           f.__setitem__("reconstruction", h5py.ExternalLink("missing.h5", "/x"))), "reconstruction"))
+    for note, value in (("string", "2"), ("bytes", b"2"), ("array", np.array([2, 2])), ("huge", 1e300),
+                        ("inf", np.inf), ("nan", np.nan), ("zero", 0), ("negative", -3), ("fraction", 2.5),
+                        ("empty", h5py.Empty("f8")), ("bool", True), ("int64 max", np.iinfo(np.int64).max)):
+        out.append(("format_version", f"format_version {note}",
+                    lambda f, v=value: f.attrs.__setitem__("format_version", v), "format_version"))
+    for attr, note, value in (("alpha_deg", "array", np.arange(3.0)), ("alpha_deg", "bytes", b"\xff\xfe"),
+                              ("alpha_deg", "text", "steep"), ("drop_index", "NaN", np.nan),
+                              ("drop_index", "array", np.arange(2)), ("header_path", "integer", 7),
+                              ("header_path", "array", np.array(["a", "b"], dtype=h5py.string_dtype())),
+                              ("sha256", "broken JSON", "json:{\"beam"), ("header", "JSON number", "json:5"),
+                              ("sizes", "JSON list", "json:[1, 2]"), ("files", "integer", 3),
+                              ("substrate", "empty", h5py.Empty("f8")), ("header", "bytes", b"\x80\x81")):
+        out.append(("recording_attr", f"{attr} {note}", lambda f, a=attr, v=value: f[R].attrs.__setitem__(a, v), attr))
+    for attr, note, value in (("rig_yaml", "array", np.arange(3)), ("rig_yaml", "bad YAML", "camera: [1,\n"),
+                              ("provenance", "broken JSON", "json:{"), ("name", "bytes", b"\xff")):
+        out.append(("root_attr", f"{attr} {note}", lambda f, a=attr, v=value: f.attrs.__setitem__(a, v), attr))
+    out.append(("recording_dataset", "rec_00001 is a dataset", lambda f: _replace(f, R), "rec_00001"))
+    out.append(("recording_dataset", "an extra rec_00002 dataset",
+                lambda f: f.__setitem__("recordings/rec_00002", np.zeros(4)), "rec_00002"))
+    out.append(("recording_link", "rec_00002 is a soft link to nothing",
+                lambda f: f.__setitem__("recordings/rec_00002", h5py.SoftLink("/nowhere")), "rec_00002"))
+    out.append(("recording_link", "rec_00002 is an external link to a missing file",
+                lambda f: f.__setitem__("recordings/rec_00002", h5py.ExternalLink("gone.h5", "/g")), "rec_00002"))
+    out.append(("run_table", "frame is text",
+                lambda f: _replace(f, f"{RUN}/frame", np.array(["a", "b", "c"], dtype=h5py.string_dtype())), "frame"))
+    out.append(("run_table", "frame is 2-D", lambda f: _replace(f, f"{RUN}/frame", np.zeros((3, 2), int)), "frame"))
+    out.append(("run_table", "frame is a group",
+                lambda f: (f.__delitem__(f"{RUN}/frame"), f.create_group(f"{RUN}/frame")), "frame"))
+    out.append(("run_table", "ok is compound",
+                lambda f: _replace(f, f"{RUN}/ok", np.zeros(3, dtype=[("a", "i4"), ("b", "f4")])), "ok"))
+    out.append(("run_table", "run is a dataset", lambda f: _replace(f, RUN), "run_a"))
+    out.append(("run_table", "reconstruction/rec_00001 is a dataset",
+                lambda f: _replace(f, "reconstruction/rec_00001"), "rec_00001"))
+    out.append(("contours", "run_a_contours is a dataset", lambda f: _replace(f, f"{RUN}_contours"), "contours"))
+    out.append(("contours", "a frame's sections are a dataset",
+                lambda f: _replace(f, f"{RUN}_contours/frame_00001"), "frame_00001"))
+    out.append(("calibration", "calibration/scale is a dataset", lambda f: _replace(f, "calibration/scale"), "scale"))
+    out.append(("calibration", "settings/rec_00001 is a dataset", lambda f: _replace(f, "settings/rec_00001"),
+                "settings"))
+    out.append(("journal", "journal is a group",
+                lambda f: (f.__delitem__("journal"), f.create_group("journal")), "journal"))
+    return out
+
+
+def _hostile_copy(base: Path, name: str, mutate) -> Path:
+    import shutil
+
+    import h5py
+
+    path = base.parent / f"{name}.h5"
+    shutil.copy(base, path)
+    with h5py.File(path, "r+") as f:
+        mutate(f)
+    return path
+
+
+# damage only the commands that read it must refuse (a bad recording attribute does not stop
+# `calibrations list`; a bad stored rig file matters to `measure` only; one frame's sections that
+# are a dataset are read by `session check`, the HTML report and `evaluate` with meshes)
+READERS = {"recording_attr": ("session list", "session check", "report", "measure", "evaluate"),
+           "rig_yaml": ("session check", "measure"),
+           "contour_frame": ("session check",)}
+
+
+def _refused_by(kind: str, note: str) -> tuple:
+    if kind == "recording_attr":
+        return READERS["recording_attr"]
+    if note.startswith("rig_yaml bad"):
+        return READERS["rig_yaml"]
+    if note == "a frame's sections are a dataset":
+        return READERS["contour_frame"]
+    return tuple(SESSION_COMMANDS)
+
+
+def structure_cases(base: Path) -> list[SessionCase]:
+    """One hostile copy of `base` per structure mutation (_structure_mutations)."""
+    out = []
+    for i, (kind, note, mutate, says) in enumerate(_structure_mutations()):
+        out.append(SessionCase(kind, note, _hostile_copy(base, f"s{i:03d}", mutate), True, says,
+                               _refused_by(kind, note)))
+    return out
+
+
+def random_cases(base: Path, n: int, seed: int) -> list[SessionCase]:
+    """`n` seeded random mutations of `base`: delete or replace a random object, delete or retype a
+    random attribute. Not all of them are damage labkit must refuse (an unused attribute, say):
+    these only have to end cleanly, never in a traceback, a hang or a blow-up."""
+    import random
+
+    import h5py
+    import numpy as np
+
+    rng = random.Random(seed)
+    with h5py.File(base, "r") as f:
+        names = []
+        f.visit(names.append)
+        attrs = [("", k) for k in f.attrs] + [(nm, k) for nm in names for k in f[nm].attrs]
+    values = [np.arange(4.0), b"\xff\xfe", np.nan, "json:{", "json:null", 10 ** 18, h5py.Empty("f8"), "",
+              np.array(["x", "y"], dtype=h5py.string_dtype()), -1, np.zeros((2, 2, 2)), "x" * 5000]
+    out = []
+    for i in range(n):
+        op = rng.choice(["delete", "replace", "attr_delete", "attr_set", "attr_set", "emptygroup"])
+        if op in ("delete", "replace", "emptygroup"):
+            target = rng.choice(names)
+            if op == "delete":
+                fn = (lambda f, t=target: f.__delitem__(t) if t in f else None)
+            elif op == "replace":
+                v = rng.choice([np.arange(3.0), np.array(["a"], dtype=h5py.string_dtype()), 5])
+                fn = (lambda f, t=target, v=v: _replace(f, t, v) if t in f else None)
+            else:
+                fn = (lambda f, t=target: (f.__delitem__(t), f.create_group(t)) if t in f else None)
+            note = f"{op} /{target}"
+        else:
+            where, key = rng.choice(attrs)
+            vi = rng.randrange(len(values))
+            if op == "attr_delete":
+                fn = (lambda f, w=where, k=key: f[w or "/"].attrs.__delitem__(k)
+                      if (w == "" or w in f) and k in f[w or "/"].attrs else None)
+                note = f"delete attribute {key!r} of /{where}"
+            else:
+                fn = (lambda f, w=where, k=key, v=values[vi]: f[w or "/"].attrs.__setitem__(k, v)
+                      if w == "" or w in f else None)
+                note = f"attribute {key!r} of /{where} = {values[vi]!r:.30}"
+        out.append(SessionCase("random", note, _hostile_copy(base, f"r{i:03d}", fn), False))
+    return out
+
+
+_SESSION_DRIVER = r"""
+import io, json, resource, signal, sys, time, traceback
+soft = int(open("/proc/self/statm").read().split()[0]) * resource.getpagesize() + 1536 * 2**20
+resource.setrlimit(resource.RLIMIT_AS, (soft, resource.RLIM_INFINITY))
+from labkit.cli import main
+import labkit.analysis.measure, labkit.campaign.report, matplotlib.pyplot  # imported before any alarm is set
+
+class Hang(BaseException):
+    pass
+
+def alarm(signum, frame):
+    raise Hang()
+
+signal.signal(signal.SIGALRM, alarm)
+for key, argv in json.loads(sys.stdin.read()):
+    so, se = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = io.StringIO(), io.StringIO()
+    t0 = time.perf_counter()
+    signal.setitimer(signal.ITIMER_REAL, {timeout})
+    try:
+        main(argv)
+        rc = 0
+    except SystemExit as exc:
+        rc = exc.code if isinstance(exc.code, int) else 1
+    except Hang:
+        rc = "hang"
+    except MemoryError:
+        rc = "memory"
+    except BaseException:  # what the interpreter would print for the `labkit` entry point
+        traceback.print_exc(file=sys.stderr)
+        rc = 1
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        text_out, text_err = sys.stdout.getvalue(), sys.stderr.getvalue()
+        sys.stdout, sys.stderr = so, se
+    print(json.dumps([key, rc, text_out[-2000:], text_err if len(text_err) <= 3000 else
+                      text_err[:1000] + text_err[-2000:], time.perf_counter() - t0]), flush=True)
+"""
+
+
+def drive_cli(jobs: list[tuple[str, list[str]]], cwd: Path, timeout_s: float = 30.0, parallel: int = 2) -> list:
+    """Run each (key, argv) through labkit's console entry point (labkit.cli.main) in child processes
+    (`parallel` of them, each with an address-space limit and a per-command alarm). Returns
+    [key, rc ('hang', 'memory', 'crash' or the exit status), stdout, stderr, seconds] per job; a
+    child that dies (a signal) marks its job in flight 'crash' and a new child takes the rest."""
+    import threading
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", COLUMNS="200")
+    code = _SESSION_DRIVER.replace("{timeout}", str(timeout_s))
+    results: list = []
+
+    def worker(chunk):
+        while chunk:
+            p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True, env=env, cwd=cwd)
+            out, err = p.communicate(json.dumps(chunk), timeout=600)
+            done = [json.loads(line) for line in out.splitlines() if line.startswith("[")]
+            results.extend(done)
+            chunk = chunk[len(done):]
+            if chunk:  # the child died in the next job
+                assert p.returncode != 0, "a child ended without answering every job"
+                results.append([chunk[0][0], "crash", "", f"child died: {p.returncode}: {err[-1000:]}", 0.0])
+                chunk = chunk[1:]
+
+    threads = [threading.Thread(target=worker, args=(jobs[i::parallel],)) for i in range(parallel)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return results
+
+
+def classify(case: SessionCase, command: str, rc, out: str, err: str) -> str:
+    """'clean' (exit 0, or a refusal: one 'error:' line, naming the file when the file is corrupt),
+    'traceback', 'hang', 'memory', 'crash' (the process died by a signal), 'silent' (exit 0 on a corrupt file: a result with no word that the
+    file is damaged) or 'bad_message' (several error lines, or a refusal that does not name the file)."""
+    if rc in ("hang", "memory", "crash"):
+        return rc
+    if "Traceback" in err:
+        return "traceback"
+    must_refuse = case.corrupt and command in case.refused_by
+    if rc == 0:
+        return "silent" if must_refuse else "clean"
+    if command == "session check":  # its report goes to stdout, the verdict names the file
+        return "clean" if rc == 1 and case.path.name in out + err else "bad_message"
+    errors = [ln for ln in err.strip().splitlines() if ln.startswith("error:")]
+    if len(errors) != 1 or (must_refuse and case.path.name not in err):
+        return "bad_message"
+    return "clean"
+
+
+def session_jobs(cases: list[SessionCase], commands=SESSION_COMMANDS) -> list:
+    jobs = []
+    for ci, c in enumerate(cases):
+        for name in commands:
+            argv = [a.format(s=c.path.name, out=f"out_{c.path.stem}", truth="truth.json") for a in SESSION_COMMANDS[name]]
+            jobs.append((f"{ci}|{name}", argv))
+    return jobs
+
+
+def tally(cases: list[SessionCase], results: list) -> tuple[Counter, list[str]]:
+    """Outcome counts and a line per failure (case, command, outcome, stderr tail)."""
+    counts, failures = Counter(), []
+    for key, rc, out, err, _ in results:
+        ci, command = key.split("|")
+        c = cases[int(ci)]
+        outcome = classify(c, command, rc, out, err)
+        counts[outcome] += 1
+        if outcome != "clean":
+            failures.append(f"{c.kind} [{c.note}] {command}: {outcome} (rc {rc}): {err.strip()[-300:]!r}")
+    return counts, failures
+
+
+HOSTILE_SEED, HOSTILE_RANDOM = 11, 40
+
+
+@pytest.fixture(scope="module")
+def outcome(tmp_path_factory):
+    """(cases, results, checksums before, checksums after) of every hostile case through every command."""
+    import hashlib
+
+    folder = tmp_path_factory.mktemp("hostile")
+    base = _base_session(folder)
+    cases = structure_cases(base) + random_cases(base, HOSTILE_RANDOM, HOSTILE_SEED)
+    sums = {c.path: hashlib.sha256(c.path.read_bytes()).hexdigest() for c in cases}
+    results = drive_cli(session_jobs(cases), folder)
+    after = {c.path: hashlib.sha256(c.path.read_bytes()).hexdigest() for c in cases}
+    return cases, results, sums, after
+
+
+class TestHostileSessionFiles:
+    """Seeded hostile session files (structure classes and random mutations) through the commands
+    that read sessions: a clean one-line refusal naming the file, never a traceback, a hang or a
+    result that says nothing of the damage, and a refused file is left exactly as it was."""
+
+    SEED = HOSTILE_SEED
+    N_RANDOM = HOSTILE_RANDOM
+
+    def test_structure_classes(self, outcome):
+        cases, *_ = outcome
+        kinds = Counter(c.kind for c in cases if c.corrupt)
+        assert len(kinds) >= 9 and sum(kinds.values()) >= 40, kinds
+        assert sum(not c.corrupt for c in cases) == self.N_RANDOM
+
+    def test_every_command_ends_in_one_clean_line(self, outcome):
+        cases, results, *_ = outcome
+        assert len(results) == len(cases) * len(SESSION_COMMANDS)
+        counts, failures = tally(cases, results)
+        assert not failures, f"{counts}\n" + "\n".join(failures[:30])
+
+    def test_check_names_what_is_wrong(self, outcome):
+        cases, results, *_ = outcome
+        wrong = []
+        for key, rc, out, err, _ in results:
+            ci, command = key.split("|")
+            c = cases[int(ci)]
+            if command == "session check" and c.corrupt:
+                text = " ".join((out + err).split())
+                if rc != 1 or c.check_says not in text or c.path.name not in text:
+                    wrong.append(f"{c.kind} [{c.note}]: rc {rc}, does not say {c.check_says!r}: {text[-300:]!r}")
+        assert not wrong, "\n".join(wrong)
+
+    def test_refused_files_are_left_as_they_were(self, outcome):
+        cases, _, sums, after = outcome
+        touched = [f"{c.kind} [{c.note}]" for c in cases
+                   if c.corrupt and set(c.refused_by) == set(SESSION_COMMANDS) and after[c.path] != sums[c.path]]
+        assert not touched, touched
+
+    def test_refusal_message_names_the_damage(self, outcome):
+        """The top-level classes say what the object is and that a group was expected (the brief's example)."""
+        cases, results, *_ = outcome
+        by = {(cases[int(k.split("|")[0])].note, k.split("|")[1]): err for k, _, _, err, _ in results}
+        err = by[("recordings is a dataset", "session list")]
+        name = next(c.path.name for c in cases if c.note == "recordings is a dataset")
+        assert err.strip() == (f"error: {name}: 'recordings' is a dataset, expected a group; not a labkit session "
+                               f"(check it with 'labkit session check {name}')"), err
+        assert "format_version is '2' (str), expected an integer" in " ".join(
+            by[("format_version string", "report")].split())
+
+
+def test_hostile_sessions_as_real_processes(tmp_path):
+    """A case of each structure class through real `labkit` processes: exit 1, one line naming the file."""
+    base = _base_session(tmp_path)
+    cases, seen = [], set()
+    for c in structure_cases(base):
+        if c.kind not in seen and set(c.refused_by) == set(SESSION_COMMANDS):
+            seen.add(c.kind)
+            cases.append(c)
+    commands = ["session list", "report", "measure", "calibrations list"]
+    assert len(cases) >= 8
+    jobs = [fuzzing.CliCase(c.kind, [a.format(s=c.path.name, out=f"out_{i}", truth="truth.json")
+                                     for a in SESSION_COMMANDS[commands[i % len(commands)]]],
+                            c.path.name, 1, c.note)
+            for i, c in enumerate(cases)]
+    bad = []
+    for c, rc, out, err, seconds in _run_all(jobs, tmp_path):
+        lines = err.strip().splitlines()
+        if rc != 1 or "Traceback" in err or len(lines) != 1 or c.expect not in lines[0]:
+            bad.append(f"{c.kind} [{c.note}] labkit {' '.join(c.args)}: rc {rc}: {err[-400:]!r}")
+    assert not bad, "\n".join(bad)
+
+
+def test_open_checks_structure_cheaply(tmp_path):
+    """Opening a session with a 1000-frame run costs about what a 3-frame one does: the structure check
+    reads headers of groups and columns, not the frames."""
+    import time
+
+    import h5py
+    import numpy as np
+
+    from labkit.io.session import Session
+
+    def session(name, n):
+        s = Session.create(tmp_path / name)
+        with h5py.File(s.path, "r+") as f:  # the layout store_frame writes, made directly (fast)
+            g = f.create_group("reconstruction/rec_00001/run_a")
+            for col, data in (("frame", np.arange(n)), ("ok", np.ones(n, bool)), ("volume_mm3", np.ones(n))):
+                g.create_dataset(col, data=data, maxshape=(None,), chunks=True).attrs["units"] = "1"
+            cg = f.create_group("reconstruction/rec_00001/run_a_contours")
+            for i in range(n):
+                cg.create_group(f"frame_{i:05d}").create_dataset("in_plane_xz", data=np.zeros((2, 2)))
+        return s.path
+
+    small, big = session("small.h5", 3), session("big.h5", 1000)
+
+    def seconds(path):
+        best = float("inf")
+        for _ in range(15):
+            t0 = time.perf_counter()
+            Session(path)
+            best = min(best, time.perf_counter() - t0)
+        return best
+
+    t_small, t_big = seconds(small), seconds(big)
+    assert t_big < 2 * t_small + 0.005 and t_big < 0.1, (t_small, t_big)

@@ -1,4 +1,4 @@
-"""HDF5 session store and capture: layout, idempotent ingest, watch, crash safety."""
+"""HDF5 session store and capture: layout, idempotent ingest, watch, crash safety, damaged files."""
 
 import textwrap
 import threading
@@ -143,3 +143,65 @@ def test_killed_writer_leaves_readable_file(tmp_path):
         assert completed > 0
         # every completed append is there, in order; the one in flight may or may not have landed
         assert got in (list(range(completed)), list(range(completed + 1)))
+
+
+def test_damaged_structure_refused_in_one_line(tmp_path):
+    """A top-level group that is a dataset: the file opens (for `session check`), every read and
+    write refuses it naming the file and what is wrong, and nothing is written."""
+    from labkit.analysis.session_check import check_session
+
+    s = Session.create(tmp_path / "S.h5")
+    with h5py.File(s.path, "r+") as f:
+        del f["recordings"]
+        f["recordings"] = np.zeros(3)
+    before = s.path.read_bytes()
+    s2 = Session(s.path)
+    msg = (f"{s.path}: 'recordings' is a dataset, expected a group; not a labkit session "
+           f"(check it with 'labkit session check {s.path}')")
+    for call in (s2.recordings, s2.journal, lambda: s2.journal_append({"x": 1}), s2.compact,
+                 lambda: s2.write_group("calibration/x", {}, {})):
+        with pytest.raises(SessionError) as exc:
+            call()
+        assert str(exc.value) == msg
+    assert s.path.read_bytes() == before
+    assert ("error", "recordings", "'recordings' is a dataset, expected a group") in \
+        [(p.level, p.where, p.what) for p in check_session(s2)]
+
+
+@pytest.mark.parametrize("value,says", [("2", "'2' (str)"), (np.array([2, 2]), "an array of shape (2,)"),
+                                        (np.nan, "nan"), (2.5, "2.5"), (True, "True"), (0, "0 is not one"),
+                                        (10 ** 18, "is newer")])
+def test_format_version_must_be_a_readable_integer(tmp_path, value, says):
+    s = Session.create(tmp_path / "s.h5")
+    with h5py.File(s.path, "r+") as f:
+        f.attrs["format_version"] = value
+    with pytest.raises(SessionError, match="format_version") as exc:
+        Session(s.path)
+    assert says in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_recording_attribute_of_wrong_type_is_named(tmp_path):
+    s = Session.create(tmp_path / "s.h5")
+    rid, _ = s.add_recording(_export(tmp_path, "a"))
+    with h5py.File(s.path, "r+") as f:
+        f[f"recordings/{rid}"].attrs["alpha_deg"] = np.arange(3.0)
+    with pytest.raises(SessionError, match=r"attribute 'alpha_deg' of recordings/rec_00001 is an array of shape "
+                                           r"\(3,\) \(float64\), expected a number"):
+        Session(s.path).recordings()
+    with h5py.File(s.path, "r+") as f:
+        f[f"recordings/{rid}"].attrs["alpha_deg"] = 30.0
+        f[f"recordings/{rid}"].attrs["sha256"] = "json:{broken"
+    with pytest.raises(SessionError, match=r"attribute 'sha256' of /recordings/rec_00001 does not decode"):
+        Session(s.path).recordings()
+
+
+def test_h5py_errors_become_session_errors_but_labkit_bugs_do_not(tmp_path):
+    """Inside read(): a KeyError raised by h5py (an object the file lacks) is a SessionError naming the
+    file; a KeyError raised by the caller's own code passes through unchanged."""
+    s = Session.create(tmp_path / "s.h5")
+    with pytest.raises(SessionError, match=r"s\.h5: reading: h5py could not read an object \(KeyError"):
+        with s.read() as f:
+            f["recordings/missing"]
+    with pytest.raises(KeyError, match="mine"):
+        with s.read():
+            {}["mine"]
