@@ -12,10 +12,14 @@ address-space limit:
 - photron/api:     `photron.open(HEADER)` and its first and last frame, in a fresh interpreter
 - protocol/dry-run: `labkit run PROTOCOL --rig rig_simulated.yaml --dry-run`
 - rig/dry-run:     `labkit run drop_series.yaml --rig RIG --dry-run`
+- images/inspect:  `labkit inspect FOLDER` on a damaged image folder (opens it)
+- images/api:      `images.open(FOLDER)` and every frame read, in a fresh interpreter
 
 Outcome classes: ok (exit 0), clean error (exit 1, one line on stderr, no traceback), traceback,
 messy error (exit != 0 without a traceback but not one line), hang (timed out twice: after
---timeout, then after --retry-timeout), memory (MemoryError or killed under the limit). `--labkit-root` runs another checkout's labkit on the same cases (the
+--timeout, then after --retry-timeout), memory (MemoryError or killed under the limit), silent
+wrong (exit 0 on an image folder whose damage must be refused: at open for inspect, at open or
+read for the API). `--labkit-root` runs another checkout's labkit on the same cases (the
 "before" figure). Prints a table and writes benchmarks/results/fuzz_cli[_LABEL].json.
 """
 
@@ -41,6 +45,19 @@ sys.path.insert(0, str(ROOT))
 import fuzzing  # noqa: E402
 
 # the Python API as a script uses it: a LabkitError is the expected refusal (printed as one line, exit 1)
+IMAGES_SNIPPET = """
+import sys
+sys.path.insert(1, {tests!r})
+from pathlib import Path
+import fuzzing
+from labkit.errors import LabkitError
+try:
+    fuzzing.api_images(Path(sys.argv[1]))
+except LabkitError as exc:
+    print(f"error: {{exc}}", file=sys.stderr)
+    sys.exit(1)
+"""
+
 API_SNIPPET = """
 import sys
 sys.path.insert(1, {tests!r})
@@ -98,6 +115,7 @@ def main(argv=None) -> int:
     ap.add_argument("--photron", type=int, default=150, help="mutated Photron headers (each run twice: CLI, API)")
     ap.add_argument("--protocol", type=int, default=100, help="mutated protocol YAMLs")
     ap.add_argument("--rig", type=int, default=60, help="mutated rig YAMLs")
+    ap.add_argument("--images", type=int, default=0, help="damaged image folders (each run twice: CLI, API)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--labkit-root", type=Path, default=ROOT, help="checkout whose labkit is run")
     ap.add_argument("--label", default="", help="suffix of the JSON file (e.g. before/after)")
@@ -122,6 +140,9 @@ def main(argv=None) -> int:
     for c in fuzzing.rig_cases(work / "rig", args.rig, args.seed):
         jobs.append(("rig/dry-run", c, [py, "-m", "labkit.cli", "run", str(fuzzing.PROTOCOLS / "drop_series.yaml"),
                                         "--rig", str(c.path), "--dry-run"]))
+    for c in fuzzing.image_folder_cases(work / "images", args.images, args.seed):
+        jobs.append(("images/inspect", c, [py, "-m", "labkit.cli", "inspect", str(c.path)]))
+        jobs.append(("images/api", c, [py, "-c", IMAGES_SNIPPET.format(tests=str(ROOT / "tests")), str(c.path)]))
     print(f"{len(jobs)} processes, labkit from {root}, {args.jobs} at a time, "
           f"{args.timeout:g} s (retried with {args.retry_timeout:g} s) and {args.mem_mb} MiB each", file=sys.stderr)
     t0 = time.perf_counter()
@@ -131,10 +152,13 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - t0
     shutil.rmtree(work, ignore_errors=True)
 
-    classes = ["ok", "clean error", "traceback", "messy error", "hang", "memory"]
+    classes = ["ok", "clean error", "traceback", "messy error", "hang", "memory", "silent wrong"]
     table: dict[str, Counter] = defaultdict(Counter)
     failures = []
     for (mode, case, _), (outcome, last, seconds) in zip(jobs, results):
+        must = getattr(case, "refuse", "")
+        if outcome == "ok" and (must == "open" or (must == "read" and mode == "images/api")):
+            outcome = "silent wrong"
         table[mode][outcome] += 1
         if outcome not in ("ok", "clean error"):
             failures.append({"mode": mode, "kind": case.kind, "note": case.note, "file": case.path.name,
@@ -153,7 +177,7 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
         "labkit_root": str(root), "seed": args.seed, "counts": {"photron": args.photron, "protocol": args.protocol,
-                                                                  "rig": args.rig},
+                                                                  "rig": args.rig, "images": args.images},
         "timeout_s": args.timeout, "retry_timeout_s": args.retry_timeout, "load_avg": os.getloadavg(), "mem_mb": args.mem_mb, "wall_s": round(wall, 1), "cpus": os.cpu_count(),
         "table": {m: dict(c) for m, c in table.items()}, "failures": failures}, indent=1))
     print(f"wrote {out}")

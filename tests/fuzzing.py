@@ -47,6 +47,9 @@ class Case:
     path: Path         # the file to hand to labkit (header, protocol or rig YAML)
     note: str = ""     # what was changed
     rig: Path | None = None  # for protocol cases: the rig file of a dry run
+    refuse: str = ""   # image folders: "open" or "read" where the right answer is a refusal, "" where either is
+
+
 
 
 # ------------------------------------------------------------------ value pools
@@ -440,6 +443,133 @@ def path_cases(folder: Path, n: int, seed: int = 0) -> list[CliCase]:
         cases.append(CliCase("option_value", ["calibrate", "scale", s, "--mm-per-px", value],
                              "--mm-per-px must be a positive finite number", note=f"--mm-per-px {value}"))
     return cases
+
+
+# ------------------------------------------------------------------ image folders
+IMAGE_KINDS = ("truncated", "byte_flip", "other_depth", "colour_in_mono", "other_size", "colour_among_grey_rgb",
+               "beyond_bits", "huge_header", "empty_file", "sidecar", "not_an_image", "numbering_gap",
+               "unnumbered", "duplicate_number")
+
+
+def _drop_image(rng: random.Random, h: int = 48, w: int = 64, top: int = 4000) -> np.ndarray:
+    """A dark drop on a bright background, 16-bit values up to `top` (12-bit data)."""
+    yy, xx = np.mgrid[:h, :w]
+    cy, cx, r = rng.uniform(15, h - 15), rng.uniform(15, w - 15), rng.uniform(6, 12)
+    img = np.where((yy - cy) ** 2 + (xx - cx) ** 2 < r * r, top * 0.15, top * 0.9)
+    noise = np.random.default_rng(rng.randrange(2**32)).normal(0, top * 0.01, img.shape)  # sensor noise
+    return np.clip(img + noise, 0, top - 1).astype(np.uint16)
+
+
+def image_folder_cases(folder: Path, n: int, seed: int = 0) -> list[Case]:
+    """`n` image folders (6 frames each, 12-bit data in 16-bit PNG/TIFF, or 8-bit PNG/BMP/JPEG,
+    with a labkit_images.json giving fps 1000), each damaged in one way of IMAGE_KINDS. Frame 2
+    is the one damaged where it matters: the reader probes frames 0, 3 and 5 at open."""
+    import json
+
+    import cv2
+
+    rng = random.Random(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    cases = []
+    for k in range(n):
+        kind = IMAGE_KINDS[k % len(IMAGE_KINDS)]
+        ext = rng.choice(["png", "tif"] if kind == "beyond_bits" else ["png", "tif", "bmp", "jpg"])
+        deep = ext in ("png", "tif")
+        d = folder / f"case{k:04d}_{kind}"
+        d.mkdir()
+        frames = [_drop_image(rng) for _ in range(6)]
+        if not deep:
+            frames = [(f // 16).astype(np.uint8) for f in frames]
+        if kind == "colour_among_grey_rgb":
+            frames = [np.dstack([f, f, f]) for f in frames]
+        names = [f"img{i:03d}.{ext}" for i in range(6)]
+        if kind == "numbering_gap":
+            names[4:] = [f"img{i:03d}.{ext}" for i in (5, 6)]
+        for name, f in zip(names, frames):
+            cv2.imwrite(str(d / name), f)
+        (d / "labkit_images.json").write_text(json.dumps({"fps": 1000.0, "mm_per_px": 0.01}))
+        victim = d / names[2]
+        refuse, note = "", ""
+        if kind == "truncated":
+            data = victim.read_bytes()
+            cut = rng.randint(max(1, len(data) // 10), len(data) - 1)
+            victim.write_bytes(data[:cut])
+            refuse, note = "read", f"{victim.name} cut to {cut} of {len(data)} bytes"
+        elif kind == "byte_flip":
+            data = bytearray(victim.read_bytes())
+            for _ in range(rng.randint(1, 8)):
+                i = rng.randrange(len(data) // 2, len(data))
+                data[i] ^= 1 << rng.randrange(8)
+            victim.write_bytes(bytes(data))
+            note = f"bits flipped in the data of {victim.name}"
+        elif kind == "other_depth":
+            f = frames[2]
+            cv2.imwrite(str(victim), (f // 16).astype(np.uint8) if deep else (f.astype(np.uint16) * 16))
+            refuse, note = ("open" if ext in ("png", "tif") else ""), f"{victim.name} in another bit depth"
+        elif kind == "colour_in_mono":
+            f = frames[2]
+            cv2.imwrite(str(victim), np.dstack([f, f // 2, f]))
+            refuse, note = "open", f"{victim.name} colour in a mono folder"
+        elif kind == "other_size":
+            cv2.imwrite(str(victim), frames[2][:-4])
+            refuse, note = "open", f"{victim.name} 4 rows shorter"
+        elif kind == "colour_among_grey_rgb":
+            f = frames[2][..., 0]
+            cv2.imwrite(str(victim), np.dstack([f, f // 3, f]))
+            refuse, note = ("read" if ext != "jpg" else ""), f"{victim.name} coloured among grey RGB frames"
+        elif kind == "beyond_bits":
+            cv2.imwrite(str(victim), (frames[2].astype(np.uint32) * 16).clip(0, 65535).astype(np.uint16))
+            refuse, note = "read", f"{victim.name} with 16-bit values in a 12-bit folder"
+        elif kind == "huge_header":
+            if ext != "png":  # a PNG among frames of another format: two sets of numbered frames
+                cv2.imwrite(str(d / names[2].replace(ext, "png")), frames[2])
+            if ext == "png":
+                data = bytearray(victim.read_bytes())
+                side = rng.choice([9000, 20000, 65535])
+                data[16:24] = side.to_bytes(4, "big") * 2
+                victim.write_bytes(bytes(data))
+                refuse, note = "open", f"{victim.name} header claims {side}x{side}"
+            else:
+                refuse, note = "open", "a PNG among other frames"
+        elif kind == "empty_file":
+            victim.write_bytes(b"")
+            refuse, note = "open", f"{victim.name} empty"
+        elif kind == "sidecar":
+            choice = rng.choice(["not json", "array", "fps text", "fps -1", "fps nan", "fps huge", "devzero",
+                                 "big"])
+            side = d / "labkit_images.json"
+            side.unlink()
+            if choice == "devzero":
+                os.symlink("/dev/zero", side)
+            else:
+                side.write_text({"not json": "{fps: 1", "array": "[1000]", "fps text": '{"fps": "fast"}',
+                                 "fps -1": '{"fps": -1}', "fps nan": '{"fps": NaN}', "fps huge": '{"fps": 1e400}',
+                                 "big": '{"fps": 1000, "x": "' + "y" * 200000 + '"}'}[choice])
+            refuse, note = "open", f"sidecar: {choice}"
+        elif kind == "not_an_image":
+            victim.write_text("this is not an image\n" * rng.randint(1, 50))
+            refuse, note = "open", f"{victim.name} is text"
+        elif kind == "numbering_gap":
+            refuse, note = "open", "frame numbers 0-3, 5, 6 (frame 4 missing)"
+        elif kind == "unnumbered":
+            for i, name in enumerate(names):
+                (d / name).rename(d / f"shot_{'abcdef'[i]}.{ext}")
+            refuse, note = "open", "no numbered frames"
+        elif kind == "duplicate_number":
+            (d / names[1]).rename(d / f"img01.{ext}")
+            cv2.imwrite(str(d / f"img1.{ext}"), frames[1])
+            refuse, note = "open", "img01 and img1"
+        cases.append(Case(kind, d, note, refuse=refuse))
+    return cases
+
+
+def api_images(path: Path) -> None:
+    """Open an image folder and read every frame, as a measurement does."""
+    from labkit.io import images
+
+    rec = images.open(path)
+    for _, block in rec.iter_chunks(frames=2):
+        pass
 
 
 # ------------------------------------------------------------------ what a user does with them

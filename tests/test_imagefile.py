@@ -160,3 +160,17 @@ def test_a_tiff_whose_strips_run_past_its_end_is_refused(tmp_path):
     _cut(p, -500)
     with pytest.raises(RecordingError, match=r"s\.tif: image file is truncated .*strips reach byte"):
         imagefile.check_complete(p)
+
+
+def test_a_gap_in_the_frame_numbers_is_refused_and_an_even_step_is_not(tmp_path):
+    d = tmp_path / "gap"
+    d.mkdir()
+    for i in (1, 2, 3, 5, 6):
+        cv2.imwrite(str(d / f"shot{i}.png"), _ramp())
+    with pytest.raises(images.ImageFolderError, match="frame numbers jump from 3 to 5 where the others step by 1"):
+        images.open(d, fps=100)
+    every10 = tmp_path / "every10"
+    every10.mkdir()
+    for i in (0, 10, 20, 30):
+        cv2.imwrite(str(every10 / f"shot{i}.png"), _ramp())
+    assert len(images.open(every10, fps=100)) == 4

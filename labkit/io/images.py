@@ -8,8 +8,9 @@
 
 Frames are the image files of the folder whose names end in a number (`drop_0001.tif`,
 `img7.png`, ...), in natural order of that number; all must share one prefix and extension
-(another set of numbered files makes the folder ambiguous: name the prefix). Unnumbered files
-are ignored. 8- and 16-bit, mono and colour are read with OpenCV; colour files whose three
+(another set of numbered files makes the folder ambiguous: name the prefix). The numbers must
+step evenly (every frame, or every k-th: then give the effective frame rate); a gap, which would
+shift the time of every later frame, is refused. Unnumbered files are ignored. 8- and 16-bit, mono and colour are read with OpenCV; colour files whose three
 channels are equal everywhere (a mono camera saved as RGB, common for JPEG) are read as mono.
 Every file's header (size, channels, bits per sample) is checked against the first at open
 time, without decoding (`labkit.io.imagefile.probe`): a folder that mixes sizes, depths or
@@ -75,9 +76,16 @@ def numbered_frames(folder: str | Path, prefix: str | None = None) -> list[Path]
         names = ", ".join(f"{k[0] or '(none)'}NNN{k[1]} ({len(v)})" for k, v in sorted(groups.items()))
         raise ImageFolderError(f"{folder}: several sets of numbered frames ({names}); name the prefix of one")
     (_, items), = groups.items()
-    nums = [n for n, _ in items]
+    nums = sorted(n for n, _ in items)
     if len(set(nums)) != len(nums):
         raise ImageFolderError(f"{folder}: two frames carry the same number (e.g. 'img01' and 'img1')")
+    steps = {b - a for a, b in zip(nums, nums[1:])}
+    if len(steps) > 1:  # frame k is taken at k / fps: a lost frame would shift every later time
+        step = min(steps)
+        a, b = next((a, b) for a, b in zip(nums, nums[1:]) if b - a != step)
+        raise ImageFolderError(f"{folder}: frame numbers jump from {a} to {b} where the others step by {step}; "
+                               "a frame is missing (frames are timed by their position: restore it, or "
+                               "renumber the frames)")
     return [p for _, p in sorted(items)]
 
 
