@@ -241,35 +241,37 @@ def _kind(obj: Any) -> str:
     return f"a {type(obj).__name__}"
 
 
-def _link_problem(g: h5py.Group, name: str, want: type = h5py.Group) -> str | None:
-    """What is wrong with member `name` of `g` as a hard link to a `want` (group or dataset); None if fine.
-    Reads only link and object headers (no data), so it stays cheap."""
-    link = g.get(name, getlink=True)
-    label = f"'{(g.name.rstrip('/') + '/' + name).lstrip('/')}'"
-    expected = "a group" if want is h5py.Group else "a dataset"
-    if link is None:
-        return f"no {label} {'group' if want is h5py.Group else 'dataset'}"
-    if isinstance(link, h5py.SoftLink):
-        return f"{label} is a soft link to {link.path}, expected {expected}"
-    if isinstance(link, h5py.ExternalLink):
-        return f"{label} is an external link to {link.filename}:{link.path}, expected {expected}"
-    cls = g.get(name, getclass=True)
-    if cls is not want:
-        return f"{label} is {_kind_of_class(cls)}, expected {expected}"
+def _member(gid: h5py.h5g.GroupID, where: str, name: str, want: int = h5py.h5o.TYPE_GROUP) -> str | None:
+    """What is wrong with member `name` of the group `gid` (at path `where`) as a hard link to a
+    group (or, with `want` h5o.TYPE_DATASET, a dataset); None if fine. Reads link and object headers
+    only, through h5py's low-level API (a tenth of the high-level one's cost per member)."""
+    label = f"'{(where + '/' + name).strip('/')}'"
+    expected = "a group" if want == h5py.h5o.TYPE_GROUP else "a dataset"
+    bname = name.encode()
+    if not gid.links.exists(bname):
+        return f"no {label} {'group' if want == h5py.h5o.TYPE_GROUP else 'dataset'}"
+    link = gid.links.get_info(bname)
+    if link.type == h5py.h5l.TYPE_SOFT:
+        return f"{label} is a soft link to {gid.links.get_val(bname).decode(errors='replace')}, expected {expected}"
+    if link.type != h5py.h5l.TYPE_HARD:
+        return f"{label} is an external link, expected {expected}"
+    kind = h5py.h5o.get_info(gid, bname).type
+    if kind != want:
+        shown = {h5py.h5o.TYPE_GROUP: "a group", h5py.h5o.TYPE_DATASET: "a dataset",
+                 h5py.h5o.TYPE_NAMED_DATATYPE: "a committed datatype"}.get(kind, "an object of unknown type")
+        return f"{label} is {shown}, expected {expected}"
     return None
 
 
-def _kind_of_class(cls: Any) -> str:
-    if cls is h5py.Group:
-        return "a group"
-    if cls is h5py.Dataset:
-        return "a dataset"
-    return "a committed datatype" if cls is h5py.Datatype else f"a {getattr(cls, '__name__', cls)}"
+def _names(gid: h5py.h5g.GroupID) -> list[str]:
+    """The member names of a group (low-level: no high-level objects made)."""
+    return [n.decode() if isinstance(n, bytes) else n for n in gid]
 
 
 GROUPS = ("recordings", "calibration", "measurements", "reconstruction")
 _OPTIONAL_GROUPS = ("settings", "evaluation")
 _TEXT_LOGS = ("journal", "pending")
+_ROOT_TEXT = ("name", "rig_yaml", "provenance")  # the ones labkit reads back
 # run columns labkit reads, and the dtype kinds each may have (numpy kind letters)
 _RUN_COLUMNS = {"frame": "iuf", "ok": "biuf", "reason": "OSU", "t_s": "iuf", "volume_mm3": "iuf", "iou": "iuf",
                 "true_volume_mm3": "iuf", "area_mm2": "iuf", "checks": "biu"}
@@ -277,102 +279,106 @@ _RUN_COLUMNS = {"frame": "iuf", "ok": "biuf", "reason": "OSU", "t_s": "iuf", "vo
 
 def structure_problems(f: h5py.File, first_only: bool = False) -> list[tuple[str, str]]:
     """(where, what) for each break of the layout labkit relies on to read a session (module docstring):
-    the four top-level groups exist and are groups, /settings and /evaluation are groups when present,
-    /journal and /pending are 1-D text datasets; the members of /recordings, /calibration,
-    /measurements and /settings are groups; /reconstruction/<rec>/<run> are groups whose known
-    columns are 1-D datasets of the right kind and whose `<run>_contours` is a group.
+    the file's text attributes are scalar text, the four top-level groups exist and are groups,
+    /settings and /evaluation are groups when present, /journal and /pending are 1-D text datasets;
+    the members of /recordings, /calibration, /measurements and /settings are groups;
+    /reconstruction/<rec>/<run> are groups whose known columns are 1-D datasets of the right kind
+    and of one length (with a 'frame' column), and whose `<run>_contours` is a group.
 
-    The file's own attributes are decoded and the text ones checked to be text. Otherwise it reads
-    link and object headers only (no data, no attributes of members, not the frames of a run), so
-    opening a session with a run of 1000 frames costs about what an empty one does. `first_only`:
-    stop at the first problem.
+    Reads link, object and attribute headers only (no data, no attribute values, not the frames of
+    a run), so opening a session with a run of 1000 frames costs about what an empty one does.
+    Attribute values that do not decode are found where they are read (`attrs_dict`) and by
+    `labkit session check`. `first_only`: stop at the first problem.
     """
     out: list[tuple[str, str]] = []
+    H, D = h5py.h5o.TYPE_GROUP, h5py.h5o.TYPE_DATASET
 
     def add(where: str, what: str | None) -> bool:
         if what:
             out.append((where, what))
         return bool(what) and first_only
 
-    if add("/", _root_problem(f)):
-        return out
-    for name in GROUPS:
-        if add(name, _link_problem(f, name)):
-            return out
-    for name in _OPTIONAL_GROUPS:
-        if name in f or f.get(name, getlink=True) is not None:
-            if add(name, _link_problem(f, name)):
-                return out
-    for name in _TEXT_LOGS:
-        if f.get(name, getlink=True) is None:
+    for k in _ROOT_TEXT:
+        if h5py.h5a.exists(f.id, k.encode()):
+            aid = h5py.h5a.open(f.id, k.encode())
+            if aid.get_type().get_class() != h5py.h5t.STRING or \
+                    aid.get_space().get_simple_extent_type() != h5py.h5s.SCALAR:
+                shape = f"an array of shape {aid.shape}" if aid.shape else "a scalar"
+                if add("/", f"attribute {k!r} of / is {shape} of {aid.dtype}, expected text"):
+                    return out
+    fid = f.id
+    top = set()
+    for name in GROUPS + _OPTIONAL_GROUPS:
+        if name in _OPTIONAL_GROUPS and not fid.links.exists(name.encode()):
             continue
-        what = _link_problem(f, name, h5py.Dataset)
-        if what is None:
-            ds = f[name]
-            if ds.ndim != 1 or not h5py.check_string_dtype(ds.dtype):
-                what = f"'{name}' is a {ds.ndim}-D dataset of {ds.dtype}, expected 1-D text (one JSON object per entry)"
+        what = _member(fid, "", name)
         if add(name, what):
             return out
-    top = {n for n in GROUPS + _OPTIONAL_GROUPS if not any(w == n for w, _ in out)}
-    for parent in ("recordings", "calibration", "measurements", "settings"):
-        if parent not in top or parent not in f:
+        if what is None:
+            top.add(name)
+    for name in _TEXT_LOGS:
+        if not fid.links.exists(name.encode()):
             continue
-        g = f[parent]
-        for name in g:
-            if add(f"{parent}/{name}", _link_problem(g, name)):
+        what = _member(fid, "", name, D)
+        if what is None:
+            ds = h5py.h5d.open(fid, name.encode())
+            dtype = ds.dtype
+            if len(ds.shape) != 1 or not h5py.check_string_dtype(dtype):
+                what = f"'{name}' is a {len(ds.shape)}-D dataset of {dtype}, expected 1-D text (one JSON object per entry)"
+        if add(name, what):
+            return out
+    for parent in ("recordings", "calibration", "measurements", "settings"):
+        if parent not in top:
+            continue
+        gid = h5py.h5g.open(fid, parent.encode())
+        for name in _names(gid):
+            if add(f"{parent}/{name}", _member(gid, parent, name)):
                 return out
-    if "reconstruction" in top:
-        recon = f["reconstruction"]
-        for rid in recon:
-            if add(f"reconstruction/{rid}", _link_problem(recon, rid)):
+    if "reconstruction" not in top:
+        return out
+    recon = h5py.h5g.open(fid, b"reconstruction")
+    for rid in _names(recon):
+        if add(f"reconstruction/{rid}", _member(recon, "reconstruction", rid)) or \
+                (out and out[-1][0] == f"reconstruction/{rid}"):
+            if first_only:
                 return out
-            if out and out[-1][0] == f"reconstruction/{rid}":
+            continue
+        rg = h5py.h5g.open(recon, rid.encode())
+        for run in _names(rg):
+            where = f"reconstruction/{rid}/{run}"
+            what = _member(rg, f"reconstruction/{rid}", run)
+            if add(where, what):
+                return out
+            if what is not None or run.endswith("_contours"):
                 continue
-            rg = recon[rid]
-            for run in rg:
-                where = f"reconstruction/{rid}/{run}"
-                if add(where, _link_problem(rg, run)):
-                    return out
-                if out and out[-1][0] == where or run.endswith("_contours"):
+            g = h5py.h5g.open(rg, run.encode())
+            lengths: dict[str, int] = {}
+            for col in _names(g):
+                kinds = _RUN_COLUMNS.get(col)
+                if kinds is None:
                     continue
-                g = rg[run]
-                lengths = {}
-                for col in g:
-                    kinds = _RUN_COLUMNS.get(col)
-                    if kinds is None:
-                        continue
-                    what = _link_problem(g, col, h5py.Dataset)
-                    if what is None:
-                        ds = g[col]
-                        if ds.ndim != 1 or ds.dtype.kind not in kinds or \
-                                (ds.dtype.kind == "O" and not h5py.check_string_dtype(ds.dtype)):
-                            what = (f"'{where}/{col}' is a {ds.ndim}-D dataset of {ds.dtype}, expected one "
-                                    f"{'text' if col == 'reason' else 'number'} per frame")
-                    if add(f"{where}/{col}", what):
-                        return out
-                    if what is None:
-                        lengths[col] = g[col].shape[0]
-                if lengths and "frame" not in lengths and not any(w.startswith(f"{where}/") for w, _ in out):
-                    if add(f"{where}/frame", f"'{where}' has columns ({', '.join(sorted(lengths))}) but no 'frame'"):
-                        return out
-                elif len(set(lengths.values())) > 1:
-                    if add(where, f"the columns of '{where}' differ in length ({lengths})"):
-                        return out
+                what = _member(g, where, col, D)
+                if what is None:
+                    ds = h5py.h5d.open(g, col.encode())
+                    dtype, shape = ds.dtype, ds.shape
+                    if len(shape) != 1 or dtype.kind not in kinds or \
+                            (dtype.kind == "O" and not h5py.check_string_dtype(dtype)):
+                        what = (f"'{where}/{col}' is a {len(shape)}-D dataset of {dtype}, expected one "
+                                f"{'text' if col == 'reason' else 'number'} per frame")
+                    else:
+                        lengths[col] = shape[0]
+                if add(f"{where}/{col}", what):
+                    return out
+            if any(w.startswith(f"{where}/") for w, _ in out):
+                continue
+            if lengths and "frame" not in lengths:
+                what = f"'{where}' has columns ({', '.join(sorted(lengths))}) but no 'frame'"
+                if add(f"{where}/frame", what):
+                    return out
+            elif len(set(lengths.values())) > 1:
+                if add(where, f"the columns of '{where}' differ in length ({lengths})"):
+                    return out
     return out
-
-
-def _root_problem(f: h5py.File) -> str | None:
-    """What is wrong with the file's own attributes (they do not decode, or a text one is not text)."""
-    try:
-        d = attrs_dict(f)
-    except SessionError as exc:
-        return str(exc).split(": ", 1)[-1].split("; the session file is damaged")[0]
-    for k in ("name", "created", "rig_yaml", "labkit_version", "about"):
-        if k in d and not isinstance(d[k], str):
-            return f"attribute {k!r} of / is {_shown(d[k])}, expected text"
-    if "provenance" in d and not isinstance(d["provenance"], dict):
-        return f"attribute 'provenance' of / is {_shown(d['provenance'])}, expected a JSON object"
-    return None
 
 
 # attributes of a recording and the Python types their decoded values must have
@@ -549,7 +555,7 @@ class Session:
             raise self._damage
         with store.writer_lock(self.path):
             store.recover(self.path)
-            with store.reader_lock(self.path, exclusive=True):
+            with store.reader_lock(self.path, exclusive=True), self._h5py_errors("compacting"):
                 return store.compact(self.path)
 
     @property
