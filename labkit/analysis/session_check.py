@@ -81,12 +81,14 @@ def _check_attrs(f: h5py.File, out: list) -> None:
             except (OSError, TypeError, ValueError, KeyError) as exc:  # a datatype h5py cannot read
                 out.append(Problem("error", f"/{name}", f"attribute {k!r} does not read ({exc})"))
                 continue
-            if isinstance(v, bytes):
-                try:
+            try:  # h5py hands bytes over as bytes, or as str with surrogates where they are not UTF-8
+                if isinstance(v, bytes):
                     v = v.decode()
-                except UnicodeDecodeError:
-                    out.append(Problem("error", f"/{name}", f"attribute {k!r} is bytes that are not UTF-8 text"))
-                    continue
+                elif isinstance(v, str):
+                    v.encode()
+            except UnicodeError:
+                out.append(Problem("error", f"/{name}", f"attribute {k!r} is bytes that are not UTF-8 text"))
+                continue
             if isinstance(v, str) and v.startswith("json:"):
                 try:
                     json.loads(v[5:])
