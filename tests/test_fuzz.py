@@ -476,10 +476,12 @@ def _hostile_copy(base: Path, name: str, mutate) -> Path:
 
 # damage only the commands that read it must refuse (a bad recording attribute does not stop
 # `calibrations list`; a bad stored rig file matters to `measure` only; one frame's sections that
-# are a dataset are read by `session check`, the HTML report and `evaluate` with meshes)
+# are a dataset are read by `session check`, the HTML report and `evaluate` with meshes; the file's
+# attribute values are decoded by the commands that read them, not at open)
 READERS = {"recording_attr": ("session list", "session check", "report", "measure", "evaluate"),
            "rig_yaml": ("session check", "measure"),
-           "contour_frame": ("session check",)}
+           "contour_frame": ("session check",),
+           "root_decode": ("session check", "measure")}  # the file's attributes are decoded where read
 
 
 def _refused_by(kind: str, note: str) -> tuple:
@@ -487,6 +489,8 @@ def _refused_by(kind: str, note: str) -> tuple:
         return READERS["recording_attr"]
     if note.startswith("rig_yaml bad"):
         return READERS["rig_yaml"]
+    if note in ("provenance broken JSON", "name bytes"):
+        return READERS["root_decode"]
     if note == "a frame's sections are a dataset":
         return READERS["contour_frame"]
     return tuple(SESSION_COMMANDS)
