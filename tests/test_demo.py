@@ -1,6 +1,6 @@
 """`labkit demo` and `labkit demo --quick`: every step on the simulated rig, on a few frames.
 
-The quick demo itself (40 frames at 64^3) takes about a minute; these tests run the same
+The quick demo itself (30 frames at 64^3) takes under a minute; these tests run the same
 pipeline on 8 frames (4 before contact) at 32^3, and the CLI's --quick mapping on top of it.
 """
 
@@ -84,12 +84,11 @@ def test_quick_option_runs_the_demo_with_the_quick_settings(tiny_demo, monkeypat
     r = CliRunner().invoke(cli, ["demo", "--quick"])
     assert r.exit_code == 0, r.output
     assert calls == [{"out": Path("labkit_demo_quick"), **QUICK}]
-    assert QUICK == {"frames": 40, "pre_trigger_frames": 15, "resolution": 64}  # as the help and README say
-    assert "quick demo done in" in r.output and "(40 frames at 64^3)" in r.output
+    assert QUICK == {"frames": 30, "pre_trigger_frames": 12, "resolution": 64}  # as the README says
+    assert "quick demo done in" in r.output and "(30 frames at 64^3)" in r.output
     assert "the full demo (110 frames at 128^3, several minutes): labkit demo" in r.output
-    r = CliRunner().invoke(cli, ["demo", "--quick", "--resolution", "32", "--frames", "30", "--out", "q"])
+    r = CliRunner().invoke(cli, ["demo", "--quick", "--resolution", "32", "--frames", "24", "--out", "q"])
     assert r.exit_code == 0, r.output
-    assert calls[-1] == {"out": Path("q"), "frames": 30, "resolution": 32,
-                         "pre_trigger_frames": 15}
+    assert calls[-1] == {"out": Path("q"), "frames": 24, "resolution": 32, "pre_trigger_frames": 12}
     r = CliRunner().invoke(cli, ["demo", "--quick", "--frames", "20"])
-    assert r.exit_code == 2 and "x>=25" in r.output and len(calls) == 2
+    assert r.exit_code == 2 and "x>=22" in r.output and len(calls) == 2

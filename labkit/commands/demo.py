@@ -18,9 +18,10 @@ from .reconstruct import recon_table
 
 # the full demo: 50 frames in flight, 60 of the impact (8 ms at 7500 fps), a 128^3 grid
 FULL = {"frames": 110, "pre_trigger_frames": 50, "resolution": 128}
-# --quick: the same steps in about a minute on 2 cores: 15 frames in flight (the measurement
-# averages the last 11 complete ones), 25 of the impact (3.3 ms: the spreading), a 64^3 grid
-QUICK = {"frames": 40, "pre_trigger_frames": 15, "resolution": 64}
+# --quick: the same steps in under a minute on 2 cores: 12 frames in flight (the measurement
+# averages the last 11 complete ones), 18 of the impact (2.4 ms: most of the spreading), a 64^3
+# grid (about a third of the network queries of 128^3)
+QUICK = {"frames": 30, "pre_trigger_frames": 12, "resolution": 64}
 # measuring the impact needs some frames after contact
 MIN_AFTER_CONTACT = 10
 MIN_FRAMES = FULL["pre_trigger_frames"] + MIN_AFTER_CONTACT
@@ -29,7 +30,7 @@ MIN_FRAMES = FULL["pre_trigger_frames"] + MIN_AFTER_CONTACT
 @click.command("demo")
 @click.option("--out", type=click.Path(path_type=Path), default=None,
               help="Output folder  [default: labkit_demo, labkit_demo_quick with --quick]")
-@click.option("--quick", is_flag=True, help=f"A first run in about a minute: {QUICK['frames']} frames "
+@click.option("--quick", is_flag=True, help=f"A first run in under a minute: {QUICK['frames']} frames "
               f"({QUICK['pre_trigger_frames']} before contact) on a {QUICK['resolution']}^3 grid, the same steps; "
               "--frames/--resolution still override.")
 @click.option("--case", type=click.Choice(["flat", "PLA", "PDMS"]), default="flat", show_default=True,
