@@ -60,7 +60,9 @@ def probe(p: Path, error=RecordingError) -> ImageInfo:
 
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # refused below anyway
+            # a damaged file makes Pillow warn (bomb sizes, corrupt EXIF, tags beyond the file):
+            # what is wrong with it is said once, by the checks here
+            warnings.simplefilter("ignore")
             with Image.open(p) as im:
                 w, h, mode, fmt = im.size[0], im.size[1], im.mode, (im.format or "")
                 tags = dict(im.tag_v2) if fmt == "TIFF" else {}
@@ -124,10 +126,13 @@ def check_complete(p: Path, error=RecordingError) -> None:
 
 
 def _check_tiff(p: Path, size: int, error, short: str) -> None:
+    import warnings
+
     from PIL import Image
 
     try:
-        with Image.open(p) as im:
+        with warnings.catch_warnings(), Image.open(p) as im:
+            warnings.simplefilter("ignore")
             tags = im.tag_v2
             offsets = tags.get(273) or tags.get(324) or ()
             counts = tags.get(279) or tags.get(325) or ()
