@@ -455,3 +455,115 @@ def test_canonical_turn_training_mirrors_the_turned_views(tmp_path):
 def test_training_refuses_more_points_than_the_dataset_holds(tiny_dataset, tmp_path):
     with pytest.raises(ModelError, match="holds 512 occupancy samples"):
         train(tiny_dataset, tmp_path / "run", TrainConfig(epochs=1, points_per_sample=4096, threads=1), log=lambda m: None)
+
+
+def _loaded(cfg: PIFuConfig, logit: float | None = None) -> infer.LoadedModel:
+    """A LoadedModel around a random network; with `logit`, its turn classifier answers that logit."""
+    torch.manual_seed(1)
+    net = PIFu(cfg).eval()
+    if logit is not None:
+        last = net.turn_classifier.net[-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.fill_(logit)
+    return infer.LoadedModel(net, View(4.8, -0.3, 32), cfg.variant, {}, None, "", torch.device("cpu"))
+
+
+@pytest.mark.parametrize("logit", [None, 0.7, 9.0, -9.0])
+def test_network_field_is_query_turned(logit):
+    """The network field (feature part of every MLP layer projected once per image, the turns
+    sharing it, a node and its depth mirror evaluated once on a grid) gives PIFu.query_turned's
+    occupancy, also with a global code, a depth scale and the out-of-image rule."""
+    cfg = PIFuConfig.small("C", global_channels=8, canonical_turn=logit is not None)
+    cfg.depth_scale, cfg.outside_zero = 1.28, True
+    m = _loaded(cfg, logit)
+    x = np.random.default_rng(0).random((4, 32, 32)).astype(np.float32)
+    f = infer.network_field(m, x, chunk=300)
+    pts = np.random.default_rng(1).uniform(-1.1, 1.1, (1000, 3)).astype(np.float32)
+    with torch.no_grad():
+        img = torch.from_numpy(x)[None]
+        ref = m.net.query_turned(m.net.features(img)[-1], torch.from_numpy(pts)[None], m.net.turn_logit(img))[0]
+    np.testing.assert_allclose(f(pts), ref.numpy(), atol=2e-6)
+    n = 16
+    idx = np.argwhere(np.random.default_rng(2).random((n + 1,) * 3) < 0.4)
+    before = f.evaluations
+    on_grid = f.grid(idx, n)
+    asked = f.evaluations - before
+    np.testing.assert_allclose(on_grid, f(infer._grid_coords(idx, n)), atol=2e-6)
+    if logit == 0.7:  # both turns: each distinct node of the points and their depth mirrors, once
+        mirrored = np.concatenate([idx, idx * (1, -1, 1) + (0, n, 0)])
+        assert asked == len(np.unique(mirrored, axis=0)) < 2 * len(idx)
+    else:
+        assert asked == len(idx)
+
+
+def test_carving_skips_the_network_outside_the_silhouette():
+    """min(network, silhouette) is 0 where the silhouette is 0: those points are not queried."""
+    asked = []
+
+    def net(points):
+        asked.append(len(points))
+        return np.full(len(points), 0.8, np.float32)
+    net.nonnegative = True
+    sil = lambda p: np.where(p[:, 0] > 0, np.float32(0.6), np.float32(0.0))  # noqa: E731
+    pts = np.random.default_rng(0).uniform(-1, 1, (500, 3)).astype(np.float32)
+    out = infer.carve_field(net, sil)(pts)
+    np.testing.assert_array_equal(out, np.where(pts[:, 0] > 0, 0.6, 0.0).astype(np.float32))
+    assert asked == [int((pts[:, 0] > 0).sum())]
+    signed = lambda p: np.full(len(p), -0.5, np.float32)  # noqa: E731  (not declared non-negative)
+    assert (infer.carve_field(signed, sil)(pts) == -0.5).all()
+
+
+def _smooth(sdf: np.ndarray, width: float = 0.01) -> np.ndarray:
+    return (1 / (1 + np.exp(np.clip(sdf / width, -50, 50)))).astype(np.float32)
+
+
+def _lamella_field(points: np.ndarray) -> np.ndarray:
+    """A spreading drop: a cap on a thin sheet (0.035 thick, thinner than a 32-cell grid's 0.0625
+    spacing) of radius 0.8, lying between the coarse grid's node layers, with a rim."""
+    p = np.asarray(points, np.float64)
+    r = np.hypot(p[:, 0], p[:, 1])
+    cap = np.linalg.norm(p - (0.0, 0.0, -0.55), axis=1) - 0.3
+    sheet = np.maximum(np.abs(p[:, 2] + 0.72) - 0.0175, r - 0.8)
+    rim = np.hypot(r - 0.8, p[:, 2] + 0.70) - 0.04
+    return _smooth(np.minimum(np.minimum(cap, sheet), rim))
+
+
+@pytest.mark.parametrize("name", ["ellipsoid", "lamella"])
+def test_coarse_to_fine_gives_the_dense_occupancy(name):
+    """The narrow band with its closure reproduces the dense grid's occupancy (and volume) on a
+    tilted ellipsoid and on a thin lamella that the coarse grid does not see, with far fewer queries."""
+    if name == "ellipsoid":
+        def f(points):
+            p = np.asarray(points, np.float64) - (0.1, -0.05, -0.2)
+            q = np.stack([p[:, 0] + 0.3 * p[:, 2], p[:, 1], p[:, 2]], 1) / (0.6, 0.45, 0.3)
+            return _smooth((np.linalg.norm(q, axis=1) - 1) * 0.3)
+    else:
+        f = _lamella_field
+    dense = infer.extract_dense(f, 128)
+    nb = infer.extract_narrow_band(f, 128, coarse=32)
+    a, b = dense.values > 0.5, nb.values > 0.5
+    assert (a & b).sum() / (a | b).sum() > 0.999
+    view = View(4.8, -0.3, 128)
+    vd, vn = infer.mesh_from_field(dense, view).volume, infer.mesh_from_field(nb, view).volume
+    assert vn == pytest.approx(vd, rel=1e-3)
+    assert nb.queries * 8 < dense.queries
+
+
+def test_marching_cubes_on_the_box_is_the_whole_grid():
+    """The mesh from the box around the inside nodes equals the whole grid's, also where the
+    shape touches the grid's faces (closed there by the layer of 0)."""
+    from skimage import measure
+
+    n = 48
+    ax = np.linspace(-1, 1, n + 1, dtype=np.float32)
+    X, Y, Z = np.meshgrid(ax, ax, ax, indexing="ij")
+    v = np.clip(0.5 - (np.sqrt((X - 0.6) ** 2 + Y ** 2 + (2 * (Z + 0.9)) ** 2) - 0.5) * 10, 0, 1).astype(np.float32)
+    res = infer.FieldResult(v, 0, n)
+    view = View(4.8, -0.3, 128)
+    m = infer.mesh_from_field(res, view)
+    verts, faces, _, _ = measure.marching_cubes(np.pad(v, 1), level=0.5)
+    whole = view.denormalise((verts - 1.0) / n * 2.0 - 1.0)
+    assert m.is_watertight and len(m.faces) == len(faces)
+    np.testing.assert_allclose(np.sort(m.vertices, 0), np.sort(whole, 0), atol=1e-5)
+    assert len(infer.mesh_from_field(infer.FieldResult(np.zeros_like(v), 0, n), view).faces) == 0

@@ -1,11 +1,15 @@
 """Fast PIFu inference: near-surface (narrow-band) evaluation, marching cubes, meshes in mm.
 
-`extract(field, resolution)` evaluates an occupancy field on a coarse grid, then refines level by
-level only where the surface can be: cells whose corners disagree about inside/outside, dilated
-by one cell so that a surface passing between coarse samples is not lost. Elsewhere the finer
-grid takes trilinear interpolation of the coarser one, which keeps every sign (and so marching
-cubes' result) away from the band. Everything is array code: no per-cell Python loops, no dense
-boundary slabs.
+`extract_narrow_band(field, resolution)` evaluates an occupancy field on a coarse grid, then
+refines level by level only where the surface can be. Each finer grid starts as the trilinear
+interpolation of the coarser one; the corners of its cells whose corners disagree about
+inside/outside are evaluated, and then, until nothing changes, the still-interpolated corners of
+every cell that a newly evaluated node turned into a crossing one (the closure: the band follows
+the surface wherever the evaluated values lead it, so a sheet that first shows at a finer level
+is traced along, not cut off at a fixed margin). Every cell that marching cubes sees crossing
+has all 8 corners evaluated; away from the band the interpolated values keep their sign. On the
+bundled models' frames this gives the dense evaluation's grid (benchmarks/bench_speed.py).
+Everything is array code: no per-cell Python loops, no dense boundary slabs.
 """
 
 from __future__ import annotations
@@ -346,57 +350,109 @@ def _upsample(vals: np.ndarray) -> np.ndarray:
     return F.interpolate(t, size=(2 * n + 1,) * 3, mode="trilinear", align_corners=True)[0, 0].numpy()
 
 
+#: the 8 corners of a grid cell, as offsets from its lowest node
+_CORNERS = np.array([(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], np.int64)
+
+
+def _crossing_corners(inside: np.ndarray) -> np.ndarray:
+    """Nodes (bool, same shape as `inside` (n+1)^3) that are corners of a cell whose 8 corners disagree.
+
+    Only the bounding box of the inside nodes, one node wider, is scanned: no cell outside it can cross.
+    """
+    sel = np.zeros(inside.shape, bool)
+    where = [np.flatnonzero(inside.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
+    if not len(where[0]):
+        return sel
+    box = tuple(slice(max(int(w[0]) - 1, 0), min(int(w[-1]) + 2, inside.shape[ax])) for ax, w in enumerate(where))
+    sub = inside[box]
+    m = [d - 1 for d in sub.shape]
+    if min(m) < 1:
+        return sel
+    cmin = np.ones(m, bool)
+    cmax = np.zeros(m, bool)
+    for dx, dy, dz in _CORNERS:
+        c = sub[dx:dx + m[0], dy:dy + m[1], dz:dz + m[2]]
+        cmin &= c
+        cmax |= c
+    cross = cmax & ~cmin
+    out = sel[box]
+    for dx, dy, dz in _CORNERS:
+        out[dx:dx + m[0], dy:dy + m[1], dz:dz + m[2]] |= cross
+    return sel
+
+
+def _unique_nodes(idx: np.ndarray, n: int) -> np.ndarray:
+    """Distinct rows of integer nodes (k, 3) of an (n+1)^3 grid, in (i, j, k) order."""
+    key = np.unique((idx[:, 0] * (n + 1) + idx[:, 1]) * (n + 1) + idx[:, 2])
+    return np.stack([key // (n + 1) // (n + 1), key // (n + 1) % (n + 1), key % (n + 1)], 1)
+
+
 def extract_narrow_band(field: Callable, resolution: int, coarse: int = 32, level: float = 0.5,
-                        dilate: int = 1) -> FieldResult:
+                        dilate: int = 0) -> FieldResult:
     """Coarse-to-fine evaluation near the surface (see module docstring).
 
-    `resolution` must be `coarse` times a power of two.
+    `resolution` must be `coarse` times a power of two. `dilate` widens each level's first
+    selection of nodes by that many nodes (0: the corners of the crossing cells, then the closure).
     """
     steps = math.log2(resolution / coarse)
     if steps < 0 or steps != int(steps):
         raise ValueError(f"resolution {resolution} must be coarse ({coarse}) times a power of two")
     first = extract_dense(field, coarse)
     vals, queries, n = first.values, first.queries, coarse
+    known = np.ones(vals.shape, bool)
     for _ in range(int(steps)):
-        inside = vals > level
-        # cells (n^3) whose 8 corners disagree
-        cmin = np.ones((n, n, n), bool)
-        cmax = np.zeros((n, n, n), bool)
-        for dx in (0, 1):
-            for dy in (0, 1):
-                for dz in (0, 1):
-                    c = inside[dx:dx + n, dy:dy + n, dz:dz + n]
-                    cmin &= c
-                    cmax |= c
-        band = cmax & ~cmin
-        if dilate:
-            band = ndimage.binary_dilation(band, iterations=dilate)
         fine = _upsample(vals)
         nf = 2 * n
-        # fine points touching a band cell: each coarse cell covers fine indices 2i..2i+2
-        sel = np.zeros((nf + 1,) * 3, bool)
-        bi = np.argwhere(band)
-        if len(bi):
-            for dx in range(3):
-                for dy in range(3):
-                    for dz in range(3):
-                        sel[2 * bi[:, 0] + dx, 2 * bi[:, 1] + dy, 2 * bi[:, 2] + dz] = True
-        sel[::2, ::2, ::2] = False  # known from the coarser level
-        idx = np.argwhere(sel)
-        if len(idx):
-            fine[idx[:, 0], idx[:, 1], idx[:, 2]] = _evaluate(field, idx, nf)
-        queries += len(idx)
-        vals, n = fine, nf
+        kf = np.zeros(fine.shape, bool)
+        kf[::2, ::2, ::2] = known
+        inside = fine > level
+        sel = _crossing_corners(inside)
+        if dilate:
+            sel = ndimage.binary_dilation(sel, iterations=dilate)
+        idx = np.argwhere(sel & ~kf)
+        while len(idx):
+            at = tuple(idx.T)
+            new = _evaluate(field, idx, nf)
+            queries += len(idx)
+            now = new > level
+            flipped = idx[now != inside[at]]
+            fine[at], kf[at], inside[at] = new, True, now
+            if not len(flipped):
+                break
+            # the closure: cells touching a node whose side changed may cross now; their corners
+            # that are still interpolated are evaluated next
+            cells = (flipped[:, None, :] - _CORNERS[None]).reshape(-1, 3)
+            cells = _unique_nodes(cells[((cells >= 0) & (cells < nf)).all(1)], nf)
+            corner = cells[:, None, :] + _CORNERS[None]  # (m, 8, 3)
+            ci = inside[corner[..., 0], corner[..., 1], corner[..., 2]]
+            cand = corner[ci.any(1) & ~ci.all(1)].reshape(-1, 3)
+            cand = cand[~kf[tuple(cand.T)]]
+            idx = _unique_nodes(cand, nf) if len(cand) else cand
+        vals, n, known = fine, nf, kf
     return FieldResult(vals, queries, n)
 
 
 def mesh_from_field(res: FieldResult, view: View, level: float = 0.5) -> trimesh.Trimesh:
-    """Marching cubes (scikit-image) -> watertight mesh in world mm."""
-    padded = np.pad(res.values, 1, constant_values=0.0)
-    if padded.max() <= level:
+    """Marching cubes (scikit-image) -> watertight mesh in world mm.
+
+    The grid is closed with a layer of 0 on every side, and only the box around its nodes at or
+    above `level`, one node wider, is given to marching cubes: no cell outside it has corners on
+    both sides, so the mesh is the whole grid's.
+    """
+    v = res.values
+    if not len(v) or v.max() <= level:
         return trimesh.Trimesh()
-    verts, faces, _, _ = measure.marching_cubes(padded, level=level)
-    verts = verts - 1.0
+    above = v >= level
+    lo, hi = [], []
+    for ax in range(3):
+        w = np.flatnonzero(above.any(axis=tuple(a for a in range(3) if a != ax)))
+        lo.append(int(w[0]) - 1)  # one node wider; -1 and v.shape are the closing layer of 0
+        hi.append(int(w[-1]) + 2)
+    box = tuple(slice(max(a, 0), min(b, d)) for a, b, d in zip(lo, hi, v.shape))
+    pad = [(max(a, 0) - a, b - min(b, d)) for a, b, d in zip(lo, hi, v.shape)]
+    sub = np.pad(v[box], pad, constant_values=0.0)
+    verts, faces, _, _ = measure.marching_cubes(sub, level=level)
+    verts = verts + np.asarray(lo, verts.dtype)
     norm = verts / res.resolution * 2.0 - 1.0
     mm = view.denormalise(norm)
     # process=False: merging near-duplicate vertices (mm-scale tolerance) breaks the closed surface
