@@ -45,19 +45,6 @@ sys.path.insert(0, str(ROOT))
 import fuzzing  # noqa: E402
 
 # the Python API as a script uses it: a LabkitError is the expected refusal (printed as one line, exit 1)
-IMAGES_SNIPPET = """
-import sys
-sys.path.insert(1, {tests!r})
-from pathlib import Path
-import fuzzing
-from labkit.errors import LabkitError
-try:
-    fuzzing.api_images(Path(sys.argv[1]))
-except LabkitError as exc:
-    print(f"error: {{exc}}", file=sys.stderr)
-    sys.exit(1)
-"""
-
 API_SNIPPET = """
 import sys
 sys.path.insert(1, {tests!r})
@@ -65,7 +52,7 @@ from pathlib import Path
 import fuzzing
 from labkit.errors import LabkitError
 try:
-    fuzzing.api_photron(Path(sys.argv[1]))
+    fuzzing.{fn}(Path(sys.argv[1]))
 except LabkitError as exc:
     print(f"error: {{exc}}", file=sys.stderr)
     sys.exit(1)
@@ -133,7 +120,8 @@ def main(argv=None) -> int:
     py = sys.executable
     for c in fuzzing.photron_cases(work / "photron", args.photron, args.seed):
         jobs.append(("photron/inspect", c, [py, "-m", "labkit.cli", "inspect", str(c.path)]))
-        jobs.append(("photron/api", c, [py, "-c", API_SNIPPET.format(tests=str(ROOT / "tests")), str(c.path)]))
+        jobs.append(("photron/api", c, [py, "-c", API_SNIPPET.format(tests=str(ROOT / "tests"), fn="api_photron"),
+                                         str(c.path)]))
     for c in fuzzing.protocol_cases(work / "protocol", args.protocol, args.seed):
         jobs.append(("protocol/dry-run", c, [py, "-m", "labkit.cli", "run", str(c.path), "--rig", str(c.rig),
                                              "--dry-run"]))
@@ -142,7 +130,8 @@ def main(argv=None) -> int:
                                         "--rig", str(c.path), "--dry-run"]))
     for c in fuzzing.image_folder_cases(work / "images", args.images, args.seed):
         jobs.append(("images/inspect", c, [py, "-m", "labkit.cli", "inspect", str(c.path)]))
-        jobs.append(("images/api", c, [py, "-c", IMAGES_SNIPPET.format(tests=str(ROOT / "tests")), str(c.path)]))
+        jobs.append(("images/api", c, [py, "-c", API_SNIPPET.format(tests=str(ROOT / "tests"), fn="api_images"),
+                                        str(c.path)]))
     print(f"{len(jobs)} processes, labkit from {root}, {args.jobs} at a time, "
           f"{args.timeout:g} s (retried with {args.retry_timeout:g} s) and {args.mem_mb} MiB each", file=sys.stderr)
     t0 = time.perf_counter()

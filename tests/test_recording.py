@@ -51,7 +51,7 @@ def test_each_format_opens_through_the_registry(tmp_path):
 
 def test_what_no_reader_takes_is_named(tmp_path):
     (tmp_path / "notes.txt").write_text("x")
-    with pytest.raises(RecordingError, match=r"notes\.txt: not a recording labkit reads \(it reads Photron .*TIFF"):
+    with pytest.raises(RecordingError, match=r"notes\.txt: not a recording labkit reads \(it reads folders of numbered .*Photron .*TIFF"):
         recording.open(tmp_path / "notes.txt")
     with pytest.raises(RecordingError, match="gone.cihx: header file not found"):
         recording.open(tmp_path / "gone.cihx")

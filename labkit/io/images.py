@@ -28,23 +28,18 @@ like the `.cih` the camera software writes beside an image-sequence export. The 
 
 from __future__ import annotations
 
-import builtins
-import json
-import os
 import re
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import RecordingError
-from ..paths import read_regular_file
 from . import imagefile, recording
 from .imagefile import EXTENSIONS, MAX_FRAME_PIXELS, ImageInfo, significant_bits  # noqa: F401 (API)
 from .recording import Recording, RecordingHeader
 
 SIDECAR = "labkit_images.json"
-#: the largest sidecar read (a real one is ~100 bytes)
-MAX_SIDECAR_BYTES = 64 * 2**10
+MAX_SIDECAR_BYTES = recording.MAX_SETTINGS_BYTES
 _NUMBERED = re.compile(r"^(.*?)(\d+)$")
 
 
@@ -121,17 +116,8 @@ def _decode(p: Path, info: ImageInfo, index: int) -> np.ndarray:
 
 
 def read_sidecar(folder: Path) -> dict:
-    p = Path(folder) / SIDECAR
-    if not p.exists() and not p.is_symlink():
-        return {}
-    raw = read_regular_file(p, MAX_SIDECAR_BYTES, "image-folder settings file", ImageFolderError)
-    try:
-        d = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise ImageFolderError(f"{p}: not readable JSON ({exc})") from None
-    if not isinstance(d, dict):
-        raise ImageFolderError(f"{p}: expected a JSON object with fps, mm_per_px")
-    return d
+    """The folder's labkit_images.json as a dict ({} when it has none)."""
+    return recording.read_settings(Path(folder) / SIDECAR, "image-folder settings file", ImageFolderError)
 
 
 def write_sidecar(folder: str | Path, fps: float, mm_per_px: float | None = None, **extra) -> Path:
@@ -141,17 +127,7 @@ def write_sidecar(folder: str | Path, fps: float, mm_per_px: float | None = None
     if mm_per_px is not None:
         _check_positive("mm_per_px", mm_per_px, folder)
     d = {"fps": float(fps), "mm_per_px": None if mm_per_px is None else float(mm_per_px), **extra}
-    target = folder / SIDECAR
-    tmp = folder / f".{SIDECAR}.part"
-    try:
-        with builtins.open(tmp, "w") as f:  # this module's open() reads folders
-            json.dump(d, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except OSError as exc:
-        raise ImageFolderError(f"{target}: cannot write the folder's settings ({exc})") from None
-    return target
+    return recording.write_settings(folder / SIDECAR, d, ImageFolderError)
 
 
 def _check_positive(name, v, where):

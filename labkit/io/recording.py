@@ -20,9 +20,12 @@ lives in `labkit.io.imagefile`.
 from __future__ import annotations
 
 import abc
+import builtins
 import dataclasses
 import importlib
+import json
 import math
+import os
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -396,7 +399,7 @@ def reader_for(path: str | Path) -> Reader:
     if not claiming:
         if not p.exists():
             raise RecordingError(f"{p}: not found")
-        known = "; ".join(r.description for r in all_readers.values())
+        known = "; ".join(r.description for _, r in sorted(all_readers.items()))
         raise RecordingError(f"{p}: not a recording labkit reads (it reads {known})")
     names = ", ".join(r.name for r in claiming)
     raise RecordingError(f"{p}: claimed by several recording readers ({names}); open it with one of them")
@@ -454,3 +457,43 @@ def check_positive(name: str, value, where) -> float:
                                                        and value > 0):
         raise RecordingError(f"{where}: {name} must be a positive number, got {value!r}")
     return float(value)
+
+
+#: the largest settings sidecar read (a real one is ~100 bytes)
+MAX_SETTINGS_BYTES = 64 * 2**10
+
+
+def read_settings(p: Path, what: str, error=RecordingError) -> dict:
+    """A recording's settings sidecar (JSON object: fps, mm_per_px, ...); {} when there is none.
+
+    Read as a regular file of at most MAX_SETTINGS_BYTES (a FIFO, device or huge file is refused
+    by name, as is anything that is not a JSON object)."""
+    from ..paths import read_regular_file
+
+    p = Path(p)
+    if not p.exists() and not p.is_symlink():
+        return {}
+    raw = read_regular_file(p, MAX_SETTINGS_BYTES, what, error)
+    try:
+        d = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise error(f"{p}: not readable JSON ({exc})") from None
+    if not isinstance(d, dict):
+        raise error(f"{p}: expected a JSON object with fps, mm_per_px")
+    return d
+
+
+def write_settings(target: Path, settings: dict, error=RecordingError) -> Path:
+    """Write a settings sidecar atomically (temporary file, fsync, rename); returns `target`."""
+    target = Path(target)
+    tmp = target.with_name(f".{target.name}.part")
+    try:
+        with builtins.open(tmp, "w") as f:  # this module's open() reads recordings
+            json.dump(settings, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except OSError as exc:
+        raise error(f"{target}: cannot write the recording's settings ({exc})") from None
+    return target
+

@@ -18,21 +18,17 @@ without a frame rate is refused with what to give.
 
 from __future__ import annotations
 
-import builtins
-import json
 import os
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import RecordingError
-from ..paths import read_regular_file
 from . import imagefile, recording
 from .recording import Recording, RecordingHeader
 
 SUFFIXES = (".tif", ".tiff")
 SIDECAR_SUFFIX = ".labkit.json"
-MAX_SIDECAR_BYTES = 64 * 2**10
 #: ImageJ length units -> mm
 UNITS_MM = {"mm": 1.0, "millimeter": 1.0, "micron": 1e-3, "um": 1e-3, "\u00b5m": 1e-3, "\u03bcm": 1e-3,
             "nm": 1e-6, "cm": 10.0, "m": 1e3}
@@ -47,17 +43,7 @@ def sidecar_path(path: Path) -> Path:
 
 
 def _read_sidecar(path: Path) -> dict:
-    p = sidecar_path(path)
-    if not p.exists() and not p.is_symlink():
-        return {}
-    raw = read_regular_file(p, MAX_SIDECAR_BYTES, "TIFF-stack settings file", TiffStackError)
-    try:
-        d = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise TiffStackError(f"{p}: not readable JSON ({exc})") from None
-    if not isinstance(d, dict):
-        raise TiffStackError(f"{p}: expected a JSON object with fps, mm_per_px")
-    return d
+    return recording.read_settings(sidecar_path(path), "TIFF-stack settings file", TiffStackError)
 
 
 def _imagej_calibration(tif) -> tuple[float | None, float | None]:
@@ -211,17 +197,7 @@ def store_settings(path: str | Path, fps: float | None = None, mm_per_px: float 
     fps = fps if fps is not None else side.get("fps")
     mm = mm_per_px if mm_per_px is not None else side.get("mm_per_px")
     rec = open(p, fps, mm)  # refuse before writing anything (and take ImageJ's values where none given)
-    target = sidecar_path(p)
-    tmp = target.with_name("." + target.name + ".part")
-    try:
-        with builtins.open(tmp, "w") as f:
-            json.dump({"fps": rec.fps, "mm_per_px": rec.mm_per_px}, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except OSError as exc:
-        raise TiffStackError(f"{target}: cannot write the stack's settings ({exc})") from None
-    return target
+    return recording.write_settings(sidecar_path(p), {"fps": rec.fps, "mm_per_px": rec.mm_per_px}, TiffStackError)
 
 
 def _claims(p: Path) -> bool:
