@@ -14,6 +14,12 @@ damaged with h5py (top-level groups as datasets, missing or dangling links, form
 the wrong type, attributes of the wrong type, recordings as datasets, run columns of the wrong
 kind, contours as datasets, and seeded random deletions and replacements), each through every
 command that reads a session, via labkit's console entry point in child processes.
+
+Damaged image folders (fuzzing.image_folder_cases): truncated frames, frames of another depth,
+size or channel count, colour among grey RGB, values beyond the significant bits, huge headers,
+damaged sidecars, gaps and duplicates in the numbering; read whole through the API and opened by
+real `labkit inspect` processes. Model files and report strings have theirs beside the modules
+they test (tests/test_modelfile.py, tests/test_report_html.py).
 """
 
 from __future__ import annotations
@@ -775,3 +781,38 @@ def test_open_checks_structure_without_visiting_frames(tmp_path):
     assert Session(s.path).info["format_version"]  # opens and reads
     problems = check_session(Session(s.path))
     assert any("frame_00500" in f"{p.where} {p.what}" for p in problems), problems
+
+
+# ------------------------------------------------------------------ image folders
+def test_damaged_image_folders_are_refused_never_read_wrong(tmp_path):
+    """Seeded damaged folders (fuzzing.image_folder_cases, 14 kinds x 2): read whole through the
+    API under an alarm, each must end in a one-line refusal where its damage must be refused (at
+    open or on read) and never in a traceback, hang or silent acceptance."""
+    cases = fuzzing.image_folder_cases(tmp_path / "images", 28, seed=5)
+    bad, refused = [], Counter()
+    for c in cases:
+        outcome, msg, _ = fuzzing.run_guarded(fuzzing.api_images, c.path, timeout_s=CASE_TIMEOUT_S)
+        if outcome not in ("ok", "error") or (outcome == "ok" and c.refuse):
+            bad.append(f"{c.kind} [{c.note}]: {outcome}: {msg}")
+        if outcome == "error":
+            refused[c.kind] += 1
+            if c.kind != "sidecar" and "frame" not in msg and c.kind not in ("unnumbered", "duplicate_number",
+                                                                              "numbering_gap", "huge_header"):
+                bad.append(f"{c.kind} [{c.note}]: refusal names no frame: {msg}")
+    assert not bad, "\n".join(bad)
+    assert {"truncated", "beyond_bits", "colour_among_grey_rgb", "numbering_gap", "sidecar"} <= set(refused)
+
+
+def test_damaged_image_folders_through_labkit_inspect(tmp_path):
+    """One folder of each kind that must be refused at open, as a real `labkit inspect` process:
+    exit 1, one line on stderr, no traceback."""
+    by_kind = {}
+    for c in fuzzing.image_folder_cases(tmp_path / "images", 28, seed=6):
+        if c.refuse == "open":
+            by_kind.setdefault(c.kind, c)
+    assert len(by_kind) >= 8
+    procs = [(c, _labkit("inspect", c.path, cwd=tmp_path)) for c in by_kind.values()]
+    for c, p in procs:
+        out, err = p.communicate(timeout=120)
+        shown = f"{c.kind} [{c.note}]: rc {p.returncode}, stderr {err!r}"
+        assert p.returncode == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1, shown
