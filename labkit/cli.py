@@ -15,8 +15,8 @@ import sys
 import click
 
 from . import __version__
-from .commands import (calib_admin, calibrate, demo, evaluate, inspect, measure, reconstruct, report, reprocess, rig,
-                       session, synth, train)
+from .commands import (angles, calib_admin, calibrate, demo, evaluate, inspect, measure, reconstruct, report, reprocess,
+                       rig, session, synth, train)
 from .commands._common import console, err_console, plain, print_json, progress_bar
 from .errors import LabkitError
 
@@ -36,6 +36,7 @@ cli.add_command(train.train)
 cli.add_command(train.train_turn)
 cli.add_command(calibrate.calibrate)
 cli.add_command(measure.measure_cmd)
+cli.add_command(angles.angles_cmd)
 cli.add_command(reconstruct.reconstruct_cmd)
 cli.add_command(evaluate.evaluate_cmd)
 cli.add_command(demo.demo_cmd)

@@ -1,5 +1,6 @@
 """Calibration and drop measurement: crosstalk matrix, substrate line, pixel scale, V_GT, U0,
-contact, We/Re/Oh/Bo (plain functions on frames; the session-level workflows are `labkit.analysis`)."""
+contact, We/Re/Oh/Bo, contact angles (plain functions on frames; the session-level workflows are
+`labkit.analysis`)."""
 
 from .._lazy import lazy_names
 
@@ -15,4 +16,5 @@ __getattr__, __dir__, __all__ = lazy_names(__name__, {
     "DropMeasurement": ".drop:DropMeasurement",
     "measure_sequence": ".drop:measure_sequence",
     "dimensionless": ".drop:dimensionless",
+    "measure_angles": ".angles:measure_angles",
 })
