@@ -130,3 +130,183 @@ def test_rig_home_runs_the_homing_cycle_and_refuses_without_homing(tmp_path):
         for n in ("home-on", "home-off", "home-ask"):
             simulators.forget("grbl", n)
             simulators.forget("pulsegen", n)
+
+
+# ------------------------------------------------------------------ no terminal, no moves
+_COUNTING_CHILD = """
+import atexit, json, sys
+import simulators.base
+
+fed = []
+real_feed = simulators.base.DeviceSim.feed
+
+
+def feed(self, data):
+    fed.append(len(data))
+    return real_feed(self, data)
+
+
+simulators.base.DeviceSim.feed = feed
+out = sys.argv[1]
+atexit.register(lambda: open(out, "w").write(json.dumps(sum(fed))))
+from labkit.cli import main
+
+sys.argv = ["labkit"] + sys.argv[2:]
+main()
+"""
+
+
+def _labkit_run(tmp_path, proto, *extra, stdin="devnull"):
+    """`labkit run` in a process of its own with no terminal; returns (process, bytes the simulators got)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    child = tmp_path / "child.py"
+    child.write_text(_COUNTING_CHILD)
+    count = tmp_path / "bytes.json"
+    env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1", "COLUMNS": "400"}
+    kw = {"stdin": subprocess.DEVNULL} if stdin == "devnull" else {"preexec_fn": lambda: os.close(0)}
+    p = subprocess.run([sys.executable, str(child), str(count), "run", str(proto), "--rig", str(_rig_file(tmp_path)),
+                        "--session", str(tmp_path / "s.h5"), *extra], capture_output=True, text=True, env=env,
+                       cwd=tmp_path, timeout=120, **kw)
+    return p, json.loads(count.read_text())
+
+
+@pytest.mark.parametrize("stdin", ["devnull", "closed"])
+def test_run_without_a_terminal_is_refused_before_any_byte_when_it_would_prompt(tmp_path, stdin):
+    proto = tmp_path / "p.yaml"
+    proto.write_text("name: prompted\nsteps:\n  - prompt: {message: Fill the syringe with degassed water}\n"
+                     "  - campaign: {substrates: [PDMS], alphas_deg: [0, 45], drops: 1}\n")
+    p, sent = _labkit_run(tmp_path, proto, stdin=stdin)
+    err = " ".join(p.stderr.split())
+    assert p.returncode == 1, p.stderr
+    assert "would ask the operator 3 question(s)" in err and "'Fill the syringe with degassed water'" in err
+    assert "Mount substrate PDMS with its grooves at alpha = 0 deg" in err and "pass --yes" in err
+    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    assert sent == 0  # not one byte to the dispenser or the pulse generator
+    assert not (tmp_path / "s.h5").exists()  # no session made, so no run_start journaled
+    assert not any((tmp_path / "exports").glob("*"))  # no drop, no export
+
+
+def test_run_without_a_terminal_and_without_prompts_runs(tmp_path):
+    proto = tmp_path / "p.yaml"
+    proto.write_text("name: unprompted\nsteps:\n  - drop_series: {drops: 1}\n")
+    p, sent = _labkit_run(tmp_path, proto)
+    assert p.returncode == 0, p.stderr
+    assert sent > 0 and len(Session(tmp_path / "s.h5").recordings()) == 1
+
+
+def test_runner_without_a_terminal_refuses_before_connecting(tmp_path, monkeypatch):
+    """The runner itself (its default confirm is the terminal) checks before the rig is connected."""
+    import io
+
+    from labkit.config import load_rig
+    from labkit.hardware.rig import open_rig
+    from labkit.protocol.runner import Runner
+    from labkit.protocol.schema import load_protocol
+
+    proto = tmp_path / "p.yaml"
+    proto.write_text("name: prompted\nsteps:\n  - prompt: {message: Mount the substrate}\n  - drop_series: {drops: 1}\n")
+    monkeypatch.setattr("sys.stdin", io.StringIO(""))
+    rig = open_rig(load_rig(_rig_file(tmp_path)))
+    s = Session.create(tmp_path / "s.h5")
+    with pytest.raises(LabkitError, match=r"1 question\(s\) \('Mount the substrate'\) but stdin is closed"):
+        Runner(load_protocol(proto), rig, s, log=lambda m: None).run()
+    assert not rig.connected and not [e for e in rig.dispenser.link.log if e.direction == "TX"]
+    assert s.journal() == []
+    rig.close()
+
+
+# ------------------------------------------------------------------ resume repeats the block's set-up prompt
+def _campaign_runner(tmp_path, session, resume, events):
+    from labkit.config import load_rig
+    from labkit.hardware.rig import open_rig
+    from labkit.protocol.runner import Runner
+    from labkit.protocol.schema import load_protocol
+
+    proto = tmp_path / "c.yaml"
+    proto.write_text("name: mounts\nsteps:\n  - campaign: {substrates: [SiOx], alphas_deg: [0, 45], drops: 3}\n")
+    rig = open_rig(load_rig(_rig_file(tmp_path)))
+    rig.dispenser.stall_s = 0.3
+    rig.simulation.grbl.settings[122] = "1000.000"
+
+    def confirm(message):
+        events.append(("ask", message))
+
+    def progress(k, n, uid):
+        events.append(("unit", uid, rig.simulation.substrate, rig.simulation.alpha_deg))
+    return Runner(load_protocol(proto), rig, session, resume=resume, confirm=confirm, log=lambda m: None,
+                  progress=progress), rig
+
+
+MOUNT = "Mount substrate SiOx with its grooves at alpha = {:g} deg to the camera axis"
+BLOCK = "steps[0].campaign.SiOx.alpha{:g}"
+
+
+@pytest.mark.parametrize("stop_at,repeated", [(6, 45), (4, None), (1, 0)])
+def test_resume_asks_the_set_up_prompt_of_its_block_again(tmp_path, stop_at, repeated):
+    """Units: mount@0 (0), three drops (1-3), mount@45 (4), three drops (5-7). Interrupted before
+    unit `stop_at`, the resumed run (a new rig: its stage knows nothing) asks the mount prompt of
+    that block first if it was answered before, and then sets the stage from it."""
+    s = Session.create(tmp_path / "s.h5")
+    events = []
+    runner, rig = _campaign_runner(tmp_path, s, False, events)
+    real = runner.progress
+
+    def interrupt(k, n, uid):
+        real(k, n, uid)
+        if k == stop_at:
+            raise KeyboardInterrupt
+    runner.progress = interrupt
+    with pytest.raises(LabkitError, match="interrupted"):
+        runner.run()
+    rig.close()
+
+    events.clear()
+    runner2, rig2 = _campaign_runner(tmp_path, s, True, events)
+    rig2.simulation.stage("none", -1.0)  # a fresh process: the stage is not where the block needs it
+    rep = runner2.run()
+    rig2.close()
+    asks = [e[1] for e in events if e[0] == "ask"]
+    if repeated is None:  # stopped at the block's own prompt: asked once, as a unit of the plan
+        assert asks == [MOUNT.format(45)] and rep.repeated == 0
+        assert not any(e.get("event") == "prompt_repeated" for e in s.journal())
+        return
+    assert events[0] == ("ask", MOUNT.format(repeated))  # before the first remaining drop
+    assert rep.repeated == 1 and asks.count(MOUNT.format(repeated)) == 1
+    first = next(e for e in events if e[0] == "unit")
+    assert first[1].startswith(BLOCK.format(repeated)) and first[2:] == ("SiOx", repeated)  # stage set again
+    assert [e["unit"] for e in s.journal() if e.get("event") == "prompt_repeated"] == [BLOCK.format(repeated) + ".mount"]
+    if repeated == 0:
+        assert asks == [MOUNT.format(0), MOUNT.format(45)]
+    steps = sorted(r["protocol_step"] for r in s.recordings())
+    assert steps == sorted(f"{BLOCK.format(a)}.rep0.drop{k}" for a in (0, 45) for k in range(3))
+    assert all(r["alpha_deg"] == float(r["protocol_step"].split(".alpha")[1].split(".")[0]) for r in s.recordings())
+
+
+def test_resume_without_a_terminal_names_the_repeated_prompt(tmp_path, monkeypatch):
+    import io
+
+    s = Session.create(tmp_path / "s.h5")
+    runner, rig = _campaign_runner(tmp_path, s, False, [])
+
+    def interrupt(k, n, uid):
+        if k == 2:
+            raise KeyboardInterrupt
+    runner.progress = interrupt
+    with pytest.raises(LabkitError, match="interrupted"):
+        runner.run()
+    rig.close()
+    runner2, rig2 = _campaign_runner(tmp_path, s, True, [])
+    from labkit.protocol.runner import _ask_operator
+    runner2.confirm = _ask_operator
+    monkeypatch.setattr("sys.stdin", io.StringIO(""))
+    n = len(s.journal())
+    with pytest.raises(LabkitError, match=r"2 question\(s\) \('Mount substrate SiOx with its grooves at alpha = 0"):
+        runner2.run()
+    assert not rig2.connected and len(s.journal()) == n
+    rig2.close()

@@ -133,16 +133,24 @@ def rig_unlock(rig_file, simulate, yes):
 @click.option("--simulate", is_flag=True, help="Run on the simulated rig.")
 @click.option("--dry-run", is_flag=True, help="Validate and print the plan; touch no device.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run at its first incomplete unit.")
-@click.option("--yes", is_flag=True, help="Confirm operator prompts automatically (simulation, CI).")
-def run_cmd(protocol_file, rig_file, session_path, simulate, dry_run, resume, yes):
-    """Run PROTOCOL_FILE on the rig: drops, LED triggers, exports registered in the session."""
+@click.option("--refilled", is_flag=True, help="With --resume: the syringe was refilled since (the plunger is at "
+              "its full mark); count its travel from now, not from the session's record.")
+@click.option("--yes", is_flag=True, help="Confirm operator prompts automatically (simulation, CI); without "
+              "a terminal a protocol with prompts is refused unless given.")
+def run_cmd(protocol_file, rig_file, session_path, simulate, dry_run, resume, refilled, yes):
+    """Run PROTOCOL_FILE on the rig: drops, LED triggers, exports registered in the session.
+
+    Without a terminal (stdin closed or redirected) and without --yes, a protocol that would ask
+    the operator anything is refused before any device is touched. --resume asks again the set-up
+    prompt of the block it resumes in and counts the syringe from the plunger position the session
+    recorded (--refilled: from the plunger's position now, a full syringe)."""
     from ..analysis.session_ops import scale_with_source
     from ..config import load_rig
     from ..errors import CalibrationError
     from ..hardware.rig import open_rig
     from ..io.session import Session
-    from ..protocol.plan import default_session_path, plan, session_rig_yaml
-    from ..protocol.runner import Runner
+    from ..protocol.plan import NoSession, default_session_path, plan, session_rig_yaml
+    from ..protocol.runner import Runner, stdin_is_terminal
     from ..protocol.schema import load_protocol
 
     proto = load_protocol(protocol_file)
@@ -171,10 +179,19 @@ def run_cmd(protocol_file, rig_file, session_path, simulate, dry_run, resume, ye
         console.print("dry run: limits checked, no device touched")
         r.close()
         return
+    if not yes and not stdin_is_terminal():
+        # every operator question must be answerable before anything is sent to a device (or a
+        # session made): a run that would stop at a prompt halfway is refused now
+        try:
+            known = Session(session_path) if resume and Path(session_path).is_file() else NoSession()
+            Runner(proto, r, known, resume=resume).check_answerable()
+        except BaseException:
+            r.close()
+            raise
     s = Session.create(session_path, name=proto.name, rig_yaml=session_rig_yaml(cfg), exist_ok=True)
     with progress_bar() as bar:
         task = bar.add_task("units", total=None)
-        runner = Runner(proto, r, s, resume=resume,
+        runner = Runner(proto, r, s, resume=resume, refilled=refilled,
                         confirm=(lambda m: bar.console.print(f"[bold]operator:[/] {plain(m)} (auto-confirmed)")) if yes
                         else None,
                         log=lambda m: bar.console.print(plain(m)),

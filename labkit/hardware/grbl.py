@@ -179,6 +179,7 @@ class GrblDispenser:
     _stop_done: threading.Event = field(default_factory=threading.Event, repr=False)
     _stop_error: str | None = field(default=None, repr=False)
     _preamble_due: bool = field(default=False, repr=False)
+    _pending_mm: float = field(default=0.0, repr=False)  # see restore_plunger
 
     # ------------------------------------------------------------ connection
     def connect(self) -> "GrblDispenser":
@@ -737,9 +738,13 @@ class GrblDispenser:
 
     def plunger_state(self) -> dict:
         """What a session stores to carry the plunger position to the next process: travel used
-        (mm), the MPos origin (mm) and the syringe's uL per mm."""
-        return {"position_mm": self.position_mm, "origin_z_mm": self.origin_z_mm,
-                "ul_per_mm": self.syringe.ul_per_mm}
+        (mm), the MPos origin (mm), the syringe's uL per mm and the volume used (uL); and
+        `pending_mm` while a restored state has not been reconciled with the controller yet."""
+        out = {"position_mm": self.position_mm, "origin_z_mm": self.origin_z_mm,
+               "ul_per_mm": self.syringe.ul_per_mm, "used_ul": self.position_mm * self.syringe.ul_per_mm}
+        if self._pending_mm:
+            out["pending_mm"] = self._pending_mm
+        return out
 
     def restore_plunger(self, state: dict) -> None:
         """Take a stored `plunger_state()` (before `connect()`, or on a connected dispenser).
@@ -747,10 +752,12 @@ class GrblDispenser:
         If the controller kept its MPos (same power cycle), the position is re-read from it;
         if MPos shows less travel than stored (a power cycle puts MPos back at 0), the stored
         travel is kept and the origin moved to match, so the travel check never allows more than
-        is left."""
+        is left. `state["pending_mm"]` (mm, optional): travel a move in progress when the state was
+        stored may have used on top (a process killed mid-drop); with MPos lost it counts as used."""
         self.position_mm = float(state.get("position_mm", 0.0))
         origin = state.get("origin_z_mm")
         self.origin_z_mm = None if origin is None else float(origin)
+        self._pending_mm = max(0.0, float(state.get("pending_mm") or 0.0))
         if self.settings and self.link.is_open:  # connected: reconcile now (connect() does it otherwise)
             self._reconcile_plunger()
 
@@ -762,8 +769,10 @@ class GrblDispenser:
         from_mpos = self._travel_from_mpos(z)
         if from_mpos >= stored - 0.5 / self.syringe.steps_per_mm:  # MPos kept (or moved on): its word
             self.position_mm = from_mpos
-        else:  # MPos lost: keep the stored travel used
-            self.origin_z_mm = z - stored * self.push_sign
+        else:  # MPos lost: keep the stored travel used, and what a move cut off may have pushed
+            self.position_mm = min(stored + self._pending_mm, self.syringe.travel_mm)
+            self.origin_z_mm = z - self.position_mm * self.push_sign
+        self._pending_mm = 0.0
 
     def unlock(self) -> Status:
         """`$X`: leave the alarm lock without homing (the plunger position is then taken on trust)."""

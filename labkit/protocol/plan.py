@@ -16,7 +16,7 @@ from .runner import Runner, Unit
 from .schema import Protocol
 
 
-class _NoSession:
+class NoSession:
     """Stands in for a session while planning: nothing journaled, nothing registered."""
 
     def journal(self) -> list:
@@ -29,7 +29,7 @@ class _NoSession:
 def plan(protocol: Protocol, rig) -> list[Unit]:
     """The units `protocol` would run on `rig` (a `labkit.hardware.rig.Rig`, not connected), after
     checking every setting against the rig's limits (SafetyLimitError otherwise)."""
-    runner = Runner(protocol, rig, _NoSession(), resume=False)
+    runner = Runner(protocol, rig, NoSession(), resume=False)
     runner.check_limits()
     return runner.units
 

@@ -7,6 +7,20 @@ at the first incomplete unit without repeating a completed drop. A drop whose ex
 whose journal entry did not (a fault at the wrong moment) is recognised by the unit id in its
 metadata and counts as done.
 
+A resumed run asks again the set-up prompt of the block it resumes in (a campaign's "mount
+substrate X at alpha Y" before the first remaining drop of that block): the operator may have
+touched the rig since, and the stage is set from that answer.
+
+The plunger position (travel used, mm, and the controller's machine position it corresponds to)
+is journaled with every unit that moves it (before it, with the most that unit may push as
+`pending_mm`, and in its `unit_done`) and with every fault, after the stop re-read it from the
+controller; `resume=True` restores the last record before connecting, so the syringe check
+counts what is left, not a full syringe (`refilled=True`: the syringe was refilled since, and
+the travel counts from the plunger's position at connect).
+
+Without a terminal to answer (stdin closed or not a TTY) and the default `confirm`, a run whose
+units would ask the operator anything is refused before any device is touched.
+
 Any fault or Ctrl-C: motion stopped, LEDs off, complete exports registered, the fault journaled,
 then a clear one-line LabkitError for the CLI. Only expected faults (LabkitError, Ctrl-C, serial
 errors) become that one line; anything else is a bug and is re-raised as it is, after the same
@@ -25,9 +39,15 @@ import serial
 from .. import capture
 from ..errors import LabkitError, SafetyLimitError
 from ..hardware.grbl import SyringeConfig
+from ..hardware.manual import ExportFolderCamera
 from ..hardware.rig import Rig
 from ..io.session import Session
 from .schema import MAX_UNITS, Protocol
+
+
+#: Rough volume of one drop for the syringe check before a run, uL (a water drop from the usual
+#: cannula; `dispenser.drop.max_ul` bounds one drop while it runs).
+DROP_UL_ESTIMATE = 5.0
 
 
 @dataclass
@@ -36,6 +56,8 @@ class Unit:
     kind: str  # prompt | prime | light | drop
     params: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
+    setup: str | None = None  # id of the prompt unit whose answer this unit needs (a campaign's mount)
+    repeated: bool = False  # a set-up prompt asked again on resume (not a unit of the plan)
 
 
 def _led_settings(leds: dict) -> dict:
@@ -92,14 +114,37 @@ def expand(protocol: Protocol) -> list[Unit]:
                             units.append(Unit(uid, "drop", {"leds": _led_settings(c.leds), "pause_s": 0.0,
                                                             "wait_export": True},
                                               {"substrate": sub, "alpha_deg": alpha, "drop_index": n,
-                                               "repetition": rep, "protocol_step": uid}))
+                                               "repetition": rep, "protocol_step": uid},
+                                              setup=f"{tag}.mount" if c.prompt_mount else None))
                             n += 1
     return units
 
 
+def stdin_is_terminal() -> bool:
+    """Can an operator answer at this process's stdin (open, and a terminal)?"""
+    try:
+        return sys.stdin is not None and not sys.stdin.closed and sys.stdin.isatty()
+    except (ValueError, OSError):  # closed underneath, or a stream without a file descriptor
+        return False
+
+
+def _short(text: str, n: int = 70) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= n else text[:n - 3] + "..."
+
+
+def unanswerable_message(what: str, questions: list[str]) -> str:
+    """The one-line refusal of a run whose `questions` (operator prompts) no terminal can answer."""
+    shown = "; ".join(repr(_short(q)) for q in questions[:3])
+    more = f" and {len(questions) - 3} more" if len(questions) > 3 else ""
+    return (f"{what} would ask the operator {len(questions)} question(s) ({shown}{more}) but stdin is closed or "
+            "not a terminal, so none could be answered; pass --yes to confirm prompts automatically, or run it "
+            "from a terminal (nothing was sent to any device)")
+
+
 def _ask_operator(message: str) -> None:
     """Wait for the operator's Enter; a closed stdin (no terminal) is a clear error."""
-    if sys.stdin is None or not sys.stdin.isatty() and sys.stdin.closed:
+    if sys.stdin is None or sys.stdin.closed:
         raise LabkitError(f"operator prompt {message!r} but stdin is closed; pass --yes to confirm prompts "
                           "automatically")
     try:
@@ -111,11 +156,12 @@ def _ask_operator(message: str) -> None:
 
 @dataclass
 class RunReport:
-    units: int
-    done: int
-    skipped: int
+    units: int  # units of the plan
+    done: int  # of them run now
+    skipped: int  # of them done before (resume)
     recordings: list
     seconds: float
+    repeated: int = 0  # set-up prompts asked again on resume
 
 
 class Runner:
@@ -124,9 +170,10 @@ class Runner:
     def __init__(self, protocol: Protocol, rig: Rig, session: Session, resume: bool = False,
                  confirm: Callable[[str], None] | None = None, log: Callable[[str], None] = print,
                  progress: Callable[[int, int, str], None] | None = None,
-                 resume_hint: str = "Resume with --resume."):
+                 resume_hint: str = "Resume with --resume.", refilled: bool = False):
         self.protocol, self.rig, self.session = protocol, rig, session
         self.resume = resume
+        self.refilled = refilled  # the syringe is full now: the session's plunger record is not restored
         self.confirm = confirm or _ask_operator
         self.resume_hint = resume_hint
         self.log = log
@@ -148,7 +195,13 @@ class Runner:
         return done
 
     def check_limits(self) -> None:
-        """Refuse the protocol before anything runs if a setting exceeds a rig limit."""
+        """Refuse the protocol before anything runs if a setting exceeds a rig limit, or if it
+        needs more liquid than a full syringe holds."""
+        self.check_settings()
+        self.check_syringe(self.units)
+
+    def check_settings(self) -> None:
+        """Refuse the protocol if an LED or flow setting exceeds a rig limit (touches no device)."""
         for u in self.units:
             if u.kind == "drop":
                 try:
@@ -164,13 +217,27 @@ class Runner:
         if any(u.kind == "drop" for u in self.units):
             self._check_rate("drops (the rig file's dispenser.drop.rate_ul_s)",
                              self.rig.config.dispenser.drop.rate_ul_s)
-        drops = sum(u.kind == "drop" for u in self.units)
+
+    def check_syringe(self, units: list[Unit], used_ul: float = 0.0, source: str = "") -> None:
+        """Refuse `units` if they need more liquid (~DROP_UL_ESTIMATE uL a drop, plus primes) than
+        the syringe has left after `used_ul` (uL; `source` says where that figure comes from)."""
+        drops = sum(u.kind == "drop" for u in units)
+        primed = sum(u.params.get("volume_ul", 0.0) for u in units if u.kind == "prime")
         sy = self.rig.config.dispenser.syringe
         cap_ul = SyringeConfig(sy.inner_diameter_mm, sy.travel_mm).capacity_ul
-        need = drops * 5.0 + sum(u.params.get("volume_ul", 0.0) for u in self.units if u.kind == "prime")
-        if need > cap_ul:
-            raise SafetyLimitError(f"the protocol needs about {need:.0f} uL ({drops} drops of ~5 uL) but the syringe "
-                                   f"holds {cap_ul:.0f} uL; split it or add refill prompts")
+        need = drops * DROP_UL_ESTIMATE + primed
+        what = f"{drops} drops of ~{DROP_UL_ESTIMATE:g} uL" + (f" + {primed:g} uL priming" if primed else "")
+        if used_ul <= 1e-9:
+            if need > cap_ul:
+                raise SafetyLimitError(f"the protocol needs about {need:.0f} uL ({what}) but the syringe "
+                                       f"holds {cap_ul:.0f} uL; split it or add refill prompts")
+            return
+        left = max(0.0, cap_ul - used_ul)
+        if need > left:
+            raise SafetyLimitError(
+                f"the {len(units)} remaining unit(s) need about {need:.0f} uL ({what}) but only {left:.1f} uL of the "
+                f"syringe's {cap_ul:.0f} uL are left ({used_ul:.1f} uL used{source}); nothing was moved: refill the "
+                "syringe and resume saying so (labkit run --resume --refilled)")
 
     def _check_rate(self, what: str, rate_ul_s: float) -> None:
         check = getattr(self.rig.dispenser, "check_rate", None)  # the dispenser's own range, no I/O
@@ -184,10 +251,68 @@ class Runner:
         done = self.done_units() if self.resume else set()
         return [(u, u.id in done) for u in self.units]
 
+    def schedule(self, plan: list[tuple[Unit, bool]] | None = None) -> list[Unit]:
+        """The units this run executes, in order: the plan's units not done yet, and before the
+        first remaining unit of a block whose set-up prompt was answered in an earlier run, that
+        prompt again (`repeated`)."""
+        plan = self.plan() if plan is None else plan
+        done = {u.id for u, d in plan if d}
+        by_id = {u.id: u for u in self.units}
+        out: list[Unit] = []
+        asked: set = set()
+        for u, d in plan:
+            if d:
+                continue
+            if u.kind == "prompt":
+                asked.add(u.id)
+            if u.setup and u.setup in done and u.setup not in asked and u.setup in by_id:
+                p = by_id[u.setup]
+                out.append(Unit(p.id, p.kind, dict(p.params), dict(p.meta), repeated=True))
+                asked.add(u.setup)
+            out.append(u)
+        return out
+
+    def questions(self, units: list[Unit]) -> list[str]:
+        """What running `units` asks the operator: every prompt, and a calibration clip per
+        crosstalk recording when the camera is triggered by hand."""
+        out = [u.params["message"] for u in units if u.kind == "prompt"]
+        if isinstance(self.rig.camera, ExportFolderCamera):
+            out += [f"Record a calibration clip ({u.meta.get('light', u.id)})" for u in units if u.kind == "light"]
+        return out
+
+    def check_answerable(self, units: list[Unit] | None = None) -> None:
+        """LabkitError if `units` (default: this run's schedule) would ask the operator anything
+        while `confirm` is the terminal's and stdin is no terminal. Touches no device."""
+        if self.confirm is not _ask_operator or stdin_is_terminal():
+            return
+        qs = self.questions(self.schedule() if units is None else units)
+        if qs:
+            raise LabkitError(unanswerable_message(f"protocol {self.protocol.name!r}", qs))
+
+    def plunger_record(self) -> dict | None:
+        """The last plunger position the session journaled (see the module docstring), or None."""
+        for e in reversed(self.session.journal()):
+            p = e.get("plunger")
+            if isinstance(p, dict) and "position_mm" in p:
+                return p
+        return None
+
+    def _plunger(self) -> dict | None:
+        get = getattr(self.rig.dispenser, "plunger_state", None)  # the NE-1000 keeps no plunger position
+        return get() if get else None
+
+    def _pending_mm(self, u: Unit) -> float:
+        """The most plunger travel unit `u` may use, mm (what a process killed during it may have pushed)."""
+        sy = getattr(self.rig.dispenser, "syringe", None)
+        if sy is None or u.kind not in ("prime", "drop"):
+            return 0.0
+        ul = u.params["volume_ul"] if u.kind == "prime" else self.rig.config.dispenser.drop.max_ul
+        return ul / sy.ul_per_mm + 1.0 / sy.steps_per_mm
+
     # ------------------------------------------------------------ running
     def run(self) -> RunReport:
         t0 = time.monotonic()
-        self.check_limits()
+        self.check_settings()
         prior = [e for e in self.session.journal() if e.get("event") == "run_start"
                  and e.get("protocol") == self.protocol.name]
         if prior and not self.resume:
@@ -195,23 +320,54 @@ class Runner:
                               "use --resume to continue it, or a new session")
         plan = self.plan()
         todo = [u for u, done in plan if not done]
+        steps = self.schedule(plan)
+        record = self.plunger_record() if self.resume and todo and not self.refilled else None
+        used_ul = 0.0
+        if record and self._plunger() is not None:
+            used_ul = float(record["position_mm"]) * self.rig.dispenser.syringe.ul_per_mm
+        self.check_syringe(todo, used_ul, " so far, as this session recorded it")
+        self.check_answerable(steps)
         self._known = {str(self.session.export_path(r).resolve()) for r in self.session.recordings()}
         self.session.journal_append({"event": "run_start", "protocol": self.protocol.name, "units": len(plan),
-                                     "todo": len(todo), "resume": self.resume})
+                                     "todo": len(todo), "resume": self.resume, "repeated_prompts":
+                                     [u.id for u in steps if u.repeated]})
         recs: list[str] = []
         current = None
         stopped = False
         try:
             if todo:
+                if record and self._plunger() is not None:
+                    self.rig.dispenser.restore_plunger(record)
                 self.rig.connect()
-            for k, u in enumerate(todo):
+                if record and self._plunger() is not None:  # reconciled with the controller's MPos now
+                    state = self._plunger()
+                    self.session.journal_append({"event": "plunger", "unit": None, "restored": True,
+                                                 "plunger": state})
+                    if state["used_ul"] > used_ul + 1e-6:
+                        self.check_syringe(todo, state["used_ul"], " so far, as the controller reports it")
+                elif self.refilled and self._plunger() is not None:  # counted from here: a full syringe
+                    self.session.journal_append({"event": "plunger", "unit": None, "refilled": True,
+                                                 "plunger": self._plunger()})
+            k = len(plan) - len(todo)
+            for u in steps:
                 current = u
-                if self.progress:
-                    self.progress(len(plan) - len(todo) + k, len(plan), u.id)
+                if self.progress and not u.repeated:
+                    self.progress(k, len(plan), u.id)
+                moves = u.kind in ("prime", "drop") and self._plunger() is not None
+                if moves:  # should the process die during the move: what it may have pushed at most
+                    self.session.journal_append({"event": "plunger", "unit": u.id, "plunger": {
+                        **self._plunger(), "pending_mm": self._pending_mm(u)}})
                 rid = self._unit(u)
                 if rid:
                     recs.append(rid)
-                self.session.journal_append({"event": "unit_done", "unit": u.id, "recording": rid})
+                if u.repeated:
+                    self.session.journal_append({"event": "prompt_repeated", "unit": u.id})
+                    continue
+                entry = {"event": "unit_done", "unit": u.id, "recording": rid}
+                if moves:
+                    entry["plunger"] = self._plunger()
+                self.session.journal_append(entry)
+                k += 1
             self._flush_inflight()
             if self.progress:
                 self.progress(len(plan), len(plan), "done")
@@ -226,10 +382,17 @@ class Runner:
                 what = "fault: " + " ".join(str(exc).split())
             else:
                 what = f"internal error {type(exc).__name__}: {exc}"
-            self.session.journal_append({"event": "fault", "unit": current.id if current else None,
-                                         "message": what, "stop_problems": stop.problems,
-                                         "motion_stopped": stop.motion_stopped, "leds_off": stop.leds_off,
-                                         "registered_after": rescued})
+            entry = {"event": "fault", "unit": current.id if current else None,
+                     "message": what, "stop_problems": stop.problems,
+                     "motion_stopped": stop.motion_stopped, "leds_off": stop.leds_off,
+                     "registered_after": rescued}
+            try:  # the stop re-read the position from the controller (or kept the worst case)
+                plunger = self._plunger()
+            except Exception:
+                plunger = None
+            if plunger is not None:
+                entry["plunger"] = plunger
+            self.session.journal_append(entry)
             if not expected:
                 raise  # a bug: its traceback is the report (the hardware is already safe)
             msg = (f"run stopped at {current.id if current else 'start'}: {what}. {stop.summary()}"
@@ -242,7 +405,8 @@ class Runner:
             except Exception:
                 pass
         self.session.journal_append({"event": "run_end", "protocol": self.protocol.name})
-        return RunReport(len(plan), len(todo), len(plan) - len(todo), recs, time.monotonic() - t0)
+        return RunReport(len(plan), len(todo), len(plan) - len(todo), recs, time.monotonic() - t0,
+                         sum(u.repeated for u in steps))
 
     def _register_leftovers(self) -> list[str]:
         """After a fault: the export of a drop already triggered, if it arrives and fits."""
