@@ -310,3 +310,24 @@ def test_resume_without_a_terminal_names_the_repeated_prompt(tmp_path, monkeypat
         runner2.run()
     assert not rig2.connected and len(s.journal()) == n
     rig2.close()
+
+
+def test_cli_resume_without_a_terminal_is_refused_when_the_block_prompt_comes_again(tmp_path):
+    """`labkit run --resume` in a process with stdin=DEVNULL: the session's earlier run answered
+    the mount prompt of the block it stopped in; asked again now, it cannot be: refused, nothing sent."""
+    s = Session.create(tmp_path / "s.h5")
+    runner, rig = _campaign_runner(tmp_path, s, False, [])
+
+    def interrupt(k, n, uid):
+        if k == 2:
+            raise KeyboardInterrupt
+    runner.progress = interrupt
+    with pytest.raises(LabkitError, match="interrupted"):
+        runner.run()
+    rig.close()
+    n = len(s.journal())
+    p, sent = _labkit_run(tmp_path, tmp_path / "c.yaml", "--resume")
+    err = " ".join(p.stderr.split())
+    assert p.returncode == 1, p.stderr
+    assert "would ask the operator 2 question(s)" in err and MOUNT.format(0)[:50] in err and "pass --yes" in err
+    assert sent == 0 and len(Session(tmp_path / "s.h5").journal()) == n
