@@ -5,15 +5,19 @@
 What is on the page:
 - per substrate x alpha: delta_V, sigma_V and 3D-IoU (when a ground truth existed), with the
   number of recordings and whether every run is complete (an incomplete run says so);
-- per recording: the reconstructed volume over time (uL) with the V_GT +- std band, the contact
-  instant and the flagged frames marked with their reasons (hover); beta(t) and the contact
-  angles; a strip of camera frames with the reconstructed in-plane contour drawn over them; an
-  interactive 3D view of the reconstructed surface with a time slider.
+- per recording: the reconstructed volume over time (nL below 1 uL, else uL) with the V_GT +- std
+  band, the contact instant and the flagged frames marked with their reasons (hover); beta(t) and
+  the contact angles (a legend each); a strip of camera frames with the reconstructed in-plane
+  contour drawn over them; an interactive 3D view of the reconstructed surface with a time slider.
 
 Every string that reaches the page (ids, names, metadata, reasons, paths, error messages) goes
 through `_esc`, and the page carries a Content-Security-Policy that lets only its own inline
 scripts run (listed by SHA-256), so markup planted in a session file is shown as text and a
 string that escaping missed still cannot run a script.
+
+Every time is on labkit.plotting's one axis, the same as the PNGs': t = 0 at the measured
+contact frame, "t after contact (ms)", negative before contact; without a measured contact
+frame "t after trigger (ms)", and the page says so.
 
 Plots are plotly figures. plotly.js (about 4.5 MB) is embedded once, inline
 (`include_plotlyjs=True` on the first figure), and every image is a data: URI, so the page needs
@@ -38,6 +42,7 @@ from .. import __version__
 from ..errors import LabkitError, SessionError
 from ..fileutil import atomic_write_text
 from ..io.session import Session, attrs_dict
+from ..plotting import NO_CONTACT_NOTE, time_axis, volume_data, volume_text
 from .report import collect, group
 
 MAX_3D_FRAMES = 12      # meshes in the 3D view's slider (evenly spaced over the reconstructed frames)
@@ -88,36 +93,27 @@ class _Figures:
 
 # ------------------------------------------------------------------ data of one recording
 def _run_data(s: Session, rid: str, run: str) -> dict[str, Any]:
+    """A run's rows (sorted by frame), attributes, measurement and the recording's time axis
+    (labkit.plotting.time_axis: t = 0 at the measured contact frame), with the volume plot's
+    numbers (labkit.plotting.volume_data, the same the PNG draws)."""
     arrays, attrs = s.read_group(f"reconstruction/{rid}/{run}")
     order = np.argsort(arrays["frame"])
     arrays = {k: v[order] for k, v in arrays.items() if np.ndim(v) == 1 and len(v) == len(order)}
     if "reason" not in arrays:  # format 1 runs: reasons live in the contour groups or the summary
         arrays["reason"] = np.array(["" if ok else "flagged" for ok in arrays["ok"]], dtype=object)
     try:
-        _, meas = s.read_group(f"measurements/{rid}")
-        m_arrays, _ = s.read_group(f"measurements/{rid}")
+        m_arrays, meas = s.read_group(f"measurements/{rid}")
     except SessionError:
         meas, m_arrays = {}, {}
-    return {"rows": arrays, "attrs": attrs, "meas": meas, "meas_arrays": m_arrays}
-
-
-def _time_of(rec: dict[str, Any], frames: np.ndarray, run_rows: dict[str, np.ndarray]) -> np.ndarray:
-    """Times (s) of frame indices: from the run's rows where known, else from the header's fps."""
-    known = dict(zip(run_rows["frame"].tolist(), run_rows["t_s"].tolist()))
-    fps = float((rec.get("header") or {}).get("fps") or 0)
-    if known and fps:
-        f0, t0 = next(iter(known.items()))
-        return np.array([known.get(int(f), t0 + (int(f) - f0) / fps) for f in frames], float)
-    return np.array([known.get(int(f), np.nan) for f in frames], float)
+    axis = time_axis(s, rid, meas)
+    return {"rows": arrays, "attrs": attrs, "meas": meas, "meas_arrays": m_arrays, "axis": axis,
+            "t_ms": axis.ms(arrays["frame"]), "volume": volume_data(s, rid, run)}
 
 
 def _volume_figure(go, rec, d):
-    rows, meas, attrs = d["rows"], d["meas"], d["attrs"]
-    ok = rows["ok"].astype(bool)
-    t_ms = rows["t_s"] * 1e3
+    v = d["volume"]
+    ok, t_ms, vol, unit, V, Vs = v["ok"], v["t"], v["volume"], v["unit"], v["V_GT"], v["V_GT_std"]
     fig = go.Figure()
-    V = float(meas.get("V_GT_mm3", attrs.get("V_GT_mm3", float("nan"))) or float("nan"))
-    Vs = float(meas.get("V_GT_std_mm3", float("nan")) or float("nan"))
     if math.isfinite(V) and len(t_ms):
         lo, hi = float(np.nanmin(t_ms)), float(np.nanmax(t_ms))
         if math.isfinite(Vs):
@@ -125,49 +121,72 @@ def _volume_figure(go, rec, d):
                                      fillcolor="rgba(120,120,120,0.25)", line={"width": 0}, hoverinfo="skip",
                                      name="V_GT +- std"))
         fig.add_trace(go.Scatter(x=[lo, hi], y=[V, V], mode="lines", line={"color": "grey", "dash": "dash"},
-                                 name=f"V_GT = {V:.3f} uL"))
-    fig.add_trace(go.Scatter(x=t_ms[ok], y=rows["volume_mm3"][ok], mode="lines+markers", marker={"size": 4},
-                             name="reconstructed V_R", hovertemplate="t = %{x:.3f} ms<br>V = %{y:.4f} uL"))
-    if "true_volume_mm3" in rows and np.isfinite(rows["true_volume_mm3"]).any():
-        fig.add_trace(go.Scatter(x=t_ms, y=rows["true_volume_mm3"], mode="lines", line={"color": "black", "width": 1},
+                                 name=f"V_GT = {_esc(volume_text(v['V_GT_mm3'], v['V_GT_std_mm3']))}"))
+    fig.add_trace(go.Scatter(x=t_ms[ok], y=vol[ok], mode="lines+markers", marker={"size": 4},
+                             name="reconstructed V_R", hovertemplate=f"t = %{{x:.3f}} ms<br>V = %{{y:.4g}} {unit}"))
+    if v["true_volume"] is not None:
+        fig.add_trace(go.Scatter(x=t_ms, y=v["true_volume"], mode="lines", line={"color": "black", "width": 1},
                                  name="true volume (simulation)"))
     if (~ok).any():
-        base = float(np.nanmin(rows["volume_mm3"][ok])) * 0.97 if ok.any() else (V if math.isfinite(V) else 0.0)
+        finite = vol[ok][np.isfinite(vol[ok])]
+        base = float(finite.min()) * 0.97 if len(finite) else (V if math.isfinite(V) else 0.0)
         fig.add_trace(go.Scatter(x=t_ms[~ok], y=np.full(int((~ok).sum()), base), mode="markers",
                                  marker={"symbol": "x", "color": "crimson", "size": 7}, name="flagged frame",
                                  text=[f"frame {int(f)}: {_esc(r)}"
-                                       for f, r in zip(rows["frame"][~ok], rows["reason"][~ok])],
+                                       for f, r in zip(v["frame"][~ok], v["reason"][~ok])],
                                  hovertemplate="%{text}<extra></extra>"))
-    cf = meas.get("contact_frame")
-    if cf is not None and int(cf) >= 0:
-        tc = _time_of(rec, np.array([int(cf)]), rows)[0] * 1e3
-        if math.isfinite(tc):
-            fig.add_vline(x=tc, line={"color": "teal", "dash": "dot"}, annotation_text="contact")
-    fig.update_layout(title="volume over time", xaxis_title="t (ms)", yaxis_title="volume (uL)", height=360,
+    if v["contact_t"] is not None:
+        fig.add_vline(x=v["contact_t"], line={"color": "teal", "dash": "dot"}, annotation_text="contact")
+    title = "volume over time" + ("" if v["contact_t"] is not None else f" ({NO_CONTACT_NOTE})")
+    fig.update_layout(title=title, xaxis_title=v["label"], yaxis_title=f"volume ({unit})", height=360,
                       margin={"l": 60, "r": 20, "t": 40, "b": 40}, legend={"font": {"size": 10}})
     return fig
 
 
 def _beta_figure(go, rec, d):
+    """beta(t) and the contact angles side by side, each panel with its own legend."""
     from plotly.subplots import make_subplots
 
     beta = np.asarray(d["meas_arrays"].get("beta", np.zeros((0, 2))), float).reshape(-1, 2)
     ang = np.asarray(d["meas_arrays"].get("contact_angles_deg", np.zeros((0, 3))), float).reshape(-1, 3)
     if not len(beta) and not len(ang):
         return None
-    fig = make_subplots(rows=1, cols=2, subplot_titles=("spreading ratio beta", "contact angles"))
+    axis = d["axis"]
+    fig = make_subplots(rows=1, cols=2, subplot_titles=("spreading ratio beta", "contact angles"),
+                        horizontal_spacing=0.12)
     if len(beta):
-        fig.add_trace(go.Scatter(x=_time_of(rec, beta[:, 0], d["rows"]) * 1e3, y=beta[:, 1], mode="lines+markers",
-                                 marker={"size": 3}, name="beta = D / D0"), 1, 1)
+        fig.add_trace(go.Scatter(x=axis.ms(beta[:, 0]), y=beta[:, 1], mode="lines+markers", marker={"size": 3},
+                                 name="beta = D / D0", legend="legend"), 1, 1)
     if len(ang):
-        t = _time_of(rec, ang[:, 0], d["rows"]) * 1e3
-        fig.add_trace(go.Scatter(x=t, y=ang[:, 1], mode="lines+markers", marker={"size": 3}, name="left"), 1, 2)
-        fig.add_trace(go.Scatter(x=t, y=ang[:, 2], mode="lines+markers", marker={"size": 3}, name="right"), 1, 2)
-    fig.update_xaxes(title_text="t (ms)")
+        t = axis.ms(ang[:, 0])
+        fig.add_trace(go.Scatter(x=t, y=ang[:, 1], mode="lines+markers", marker={"size": 3}, name="left",
+                                 legend="legend2"), 1, 2)
+        fig.add_trace(go.Scatter(x=t, y=ang[:, 2], mode="lines+markers", marker={"size": 3}, name="right",
+                                 legend="legend2"), 1, 2)
+    fig.update_xaxes(title_text=axis.label)
     fig.update_yaxes(title_text="beta (1)", row=1, col=1)
     fig.update_yaxes(title_text="angle (deg)", row=1, col=2)
-    fig.update_layout(height=320, margin={"l": 60, "r": 20, "t": 40, "b": 40})
+    # one horizontal legend under each panel, centred on it (paper coordinates of the panel domains)
+    box = {"font": {"size": 10}, "orientation": "h", "xanchor": "center", "yanchor": "top", "y": -0.3}
+    fig.update_layout(height=350, margin={"l": 60, "r": 20, "t": 40, "b": 80}, showlegend=True,
+                      legend={**box, "x": sum(fig.layout.xaxis.domain) / 2},
+                      legend2={**box, "x": sum(fig.layout.xaxis2.domain) / 2})
     return fig
+
+
+def _t_name(d, k: int) -> str:
+    """Row `k`'s time on the one axis as a short text ("0.200 ms"; "3 frames" without a frame rate)."""
+    t = float(d["t_ms"][k])
+    return f"{t:.3f} ms" if d["axis"].fps > 0 else f"{t:g} frames"
+
+
+def _t_prefix(d) -> str:
+    """The slider's and captions' word for the time axis: "t after contact: " (or "after trigger")."""
+    return "t after contact: " if d["axis"].after_contact else "t after trigger: "
+
+
+def _t_caption(d, k: int) -> str:
+    return _t_prefix(d).replace(": ", " = ") + _t_name(d, k)
 
 
 def _pick(indices: np.ndarray, count: int) -> np.ndarray:
@@ -222,7 +241,7 @@ def _strip(s: Session, rec: dict, rid: str, run: str, d) -> str:
             lines = [np.round(p * sub).astype(np.int32) for p in px]
             cv2.polylines(img, lines, False, (255, 210, 0), 1, cv2.LINE_AA, shift=3)
         out.append(f'<figure><img alt="frame {fr}" src="{_png_data_uri(img)}"><figcaption>frame {fr}, '
-                   f't = {rows["t_s"][k] * 1e3:.3f} ms</figcaption></figure>')
+                   f'{_esc(_t_caption(d, k))}</figcaption></figure>')
     return '<div class="strip">' + "".join(out) + "</div>"
 
 
@@ -266,7 +285,7 @@ def _surface_figure(go, s: Session, rid: str, run: str, d):
                          opacity=1.0, flatshading=False, lighting={"ambient": 0.45, "diffuse": 0.8, "specular": 0.3},
                          name="surface")
 
-    names = [f"{rows['t_s'][k] * 1e3:.3f} ms" for k, _ in data]
+    names = [_t_name(d, k) for k, _ in data]
     frames = [go.Frame(data=[trace(v, fa)], name=n) for (k, (v, fa)), n in zip(data, names)]
     steps = [{"method": "animate", "label": n,
               "args": [[n], {"mode": "immediate", "frame": {"duration": 0, "redraw": True}, "transition": {"duration": 0}}]}
@@ -274,11 +293,13 @@ def _surface_figure(go, s: Session, rid: str, run: str, d):
     fig = go.Figure(data=[trace(*data[0][1])], frames=frames)
     fig.update_layout(
         title="reconstructed surface (mm; x right, y away from the camera, z up)", height=520,
-        margin={"l": 0, "r": 0, "t": 40, "b": 0},
+        margin={"l": 0, "r": 0, "t": 40, "b": 10},
         scene={"xaxis": {"range": [float(lo[0]), float(hi[0])], "title": "x (mm)"},
                "yaxis": {"range": [float(lo[1]), float(hi[1])], "title": "y (mm)"},
                "zaxis": {"range": [0.0, float(hi[2])], "title": "z (mm)"}, "aspectmode": "data"},
-        sliders=[{"active": 0, "currentvalue": {"prefix": "t after trigger: "}, "steps": steps, "pad": {"t": 10}}])
+        # the padding keeps the first and last tick labels inside the figure
+        sliders=[{"active": 0, "currentvalue": {"prefix": _t_prefix(d)}, "steps": steps,
+                  "pad": {"t": 10, "b": 10, "l": 40, "r": 40}, "x": 0.04, "len": 0.92}])
     return fig
 
 
@@ -354,6 +375,7 @@ def write_html(sessions: list[Session] | Session, out: str | Path, run: str | No
         parts.append(f"<h2>{_esc(s.path.name)} / {_esc(r['recording'])} ({_esc(str(r['substrate']) or 'substrate ?')}, "
                      f"alpha {_fmt(r['alpha_deg'], 1, 0)} deg)</h2>"
                      f"<p class=meta>run {_esc(r['run'])}; {_status(r)}; {_esc(r['frames_ok'])} frames reconstructed; "
+                     f"V_GT {_esc(volume_text(d['volume']['V_GT_mm3'], d['volume']['V_GT_std_mm3']))}; "
                      f"delta_V {_fmt(r['delta_V'], 100)} %, sigma_V {_fmt(r['sigma_V'], 100)} %, "
                      f"3D-IoU {_fmt(r['mean_iou'], 1, 4)}; export {_esc(rec.get('header_path', ''))}</p>")
         parts.append(figs.div(_volume_figure(go, rec, d)))
