@@ -39,9 +39,10 @@ def _frames():
 
 
 def _session(tmp_path, drop_contours_of=None, name="s.h5", substrate="PDMS", reason="no drop in the view",
-             run="C_test_r32", export="drop", rec_id=None):
-    """A session with one recording and one run of N frames (frame 0 flagged with `reason`);
-    `rec_id` renames the recording's groups afterwards (labkit names recordings rec_NNNNN itself)."""
+             run="C_test_r32", export="drop", rec_id=None, requested=N):
+    """A session with one recording and one run of N frames (frame 0 flagged with `reason`) of the
+    `requested` ones; `rec_id` renames the recording's groups afterwards (labkit names recordings
+    rec_NNNNN itself)."""
     hp = photron.write(tmp_path / export, _frames(), fps=10000, bit_depth=12)
     s = Session.create(tmp_path / name)
     rid, _ = s.add_recording(hp, {"substrate": substrate, "alpha_deg": 45.0})
@@ -66,7 +67,8 @@ def _session(tmp_path, drop_contours_of=None, name="s.h5", substrate="PDMS", rea
                               "iou": 0.9, "seconds": 0.5},
                       # no contours: the partial frame a kill between row and contours left in format 1
                       None if k == drop_contours_of else contours(mesh), mesh=p,
-                      run_attrs={"variant": "C", "geometry": GEOM, "frames_requested": [0, N], "V_GT_mm3": 4.19})
+                      run_attrs={"variant": "C", "geometry": GEOM, "frames_requested": [0, requested],
+                                 "V_GT_mm3": 4.19})
     write_summary(s, where)
     if rec_id is not None:
         with s.transaction() as f:
@@ -95,6 +97,23 @@ def test_incomplete_run_is_not_presented_as_complete(tmp_path):
     text = write_html([s], tmp_path / "report.html").read_text()
     markup = re.sub(r"<script[^>]*>.*?</script>", "", text, flags=re.S)
     assert "incomplete: 5 of 6 frames stored, 1 partial" in markup and "1 incomplete" in markup
+
+
+def test_run_with_missing_frames_is_incomplete(tmp_path):
+    s = _session(tmp_path, requested=N + 4)  # 4 requested frames never stored (an interrupted run)
+    text = write_html([s], tmp_path / "report.html").read_text()
+    markup = re.sub(r"<script[^>]*>.*?</script>", "", text, flags=re.S)
+    assert f"incomplete: {N} of {N + 4} frames stored" in markup and "1 incomplete" in markup
+    assert '<span class="good">complete</span>' not in markup
+
+
+def test_page_times_and_volumes(tmp_path):
+    """One time label on the whole page (the contact frame is known), V_GT with its std in
+    significant digits."""
+    text = write_html([_session(tmp_path)], tmp_path / "report.html").read_text()
+    assert "t after contact (ms)" in text and "t after trigger" not in text and '"t (ms)"' not in text
+    markup = re.sub(r"<script[^>]*>.*?</script>", "", text, flags=re.S)
+    assert "V_GT 4.190 uL (std 0.050 uL)" in markup and "t after contact = 0.000 ms" in markup
 
 
 def test_report_cli_writes_html_and_strict_json(tmp_path):
@@ -192,9 +211,20 @@ def test_page_in_headless_chromium(tmp_path):
         page.wait_for_timeout(1000)
         last = page.locator(".surface3d").first.screenshot(path=str(tmp_path / "surface_last.png"))
         violations = page.evaluate("window.__violations")
+        # the slider's tick labels (and its current value) lie inside the figure, none clipped at an end
+        box, labels = page.evaluate("""() => {
+            const g = document.querySelector('.surface3d .js-plotly-plot').getBoundingClientRect();
+            const ls = [...document.querySelectorAll('.surface3d .slider-label')].map(e => e.getBoundingClientRect());
+            return [[g.left, g.right], ls.map(l => [l.left, l.right])]; }""")
+        # the beta and contact-angle panels have a legend each
+        legends = page.evaluate("""() => [...document.querySelectorAll('.js-plotly-plot')].map(
+            g => [...g.querySelectorAll('.infolayer > g')].filter(e => /^legend\\d*$/.test(e.getAttribute('class')))
+                                                       .length)""")
     assert not problems, problems
     assert not remote, remote
     assert not violations, violations  # plotly.js renders under the policy (no eval, no remote source)
+    assert len(labels) >= N - 1 and all(box[0] <= a and b <= box[1] for a, b in labels), (box, labels)
+    assert legends[1] == 2, legends  # [volume, beta and angles, surface]
     assert _bluish(first) > 0.005 and _bluish(last) > 0.005  # the surface is drawn, not a blank canvas
     import cv2
 
