@@ -151,6 +151,23 @@ def test_young_laplace_profiles_up_to_bond_1(theta, bond):
         assert err(res, "circle", theta) > 5.0
 
 
+def test_a_flattened_drop_on_a_mirror_gets_a_level_mirror_line_not_its_own_axis():
+    # drop and reflection are also symmetric about the drop's vertical axis
+    img = draw(90, bond=1.0, radius_px=60, tilt_deg=2.0, substrate="mirror", seed=7, blur=1.2, base_row=100)
+    res, line = measured(img, methods="young-laplace")
+    assert line.kind == "mirror" and abs(line.tilt_deg - 2.0) < 0.2
+    assert err(res, "young-laplace", 90) < 1.0
+
+
+def test_the_left_out_zone_follows_the_measured_blur():
+    line = angles.find_baseline([draw(60, blur=0.6)])
+    sharp = angles.drop_profile(draw(60, blur=0.6), line)
+    soft = angles.drop_profile(draw(60, blur=2.0), line)
+    assert 0.6 < sharp.blur_px < 1.1 and 1.8 < soft.blur_px < 2.4
+    assert soft.exclude_px == pytest.approx(angles.EXCLUDE_BLURS * soft.blur_px)
+    assert angles.drop_profile(draw(60, blur=0.6), line, exclude_px=4.0).exclude_px == 4.0
+
+
 def test_the_tangent_angle_hardly_moves_with_the_window():
     # the private 6 px line fit this replaces moved by tens of degrees with its window
     img = cap(60, "dark", 2.0, seed=5)

@@ -10,7 +10,8 @@ One frame goes through these steps (`measure_angles`):
    the baseline set to background; it is expressed in the baseline frame (u along the baseline
    to the right, h the height above it, both px) and the points lower than `exclude_px` above
    the baseline are left out: there the blurred substrate edge or reflection merges with the
-   drop and the contour runs into the wedge between them;
+   drop and the contour runs into the wedge between them. By default `exclude_px` is 2.5 times
+   the edge blur measured on the drop's upper half (`edge_blur_px`), at least 1.5 px;
 3. the angle of each method, left and right, in degrees measured inside the liquid from the
    baseline (0..180).
 
@@ -60,8 +61,11 @@ ASSUMPTIONS = {
 }
 #: default tangent window: arc length from each contact point, in drop radii
 DEFAULT_WINDOW_RADII = 0.35
-#: default height above the baseline below which profile points are not used (px)
-DEFAULT_EXCLUDE_PX = 3.0
+#: profile points lower than EXCLUDE_BLURS x the edge blur above the baseline are not used (at least MIN_EXCLUDE_PX)
+EXCLUDE_BLURS = 2.5
+MIN_EXCLUDE_PX = 1.5
+#: a sessile drop's mirror line is looked for within this tilt of horizontal (deg)
+MAX_MIRROR_TILT_DEG = 20.0
 
 
 @dataclass
@@ -82,6 +86,10 @@ class Profile:
         Drop radius: half the largest extent of the profile along u.
     height_px : float
         Largest h of the profile.
+    exclude_px : float
+        Points lower than this above the baseline were left out.
+    blur_px : float
+        Edge blur measured on the drop's upper half (the sigma of a Gaussian edge, px).
     """
 
     points: np.ndarray
@@ -90,6 +98,7 @@ class Profile:
     radius_px: float
     height_px: float
     exclude_px: float
+    blur_px: float = float("nan")
 
     def to_image(self, uh) -> np.ndarray:
         """(col, row) image coordinates of (..., 2) baseline-frame (u, h) points."""
@@ -146,12 +155,42 @@ def _levels(g: np.ndarray, above: np.ndarray) -> tuple[float, float]:
     return float(np.percentile(vals, 90)), float(np.percentile(vals, 0.5))
 
 
-def drop_profile(frame, line: SubstrateLine, exclude_px: float = DEFAULT_EXCLUDE_PX) -> Profile:
+def edge_blur_px(gray: np.ndarray, contour: np.ndarray, dark: float, bg: float) -> float:
+    """Blur (px, the sigma of a Gaussian edge, pixel size included) of the edge along `contour`.
+
+    `contour` (k, 2) (col, row) points on the edge at the midway level; the image is sampled
+    along each point's normal (+-5 px), the profiles averaged, and sigma taken from the distance
+    between the 25 % and 75 % crossings (1.349 sigma for a Gaussian edge). NaN when too few
+    points.
+    """
+    c = np.asarray(contour, float)
+    if len(c) < 8:
+        return float("nan")
+    tang = np.gradient(c, axis=0)
+    tang /= np.maximum(np.hypot(tang[:, 0], tang[:, 1]), 1e-9)[:, None]
+    nrm = np.stack([-tang[:, 1], tang[:, 0]], 1)
+    off = np.arange(-5.0, 5.01, 0.25)
+    pts = c[:, None, :] + off[None, :, None] * nrm[:, None, :]
+    vals = ndimage.map_coordinates(gray, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=1, mode="nearest")
+    prof = (vals.reshape(len(c), len(off)) - dark) / max(bg - dark, 1e-9)
+    # orient every profile dark -> bright
+    flip = prof[:, -1] < prof[:, 0]
+    prof[flip] = prof[flip, ::-1]
+    m = np.median(prof, axis=0)
+    m = np.maximum.accumulate(m)
+    if not (m[0] < 0.25 and m[-1] > 0.75):
+        return float("nan")
+    x25, x75 = np.interp(0.25, m, off), np.interp(0.75, m, off)
+    return float((x75 - x25) / 1.349)
+
+
+def drop_profile(frame, line: SubstrateLine, exclude_px: float | None = None) -> Profile:
     """The profile of the sessile drop standing on `line` in `frame` ((H, W) or (H, W, 3)).
 
     The drop is the largest dark body above the line that reaches the line; raises
     CalibrationError when there is none, when it touches the frame's top or sides, or when too
-    little of its profile lies above `exclude_px` (px).
+    little of its profile lies above `exclude_px` (px; None: EXCLUDE_BLURS x the edge blur, at
+    least MIN_EXCLUDE_PX).
     """
     from skimage import measure
 
@@ -194,6 +233,10 @@ def drop_profile(frame, line: SubstrateLine, exclude_px: float = DEFAULT_EXCLUDE
     d = np.stack([col - origin[0], row - origin[1]], 1)
     u = d[:, 0] * math.cos(t) + d[:, 1] * math.sin(t)
     h = d[:, 0] * math.sin(t) - d[:, 1] * math.cos(t)
+    upper = h > 0.5 * h.max()
+    blur = edge_blur_px(filled, c[upper][:, ::-1], dark, bg)
+    if exclude_px is None:
+        exclude_px = max(MIN_EXCLUDE_PX, EXCLUDE_BLURS * blur) if np.isfinite(blur) else 3.0
     keep = h > exclude_px
     if keep.sum() < 12:
         raise CalibrationError(f"the drop's profile has only {int(keep.sum())} points more than {exclude_px:g} px "
@@ -210,7 +253,8 @@ def drop_profile(frame, line: SubstrateLine, exclude_px: float = DEFAULT_EXCLUDE
     pts = np.stack([u[sl], h[sl]], 1)
     if pts[0, 0] > pts[-1, 0]:
         pts = pts[::-1]
-    return Profile(pts, origin, float(math.degrees(t)), float(0.5 * np.ptp(u)), float(h.max()), float(exclude_px))
+    return Profile(pts, origin, float(math.degrees(t)), float(0.5 * np.ptp(u)), float(h.max()), float(exclude_px),
+                   blur)
 
 
 # ---------------------------------------------------------------------------- tangent
@@ -438,7 +482,10 @@ def fit_sessile_mirror(frame, rows: tuple[float, float] | None = None) -> Substr
 
     The silhouette of drop and reflection is symmetric about the mirror line: the line (row =
     a + b col) is fitted so that the contour reflected about it lies on the contour (robust least
-    squares on the distances, px). `rows` (lo, hi) optionally limits where the line may lie.
+    squares on the distances, px), within MAX_MIRROR_TILT_DEG of horizontal (the silhouette is also
+    symmetric about the drop's own axis). A hemisphere (90 deg) and its reflection make a full
+    circle, symmetric about any line through its centre: there the tilt is not determined.
+    `rows` (lo, hi) optionally limits where the line may lie.
     Raises CalibrationError when no such body shows or the symmetry is poor.
     """
     from skimage import measure
@@ -496,12 +543,14 @@ def fit_sessile_mirror(frame, rows: tuple[float, float] | None = None) -> Substr
         d = _segment_distance(r, pts, tree)
         return np.where(inside, d, 0.0), inside
 
+    max_slope = math.tan(math.radians(MAX_MIRROR_TILT_DEG))
     best_q, best_n = None, -1
     for start in sorted(starts):
         if rows is not None and not rows[0] <= start <= rows[1]:
             continue
+        # within MAX_MIRROR_TILT_DEG of horizontal: the silhouette is also symmetric about the drop's own axis
         f = optimize.least_squares(lambda q: res(q)[0], [start, 0.0], loss="soft_l1", f_scale=1.0,
-                                   diff_step=1e-4)
+                                   diff_step=1e-4, bounds=([-np.inf, -max_slope], [np.inf, max_slope]))
         d, inside = res(f.x)
         n_match = int((inside & (d < 1.0)).sum())  # the line the most contour points agree with
         if n_match > best_n:
@@ -648,7 +697,7 @@ def method_names(methods) -> tuple[str, ...]:
 
 
 def measure_angles(frame, line: SubstrateLine, methods="all", window_radii: float | None = DEFAULT_WINDOW_RADII,
-                   window_px: float | None = None, exclude_px: float = DEFAULT_EXCLUDE_PX) -> dict:
+                   window_px: float | None = None, exclude_px: float | None = None) -> dict:
     """Contact angles (deg) of the sessile drop in one frame on the baseline `line`.
 
     Parameters
@@ -660,12 +709,13 @@ def measure_angles(frame, line: SubstrateLine, methods="all", window_radii: floa
     methods : "all", a method name or a list of them (see METHODS).
     window_radii, window_px : float
         Tangent window: arc length from each contact point in drop radii, or in px (wins).
-    exclude_px : float
-        Profile points lower than this above the baseline are not used (px).
+    exclude_px : float or None
+        Profile points lower than this above the baseline are not used (px); None: from the
+        measured edge blur (see `drop_profile`).
 
     Returns
     -------
-    dict with "radius_px", "height_px", "tilt_deg", "exclude_px", "contact_px" (the image
+    dict with "radius_px", "height_px", "tilt_deg", "exclude_px", "blur_px", "contact_px" (the image
     (col, row) of the left and right contact points of the first method that gave them) and
     "methods": {name: MethodResult.to_dict()} (left_deg, right_deg, left_u_px, right_u_px,
     rms_px and each method's parameters; a method that could not fit has NaN angles and "error").
@@ -685,4 +735,4 @@ def measure_angles(frame, line: SubstrateLine, methods="all", window_radii: floa
             contact = {"left": prof.to_image([r.left_u_px, 0.0]).tolist(),
                        "right": prof.to_image([r.right_u_px, 0.0]).tolist()}
     return {"radius_px": prof.radius_px, "height_px": prof.height_px, "tilt_deg": prof.tilt_deg,
-            "exclude_px": exclude_px, "contact_px": contact, "methods": res}
+            "exclude_px": prof.exclude_px, "blur_px": prof.blur_px, "contact_px": contact, "methods": res}

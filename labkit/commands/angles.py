@@ -105,7 +105,8 @@ def angles_table(d: dict) -> Table:
               help="Tangent window: arc length from each contact point in drop radii (default 0.35).")
 @click.option("--window-px", type=float, default=None, help="Tangent window in px (instead of --window).")
 @click.option("--exclude-px", type=float, default=None,
-              help="Leave out profile points lower than this above the baseline, px (default 3).")
+              help="Leave out profile points lower than this above the baseline, px (default: 2.5 x the "
+              "measured edge blur, at least 1.5).")
 @click.option("--substrate-kind", type=click.Choice(KINDS), default="auto",
               help="dark band, grey edge or mirror (default: detected).")
 @click.option("--line-row", type=float, default=None, help="Baseline row in px (horizontal), instead of detecting it.")
@@ -139,7 +140,6 @@ def angles_cmd(target, methods, window_radii, window_px, exclude_px, substrate_k
     first = [frames[i] for i in idx[:: max(1, len(idx) // 24)][:24]]
     line = A.find_baseline(first, kind=substrate_kind, line_row=line_row)
     win = A.DEFAULT_WINDOW_RADII if window_radii is None else window_radii
-    exc = A.DEFAULT_EXCLUDE_PX if exclude_px is None else exclude_px
     out = []
     bar = progress_bar() if len(idx) > 1 and not as_json else None
     task = bar.add_task("contact angles", total=len(idx)) if bar else None
@@ -152,7 +152,7 @@ def angles_cmd(target, methods, window_radii, window_px, exclude_px, substrate_k
                 row["time_s"] = i / rate
             try:
                 row.update(A.measure_angles(frames[i], line, names, window_radii=win, window_px=window_px,
-                                            exclude_px=exc))
+                                            exclude_px=exclude_px))
             except CalibrationError as e:
                 row["error"] = str(e)
             out.append(row)
@@ -165,7 +165,7 @@ def angles_cmd(target, methods, window_radii, window_px, exclude_px, substrate_k
          "baseline": line.to_dict(), "methods": list(names),
          "assumptions": {m: A.ASSUMPTIONS[m] for m in names},
          "settings": {"window_radii": None if window_px is not None else win, "window_px": window_px,
-                      "exclude_px": exc, "mm_per_px": mm_per_px, "fps": rate},
+                      "exclude_px": exclude_px, "mm_per_px": mm_per_px, "fps": rate},
          "units": {"angles": "deg, inside the liquid", "lengths": "px", "contact_px": "(col, row) image px"},
          "frames": out}
     if as_json:
