@@ -210,7 +210,8 @@ def test_runner_without_a_terminal_refuses_before_connecting(tmp_path, monkeypat
     from labkit.protocol.schema import load_protocol
 
     proto = tmp_path / "p.yaml"
-    proto.write_text("name: prompted\nsteps:\n  - prompt: {message: Mount the substrate}\n  - drop_series: {drops: 1}\n")
+    proto.write_text("name: prompted\nsteps:\n  - prompt: {message: Mount the substrate}\n"
+                     "  - drop_series: {drops: 1}\n")
     monkeypatch.setattr("sys.stdin", io.StringIO(""))
     rig = open_rig(load_rig(_rig_file(tmp_path)))
     s = Session.create(tmp_path / "s.h5")
@@ -280,7 +281,8 @@ def test_resume_asks_the_set_up_prompt_of_its_block_again(tmp_path, stop_at, rep
     assert rep.repeated == 1 and asks.count(MOUNT.format(repeated)) == 1
     first = next(e for e in events if e[0] == "unit")
     assert first[1].startswith(BLOCK.format(repeated)) and first[2:] == ("SiOx", repeated)  # stage set again
-    assert [e["unit"] for e in s.journal() if e.get("event") == "prompt_repeated"] == [BLOCK.format(repeated) + ".mount"]
+    again = [e["unit"] for e in s.journal() if e.get("event") == "prompt_repeated"]
+    assert again == [BLOCK.format(repeated) + ".mount"]
     if repeated == 0:
         assert asks == [MOUNT.format(0), MOUNT.format(45)]
     steps = sorted(r["protocol_step"] for r in s.recordings())
