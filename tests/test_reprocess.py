@@ -190,6 +190,9 @@ def test_reprocess_stores_what_reconstruct_stores(export, tiny_model, tmp_path, 
     assert rb["run"] == ra["run"] and res.jobs[0].options.carve is False
     rows_a, attrs_a = a.read_group(ra["where"])
     rows_b, attrs_b = b.read_group(rb["where"])
+    # rows are stored as frames finish (the workers' tasks finish in any order): compare by frame
+    rows_a = {k: v[np.argsort(rows_a["frame"], kind="stable")] for k, v in rows_a.items()}
+    rows_b = {k: v[np.argsort(rows_b["frame"], kind="stable")] for k, v in rows_b.items()}
     # workers run torch on one thread, this process on two: sums differ in the last bits, nothing more
     for k in rows_a:
         if k != "seconds" and rows_a[k].dtype.kind == "f":
