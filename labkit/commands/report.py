@@ -5,9 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
-from rich.table import Table
-
-from ._common import console, fmt, plain
+from ._common import console, fmt, new_table, plain, print_table
 
 
 @click.command("report")
@@ -31,14 +29,13 @@ def report_cmd(session_paths, out, html_out, run):
     first = session_paths[0]
     groups, csv_path, png = write_report(sessions, out or first.parent / "report", run)
     names = ", ".join(plain(p.name) for p in session_paths)
-    t = Table(title=f"reconstruction per substrate and orientation ({names})")
-    for col in ("model", "substrate", "alpha", "recordings", "delta_V %", "sigma_V %", "3D-IoU", "status"):
-        t.add_column(col)
+    t = new_table(f"reconstruction per substrate and orientation ({names})",
+                  ("model", "substrate", "alpha", "recordings", "delta_V %", "sigma_V %", "3D-IoU", "status"))
     for g in groups:
         t.add_row(plain(g["variant"]), plain(g["substrate"]), fmt(g["alpha_deg"], "g"), str(g["recordings"]),
                   fmt(g["delta_V"], ".2f", 100), fmt(g["sigma_V"], ".2f", 100), fmt(g["mean_iou"]),
                   "complete" if g["complete"] else f"[red]{g['incomplete_recordings']} incomplete[/]")
-    console.print(t)
+    print_table(t)
     if not all(g["complete"] for g in groups):
         console.print("[yellow]some runs are incomplete (frames missing or partial): 'labkit reprocess' finishes them[/]")
     console.print(f"{csv_path}\n{png}", markup=False)

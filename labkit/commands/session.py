@@ -5,9 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
-from rich.table import Table
 
-from ._common import console, plain, print_json, progress_bar
+from ._common import console, new_table, plain, print_json, print_table, progress_bar
 from .params import FiniteRange
 
 
@@ -140,21 +139,26 @@ def session_list(session_path, as_json):
     if as_json:
         print_json(recs)
         return
-    t = Table(title=plain(session_path))
-    any_runs = any(r["runs"] for r in recs)  # the runs column only where there is something to show
-    for col in ("id", "export", "frames", "size", "fps", "substrate", "alpha", "drop", "step") + \
-            (("runs",) if any_runs else ()):
-        t.add_column(col, overflow="fold")
+    rows = []
     for r in recs:
         h = r["header"]
         runs = "\n".join(f"{d['run']}: " + ("complete" if d["complete"] else
                                             f"{d['frames']}/{d['frames_expected']} (incomplete)")
                          for d in r["runs"]) or "-"
-        t.add_row(*map(plain, (r["id"], Path(r["header_path"]).name, h["frames"], f"{h['width']}x{h['height']}",
-                               f"{h['fps']:g}", r["substrate"], "" if r["alpha_deg"] is None else f"{r['alpha_deg']:g}",
-                               "" if r["drop_index"] is None else r["drop_index"], r["protocol_step"])
-                           + ((runs,) if any_runs else ())))
-    console.print(t)
+        rows.append({"id": r["id"], "export": Path(r["header_path"]).name, "frames": h["frames"],
+                     "size": f"{h['width']}x{h['height']}", "fps": f"{h['fps']:g}", "substrate": r["substrate"],
+                     "alpha": "" if r["alpha_deg"] is None else f"{r['alpha_deg']:g}",
+                     "drop": "" if r["drop_index"] is None else r["drop_index"], "step": r["protocol_step"] or "",
+                     "runs": runs if r["runs"] else ""})
+    # the protocol's drop and step and the runs only where some recording has them; ids,
+    # substrates and numbers are kept whole, the runs wrap between words (run names stay whole),
+    # the export's file name and the step fold
+    cols = [c for c in ("id", "export", "frames", "size", "fps", "substrate", "alpha", "drop", "step", "runs")
+            if c not in ("drop", "step", "runs") or any(str(row[c]) for row in rows)]
+    t = new_table(plain(session_path), cols, fold=("export", "step"), words=("runs",))
+    for row in rows:
+        t.add_row(*(plain(row[c]) if c != "runs" else plain(row[c] or "-") for c in cols))
+    print_table(t)
 
 
 @session.command("check")
