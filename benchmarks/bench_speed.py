@@ -217,8 +217,8 @@ def main() -> None:
     models = ROOT / "labkit" / "recon" / "models"
     results = {"export": "demo-like simulated export: 320 x 256 px, 0.02 mm/px, 7500 fps, SiOx (flat), seed 1",
                "frames": [FIRST_FRAME, FIRST_FRAME + a.frames], "threads": a.threads, "cpus": os.cpu_count(),
-               "base_commit": a.base_commit, "machine": f"{os.cpu_count()} cores shared with other work: compare ratios",
-               "runs": {}}
+               "base_commit": a.base_commit, "runs": {},
+               "machine": f"{os.cpu_count()} cores shared with other work: compare ratios"}
     rows = []
     for v in a.variants:
         model = models / f"pifu_small_{v}.pt"
