@@ -208,9 +208,9 @@ def volume_plot(session: Session, rec_id: str, run: str, path: Path) -> Path:
                 label=f"flagged ({int((~ok).sum())}): {text[:60]}")
     if d["contact_t"] is not None:
         ax.axvline(d["contact_t"], color="teal", ls=":", lw=1.2, label="contact")
+        ax.set_xlabel(d["label"])
     else:
-        ax.text(0.01, 0.02, NO_CONTACT_NOTE, transform=ax.transAxes, fontsize=7, color="dimgrey")
-    ax.set_xlabel(d["label"])
+        ax.set_xlabel(f"{d['label']}; {NO_CONTACT_NOTE.split(':')[0]}")
     ax.set_ylabel(f"volume ({unit})")
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
@@ -257,7 +257,7 @@ def contour_plot(session: Session, rec_id: str, run: str, path: Path, count: int
     axes[0].set_ylabel("z (mm)")
     axes[1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5), title=axis.label)
     if not axis.after_contact:
-        axes[0].text(0.01, 0.02, NO_CONTACT_NOTE, transform=axes[0].transAxes, fontsize=7, color="dimgrey")
+        fig.suptitle(NO_CONTACT_NOTE, fontsize=8, color="dimgrey")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
