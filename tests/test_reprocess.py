@@ -240,3 +240,20 @@ def test_without_dask_one_line_names_the_extra_before_any_work(tmp_path, args):
     assert r.stderr.startswith("error: labkit reprocess runs on Dask's distributed scheduler")
     assert r.stderr.strip().endswith('pip install "labkit[dask]"')
     assert s.path.read_bytes() == before  # nothing planned, repaired or written
+
+
+def test_a_second_reprocess_of_a_session_is_refused_not_run_twice(export, tiny_model, tmp_path, client):
+    """While one reprocess holds a session (its claim), another is refused at once, naming the
+    holder, and stores nothing; once the first is done, the session is free again."""
+    from labkit.errors import SessionError
+    from labkit.io import store
+
+    s = _session(tmp_path, export, "s.h5")
+    before = s.path.read_bytes()
+    with store.claim(s.path, "reprocess"):  # as the first reprocess holds it
+        with pytest.raises(SessionError, match=r"another labkit runs reprocess on it: held by pid \d+ on .*wait for "
+                                               r"it to finish \(its work is not done twice\)"):
+            reprocess([s.path], tiny_model, "C", RES, frames=(50, 51), client=client, mesh_root=None)
+    assert s.path.read_bytes() == before
+    res = reprocess([s.path], tiny_model, "C", RES, frames=(50, 51), client=client, mesh_root=None)
+    assert _frames(s, res.summaries[str(s.path)]["rec_00001"]["where"]) == [50]

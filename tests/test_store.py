@@ -161,3 +161,19 @@ def test_frame_commits_cost_bounded_space_and_compact_returns_it(tmp_path):
     before, after = each.compact()
     assert before == size_each and after < 1.3 * (size_one + 20000) and after == each.path.stat().st_size
     assert Session(each.path).frame_status(WHERE).complete == set(range(100))
+
+
+def test_a_claim_refuses_a_second_holder_by_name_and_is_released(tmp_path):
+    from labkit.errors import SessionError
+    from labkit.io import store
+
+    p = tmp_path / "s.h5"
+    p.write_bytes(b"")
+    with store.claim(p, "reprocess"):
+        with pytest.raises(SessionError, match=r"s\.h5: another labkit runs reprocess on it: held by pid \d+ on "):
+            with store.claim(p, "reprocess"):
+                pass
+        with store.claim(p, "export"):  # another purpose is independent
+            pass
+    with store.claim(p, "reprocess"):  # released when the first holder is done
+        pass

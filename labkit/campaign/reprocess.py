@@ -23,6 +23,7 @@ the exports, the model file and the mesh folder at the same paths.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -33,6 +34,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import LabkitError, SessionError
+from ..io import store
 from ..io.session import Session
 
 DEFAULT_SECONDS_PER_FRAME_128 = 1.0  # s per frame at 128^3, one core, when no earlier run says better
@@ -266,6 +268,17 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
     LabkitError naming the extra, before any work.
     """
     require_distributed()
+    with contextlib.ExitStack() as claims:  # a second reprocess of a session is refused, not run twice
+        for p in sorted({Path(p).resolve() for p in sessions}):
+            if p.exists():
+                claims.enter_context(store.claim(p, "reprocess"))
+        return _reprocess(sessions, model, variant, resolution, workers, scheduler, frames, chunk, mesh_root,
+                          progress, client, carve, scale_free, mesh_format)
+
+
+def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames, chunk, mesh_root, progress, client,
+               carve, scale_free, mesh_format) -> ReprocessResult:
+    """`reprocess` with its sessions claimed."""
     from distributed import as_completed
 
     from ..analysis.reconstruct import RunInterrupted

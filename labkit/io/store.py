@@ -296,7 +296,8 @@ def _holder(lock_file: Path) -> str:
             f"{info.get('since', '?')})")
 
 
-def _flock(fh, mode: int, timeout_s: float, what: str, lock_file: Path) -> None:
+def _flock(fh, mode: int, timeout_s: float, what: str, lock_file: Path,
+           hint: str = "wait for it to finish, or stop it (set LABKIT_LOCK_TIMEOUT_S to wait longer)") -> None:
     deadline = time.monotonic() + timeout_s
     delay = 0.005
     while True:
@@ -307,8 +308,8 @@ def _flock(fh, mode: int, timeout_s: float, what: str, lock_file: Path) -> None:
             if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
                 raise
         if time.monotonic() >= deadline:
-            raise SessionError(f"{what}: still locked after {timeout_s:g} s by {_holder(lock_file)}; wait for it to "
-                               "finish, or stop it (set LABKIT_LOCK_TIMEOUT_S to wait longer)")
+            held = f"still locked after {timeout_s:g} s by" if timeout_s > 0 else "held by"
+            raise SessionError(f"{what}: {held} {_holder(lock_file)}; {hint}")
         time.sleep(delay)
         delay = min(delay * 2, 0.2)
 
@@ -316,10 +317,26 @@ def _flock(fh, mode: int, timeout_s: float, what: str, lock_file: Path) -> None:
 @contextlib.contextmanager
 def writer_lock(path: Path, timeout_s: float | None = None) -> Iterator[None]:
     """The one-writer lock of `path`; its file names the holder (pid, host, command, since)."""
-    lp = _lock_path(path)
+    with _named_lock(_lock_path(path), LOCK_TIMEOUT_S if timeout_s is None else timeout_s,
+                     f"{path}: another labkit is writing it"):
+        yield
+
+
+@contextlib.contextmanager
+def claim(path: Path, purpose: str, timeout_s: float = 0.0) -> Iterator[None]:
+    """Hold `path` for one long job (e.g. "reprocess") so that a second job of the same purpose
+    on it is refused at once (SessionError naming the holder) instead of redoing the same work.
+    Independent of the writer lock: the holder still commits through transactions."""
+    lp = Path(path).with_name(f".{Path(path).name}.{purpose}.lock")
+    with _named_lock(lp, timeout_s, f"{path}: another labkit runs {purpose} on it",
+                     "wait for it to finish (its work is not done twice), or stop it"):
+        yield
+
+
+@contextlib.contextmanager
+def _named_lock(lp: Path, timeout_s: float, what: str, hint: str | None = None) -> Iterator[None]:
     with open(lp, "a+") as fh:
-        _flock(fh, fcntl.LOCK_EX, LOCK_TIMEOUT_S if timeout_s is None else timeout_s,
-               f"{path}: another labkit is writing it", lp)
+        _flock(fh, fcntl.LOCK_EX, timeout_s, what, lp, *([hint] if hint else []))
         try:
             fh.seek(0)
             fh.truncate()
