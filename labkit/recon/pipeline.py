@@ -49,7 +49,7 @@ from .sequence import (MIN_DROP_PX, Crop, PreparedSequence, SequenceCalibration,
 
 #: the version of the reconstruction code's results: part of every run's spec, raised whenever a
 #: change here, in the model input or in the extraction changes what a frame gives
-RECON_CODE_VERSION = 3
+RECON_CODE_VERSION = 4
 
 
 @dataclass
