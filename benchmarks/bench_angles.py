@@ -153,7 +153,8 @@ def main():
             print(f"{cname:38s} {bond:4.1f} {m:14s}" + "".join(f"{v:7.2f}" if np.isfinite(v) else f"{'fail':>7s}"
                                                           for v in vals))
     failures = [r for r in rows if "error" in r]
-    print(f"\n{len(rows)} images, {len(failures)} not measured, {elapsed:.0f} s ({elapsed / len(rows):.2f} s per image)")
+    print(f"\n{len(rows)} images, {len(failures)} not measured, {elapsed:.0f} s "
+          f"({elapsed / len(rows):.2f} s per image)")
     for r in failures[:10]:
         print(f"  not measured: {r['condition']}, Bo {r['bond']}, {r['theta_deg']} deg: {r['error']}")
     a.out.parent.mkdir(parents=True, exist_ok=True)

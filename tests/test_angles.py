@@ -237,6 +237,26 @@ def test_cli_on_an_image_folder_measures_each_frame(tmp_path, capsys):
     assert code == 0 and [f["frame"] for f in json.loads(out)["frames"]] == [1, 2]
 
 
+def test_cli_on_a_tiff_stack_without_a_frame_rate(tmp_path, capsys):
+    import tifffile
+
+    p = tmp_path / "stack.tif"
+    tifffile.imwrite(p, np.stack([draw(th, seed=i) for i, th in enumerate((40, 80))]), photometric="minisblack")
+    code, out, _ = _cli(["angles", str(p), "--json", "--method", "circle"], capsys)
+    assert code == 0
+    res = json.loads(out)
+    assert res["format"] == "tiff-stack" and res["settings"]["fps"] is None
+    assert np.allclose([f["methods"]["circle"]["right_deg"] for f in res["frames"]], [40, 80], atol=1.0)
+    assert all("time_s" not in f for f in res["frames"])
+
+
+def test_a_small_drop_in_a_large_frame():
+    # the drop covers about 0.15 % of the frame: its dark level is still found
+    img = draw(60, radius_px=22, size=(400, 560), base_row=330, blur=0.8)
+    res, _ = measured(img, methods=["circle", "young-laplace"])
+    assert err(res, "circle", 60) < 1.0 and err(res, "young-laplace", 60) < 1.0
+
+
 def test_cli_errors_are_one_line(tmp_path, capsys):
     import cv2
 

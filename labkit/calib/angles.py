@@ -148,11 +148,15 @@ def _below(line: SubstrateLine, shape) -> np.ndarray:
     return rows >= line.row_at(np.arange(W))[None, :]
 
 
-def _levels(g: np.ndarray, above: np.ndarray) -> tuple[float, float]:
-    vals = g[above]
-    if vals.size == 0:
+def _levels(g: np.ndarray, above: np.ndarray | None = None) -> tuple[float, float]:
+    """(background, dark level) of the pixels `above` (all if None): the 90th percentile, and the
+    darkest 3 x 3 mean (a drop of any size; single noisy pixels do not count)."""
+    if above is not None and not above.any():
         raise CalibrationError("the baseline leaves no pixels above it")
-    return float(np.percentile(vals, 90)), float(np.percentile(vals, 0.5))
+    sm = ndimage.uniform_filter(g, 3, mode="nearest")
+    if above is None:
+        return float(np.percentile(g, 90)), float(sm.min())
+    return float(np.percentile(g[above], 90)), float(sm[above].min())
 
 
 def edge_blur_px(gray: np.ndarray, contour: np.ndarray, dark: float, bg: float) -> float:
@@ -492,7 +496,7 @@ def fit_sessile_mirror(frame, rows: tuple[float, float] | None = None) -> Substr
 
     g = _gray(frame)
     H, W = g.shape
-    bg, dark = float(np.percentile(g, 90)), float(np.percentile(g, 0.5))
+    bg, dark = _levels(g)
     if bg - dark < 0.1 * max(bg, 1e-9):
         raise CalibrationError("no mirror line: the frame has no contrast")
     thr = 0.5 * (bg + dark)
@@ -592,13 +596,13 @@ def _band_drop_columns(g: np.ndarray) -> tuple[np.ndarray, float] | None:
     if len(ok) < 10:
         return None
     rng = np.random.default_rng(0)
-    best, slope = None, 0.0
+    best = None
     for _ in range(300):
         i, j = rng.choice(ok, 2, replace=False)
         b = (top[j] - top[i]) / (j - i)
         inl = np.abs(top - (top[i] + b * (cols - i))) < 1.5
         if best is None or inl.sum() > best.sum():
-            best, slope = inl, b
+            best = inl
     bb, _ = np.polyfit(cols[best], top[best], 1)
     return ndimage.binary_dilation(~best, iterations=3), float(bb)
 
