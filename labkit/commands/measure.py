@@ -17,7 +17,9 @@ def measure_table(rid: str, d: dict) -> Table:
     t.add_column("quantity")
     t.add_column("value")
     line = d["substrate_line"]
-    rows = [("V_GT", f"{d['V_GT_mm3']:.4f} uL (std {d['V_GT_std_mm3']:.4f})"), ("D0", f"{d['D0_mm']:.4f} mm"),
+    from ..plotting import volume_text
+
+    rows = [("V_GT", volume_text(d["V_GT_mm3"], d.get("V_GT_std_mm3"))), ("D0", f"{d['D0_mm']:.4f} mm"),
             ("U0", f"{d['U0_m_s']:.4f} m/s"), ("contact frame", str(d["contact_frame"])),
             ("contact time", f"{d['contact_time_s'] * 1e3:.3f} ms (lift-off at frame {d['liftoff_frame']})"
              if d.get("liftoff_frame", -1) >= 0 else "no lift-off in the clip"),

@@ -15,6 +15,8 @@ from .recon_options import analysis_options, liquid_from
 def recon_table(rid: str, d: dict) -> Table:
     """One recording's run summary (labkit.analysis.runs.summarize_run) as a table; unknown
     values (no V_GT, no truth evaluated, no frame reconstructed) read "n/a"."""
+    from ..plotting import volume_text
+
     t = Table(title=plain(f"{rid}: reconstruction ({d['run']})"))
     t.add_column("metric")
     t.add_column("value")
@@ -22,7 +24,7 @@ def recon_table(rid: str, d: dict) -> Table:
               + (f", {d['suspect']} suspect" if d.get("suspect") else "") + ")")
     if d.get("frames_missing"):
         stored += f"; {d['frames_missing']} of {d['frames_expected']} requested not yet stored"
-    rows = [("frames reconstructed", stored), ("V_GT", fmt(d.get("V_GT_mm3"), ".4f", unit=" uL")),
+    rows = [("frames reconstructed", stored), ("V_GT", volume_text(d["V_GT_mm3"]) if d.get("V_GT_mm3") is not None else "n/a"),
             ("bias delta_V", fmt(d.get("delta_V"), ".2f", 100, " %")),
             ("uncertainty sigma_V", fmt(d.get("sigma_V"), ".2f", 100, " %")),
             ("3D-IoU vs ground truth", fmt(d.get("mean_iou"), ".4f", missing="n/a (no truth given)")),
