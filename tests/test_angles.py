@@ -159,6 +159,15 @@ def test_a_flattened_drop_on_a_mirror_gets_a_level_mirror_line_not_its_own_axis(
     assert err(res, "young-laplace", 90) < 1.0
 
 
+def test_a_glare_point_inside_the_drop_is_ignored():
+    img = cap(100, "dark", 1.0, seed=8).astype(float)
+    rr, cc = np.ogrid[:200, :300]
+    img[(rr - 110) ** 2 + (cc - 150) ** 2 < 10 ** 2] = 250.0  # a backlight glare point in the drop
+    res, _ = measured(img.astype(np.uint8))
+    for m in ("circle", "young-laplace"):
+        assert err(res, m, 100) < 1.0, (m, res["methods"][m])
+
+
 def test_the_left_out_zone_follows_the_measured_blur():
     line = angles.find_baseline([draw(60, blur=0.6)])
     sharp = angles.drop_profile(draw(60, blur=0.6), line)

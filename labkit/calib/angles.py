@@ -19,9 +19,14 @@ Methods and what they assume (`ASSUMPTIONS`):
 
 - "tangent": a polynomial (degree 2) fitted to the profile points within a window of arc length
   from each contact point, in a frame aligned with the points' own direction, extrapolated to
-  the baseline. Assumes only a smooth profile near the contact line; the window is stated in px
-  and in drop radii (half the drop's widest extent); default 0.35 drop radii. Left and right are
-  measured separately (a tilted or pinned drop shows different ones).
+  the baseline. Assumes a smooth profile, of nearly constant curvature near the contact line,
+  and nothing about the rest of the drop; the window is stated in px
+  and in drop radii (half the drop's widest extent); default 0.35 drop radii, shrunk to 0.35 of
+  the local radius of curvature where the profile is curved more tightly. Left and right are
+  measured separately (a tilted or pinned drop shows different ones). The polynomial bridges
+  the left-out zone by extrapolation: above about 120 deg on drops flattened by gravity (Bond
+  number 0.3 and more), where the profile turns sharply right at the contact line, it reads a
+  few degrees low; use "young-laplace" there.
 - "circle": a circle fitted (geometric least squares) to the whole profile: a spherical cap, i.e.
   gravity negligible (Bond number well below 1). One angle, left = right.
 - "ellipse": an ellipse with its axes along and normal to the baseline, fitted to the whole
@@ -31,6 +36,11 @@ Methods and what they assume (`ASSUMPTIONS`):
   hydrostatic pressure, integrated in arc length from the apex), fitted for apex position, apex
   radius b (px) and Bond number beta = rho g b^2 / sigma: any Bond number (0..10 accepted), but
   the drop must be axisymmetric and static. One angle, left = right.
+
+A drop of 90 deg on a mirror and its reflection make a full circle, symmetric about any line
+through its centre: there the mirror line's tilt is not determined by the image (the fits still
+read 90 deg; the tangent takes the tilt found). Accuracy on drawn drops of known angle, per
+method, angle, Bond number and condition: benchmarks/bench_angles.py.
 
 Pixel coordinates are (col, row) with rows downwards and pixel centres at integer values (as
 `skimage.measure.find_contours` gives them). Angles are degrees; lengths px.
@@ -51,8 +61,10 @@ from .substrate import GREY_EDGE_MAX, SubstrateLine, band_level, detect_substrat
 
 METHODS = ("tangent", "circle", "ellipse", "young-laplace")
 ASSUMPTIONS = {
-    "tangent": "smooth profile near each contact point; polynomial of degree 2 over the window, extrapolated "
-               "to the baseline; left and right measured separately",
+    "tangent": "smooth profile of nearly constant curvature near each contact point; polynomial of degree 2 "
+               "over the window, extrapolated over the left-out zone to the baseline; left and right measured "
+               "separately; under-reads where gravity bends the profile sharply near the contact line "
+               "(flattened drops above about 120 deg)",
     "circle": "spherical cap (gravity negligible, Bond number << 1); one circle for the whole profile",
     "ellipse": "symmetric drop, ellipse with axes along and normal to the baseline; approximation for "
                "moderately flattened drops",
@@ -271,11 +283,14 @@ def _angle(du: float, dh: float, side: int) -> float:
 
 
 def _tangent_side(pts: np.ndarray, arc: np.ndarray, win: float, side: int, degree: int):
-    """(angle deg, contact u px, rms px, curvature 1/px at the contact) of one side, or NaNs."""
+    """(angle deg, contact u px, rms px, curvature 1/px at the contact, why not) of one side.
+
+    Where the side cannot be measured the first four are NaN and the last says why ("" otherwise).
+    """
     nan = (float("nan"),) * 4
     sel = pts[arc <= win]
     if len(sel) < degree + 3:
-        return nan
+        return (*nan, f"{len(sel)} profile points in the {win:.1f} px window (need {degree + 3})")
     m = sel.mean(0)
     # principal direction of the window's points: the fit is w(t), t along it, w normal to it
     _, _, vt = np.linalg.svd(sel - m, full_matrices=False)
@@ -291,14 +306,14 @@ def _tangent_side(pts: np.ndarray, arc: np.ndarray, win: float, side: int, degre
     roots = np.roots(hp)
     roots = roots[np.abs(roots.imag) < 1e-9].real
     if not len(roots):
-        return nan
+        return (*nan, "the fitted curve does not reach the baseline")
     lowest = (sel[np.argmin(sel[:, 1])] - m) @ d / scale
     r = roots[np.argmin(np.abs(roots - lowest))]
     w1 = np.polyval(np.polyder(p), r) / scale  # dw/dt
     w2 = np.polyval(np.polyder(p, 2), r) / scale ** 2
     tang = d + w1 * nrm
     u = float(m[0] + r * scale * d[0] + np.polyval(p, r) * nrm[0])
-    return _angle(float(tang[0]), float(tang[1]), side), u, rms, float(abs(w2) / (1 + w1 * w1) ** 1.5)
+    return _angle(float(tang[0]), float(tang[1]), side), u, rms, float(abs(w2) / (1 + w1 * w1) ** 1.5), ""
 
 
 def tangent_angles(profile: Profile, window_radii: float | None = DEFAULT_WINDOW_RADII,
@@ -327,9 +342,12 @@ def tangent_angles(profile: Profile, window_radii: float | None = DEFAULT_WINDOW
         out.append(got)
         wins.append(win)
     rms = [g[2] for g in out if np.isfinite(g[2])]
+    extra = {"window_px": wins, "window_radii": [w / R for w in wins], "degree": degree}
+    why = "; ".join(f"{side}: {g[4]}" for side, g in zip(("left", "right"), out) if g[4])
+    if why:
+        extra["error"] = why
     return MethodResult(out[0][0], out[1][0], out[0][1], out[1][1],
-                        float(np.sqrt(np.mean(np.square(rms)))) if rms else float("nan"),
-                        {"window_px": wins, "window_radii": [w / R for w in wins], "degree": degree})
+                        float(np.sqrt(np.mean(np.square(rms)))) if rms else float("nan"), extra)
 
 
 # ---------------------------------------------------------------------------- circle, ellipse

@@ -137,8 +137,9 @@ def angles_cmd(target, methods, window_radii, window_px, exclude_px, substrate_k
     idx = _selection(frame_spec, len(frames))
     if not idx:
         raise LabkitError(f"--frames {frame_spec}: no frame selected of {len(frames)}")
-    first = [frames[i] for i in idx[:: max(1, len(idx) // 24)][:24]]
-    line = A.find_baseline(first, kind=substrate_kind, line_row=line_row)
+    # the baseline from the recording's first frame (before the drop, as a rule) and up to 24 of those measured
+    some = [i for i in idx[:: max(1, len(idx) // 24)][:24] if i != 0]
+    line = A.find_baseline([frames[0]] + [frames[i] for i in some], kind=substrate_kind, line_row=line_row)
     win = A.DEFAULT_WINDOW_RADII if window_radii is None else window_radii
     out = []
     bar = progress_bar() if len(idx) > 1 and not as_json else None
