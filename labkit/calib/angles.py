@@ -535,7 +535,10 @@ def fit_sessile_mirror(frame, rows: tuple[float, float] | None = None) -> Substr
     filled = g.copy()
     filled[ndimage.binary_erosion(body, iterations=2)] = dark
     filled[sil & ~ndimage.binary_dilation(body, iterations=2)] = bg
-    c = max(measure.find_contours(filled, thr), key=len)
+    cs = measure.find_contours(filled, thr)
+    if not cs:
+        raise CalibrationError("no mirror line: no contour of the drop and its reflection")
+    c = max(cs, key=len)
     pts = np.stack([c[:, 1], c[:, 0]], 1)
     tree = cKDTree(pts)
     # where to start: the row of the widest part (a drop below 90 deg meets its reflection there),
@@ -618,9 +621,14 @@ def _band_drop_columns(g: np.ndarray) -> tuple[np.ndarray, float] | None:
     for _ in range(300):
         i, j = rng.choice(ok, 2, replace=False)
         b = (top[j] - top[i]) / (j - i)
-        inl = np.abs(top - (top[i] + b * (cols - i))) < 1.5
+        res = top - (top[i] + b * (cols - i))
+        inl = np.abs(res) < 1.5
+        if np.count_nonzero(res > 3.0) > 0.05 * len(ok):
+            continue  # the band lies below everything else: a line with columns below it is the drop's top
         if best is None or inl.sum() > best.sum():
             best = inl
+    if best is None or best.sum() < max(10, 0.1 * W):
+        return None  # no straight band edge beside the drop: leave it to the detector to say so
     bb, _ = np.polyfit(cols[best], top[best], 1)
     return ndimage.binary_dilation(~best, iterations=3), float(bb)
 
