@@ -44,11 +44,13 @@ RUNS = "reconstruction"
 
 
 def default_variant(rec) -> str:
-    """The variant a recording is reconstructed with when none is named: E (silhouette and
-    backlight, one plane) for a mono recording, C (colour glare points) for a colour one."""
+    """The model family (code) a recording is reconstructed with when none is named
+    (labkit.recon.families.default_for): the silhouette E for a mono recording, the glare-points
+    C for a colour one."""
+    from ..recon import families
     from ..recon.levels import is_mono
 
-    return "E" if is_mono(rec) else "C"
+    return families.default_for(not is_mono(rec))
 
 
 def _canonical(value: Any) -> Any:

@@ -13,7 +13,7 @@ import click
 
 from ._common import console, plain, progress_bar
 from .measure import measure_table
-from .params import RESOLUTION
+from .params import RESOLUTION, ModelFamily
 from .reconstruct import recon_table
 
 # the full demo: 50 frames in flight, 60 of the impact (8 ms at 7500 fps), a 128^3 grid
@@ -44,7 +44,7 @@ MIN_FRAMES = FULL["pre_trigger_frames"] + MIN_AFTER_CONTACT
 @click.option("--resolution", type=RESOLUTION, default=None,
               help="Reconstruction grid: 32 x a power of two (32 ... 1024)  "
               f"[default: {FULL['resolution']}, {QUICK['resolution']} with --quick]")
-@click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True)
+@click.option("--variant", type=ModelFamily(), default="C", show_default=True)
 @click.option("--model", help="Model file instead of the bundled one.")
 def demo_cmd(out, quick, case, alpha, frames, resolution, variant, model):
     """The main job on the embedded default: simulated rig, bundled model, no hardware."""

@@ -101,3 +101,26 @@ FRAME_RANGE = FrameRange()
 RESOLUTION = Resolution()
 PART = Part()
 SCHEDULER = SchedulerAddress()
+
+
+class ModelFamily(click.ParamType):
+    """A model family by code or name (labkit.recon.families: C / glare-points, E / silhouette);
+    converts to its code, the name model files store."""
+
+    name = "family"
+
+    def get_metavar(self, param, ctx=None):
+        from ..recon import families
+
+        return "[" + "|".join(families.choices()) + "]"
+
+    def convert(self, value, param, ctx):
+        if value is None:
+            return value
+        from ..errors import ModelError
+        from ..recon import families
+
+        try:
+            return families.get(value).code
+        except ModelError as exc:
+            self.fail(str(exc), param, ctx)

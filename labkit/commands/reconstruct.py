@@ -8,7 +8,7 @@ import click
 from rich.table import Table
 
 from ._common import console, fmt, plain, print_json, progress_bar, report_interrupted
-from .params import FRAME_RANGE, RESOLUTION
+from .params import FRAME_RANGE, RESOLUTION, ModelFamily
 from .recon_options import analysis_options, liquid_from
 
 
@@ -44,9 +44,11 @@ def recon_table(rid: str, d: dict) -> Table:
 
 @click.command("reconstruct")
 @click.argument("target", type=click.Path(exists=True, path_type=Path))
-@click.option("--model", "model", help="Model file, or bundled-C / bundled-E (default: bundled of --variant).")
-@click.option("--variant", type=click.Choice(["C", "E"]), default=None,
-              help="C (glare points, colour exports) or E (shadowgraph); default: E on mono, C on colour exports.")
+@click.option("--model", "model", help="Model file, or bundled-FAMILY (bundled-C = bundled-glare-points, bundled-E = "
+              "bundled-silhouette; default: the bundled model of --variant).")
+@click.option("--variant", type=ModelFamily(), default=None,
+              help="Model family: C / glare-points (colour exports) or E / silhouette (shadowgraph); default: E on "
+              "mono, C on colour exports.")
 @click.option("--resolution", type=RESOLUTION, default=128, show_default=True,
               help="Grid resolution: 32 x a power of two (32 ... 1024).")
 @click.option("--frames", type=FRAME_RANGE, help="A:B, frames A to B-1 (default: all).")

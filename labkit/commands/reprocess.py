@@ -9,7 +9,7 @@ from rich.table import Table
 
 from ..errors import LabkitError
 from ._common import console, fmt, plain, print_json, progress_bar, report_interrupted
-from .params import FRAME_RANGE, RESOLUTION, SCHEDULER
+from .params import FRAME_RANGE, RESOLUTION, SCHEDULER, ModelFamily
 
 
 @click.command("reprocess")
@@ -18,9 +18,10 @@ from .params import FRAME_RANGE, RESOLUTION, SCHEDULER
               "(default: one per core).")
 @click.option("--scheduler", type=SCHEDULER, help="A running Dask scheduler, e.g. tcp://host:8786 (instead of "
               "local workers).")
-@click.option("--model", "model", help="Model file, or bundled-C / bundled-E (default: bundled of --variant).")
-@click.option("--variant", type=click.Choice(["C", "E"]), default=None,
-              help="C (glare points) or E (shadowgraph); default: E on mono, C on colour recordings, as "
+@click.option("--model", "model", help="Model file, or bundled-FAMILY (bundled-C = bundled-glare-points, bundled-E = "
+              "bundled-silhouette; default: the bundled model of --variant).")
+@click.option("--variant", type=ModelFamily(), default=None,
+              help="Model family: C / glare-points or E / silhouette; default: E on mono, C on colour recordings, as "
               "labkit reconstruct.")
 @click.option("--resolution", type=RESOLUTION, default=128, show_default=True,
               help="Grid resolution: 32 x a power of two (32 ... 1024).")

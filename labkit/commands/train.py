@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from ._common import err_console, plain
+from .params import ModelFamily
 
 
 def _check_points(dataset: Path, points: int) -> None:
@@ -22,8 +23,8 @@ def _check_points(dataset: Path, points: int) -> None:
 
 @click.command()
 @click.argument("dataset", type=click.Path(exists=True, path_type=Path))
-@click.option("--variant", type=click.Choice(["C", "E"]), default="C", show_default=True,
-              help="C: glare points (RGB); E: shadowgraph only.")
+@click.option("--variant", type=ModelFamily(), default="C", show_default=True,
+              help="Model family: C / glare-points (RGB glare points); E / silhouette (shadowgraph only).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder (checkpoints, logs, model).")
 @click.option("--size", type=click.Choice(["small", "full"]), default="small", show_default=True)
 @click.option("--epochs", default=8, show_default=True)

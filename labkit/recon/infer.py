@@ -47,12 +47,17 @@ class LoadedModel:
 
 
 def resolve_model(name: str | Path | None, variant: str = "C") -> Path:
-    """A model path: an explicit file, 'bundled-C'/'bundled-E', or (None) the bundled one of `variant`.
+    """A model path: an explicit file, 'bundled-FAMILY' (a family's code or name:
+    'bundled-C', 'bundled-glare-points', 'bundled-E', 'bundled-silhouette'), or (None, 'bundled')
+    the bundled one of `variant`.
 
     Only names are resolved here; what the file holds is checked by `load_model`.
     """
-    if name is None or str(name).lower() in ("bundled", "bundled-c", "bundled-e"):
-        v = variant if name is None or str(name).lower() == "bundled" else str(name)[-1].upper()
+    from . import families
+
+    text = None if name is None else str(name)
+    if text is None or text.lower() == "bundled" or (text.lower().startswith("bundled-") and not Path(text).exists()):
+        v = families.get(variant if text is None or text.lower() == "bundled" else text[len("bundled-"):]).code
         p = BUNDLED / f"pifu_small_{v}.pt"
         if not p.exists():
             raise ModelError(f"the bundled {v} model is not installed ({p}); train one with 'labkit train'")

@@ -77,7 +77,9 @@ class PIFuConfig:
         feature maps at 1/2 of the input. Each extra level of `hg_depth` halves the hourglass's
         coarsest map (2: 1/8 of the input, 16 px for 128 px images; 4: 4 px, a receptive field
         over the whole drop)."""
-        return cls(in_channels=in_channels or (4 if variant == "C" else 2), stem_channels=32,
+        from .families import get
+
+        return cls(in_channels=in_channels or len(get(variant).channel_names({})), stem_channels=32,
                    hg_channels=64, stacks=2, hg_depth=hg_depth, mlp=[65 + global_channels, 256, 128, 64, 1],
                    norm_groups=8, variant=variant, feature_stride=feature_stride, global_channels=global_channels,
                    turn_head=turn_head, canonical_turn=canonical_turn, **LEGACY)

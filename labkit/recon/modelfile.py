@@ -29,6 +29,7 @@ import torch
 
 from ..errors import ModelError
 from ..paths import read_regular_file
+from . import families
 from .data import View
 from .model import PIFu, PIFuConfig
 from .preprocess import E_INPUTS, channel_names
@@ -42,7 +43,7 @@ MAX_MODEL_BYTES = 512 * 1024 * 1024
 #: fields every model file has (what inference reads); train-turn also reads TRAINING_FIELDS
 REQUIRED_FIELDS = ("format_version", "config", "state_dict", "view", "variant", "preprocess")
 TRAINING_FIELDS = ("train_config", "dataset_config")
-VARIANTS = ("C", "E")
+VARIANTS = families.codes()  # the registered model families (labkit.recon.families)
 #: bounds on the config's integers, so that a hostile config cannot make building the network
 #: (even without memory, on the meta device) take unbounded time or recursion
 _INT_MAX = 1 << 16
@@ -256,8 +257,9 @@ def validate_model_file(path: str | Path, limit_bytes: int = MAX_MODEL_BYTES, tr
         raise _fail(path, f"format_version {ver} is newer than this labkit reads ({FORMAT_VERSION}); "
                     "update labkit to use this model")
     variant = obj["variant"]
-    if variant not in VARIANTS:
-        raise _fail(path, f"variant is {variant!r}, expected 'C' or 'E'")
+    if variant not in families.codes():
+        raise _fail(path, f"variant is {variant!r}, expected a model family's code "
+                    f"({', '.join(f'{c} ({f.name})' for c, f in families.families().items())})")
     cfg = _check_config(path, obj["config"])
     if cfg.variant != variant:
         raise _fail(path, f"variant is {variant!r} but its config says {cfg.variant!r}")

@@ -34,6 +34,7 @@ import numpy as np
 from ..calib.drop import DropMeasurement
 from ..calib.substrate import SubstrateLine
 from ..errors import LabkitError, ModelError
+from . import families
 from .checks import CHECK_BITS, MAX_DEPTH_RATIO, MAX_VOLUME_ERROR, MIN_REPROJECTION_IOU, check_frame  # noqa: F401
 from .data import View
 from .evaluate import FrameEvaluator
@@ -157,9 +158,12 @@ def reconstruct_recording(source, model: LoadedModel, mm_per_px: float, options:
     """
     options = options or ReconOptions()
     rec = open_source(source)
-    if model.variant == "C" and is_mono(rec):
-        raise ModelError(f"{rec.header_path}: a C model needs the colour glare points (red and green LEDs), but "
-                         f"this is a one-plane {rec.header.color} export; use an E model (--variant E)")
+    fam = families.get(model.variant)
+    if fam.needs_colour and is_mono(rec):
+        mono = ", ".join(f"{f.name} ({f.code})" for f in families.families().values() if not f.needs_colour)
+        raise ModelError(f"{rec.header_path}: a {fam.name} ({fam.code}) model reads {fam.reads}, but this is a "
+                         f"one-plane {rec.header.color} recording; use a model that reads mono frames: {mono} "
+                         f"(--variant {families.default_for(False)})")
     a, b = frames or (0, len(rec))
     if not 0 <= a < len(rec) or b <= a:
         raise LabkitError(f"{rec.header_path}: frames {a}:{b} are outside the recording's {len(rec)} frames")

@@ -3,9 +3,10 @@
 The same functions prepare synthetic training images and real frames, so the network sees the
 same kind of input in training and in use.
 
-Network input channels (float32, (C, S, S)):
-- variant "C" (glare points): unmixed red, green, blue, each multiplied by the mask, then the mask;
-- variant "E" (shadowgraph only), as the model's `e_input` says:
+Network input channels (float32, (C, S, S)), as the model's family builds them
+(labkit.recon.families; the family is the model file's `variant`):
+- "C" (glare-points): unmixed red, green, blue, each multiplied by the mask, then the mask;
+- "E" (silhouette: shadowgraph only), as the model's `e_input` says:
   "silhouette" (the paper's DFS2023E, trained on images "only featuring the shadowgraph contour"):
   the mask alone, so no glare point of any kind, the backlight's p=1 point included, reaches it;
   "backlight" (labkit's E until session 9, and files that do not say): masked blue, then the mask.
@@ -23,17 +24,14 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from ..errors import CalibrationError
-
-VARIANT_CHANNELS = {"C": 4, "E": 2}
-E_INPUTS = ("silhouette", "backlight")
+from ..errors import CalibrationError, ModelError
+from . import families
+from .families import E_INPUTS  # noqa: F401 (part of this module's API)
 
 
 def channel_names(variant: str, e_input: str = "backlight") -> list[str]:
-    """What each channel of `network_input`'s output holds."""
-    if variant == "C":
-        return ["red", "green", "blue", "mask"]
-    return ["mask"] if e_input == "silhouette" else ["blue", "mask"]
+    """What each channel of `network_input`'s output holds (the family's channel names)."""
+    return families.get(variant).channel_names({"e_input": e_input})
 
 
 def unmix(image: np.ndarray, crosstalk: np.ndarray, dark: float | np.ndarray = 0.0,
@@ -95,11 +93,6 @@ def input_options(preprocess: dict | None) -> dict:
     return {k: pre[k] for k in INPUT_KEYS if k in pre}
 
 
-def _disk(radius: int) -> np.ndarray:
-    r = np.arange(-radius, radius + 1)
-    return (r[:, None] ** 2 + r[None, :] ** 2) <= radius * radius
-
-
 def network_input(lights: np.ndarray, mask: np.ndarray, variant: str, gain: float,
                   glare_gain: float = 1.0, glare_dilate_px: int = 0, e_input: str = "backlight") -> np.ndarray:
     """Stack the network input (C, H, W) float32 from unmixed light signals (H, W, 3) and the mask (H, W).
@@ -109,8 +102,10 @@ def network_input(lights: np.ndarray, mask: np.ndarray, variant: str, gain: floa
     pixels, multiplied by `glare_gain`, clipped to 1.5 and masked again. For variant E, `e_input`
     picks the channels (module docstring): "silhouette" gives (1, H, W), "backlight" (2, H, W).
     """
-    if variant not in VARIANT_CHANNELS:
-        raise CalibrationError(f"variant {variant!r} is not 'C' or 'E'")
+    try:
+        fam = families.get(variant)
+    except ModelError as exc:
+        raise CalibrationError(str(exc)) from None
     if e_input not in E_INPUTS:
         raise CalibrationError(f"e_input {e_input!r} is not one of {', '.join(E_INPUTS)}")
     if glare_gain <= 0 or int(glare_dilate_px) != glare_dilate_px or glare_dilate_px < 0:
@@ -118,17 +113,8 @@ def network_input(lights: np.ndarray, mask: np.ndarray, variant: str, gain: floa
                                f"got {glare_gain} and {glare_dilate_px}")
     m = mask.astype(np.float32)
     norm = np.clip(lights / gain, 0.0, 1.5) * m[..., None]
-    if variant == "C":
-        glare = [norm[..., 0], norm[..., 1]]
-        if glare_dilate_px:
-            glare = [ndimage.grey_dilation(g, footprint=_disk(int(glare_dilate_px))) for g in glare]
-        if glare_dilate_px or glare_gain != 1.0:
-            glare = [np.clip(g * glare_gain, 0.0, 1.5) * m for g in glare]
-        chans = [glare[0], glare[1], norm[..., 2], m]
-    elif e_input == "silhouette":
-        chans = [m]
-    else:
-        chans = [norm[..., 2], m]
+    chans = fam.build_input(norm, m, {"glare_gain": glare_gain, "glare_dilate_px": int(glare_dilate_px),
+                                      "e_input": e_input})
     return np.stack(chans, 0).astype(np.float32)
 
 

@@ -25,16 +25,16 @@ import numpy as np
 import torch
 
 from ..errors import ModelError
+from . import families
 from .data import load_split
 from .model import PIFu, PIFuConfig, TurnClassifier
 from .modelfile import validate_model_file
 from .preprocess import channel_names, input_options
 
-#: channel selections by name besides "all", per variant (indices into the network input, see preprocess)
-CHANNEL_SETS = {"C": {"glare": [0, 1, 3]}, "E": {}}
-#: input channels that trade places when the image is mirrored left-right: the red and green LEDs
-#: light the drop from mirror-image directions (RigOptics.paper: azimuth +-, same angles)
-FLIP_SWAP = {"C": {0: 1, 1: 0}, "E": {}}
+#: channel selections by name besides "all", per family (indices into the network input), and the
+#: input channels that trade places when the image is mirrored left-right: the families' own
+CHANNEL_SETS = {c: f.channel_sets for c, f in families.families().items()}
+FLIP_SWAP = {c: f.mirror_swap for c, f in families.families().items()}
 
 
 @dataclass
@@ -56,7 +56,7 @@ def channel_indices(spec: str | None, variant: str, e_input: str = "backlight") 
     its input (None: every channel, as the bundled models were refitted)."""
     names = channel_names(variant, e_input)
     n = len(names)
-    named = {"all": list(range(n)), **CHANNEL_SETS.get(variant, {})}
+    named = {"all": list(range(n)), **families.get(variant).channel_sets}
     if spec is None:
         spec = "all"
     if spec in named:
@@ -75,7 +75,7 @@ def channel_indices(spec: str | None, variant: str, e_input: str = "backlight") 
 def mirror_order(channels: list[int], variant: str) -> list[int] | None:
     """For the classifier's input (these channels, in order): where each channel of the left-right
     mirrored view comes from (red and green trade places); None if a channel's partner is missing."""
-    swap = FLIP_SWAP[variant]
+    swap = families.get(variant).mirror_swap
     if any(swap.get(c, c) not in channels for c in channels):
         return None
     return [channels.index(swap.get(c, c)) for c in channels]
