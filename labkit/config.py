@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from .errors import ConfigError, LabkitError
 from .paths import control_characters, read_regular_file
@@ -73,13 +73,31 @@ class DropSpec(RigStrict):
     max_ul: float = Field(15.0, gt=0, description="give up if no drop detached after this volume")
 
 
+def _registered_backend(role: str, name: str) -> str:
+    """`name` if labkit.hardware.backends has a `role` backend of that name, else a ValueError naming them."""
+    from .hardware import backends
+
+    names = backends.known(role)
+    if name not in names:
+        raise ValueError(f"unknown {role} backend {name!r}; known backends: {', '.join(names) or 'none'}")
+    return name
+
+
 class DispenserSpec(RigStrict):
-    backend: Literal["grbl", "ne1000"] = "grbl"
-    port: str = "sim://grbl/dispenser"
+    """The dispenser: which driver (`backend`, a name registered in labkit.hardware.backends: grbl,
+    ne1000, ...) on which serial port (required unless the rig is simulated)."""
+
+    backend: str = Field("grbl", description="the dispenser's driver, e.g. grbl or ne1000")
+    port: str | None = Field(None, description="serial port, e.g. /dev/ttyUSB0 or COM3 (ignored while simulated)")
     baudrate: int = 115200
     timeout_s: float = Field(2.0, gt=0)
     syringe: SyringeSpec = SyringeSpec()
     drop: DropSpec = DropSpec()
+
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, name: str) -> str:
+        return _registered_backend("dispenser", name)
 
 
 class LedSpec(RigStrict):
@@ -91,13 +109,22 @@ class LedSpec(RigStrict):
 
 
 class LedsSpec(RigStrict):
-    port: str = "sim://pulsegen/leds"
+    """The LEDs' pulse generator: which driver (`backend`, registered in labkit.hardware.backends) on
+    which serial port (required unless the rig is simulated), the frame rate and each LED's limits."""
+
+    backend: str = Field("pulsegen", description="the LED trigger's driver, e.g. pulsegen")
+    port: str | None = Field(None, description="serial port, e.g. /dev/ttyUSB1 (ignored while simulated)")
     baudrate: int = 115200
     timeout_s: float = Field(2.0, gt=0)
     fps: float = Field(7500.0, gt=0)
     master: bool = False
     channels: dict[str, LedSpec] = {
         "red": LedSpec(channel=1), "green": LedSpec(channel=2), "blue": LedSpec(channel=3, width_us=30.0)}
+
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, name: str) -> str:
+        return _registered_backend("leds", name)
 
     @model_validator(mode="after")
     def _limits(self):
@@ -162,6 +189,22 @@ class RigConfig(RigStrict):
     base_dir: str = Field(".", description="folder relative paths are taken from (the rig file's folder)")
     liquid: str | dict | None = Field(None, description="the liquid: a preset name of labkit.liquids, or "
                                       "{name, rho, sigma, mu} in SI units (default: water)")
+    _source: str | None = PrivateAttr(None)  # the rig file it was read from (load_rig), for messages
+
+    @property
+    def source(self) -> str:
+        """The rig file this was read from, or 'the rig file' when it was built in memory."""
+        return self._source or "the rig file"
+
+    def device_sections(self) -> dict:
+        """The sections of the devices with a backend and a port: role -> spec (DispenserSpec, LedsSpec)."""
+        return {"dispenser": self.dispenser, "leds": self.leds}
+
+    def missing_ports(self) -> list[str]:
+        """The devices of a real rig (not simulated) whose section gives no port; [] when simulated."""
+        if self.simulated:
+            return []
+        return [role for role, spec in self.device_sections().items() if not spec.port]
 
     @model_validator(mode="after")
     def _frames_agree(self):
@@ -230,6 +273,8 @@ def load_rig(path: str | Path, simulate: bool = False) -> RigConfig:
     if simulate:
         data["simulated"] = True
     try:
-        return RigConfig.model_validate(data)
+        cfg = RigConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, str(path))) from None
+    cfg._source = str(path)
+    return cfg

@@ -14,7 +14,8 @@ In-process, a simulator is reached through a pyserial URL once `register()` has 
 As a separate process: `python -m simulators grbl --pty` (prints the pseudo-terminal path) or
 `--tcp PORT` (then use `socket://localhost:PORT`). labkit itself never imports this package
 except to build a rig whose file says `simulated: true` (labkit.hardware.rig.open_rig imports
-`simulators.rig` then, and only then).
+`simulators.rig` then, and only then): `simulators.rig` registers, in labkit's registry of device
+backends (labkit.hardware.backends), a simulated port for each backend it has a simulator for.
 """
 
 from __future__ import annotations

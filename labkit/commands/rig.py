@@ -21,25 +21,31 @@ def rig():
 @click.option("--simulate", is_flag=True, help="Use the simulated devices whatever the file says.")
 @click.option("--json", "as_json", is_flag=True)
 def rig_check(rig_file, simulate, as_json):
-    """Connect to every device of RIG_FILE and print what was found."""
+    """Connect to every device of RIG_FILE and print, per device, what it is and what it reports.
+
+    Every device is tried even when another fails; the command then exits with status 1 naming
+    the devices that did not answer (after printing what the others said)."""
     from ..config import load_rig
+    from ..errors import DeviceError
     from ..hardware.rig import open_rig
 
     r = open_rig(load_rig(rig_file, simulate))
     try:
-        r.connect()
         info = r.check()
     finally:
         r.safe_stop()
         r.close()
     if as_json:
         print_json(info)
-        return
-    for dev, fields in info.items():
-        t = Table(title=plain(dev), show_header=False)
-        for k, v in fields.items():
-            t.add_row(plain(k), plain(json.dumps(v) if isinstance(v, dict) else v))
-        console.print(t)
+    else:
+        for dev, fields in info.items():
+            t = Table(title=plain(f"{dev}: {'ok' if fields.get('ok') else 'FAILED'}"), show_header=False)
+            for k, v in fields.items():
+                t.add_row(plain(k), plain(json.dumps(v) if isinstance(v, dict) else v))
+            console.print(t)
+    failed = {dev: fields.get("error", "") for dev, fields in info.items() if not fields.get("ok")}
+    if failed:
+        raise DeviceError(f"{rig_file}: " + "; ".join(f"{dev} failed: {err}" for dev, err in failed.items()))
 
 
 @rig.command("home")
@@ -54,17 +60,17 @@ def rig_home(rig_file, simulate, yes):
     """
     from ..config import load_rig
     from ..errors import LabkitError
-    from ..hardware.grbl import GrblDispenser
+    from ..hardware.devices import Homing
     from ..hardware.rig import open_rig
     from ..protocol.runner import _ask_operator
 
     r = open_rig(load_rig(rig_file, simulate))
     try:
-        r.connect()
         d = r.dispenser
-        if not isinstance(d, GrblDispenser):
+        if not isinstance(d, Homing):
             raise LabkitError(f"{rig_file}: the {r.config.dispenser.backend} dispenser has no homing cycle; "
                               "set its plunger position by hand")
+        r.connect()
         if not yes:
             _ask_operator("The plunger will move to its limit switch: is the syringe free to move?")
         was = "needs homing" if d.needs_homing else d.state
@@ -93,7 +99,7 @@ def rig_unlock(rig_file, simulate, yes):
 
     from ..config import load_rig
     from ..errors import LabkitError
-    from ..hardware.grbl import GrblDispenser
+    from ..hardware.devices import Homing
     from ..hardware.rig import open_rig
 
     question = ("Unlock the dispenser without homing ($X)? Its position is then taken on trust and may be "
@@ -106,7 +112,7 @@ def rig_unlock(rig_file, simulate, yes):
     r = open_rig(cfg)
     try:
         d = r.dispenser
-        if not isinstance(d, GrblDispenser):
+        if not isinstance(d, Homing):
             raise LabkitError(f"{rig_file}: the {cfg.dispenser.backend} dispenser has no alarm lock to unlock")
         r.connect()
         if not d.needs_homing:

@@ -1,9 +1,13 @@
 """What a rig's devices are: the protocols every backend (real or simulated) implements.
 
 A dispenser, a trigger (the LEDs' pulse generator), a camera and a stage each have
-`connect()`/`close()`, `read()` -> {name: {"value": v, "timestamp": time.time()}}, `describe()`
--> a dict of static facts, and `stop()`, which raises DeviceError when the device did not
-confirm it stopped. Actions return a `Status` that can be waited on (`status.wait()` re-raises
+`connect()` (returns the device)/`close()`, `read()` -> {name: {"value": v, "timestamp":
+time.time()}}, `describe()` -> a dict of static facts (no device I/O), `stop()`, which returns
+only once the device confirmed it stopped and otherwise raises errors.StopNotConfirmed (or
+errors.LinkLost when the port itself failed), and `reconnect()`, which reopens the device's link
+after a LinkLost. A device may also have `probe()` -> a dict of what it reports now (`rig check`;
+without one its `read()` values are shown). Which driver a rig file's `backend:` builds is
+registered in labkit.hardware.backends. Actions return a `Status` that can be waited on (`status.wait()` re-raises
 the action's error), the shape ophyd/Bluesky expect. The runner and the demo use only these
 methods, so a simulated rig (built by the `simulators` package out of the same protocols) and a
 real one run the same code.
@@ -83,6 +87,17 @@ class Device(Protocol):
     def read(self) -> Reading: ...
     def describe(self) -> dict: ...
     def stop(self) -> None: ...
+    def reconnect(self) -> None: ...
+
+
+@runtime_checkable
+class Homing(Protocol):
+    """A dispenser with a homing cycle and an alarm lock (GRBL with `$22=1`): `labkit rig home|unlock`."""
+
+    needs_homing: bool
+
+    def home(self) -> Any: ...
+    def unlock(self) -> Any: ...
 
 
 @runtime_checkable

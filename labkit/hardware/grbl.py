@@ -46,7 +46,8 @@ import time
 from dataclasses import dataclass, field
 
 from ..errors import DeviceError, SafetyLimitError
-from .errors import GarbledReply, IncompleteReply, LinkLost, ReplyTimeout
+from .backends import register_backend
+from .errors import GarbledReply, IncompleteReply, LinkLost, ReplyTimeout, StopNotConfirmed
 from .serial_link import SerialLink
 
 ERRORS = {
@@ -177,7 +178,7 @@ class GrblDispenser:
     wco: tuple = (0.0, 0.0, 0.0)  # work coordinate offset, mm (MPos = WPos + WCO)
     _stop_req: threading.Event = field(default_factory=threading.Event, repr=False)
     _stop_done: threading.Event = field(default_factory=threading.Event, repr=False)
-    _stop_error: str | None = field(default=None, repr=False)
+    _stop_error: DeviceError | None = field(default=None, repr=False)  # what the mover's reset raised
     _preamble_due: bool = field(default=False, repr=False)
     _pending_mm: float = field(default=0.0, repr=False)  # see restore_plunger
 
@@ -579,7 +580,7 @@ class GrblDispenser:
             self._stop_and_reset()
             self._stop_error = None
         except DeviceError as exc:
-            self._stop_error = str(exc)
+            self._stop_error = exc
         finally:
             self._stop_req.clear()
             self._stop_done.set()
@@ -634,8 +635,9 @@ class GrblDispenser:
         deadline = time.monotonic() + 8.0
         while time.monotonic() < deadline:
             if self._stop_done.wait(0.02):
-                if self._stop_error:
-                    raise DeviceError(self._stop_error)
+                err = self._stop_error
+                if err is not None:  # the mover's reset failed: its kind (a lost link?) is kept
+                    raise (LinkLost if isinstance(err, LinkLost) else StopNotConfirmed)(str(err)) from err
                 return
             if self.link.try_transaction():  # the other reader finished without seeing the request
                 try:
@@ -646,10 +648,24 @@ class GrblDispenser:
                 return
         self._stop_req.clear()
         self.link.write(b"\x18")
-        raise DeviceError(f"{self.link.name}: stop not confirmed: the thread reading the port did not hand it "
-                          "over within 8 s (reset sent)")
+        raise StopNotConfirmed(f"{self.link.name}: stop not confirmed: the thread reading the port did not hand "
+                               "it over within 8 s (reset sent)")
 
-    stop = abort
+    def stop(self) -> None:
+        """`abort()`, typed: returns once the controller confirmed the stop (its reset banner);
+        raises LinkLost when the port failed (reopen with `reconnect()` and stop again), else
+        StopNotConfirmed (the message says what the controller did)."""
+        try:
+            self.abort()
+        except (LinkLost, StopNotConfirmed):
+            raise
+        except DeviceError as exc:
+            raise StopNotConfirmed(str(exc)) from exc
+
+    def reconnect(self, attempts: int = 2, wait_s: float = 0.1) -> None:
+        """Close and reopen the port (LinkLost if it stays away); the controller's state is left
+        as it is: `stop()` or `connect()` next."""
+        self.link.reconnect(attempts=attempts, wait_s=wait_s)
 
     def _abort_quietly(self) -> None:
         try:
@@ -876,8 +892,29 @@ class GrblDispenser:
                 "dispensed_ul": {"value": self.position_mm * self.syringe.ul_per_mm, "timestamp": st.t}}
 
     def describe(self) -> dict:
+        """What the driver knows without asking the controller: the backend, port, syringe and
+        push direction, and the firmware and settings read at the last connect (empty before)."""
         return {"backend": "grbl", "port": self.link.url, "firmware": self.firmware,
                 "steps_per_mm": self.settings.get(102), "max_travel_mm": self.settings.get(132),
+                "max_rate_mm_min": self.settings.get(112),
                 "homing": self.homing, "soft_limits": self.soft_limits,
                 "push_direction": "+Z" if self.push_sign > 0 else "-Z",
-                "ul_per_mm": self.syringe.ul_per_mm, "max_flow_ul_s": self.syringe.max_flow_ul_s}
+                "ul_per_mm": round(self.syringe.ul_per_mm, 4), "max_flow_ul_s": round(self.syringe.max_flow_ul_s, 4)}
+
+    def probe(self) -> dict:
+        """What the connected controller reports now (for `rig check`): its state (saying when it
+        needs homing), whether it does, and the plunger's MPos Z (mm)."""
+        st = self.status()
+        return {"state": st.state + (" (needs homing: $22=1)" if self.needs_homing else ""),
+                "needs_homing": self.needs_homing, "z_mm": st.z_mm}
+
+
+def from_rig_file(spec, url: str | None, log_path=None) -> GrblDispenser:
+    """The GRBL dispenser of a rig file's `dispenser:` section (config.DispenserSpec) on port `url`."""
+    sy = spec.syringe
+    return GrblDispenser(SerialLink(url, "dispenser", spec.baudrate, spec.timeout_s, log_path=log_path),
+                         SyringeConfig(sy.inner_diameter_mm, sy.travel_mm, sy.max_flow_ul_s, sy.steps_per_mm,
+                                       push_sign=sy.push_sign))
+
+
+register_backend("dispenser", "grbl", from_rig_file, "GRBL 1.1 stepper controller pushing the plunger")

@@ -40,8 +40,16 @@ class ExportFolderCamera:
     def describe(self) -> dict:
         return {"backend": "export folder", "export_folder": str(self.export_folder)}
 
+    def probe(self) -> dict:
+        """Whether the export folder exists and how many exports (.cih headers) it holds."""
+        folder = Path(self.export_folder)
+        return {"exists": folder.is_dir(), "exports_in_folder": self.read()["exports_in_folder"]["value"]}
+
     def stop(self) -> None:
         pass  # nothing labkit started can keep running
+
+    def reconnect(self) -> None:
+        pass  # no link: the folder is read afresh each time
 
 
 @dataclass
@@ -67,4 +75,7 @@ class ManualStage:
         return {"backend": "manual (operator mounts the substrate)"}
 
     def stop(self) -> None:
-        pass
+        pass  # the operator's stage does not move on its own
+
+    def reconnect(self) -> None:
+        pass  # no link

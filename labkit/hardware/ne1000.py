@@ -18,6 +18,8 @@ import time
 from dataclasses import dataclass
 
 from ..errors import DeviceError, SafetyLimitError
+from .backends import register_backend
+from .errors import StopNotConfirmed
 from .serial_link import SerialLink
 
 STATUS = {"I": "infusing", "W": "withdrawing", "S": "stopped", "P": "paused", "T": "timed pause",
@@ -131,7 +133,18 @@ class NE1000Pump:
             raise SafetyLimitError(f"flow {rate_ul_s} uL/s is outside (0, {self.max_flow_ul_s}] uL/s")
 
     def dispense(self, volume_ul: float, rate_ul_s: float, timeout_s: float = 120.0) -> float:
-        """Infuse `volume_ul` at `rate_ul_s` and wait; returns the infused volume reported (uL)."""
+        """Infuse `volume_ul` at `rate_ul_s` and wait; returns the infused volume reported (uL).
+
+        A drop the detector saw fall meanwhile is not counted for the next `dispense_drop` (its
+        reading is taken and dropped): the drops formed while priming are discarded.
+        """
+        infused = self._infuse(volume_ul, rate_ul_s, timeout_s)
+        if self.detector is not None:
+            self.detector()
+        return infused
+
+    def _infuse(self, volume_ul: float, rate_ul_s: float, timeout_s: float = 120.0) -> float:
+        """Infuse `volume_ul` (uL) at `rate_ul_s` (uL/s) and wait; returns the infused volume reported (uL)."""
         if not (math.isfinite(volume_ul) and volume_ul > 0):
             raise SafetyLimitError(f"dispense volume must be positive, got {volume_ul} uL")
         self.check_rate(rate_ul_s)
@@ -153,18 +166,26 @@ class NE1000Pump:
             time.sleep(0.02)
 
     def stop(self) -> None:
-        """Stop pumping and confirm it: raises DeviceError if the pump did not say it stopped."""
+        """Stop pumping and confirm it (STP, then a status query answering stopped or paused).
+
+        Raises StopNotConfirmed when the pump did not say it stopped; when the port itself failed
+        that error's cause is the LinkLost (reopen with `reconnect()` and stop again).
+        """
         try:
             self.send("STP")
             r = self.send("")  # a status query
         except DeviceError as exc:
-            raise DeviceError(f"{self.link.name}: stop not confirmed ({exc}); the pump may still be infusing: "
-                              "press STOP on the pump") from None
+            raise StopNotConfirmed(f"{self.link.name}: stop not confirmed ({exc}); the pump may still be infusing: "
+                                   "press STOP on the pump") from exc
         if r.status not in ("S", "P"):
-            raise DeviceError(f"{self.link.name}: after STP the pump reports {STATUS.get(r.status, r.status)!r}, "
-                              "not stopped; press STOP on the pump")
+            raise StopNotConfirmed(f"{self.link.name}: after STP the pump reports "
+                                   f"{STATUS.get(r.status, r.status)!r}, not stopped; press STOP on the pump")
 
     abort = stop
+
+    def reconnect(self, attempts: int = 2, wait_s: float = 0.1) -> None:
+        """Close and reopen the port (LinkLost if it stays away); the pump keeps its settings."""
+        self.link.reconnect(attempts=attempts, wait_s=wait_s)
 
     def prime(self, volume_ul: float = 5.0, rate_ul_s: float = 5.0) -> float:
         """Push liquid through the tubing and cannula (the drops formed are discarded)."""
@@ -182,11 +203,11 @@ class NE1000Pump:
         if det is None:
             if self.drop_ul > max_ul:
                 raise SafetyLimitError(f"{self.link.name}: nominal drop {self.drop_ul} uL exceeds max_ul {max_ul}")
-            self.dispense(self.drop_ul, rate_ul_s)
+            self._infuse(self.drop_ul, rate_ul_s)
             return self.drop_ul
         pushed = 0.0
         while pushed < max_ul:
-            self.dispense(step_ul, rate_ul_s)
+            self._infuse(step_ul, rate_ul_s)
             pushed += step_ul
             if det():
                 return pushed
@@ -208,8 +229,26 @@ class NE1000Pump:
                 "infused_ul": {"value": infused, "timestamp": t}}
 
     def describe(self) -> dict:
-        return {"backend": "ne1000", "port": self.link.url, "firmware": self.version,
-                "diameter_mm": self.diameter_mm, "max_flow_ul_s": self.max_flow_ul_s}
+        """What the driver knows without asking the pump (the firmware as read at connect)."""
+        return {"backend": "ne1000", "port": self.link.url, "firmware": self.version, "address": self.address,
+                "diameter_mm": self.diameter_mm, "max_flow_ul_s": self.max_flow_ul_s,
+                "drop": "until the detector reports" if self.detector else f"nominal {self.drop_ul:g} uL"}
+
+    def probe(self) -> dict:
+        """What the connected pump reports now (for `rig check`): its state and volume infused (uL)."""
+        r = self.read()
+        return {"state": r["status"]["value"], "infused_ul": r["infused_ul"]["value"]}
 
     def close(self) -> None:
         self.link.close()
+
+
+def from_rig_file(spec, url: str | None, log_path=None) -> NE1000Pump:
+    """The NE-1000 of a rig file's `dispenser:` section (config.DispenserSpec) on port `url`, at
+    9600 baud (the pump's default) unless the section sets `baudrate`."""
+    baud = spec.baudrate if "baudrate" in spec.model_fields_set else 9600
+    return NE1000Pump(SerialLink(url, "pump", baud, spec.timeout_s, log_path=log_path),
+                      diameter_mm=spec.syringe.inner_diameter_mm, max_flow_ul_s=spec.syringe.max_flow_ul_s)
+
+
+register_backend("dispenser", "ne1000", from_rig_file, "New Era NE-1000 syringe pump (RS-232)")

@@ -12,6 +12,8 @@ import time
 from dataclasses import dataclass, field
 
 from ..errors import DeviceError, SafetyLimitError
+from .backends import register_backend
+from .errors import LinkLost, StopNotConfirmed
 from .serial_link import SerialLink
 
 SCPI_ERRORS = {1: "incorrect prefix", 2: "missing command keyword", 3: "invalid command keyword",
@@ -72,8 +74,14 @@ class LedTrigger:
     master: bool = False  # True: T0 runs at fps; False: T0 triggered by the camera's sync
 
     def connect(self) -> "LedTrigger":
+        """Open the generator, identify it, and switch every LED off (a trigger starts dark)."""
         self.gen.connect()
+        self.all_off()
         return self
+
+    def reconnect(self, attempts: int = 2, wait_s: float = 0.1) -> None:
+        """Close and reopen the port (LinkLost if it stays away); the outputs are left as they are."""
+        self.gen.link.reconnect(attempts=attempts, wait_s=wait_s)
 
     def close(self) -> None:
         self.gen.close()
@@ -137,7 +145,8 @@ class LedTrigger:
 
         Every off command is sent even when an earlier reply is bad (a garbled `ok` must not
         leave a channel on), then the states are read back until all are off or `confirm_s`
-        has passed. Raises DeviceError if it cannot confirm the LEDs are off.
+        has passed. Raises StopNotConfirmed if it cannot confirm the LEDs are off, LinkLost at once
+        when the port itself fails (nothing more can be sent on it).
         """
         link = self.gen.link
         chans = [0] + [led.channel for led in self.leds.values()]
@@ -155,11 +164,13 @@ class LedTrigger:
                     last = f"read back as on: channel(s) {on} ({states})"
                     for n in on:
                         link.write(f":PULSE{n}:STAT 0\r\n".encode())
+                except LinkLost:
+                    raise
                 except DeviceError as exc:
                     last = str(exc)
                 if time.monotonic() > t_end:
-                    raise DeviceError(f"{link.name}: LEDs not confirmed off within {confirm_s:g} s ({last}); "
-                                      "switch the pulse generator's outputs off by hand")
+                    raise StopNotConfirmed(f"{link.name}: LEDs not confirmed off within {confirm_s:g} s ({last}); "
+                                           "switch the pulse generator's outputs off by hand")
                 time.sleep(0.05)
 
     def _read_states(self, chans: list[int], t_end: float) -> dict:
@@ -191,9 +202,31 @@ class LedTrigger:
         return out
 
     def describe(self) -> dict:
-        return {"backend": "scpi pulse generator", "port": self.gen.link.url, "idn": self.gen.idn, "fps": self.fps,
+        """What the driver knows without asking the generator (its identification as read at connect)."""
+        return {"backend": "pulsegen", "port": self.gen.link.url, "idn": self.gen.idn, "fps": self.fps,
                 "master": self.master, "leds": {n: {"channel": c.channel, "max_width_s": c.max_width_s,
                                                     "max_duty": c.max_duty} for n, c in self.leds.items()}}
 
+    def probe(self) -> dict:
+        """What the connected generator reports now (for `rig check`): T0 running, and per LED its
+        channel, pulse width (us), width limit (us) and duty limit."""
+        g = self.gen
+        return {"running": g.query(":PULSE0:STAT") in ("1", "ON"),
+                "channels": {n: {"channel": c.channel, "width_us": float(g.query(f":PULSE{c.channel}:WIDT")) * 1e6,
+                                 "limit_us": c.max_width_s * 1e6, "max_duty": c.max_duty}
+                             for n, c in self.leds.items()}}
+
     def stop(self) -> None:
+        """Every LED off, confirmed (`all_off`)."""
         self.all_off()
+
+
+def from_rig_file(spec, url: str | None, log_path=None) -> LedTrigger:
+    """The LEDs of a rig file's `leds:` section (config.LedsSpec) on a pulse generator at port `url`."""
+    gen = PulseGenerator(SerialLink(url, "pulse generator", spec.baudrate, spec.timeout_s, log_path=log_path))
+    return LedTrigger(gen, {n: LedChannel(c.channel, c.width_us * 1e-6, c.delay_us * 1e-6, c.max_width_us * 1e-6,
+                                          c.max_duty) for n, c in spec.channels.items()},
+                      fps=spec.fps, master=spec.master)
+
+
+register_backend("leds", "pulsegen", from_rig_file, "BNC 575 / Quantum Composers 9520 pulse generator (SCPI)")

@@ -3,30 +3,43 @@
     rig = open_rig(load_rig("protocols/rig_simulated.yaml"))
     rig.connect(); ...; rig.safe_stop(); rig.close()
 
+The dispenser and the LED trigger are built by the backend their rig-file section names
+(labkit.hardware.backends); the rig itself knows no driver: connect, read, check, safe stop and
+close loop over its devices and report per device.
+
 `open_rig` is the one place that knows about simulation: with `simulated: true` it imports the
-`simulators` package (only then; labkit never imports it otherwise), which starts its simulated
-devices and hands back the `sim://` ports and its camera and stage objects. The serial drivers
-are the production ones either way, and the runner and demo see the same device protocols.
+`simulators` package's rig module (only then; labkit never imports it otherwise), which
+registers a simulated port for each backend it can stand in for and hands back its camera and
+stage objects. The drivers are the production ones either way, and the runner and demo see the
+same device protocols.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..config import RigConfig
-from ..errors import LabkitError
-from .grbl import GrblDispenser, SyringeConfig
+from ..errors import ConfigError, LabkitError
+from . import backends
+from .errors import LinkLost
 from .manual import ExportFolderCamera, ManualStage
-from .ne1000 import NE1000Pump
-from .pulsegen import LedChannel, LedTrigger, PulseGenerator
-from .serial_link import SerialLink
+
+#: How a safe stop names each device's stop in its problems: (device, action, done, not done).
+_STOP_WORDS = {"dispenser": ("dispenser", "stop", "stopped", "stop not confirmed"),
+               "leds": ("LEDs", "switch-off", "off", "not confirmed off")}
 
 
-def _link_lost(exc: BaseException) -> bool:
-    """Did the link itself fail (worth reopening), rather than the device's answers?"""
-    text = str(exc)
-    return "connection lost" in text or "write to" in text or "not open" in text or "cannot open" in text
+def _link_failed(exc: BaseException | None) -> bool:
+    """Did the link itself fail (worth reopening)? True when a LinkLost is the error or its cause."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, LinkLost):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ if exc.__cause__ is not None or exc.__suppress_context__ else exc.__context__
+    return False
 
 
 def _one_line(exc: BaseException) -> str:
@@ -34,12 +47,23 @@ def _one_line(exc: BaseException) -> str:
 
 
 @dataclass
+class DeviceStop:
+    """One device's part of a safe stop: confirmed or not, after a reconnect or not, and why not."""
+
+    confirmed: bool = False
+    reconnected: bool = False
+    error: str = ""
+
+
+@dataclass
 class StopReport:
-    """What a safe stop confirmed."""
+    """What a safe stop confirmed: per device (`devices`), and for the summary whether motion
+    stopped (the dispenser) and the LEDs are off."""
 
     motion_stopped: bool = False
     leds_off: bool = False
     problems: list = field(default_factory=list)
+    devices: dict = field(default_factory=dict)  # device name -> DeviceStop
 
     def summary(self) -> str:
         """'Motion stopped, LEDs off' when both are confirmed; otherwise says what is not."""
@@ -48,11 +72,19 @@ class StopReport:
         return f"{motion}, {leds}" + (f" ({'; '.join(self.problems)})" if self.problems else "")
 
 
+def _probe(dev) -> dict:
+    """What a connected device reports now: its `probe()`, else the values of its `read()`."""
+    probe = getattr(dev, "probe", None)
+    if probe is not None:
+        return probe()
+    return {k: v.get("value") if isinstance(v, dict) else v for k, v in dev.read().items()}
+
+
 @dataclass
 class Rig:
     config: RigConfig
-    dispenser: object
-    leds: LedTrigger
+    dispenser: object  # a devices.Dispenser, built by the rig file's dispenser backend
+    leds: object  # a devices.Trigger, built by the rig file's leds backend
     export_folder: Path
     simulation: object | None = None
     camera_frames: int | None = None  # frames per export when known (an export must have them)
@@ -60,12 +92,14 @@ class Rig:
     stage: object = None  # a devices.Stage (default: the operator mounts the substrate)
     connected: bool = False
     notes: list = field(default_factory=list)
+    connect_errors: dict = field(default_factory=dict)  # device name -> why its last connect failed
 
     def __post_init__(self):
         self.camera = self.camera or ExportFolderCamera(self.export_folder)
         self.stage = self.stage or ManualStage()
 
     def devices(self) -> dict:
+        """Every device by name, in the order they are connected and stopped (motion first)."""
         return {"dispenser": self.dispenser, "leds": self.leds, "camera": self.camera, "stage": self.stage}
 
     def read(self) -> dict:
@@ -75,80 +109,107 @@ class Rig:
             try:
                 out[name] = dev.read()
             except Exception as exc:
-                out[name] = {"error": {"value": _one_line(exc), "timestamp": __import__("time").time()}}
+                out[name] = {"error": {"value": _one_line(exc), "timestamp": time.time()}}
         return out
 
-    def connect(self) -> "Rig":
-        self.dispenser.connect()
-        self.leds.gen.connect()
-        self.leds.all_off()
+    def _missing_ports(self) -> dict:
+        """Device name -> the one-line error of a real rig's device whose rig-file section has no port."""
+        out = {}
+        for role in self.config.missing_ports():
+            spec = self.config.device_sections()[role]
+            out[role] = (f"{self.config.source}: no port for the {role} ({spec.backend}): set {role}.port to "
+                         "its serial port (e.g. /dev/ttyUSB0 or COM3), or use the simulated rig "
+                         "(simulated: true, or --simulate)")
+        return out
+
+    def connect(self, strict: bool = True) -> "Rig":
+        """Connect every device in turn (each confirms what it is; the LEDs start off).
+
+        strict (the default): a device that fails stops the connect with its error, and a real
+        rig whose file lacks a port is refused with a ConfigError before any device is touched.
+        Not strict (`rig check`): every device is tried and `connect_errors` says which failed.
+        """
+        self.connect_errors = dict(self._missing_ports())
+        if strict and self.connect_errors:
+            raise ConfigError("; ".join(self.connect_errors.values()))
+        for name, dev in self.devices().items():
+            if name in self.connect_errors:
+                continue
+            if strict:
+                dev.connect()
+                continue
+            try:
+                dev.connect()
+            except Exception as exc:
+                self.connect_errors[name] = _one_line(exc)
         self.connected = True
         return self
 
-    def safe_stop(self) -> "StopReport":
-        """Stop motion and switch the LEDs off, whatever state the devices are in.
+    def _stop_device(self, name: str, dev, rep: StopReport) -> bool:
+        """Stop one device; a second try on a reopened link when the first failed on the link."""
+        label, action, done, not_done = _STOP_WORDS.get(name, (name, "stop", "stopped", "stop not confirmed"))
+        st = rep.devices[name] = DeviceStop()
+        try:
+            dev.stop()
+            st.confirmed = True
+        except Exception as first:
+            try:
+                if not _link_failed(first):
+                    raise first
+                dev.reconnect()  # the link died (unplugged?): reopen it and stop again
+                st.reconnected = True
+                dev.stop()
+                st.confirmed = True
+                rep.problems.append(f"{label}: first {action} failed ({_one_line(first)}); {done} after reconnecting")
+            except Exception as exc:  # keep going: every other device must still stop
+                st.error = _one_line(exc)
+                rep.problems.append(f"{label} {not_done}: {st.error}")
+        return st.confirmed
 
-        Each device gets a second try on a reopened link. The report says what was confirmed:
-        a stop is only called done when the device answered that it stopped.
+    def safe_stop(self) -> StopReport:
+        """Stop every device (motion first, then the LEDs off, the camera, the stage), whatever
+        state they are in.
+
+        Each device whose stop failed on its link gets a second try on a reopened link. The report
+        says what was confirmed per device: a stop is only called done when the device answered
+        that it stopped.
         """
         rep = StopReport()
-        try:
-            self.dispenser.abort()
-            rep.motion_stopped = True
-        except Exception as first:
-            try:  # the link died (unplugged?): reopen it and stop again
-                if not _link_lost(first):
-                    raise first
-                self.dispenser.link.reconnect(attempts=2, wait_s=0.1)
-                self.dispenser.abort()
-                rep.motion_stopped = True
-                rep.problems.append(f"dispenser: first stop failed ({_one_line(first)}); stopped after reconnecting")
-            except Exception as exc:  # keep going: the LEDs must still go off
-                rep.problems.append(f"dispenser stop not confirmed: {_one_line(exc)}")
-        try:
-            self.leds.all_off()
-            rep.leds_off = True
-        except Exception as first:
-            try:  # a second try on a fresh link
-                if not _link_lost(first):
-                    raise first
-                self.leds.gen.link.reconnect(attempts=2, wait_s=0.1)
-                self.leds.all_off()
-                rep.leds_off = True
-                rep.problems.append(f"LEDs: first switch-off failed ({_one_line(first)}); off after reconnecting")
-            except Exception as exc:
-                rep.problems.append(f"LEDs not confirmed off: {_one_line(exc)}")
+        for name, dev in self.devices().items():
+            self._stop_device(name, dev, rep)
+        rep.motion_stopped = rep.devices["dispenser"].confirmed
+        rep.leds_off = rep.devices["leds"].confirmed
         return rep
 
     def check(self) -> dict:
-        """Connect to every device and report what was found."""
+        """Connect to every device (if not yet) and report each: device name -> its `describe()`,
+        `ok`, and what it reports now (`probe()`) or, when it failed, `error`."""
+        if not self.connected:
+            self.connect(strict=False)
         out = {}
-        d = self.dispenser
-        if isinstance(d, GrblDispenser):
-            st = d.status()
-            state = st.state + (" (needs homing: $22=1)" if d.needs_homing else "")
-            out["dispenser"] = {"backend": "grbl", "port": d.link.url, "firmware": d.firmware, "state": state,
-                                "needs_homing": d.needs_homing,
-                                "push_direction": "+Z" if d.push_sign > 0 else "-Z",
-                                "z_mm": st.z_mm, "max_rate_mm_min": d.settings.get(112),
-                                "max_travel_mm": d.settings.get(132), "steps_per_mm": d.settings.get(102),
-                                "syringe_ul_per_mm": round(d.syringe.ul_per_mm, 4),
-                                "max_flow_ul_s": round(d.syringe.max_flow_ul_s, 4)}
-        else:
-            out["dispenser"] = {"backend": "ne1000", "port": d.link.url, "firmware": d.version}
-        g = self.leds.gen
-        out["leds"] = {"port": g.link.url, "idn": g.idn, "running": g.query(":PULSE0:STAT") in ("1", "ON"),
-                       "channels": {n: {"channel": c.channel, "width_us": float(g.query(f":PULSE{c.channel}:WIDT")) * 1e6,
-                                        "limit_us": c.max_width_s * 1e6, "max_duty": c.max_duty}
-                                    for n, c in self.leds.leds.items()}}
-        out["camera"] = {"export_folder": str(self.export_folder), "exists": self.export_folder.is_dir(),
-                         "mm_per_px": self.config.camera.mm_per_px}
+        for name, dev in self.devices().items():
+            entry = {"ok": False}
+            try:
+                entry.update(dev.describe())
+            except Exception as exc:  # a description needs no device; a bug in one is still reported
+                entry["describe_error"] = _one_line(exc)
+            err = self.connect_errors.get(name)
+            if err is None:
+                try:
+                    entry.update(_probe(dev))
+                except Exception as exc:
+                    err = _one_line(exc)
+            entry["ok"] = err is None
+            if err is not None:
+                entry["error"] = err
+            out[name] = entry
+        out["camera"].setdefault("mm_per_px", self.config.camera.mm_per_px)
         return out
 
     def close(self) -> None:
-        for closer in (self.dispenser.close, self.leds.close, self.camera.close, self.stage.close):
+        for dev in self.devices().values():
             try:
-                closer()
+                dev.close()
             except Exception:
                 pass
         if self.simulation is not None:
@@ -156,38 +217,29 @@ class Rig:
 
 
 def open_rig(config: RigConfig, log_dir: Path | None = None) -> Rig:
-    """Build the drivers of a rig file (not yet connected)."""
+    """Build the drivers of a rig file (not yet connected): each device's registered backend, on
+    its rig-file port or, with `simulated: true`, on the port of the simulator standing in for it."""
     base = Path(config.base_dir)
     folder = Path(config.camera.export_folder)
     folder = folder if folder.is_absolute() else base / folder
-    sim = None
-    d_url, l_url = config.dispenser.port, config.leds.port
-    camera = stage = None
+    sim = camera = stage = None
     if config.simulated:
         try:
             import simulators.rig
         except ImportError as exc:  # pragma: no cover - the package ships with labkit
             raise LabkitError(f"simulated rig requested but the simulators package is missing ({exc})") from None
-        if config.dispenser.backend != "grbl":
-            raise LabkitError("the simulated rig drives a GRBL dispenser; set dispenser.backend: grbl")
         sim = simulators.rig.build(config, folder)
-        d_url, l_url = sim.dispenser_url, sim.leds_url
         camera, stage = sim.camera_device, sim.stage_device
-    log = (lambda n: (log_dir / f"{n}.log")) if log_dir else (lambda n: None)
-    ds = config.dispenser
-    if ds.backend == "grbl":
-        sy = ds.syringe
-        dispenser = GrblDispenser(SerialLink(d_url, "dispenser", ds.baudrate, ds.timeout_s, log_path=log("dispenser")),
-                                  SyringeConfig(sy.inner_diameter_mm, sy.travel_mm, sy.max_flow_ul_s, sy.steps_per_mm,
-                                                push_sign=sy.push_sign))
-    else:
-        dispenser = NE1000Pump(SerialLink(d_url, "pump", 9600, ds.timeout_s, log_path=log("pump")),
-                               diameter_mm=ds.syringe.inner_diameter_mm, max_flow_ul_s=ds.syringe.max_flow_ul_s)
-    ls = config.leds
-    leds = LedTrigger(PulseGenerator(SerialLink(l_url, "pulse generator", ls.baudrate, ls.timeout_s,
-                                                log_path=log("leds"))),
-                      {n: LedChannel(c.channel, c.width_us * 1e-6, c.delay_us * 1e-6, c.max_width_us * 1e-6, c.max_duty)
-                       for n, c in ls.channels.items()}, fps=ls.fps, master=ls.master)
-    return Rig(config, dispenser, leds, folder, sim, camera_frames=config.simulation.frames if sim else config.camera.frames,
-               camera=camera, stage=stage)
-
+    drivers = {}
+    try:
+        for role, spec in config.device_sections().items():
+            url = backends.simulated_port(role, spec, sim) if sim is not None else spec.port
+            drivers[role] = backends.build(role, spec, url, log_dir / f"{role}.log" if log_dir else None)
+            if sim is not None:
+                sim.wire(role, drivers[role])
+    except BaseException:
+        if sim is not None:
+            sim.close()
+        raise
+    return Rig(config, drivers["dispenser"], drivers["leds"], folder, sim,
+               camera_frames=config.simulation.frames if sim else config.camera.frames, camera=camera, stage=stage)
