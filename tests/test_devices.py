@@ -136,6 +136,7 @@ from click.testing import CliRunner  # noqa: E402
 from labkit.cli import cli  # noqa: E402
 from labkit.errors import ConfigError  # noqa: E402
 from labkit.hardware import backends  # noqa: E402
+from labkit.errors import LabkitError  # noqa: E402
 from labkit.hardware.errors import LinkLost  # noqa: E402
 
 
@@ -312,3 +313,62 @@ def test_rig_check_reports_each_device(tmp_path):
     assert r.exit_code == 1
     assert "dispenser: ok" in r.output and "leds: FAILED" in r.output and "stage: ok" in r.output
     assert str(r.exception).startswith(f"{p}: leds failed: pulse generator: no reply within 0.4 s")
+
+
+def test_ne1000_pulled_out_mid_series_is_stopped_on_a_reopened_link(tmp_path):
+    """The pump's StopNotConfirmed has the LinkLost as its cause: the safe stop reopens by type."""
+    disp = {"backend": "ne1000", "timeout_s": 0.4, "drop": {"step_ul": 1.6, "rate_ul_s": 20.0, "max_ul": 15}}
+    rig = open_rig(load_rig(_rig_file(tmp_path, dispenser=disp)))
+    sim = rig.simulation.ne1000
+    proto = tmp_path / "p.yaml"
+    proto.write_text("name: unplugged\nsteps:\n  - drop_series: {drops: 3}\n")
+
+    def unplug(k, n, uid):
+        if k == 1:
+            sim.broken = True
+    runner = Runner(load_protocol(proto), rig, Session.create(tmp_path / "s.h5"), confirm=lambda m: None,
+                    log=lambda m: None, progress=unplug)
+    with pytest.raises(LabkitError, match=r"Motion stopped, LEDs off \(dispenser: first stop failed \(pump: stop "
+                                          r"not confirmed \(pump: write to .* failed .*stopped after reconnecting\)"):
+        runner.run()
+    rig.close()
+    assert sim.running_since is None and not rig.simulation.pulsegen.running
+
+
+_TOY_SIM_MODULE = '''
+"""A toy pump's simulator, as a new pump's simulators/<name>.py would be (a test writes it)."""
+import simulators.rig
+from simulators.base import DeviceSim
+
+
+class ToyPumpSim(DeviceSim):
+    """Answers `ok` to every line."""
+
+    def handle(self, data: bytes) -> None:
+        self.reply("ok" * data.count(b"\\n"))
+
+
+simulators.rig.register_simulator("dispenser", "toy", lambda spec, rig: ("toypump", ToyPumpSim()))
+'''
+
+
+def test_a_new_pumps_simulator_module_plugs_into_the_simulated_rig(tmp_path, toy_backend, monkeypatch):
+    """A rig file naming a backend without a simulator yet imports simulators.<backend>, which
+    registers its own: the simulated rig then builds the backend's driver on that simulator's port."""
+    import sys
+
+    pkg = tmp_path / "plugins"
+    pkg.mkdir()
+    (pkg / "toy.py").write_text(_TOY_SIM_MODULE)
+    monkeypatch.setattr(simulators, "__path__", [*simulators.__path__, str(pkg)])
+    monkeypatch.delitem(sys.modules, "simulators.toy", raising=False)
+    try:
+        rig = open_rig(load_rig(_rig_file(tmp_path, dispenser={"backend": "toy"})))
+        url = rig.dispenser.url
+        assert url == f"sim://toypump/{rig.simulation.name}-dispenser"
+        link = SerialLink(url, "toy", timeout_s=0.5).open()
+        assert link.request(b"hi\r\n", b"\r\n") == b"ok"  # the driver's port reaches the toy simulator
+        link.close()
+        rig.close()
+    finally:
+        backends.unregister_backend("dispenser", "toy")  # its simulated port too
