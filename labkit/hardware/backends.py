@@ -37,9 +37,14 @@ A new pump is at most three files:
    `register_backend("dispenser", "<name>", factory)`; rig files then say `backend: <name>`.
 2. `simulators/<name>.py`: its byte-level simulator (a simulators.base.DeviceSim) ending in
    `simulators.rig.register_simulator("dispenser", "<name>", start)`, where `start(spec, sim_rig)`
-   returns the simulator (with `on_drop` wired to `sim_rig.drop_detached`) and the pyserial
-   URL kind it answers on; the simulated rig imports `simulators.<name>` when a rig file names it.
-3. `tests/test_<name>.py`: the driver against its simulator, and a protocol on the simulated rig.
+   returns (the `sim://` URL kind it answers on, the simulator with its `on_drop` wired to
+   `sim_rig.drop_detached`); the simulated rig imports `simulators.<name>` when a rig file names
+   it. The camera then records each drop the simulator lets fall while the LEDs are armed.
+3. `tests/test_<name>.py`: the driver against its simulator, and a protocol on the simulated rig
+   (tests/test_devices.py runs the NE-1000 this way).
+
+A backend for a test or a lab's own device can also be registered from anywhere before the rig
+file is loaded (`register_backend` at import of the caller's module; `unregister_backend` after).
 """
 
 from __future__ import annotations
