@@ -22,6 +22,8 @@ MAX_YAML_BYTES = 4 * 2**20
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 #: Devices of the simulated rig that take injected faults (`simulation.faults`).
 FAULT_DEVICES = ("dispenser", "leds")
+#: the device faults a simulated rig can inject (simulators implement each; labkit names them)
+FAULTS = frozenset({"no_reply", "garbage", "lost_terminator", "disconnect", "alarm", "stall", "slow"})
 
 
 class Strict(BaseModel):
@@ -165,11 +167,6 @@ class SimulationSpec(RigStrict):
     @field_validator("faults")
     @classmethod
     def _known_faults(cls, faults: dict[str, list[str]]) -> dict[str, list[str]]:
-        try:
-            from simulators.base import FAULTS  # the simulators define which faults exist
-        except ImportError:  # pragma: no cover - the package ships with labkit
-            return faults
-
         for device, names in faults.items():
             if device not in FAULT_DEVICES:
                 raise ValueError(f"unknown device {device!r}; faults can be injected into {', '.join(FAULT_DEVICES)}")

@@ -21,7 +21,7 @@ import random
 import threading
 import time
 
-FAULTS = {"no_reply", "garbage", "lost_terminator", "disconnect", "alarm", "stall", "slow"}
+from labkit.config import FAULTS  # noqa: F401 (labkit names the faults; each simulator implements them)
 
 
 class LinkBroken(Exception):
