@@ -53,11 +53,15 @@ from typing import Iterator
 from ..errors import SessionError
 
 PAGE = 4096
-#: how new session files are created (h5py.File keywords); LABKIT_STORE_FSM=1: HDF5's persistent
-#: free-space manager (measured: it reuses none of what in-place commits free, and its section
-#: list, rewritten at every close, grows with the file)
+#: how new session files are created (h5py.File keywords): HDF5's 1.10 file format, whose groups
+#: keep many links in a fractal heap with a v2 B-tree and whose growing datasets are indexed by an
+#: extensible array, so a commit into a run of 50,000 frames dirties about as many pages as one
+#: into a run of 10 (measured: 43 ms against 88 ms per commit at 50,000 frames in the earliest
+#: format; BENCHMARKS.md "Session store"); read by HDF5 >= 1.10 (h5py wheels since 2.10).
+#: LABKIT_STORE_FSM=1 adds HDF5's persistent free-space manager (measured: it reuses none of what
+#: in-place commits free, and its section list, rewritten at every close, grows with the file)
 CREATE_OPTIONS: dict = ({"fs_strategy": "fsm", "fs_persist": True, "libver": ("v110", "latest")}
-                        if os.environ.get("LABKIT_STORE_FSM") == "1" else {})
+                        if os.environ.get("LABKIT_STORE_FSM") == "1" else {"libver": ("v110", "latest")})
 _MAGIC = b"LKJOURN1"
 _MARK = b"COMMITTED\n"
 #: how long a writer waits for another writer, and a reader for a commit being applied, s
