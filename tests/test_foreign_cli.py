@@ -92,4 +92,4 @@ def test_c_on_a_mono_export_is_refused_with_the_reason(tmp_path):
     hp = photron.write(tmp_path / "mono", np.round(np.stack(frames)).astype(np.uint16), fps=1000, bit_depth=12)
     r = CliRunner().invoke(cli, ["reconstruct", str(hp), "--variant", "C", "--mm-per-px", "0.05",
                                  "--resolution", "32", "--out", str(tmp_path / "r")])
-    assert isinstance(r.exception, LabkitError) and "colour glare points" in str(r.exception)
+    assert isinstance(r.exception, LabkitError) and "a glare-points (C) model reads colour frames" in str(r.exception)
