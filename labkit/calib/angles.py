@@ -57,7 +57,7 @@ from scipy.integrate import odeint
 from scipy.spatial import cKDTree
 
 from ..errors import CalibrationError
-from .substrate import GREY_EDGE_MAX, SubstrateLine, band_level, detect_substrate_line
+from .substrate import GREY_EDGE_MAX, SubstrateLine, band_level, detect_substrate_line, robust_line_fit
 
 METHODS = ("tangent", "circle", "ellipse", "young-laplace")
 ASSUMPTIONS = {
@@ -654,15 +654,7 @@ def _refit(line: SubstrateLine, bad: np.ndarray) -> SubstrateLine:
     if ok.sum() < 10:
         raise CalibrationError(f"the substrate shows beside the drop in only {int(ok.sum())} columns; "
                                "give the line's row (--line-row)")
-    inl = ok.copy()
-    for _ in range(5):
-        b, a = np.polyfit(cols[inl], rows[inl], 1)
-        res = rows - (a + b * cols)
-        mad = np.nanmedian(np.abs(res[inl])) + 1e-6
-        new = ok & (np.abs(res) < max(3 * 1.4826 * mad, 0.3))
-        if new.sum() < 10 or np.array_equal(new, inl):
-            break
-        inl = new
+    a, b, res, inl = robust_line_fit(cols, rows, ok, rounds=5)
     line.intercept, line.slope = float(a), float(b)
     line.residual_px = float(np.sqrt(np.mean(res[inl] ** 2)))
     line.inlier_fraction = float(inl.sum() / max(ok.sum(), 1))

@@ -86,6 +86,21 @@ def _edge_rows(gray: np.ndarray, background: float, level: float) -> np.ndarray:
     return rows
 
 
+
+def robust_line_fit(cols: np.ndarray, rows: np.ndarray, ok: np.ndarray, rounds: int = 4):
+    """Fit row = a + b col to the columns `ok`, dropping outliers (beyond 3 robust sigmas, at least
+    0.3 px) for up to `rounds` refits. Returns (a, b, residuals (all columns, px), inliers)."""
+    inl = ok.copy()
+    for _ in range(rounds):
+        b, a = np.polyfit(cols[inl], rows[inl], 1)
+        res = rows - (a + b * cols)
+        mad = np.nanmedian(np.abs(res[inl])) + 1e-6
+        new = ok & (np.abs(res) < max(3 * 1.4826 * mad, 0.3))
+        if new.sum() < 10 or np.array_equal(new, inl):
+            break
+        inl = new
+    return float(a), float(b), res, inl
+
 def fit_substrate_line(gray: np.ndarray, background: float | None = None, level: float = 0.5,
                        max_residual_px: float = 1.0, min_inliers: float = 0.6) -> SubstrateLine:
     """Fit the line of a dark substrate band in a drop-free frame `gray` (H, W) float.
@@ -105,15 +120,7 @@ def fit_substrate_line(gray: np.ndarray, background: float | None = None, level:
     if ok.sum() < max(10, 0.2 * len(cols)):
         raise CalibrationError(f"no substrate band found: only {int(ok.sum())} of {len(cols)} columns show a "
                                "dark band at the bottom of the frame")
-    inl = ok.copy()
-    for _ in range(4):
-        b, a = np.polyfit(cols[inl], rows[inl], 1)
-        res = rows - (a + b * cols)
-        mad = np.nanmedian(np.abs(res[inl])) + 1e-6
-        new = ok & (np.abs(res) < max(3 * 1.4826 * mad, 0.3))
-        if new.sum() < 10 or np.array_equal(new, inl):
-            break
-        inl = new
+    a, b, res, inl = robust_line_fit(cols, rows, ok, rounds=4)
     resid = float(np.sqrt(np.mean(res[inl] ** 2)))
     frac = float(inl.sum() / len(cols))
     line = SubstrateLine(float(a), float(b), resid, frac, "dark", rows)
