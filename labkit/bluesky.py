@@ -10,12 +10,16 @@
 Each wrapper follows Bluesky's device protocol (name, read/describe with `<name>_<key>` keys,
 read_configuration/describe_configuration, trigger/set returning `ophyd.status.Status`, stop)
 on top of a labkit.hardware.devices object; the labkit device does the work, so limits, safe
-stops and error messages are labkit's.
+stops and error messages are labkit's. The configuration is the driver's static `describe()`
+(backend, port, syringe, LED limits: no device I/O). `stop()`, which the RunEngine calls on
+every device a failing or interrupted plan touched, goes through the rig's safe stop (motion
+stopped and LEDs off, confirmed), so a plan that dies leaves nothing moving or lit.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
 try:
@@ -52,10 +56,12 @@ def _in_thread(fn, obj) -> _OphydStatus:
 class BlueskyDevice:
     """A labkit device (labkit.hardware.devices protocol) in Bluesky's readable/movable shape."""
 
-    def __init__(self, device, name: str, source: str = "labkit"):
+    def __init__(self, device, name: str, source: str = "labkit", rig=None):
         self.device, self.name, self.parent = device, name, None
         self._source = source
+        self._rig = rig
         self.hints = {"fields": []}
+        self.last_stop = None  # the rig's StopReport of the last stop()
 
     def _key(self, k: str) -> str:
         return f"{self.name}_{k}"
@@ -71,21 +77,42 @@ class BlueskyDevice:
                                  "shape": [len(val)] if _dtype(val) == "array" and hasattr(val, "__len__") else []}
         return out
 
+    def _configuration(self) -> dict:
+        """The driver's static description, flattened to scalars (`leds.red.channel` -> key)."""
+        describe = getattr(self.device, "describe", None)
+        flat: dict[str, Any] = {}
+
+        def walk(prefix, v):
+            if isinstance(v, dict):
+                for k, w in v.items():
+                    walk(f"{prefix}_{k}" if prefix else str(k), w)
+            elif v is None or isinstance(v, (bool, int, float, str)):
+                flat[prefix] = "" if v is None else v
+        walk("", describe() if describe else {})
+        return flat
+
     def read_configuration(self) -> dict:
-        return {}
+        t = time.time()
+        return {self._key(k): {"value": v, "timestamp": t} for k, v in self._configuration().items()}
 
     def describe_configuration(self) -> dict:
-        return {}
+        return {self._key(k): {"source": f"{self._source}:{self.name}.describe.{k}", "dtype": _dtype(v), "shape": []}
+                for k, v in self._configuration().items()}
 
     def stop(self, success: bool = False) -> None:
-        self.device.stop()
+        """Stop the device; with the rig known (as_bluesky), through its safe stop: every device
+        stopped, LEDs off, each confirmed (the report is kept in `last_stop`)."""
+        if self._rig is not None:
+            self.last_stop = self._rig.safe_stop()
+        else:
+            self.device.stop()
 
 
 class BlueskyDispenser(BlueskyDevice):
     """`set(volume_ul)` dispenses that volume (at the rig's maximum flow, or `rate_ul_s`)."""
 
-    def __init__(self, device, name: str = "dispenser", rate_ul_s: float | None = None):
-        super().__init__(device, name)
+    def __init__(self, device, name: str = "dispenser", rate_ul_s: float | None = None, rig=None):
+        super().__init__(device, name, rig=rig)
         self.rate_ul_s = rate_ul_s
         self.hints = {"fields": [self._key("dispensed_ul")]}
 
@@ -96,8 +123,8 @@ class BlueskyDispenser(BlueskyDevice):
 class BlueskyCamera(BlueskyDevice):
     """`trigger()` records one export and completes once the camera has written it."""
 
-    def __init__(self, device, name: str = "camera", lights: dict | None = None):
-        super().__init__(device, name)
+    def __init__(self, device, name: str = "camera", lights: dict | None = None, rig=None):
+        super().__init__(device, name, rig=rig)
         self.lights = lights or {}
 
     def trigger(self) -> _OphydStatus:
@@ -118,6 +145,7 @@ class BlueskyStage(BlueskyDevice):
 
 
 def as_bluesky(rig) -> dict[str, BlueskyDevice]:
-    """Bluesky devices for a connected labkit rig (labkit.hardware.rig.Rig)."""
-    return {"dispenser": BlueskyDispenser(rig.dispenser), "leds": BlueskyDevice(rig.leds, "leds"),
-            "camera": BlueskyCamera(rig.camera), "stage": BlueskyStage(rig.stage, "stage")}
+    """Bluesky devices for a connected labkit rig (labkit.hardware.rig.Rig); their `stop()` is
+    the rig's safe stop."""
+    return {"dispenser": BlueskyDispenser(rig.dispenser, rig=rig), "leds": BlueskyDevice(rig.leds, "leds", rig=rig),
+            "camera": BlueskyCamera(rig.camera, rig=rig), "stage": BlueskyStage(rig.stage, "stage", rig=rig)}

@@ -54,3 +54,36 @@ def test_count_with_the_camera_and_a_dispense_as_a_set(tmp_path):
     desc = [d for n, d in docs if n == "descriptor"][0]
     assert desc["data_keys"]["dispenser_z_mm"]["dtype"] == "number"
     assert [d["exit_status"] for n, d in docs if n == "stop"] == ["success", "success"]
+
+
+def test_configuration_is_static_and_a_failing_plan_ends_in_the_rigs_safe_stop(tmp_path):
+    p = tmp_path / "rig.yaml"
+    p.write_text(yaml.safe_dump({
+        "name": "bluesky rig", "simulated": True, "dispenser": {"timeout_s": 0.5},
+        "camera": {"export_folder": "exports", "width": 48, "height": 40, "mm_per_px": 0.1},
+        "simulation": {"camera_mode": "fast", "frames": 8, "pre_trigger_frames": 4}}))
+    rig = open_rig(load_rig(p)).connect()
+    devs = as_bluesky(rig)
+    stops = []
+    real = rig.safe_stop
+    rig.safe_stop = lambda: stops.append(real()) or stops[-1]
+    try:
+        cfg = devs["dispenser"].read_configuration()
+        assert cfg["dispenser_backend"]["value"] == "grbl" and cfg["dispenser_push_direction"]["value"] in ("+Z", "-Z")
+        assert set(devs["dispenser"].describe_configuration()) == set(cfg)
+        assert devs["leds"].read_configuration()["leds_backend"]["value"] == "pulsegen"
+
+        def failing_plan():
+            yield from bps.open_run()
+            yield from bps.mv(devs["dispenser"], 0.5)
+            raise RuntimeError("the plan failed after a move")
+        RE = RunEngine({})
+        with pytest.raises(RuntimeError, match="the plan failed after a move"):
+            RE(failing_plan())
+        assert stops, "the RunEngine's stop of the touched dispenser did not reach the rig's safe stop"
+        assert stops[-1].motion_stopped and stops[-1].leds_off
+        assert devs["dispenser"].last_stop is stops[-1]
+    finally:
+        rig.safe_stop = real
+        rig.safe_stop()
+        rig.close()
