@@ -2,7 +2,7 @@
 
 A canonical-turn model (`labkit train --canonical-turn`) reconstructs the drop in one turn and
 lets a small classifier decide, from the input, whether the view shows that turn or its mirror in
-depth. Issue 14 asks that whatever decides the depth also holds on other frames than the reference
+depth. Whatever decides the depth must also hold on other frames than the reference
 renders: other drop sizes, bit depths, backlights, blur. This script scores the classifier alone on
 the labelled views of a split (footprints elongated enough for the turn to exist, |e sin 2 theta| >
 the model's `turn_min_axis`), grouped by the augmentation drawn for each image, with the lateral

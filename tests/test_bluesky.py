@@ -1,5 +1,6 @@
-"""Bluesky (issue 15.5): labkit's devices in a real RunEngine on the simulated rig - a count with
-the camera (each trigger records an export) and a dispense as a `set`."""
+"""labkit.bluesky: labkit's devices in a real RunEngine on the simulated rig - a count with the
+camera (each trigger records an export), a dispense as a `set`, the static configuration, and a
+failing plan that ends in the rig's safe stop."""
 
 import pytest
 import yaml

@@ -1,4 +1,4 @@
-"""The library's shape (issue 16, parts 1-3 and the CLI side of 4): the public API example, cheap
+"""The library's shape: the public API example, cheap
 `import labkit`, no silent calibration fallbacks, and a clear message for each bad input."""
 
 import json

@@ -1,4 +1,4 @@
-"""One device layer (issue 15.1): every backend implements labkit.hardware.devices' protocols, the
+"""One device layer: every backend implements labkit.hardware.devices' protocols, the
 runner stores each device's read() with every drop, labkit itself never imports simulators, and
 the NE-1000 backend does all a protocol asks, its stop() raising when the pump did not stop."""
 

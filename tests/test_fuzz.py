@@ -1,7 +1,7 @@
 """Fuzz tests: seeded mutations of real inputs must end in a one-line LabkitError, in bounded time and memory.
 
 The mutations (tests/fuzzing.py) start from the real Photron headers in tests/data/photron and the
-shipped protocols/*.yaml and rig file, and cover each class of bad input issue 16 found: integer
+shipped protocols/*.yaml and rig file, and cover each class of bad input found in them: integer
 fields as 1e400/inf/400 digits, non-finite or negative fps/shutter/effective bits, deep XML and
 YAML, control bytes, image sequences whose channels disagree with the header, non-UTF-8 and
 non-regular files (FIFO, /dev/urandom, folders), unknown simulator faults, NUL in names, and

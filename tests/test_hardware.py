@@ -68,7 +68,7 @@ def test_simulator_answers_like_real_firmware(sent, expected):
 
 
 def test_simulator_status_and_hold_format():
-    # issue 15: the real firmware adds WCO:/Ov: fields and resets a completed hold to Idle (no ALARM:3)
+    # the real firmware adds WCO:/Ov: fields and resets a completed hold to Idle (no ALARM:3)
     sim = simulators.make("grbl")
     sim.clear_output()
     sim.feed(b"G21 G91\nG1 Z5 F60\n")
@@ -101,7 +101,7 @@ def test_simulator_reset_in_motion_alarm3_banner_after_1s_and_lock():
 
 
 def test_soft_limits_jog_vs_gcode():
-    # issue 15: $20=1 needs homing ($22=1) first (error:10), as transcript 1 shows
+    # $20=1 needs homing ($22=1) first (error:10), as transcript 1 shows
     sim = simulators.make("grbl")
     sim.clear_output()
     sim.feed(b"$20=1\n")
@@ -218,7 +218,7 @@ def test_dispense_byte_exchange_and_volume():
     d.dispense(ul_per_mm * 0.1, 5.0)  # exactly 0.1 mm of plunger
     tx = _tx(type("L", (), {"log": d.link.log[n:]})())
     assert tx[0] == f"G1 Z0.1000 F{5.0 / ul_per_mm * 60:.3f}\n".encode()
-    # issue 15: completion is the ok of a G4 P0 dwell (the first `?` Idle is not trusted)
+    # completion is the ok of a G4 P0 dwell (the first `?` Idle is not trusted)
     assert tx[1] == b"G4 P0\n" and set(tx[2:]) == {b"?"}  # then only status polls until its ok
     assert sim.pos[2] == pytest.approx(0.1)
     assert d.position_mm == pytest.approx(0.1)
@@ -506,7 +506,7 @@ def test_third_party_nesp_lib_drives_the_ne1000_simulator_on_a_pty():
         proc.kill()
 
 
-# ------------------------------------------------------------------ GRBL as the real firmware behaves (issue 15)
+# ------------------------------------------------------------------ GRBL as the real firmware behaves
 def test_driver_with_wpos_reports_and_a_work_offset():
     sim, d = _grbl(settings={10: 0})
     sim.g92 = (0.0, 0.0, 5.0)  # WCO 5: WPos = MPos - 5

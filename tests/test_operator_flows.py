@@ -1,4 +1,4 @@
-"""Operator flows (issue 15.4): closed stdin asks for --yes, the demo's own resume hint, singular or
+"""Operator flows: closed stdin asks for --yes, the demo's own resume hint, singular or
 ill-conditioned crosstalk refused with its condition number, calibrations listed and removed."""
 
 import numpy as np

@@ -134,7 +134,7 @@ def test_fault_stops_motion_leds_off_and_keeps_drops(tmp_path, fault):
     runner.progress = inject
     if fault == "slow":
         rig.dispenser.link.timeout_s = 0.4
-    # issue 15: the message must be true; a controller that answers nothing (or only noise) cannot
+    # the message must be true; a controller that answers nothing (or only noise) cannot
     # confirm its stop (the simulator's state below shows it did stop)
     expect = ("Motion stop NOT confirmed, LEDs off" if fault in ("no_reply", "garbage")
               else "Motion stopped, LEDs off")
@@ -222,7 +222,7 @@ def test_cli_run_and_rig_check(tmp_path):
 
 
 def test_a_bug_is_reraised_as_itself_after_the_safe_stop(tmp_path):
-    """Issue 16: only expected faults become one line; anything else is the bug it is (hardware first)."""
+    """Only expected faults become one line; anything else is the bug it is (hardware first)."""
     proto = _protocol(tmp_path, """
         name: buggy
         steps:

@@ -37,7 +37,7 @@ def test_full_size_network_is_the_original_pifu():
     assert len(norms) == 112 and {n.num_groups for n in norms} == {32}
     fb = [mod for mod in m.filter.feedbacks if isinstance(mod, torch.nn.Conv2d)]
     assert len(fb) == 3 and all(c.weight.shape == (256, 256, 1, 1) and c.bias is not None for c in fb)
-    # the older rules differ exactly where the issue found them: 40 of the 112 norms and the `al` layers
+    # the older rules differ exactly where they were found wrong: 40 of the 112 norms and the `al` layers
     leg = PIFu(PIFuConfig(**{**cfg.to_dict(), "norm_rule": "capped", "feedback_convs": False}))
     assert count_parameters(m) - count_parameters(leg) == 3 * (256 * 256 + 256)
     leg_norms = [mod for mod in leg.modules() if isinstance(mod, torch.nn.GroupNorm)]

@@ -157,7 +157,7 @@ def test_dry_run_cli_counts_frames_and_changes_nothing(export, tiny_model, tmp_p
 
 
 def test_reconstruct_repairs_a_partial_frame_and_report_says_so(export, tiny_model, tmp_path):
-    """Issue 16.5: a frame left with its row but without contours is redone by the next reconstruct,
+    """A frame left with its row but without contours is redone by the next reconstruct,
     and until then the report does not call the run complete."""
     from labkit.analysis.reconstruct import reconstruct
     from labkit.campaign.report import collect

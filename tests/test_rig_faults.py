@@ -1,4 +1,4 @@
-"""The rig's fault matrix (issue 15 checks): every fault kind x every serial device of the simulated
+"""The rig's fault matrix: every fault kind x every serial device of the simulated
 rig, and the camera's faults, each followed by a resumed run (simulators.fault_matrix; the table:
 benchmarks/rig_faults.py)."""
 

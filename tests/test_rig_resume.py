@@ -1,4 +1,4 @@
-"""Exports matched to their drops (issue 15.3): stale or foreign exports are left alone, labels
+"""Exports matched to their drops: stale or foreign exports are left alone, labels
 survive interruptions, and real processes killed with SIGKILL at random points resume to exactly
 one recording per drop with its own label and no leftover partial files."""
 

@@ -9,7 +9,7 @@ Network input channels (float32, (C, S, S)), as the model's family builds them
 - "E" (silhouette: shadowgraph only), as the model's `e_input` says:
   "silhouette" (the paper's DFS2023E, trained on images "only featuring the shadowgraph contour"):
   the mask alone, so no glare point of any kind, the backlight's p=1 point included, reaches it;
-  "backlight" (labkit's E until session 9, and files that do not say): masked blue, then the mask.
+  "backlight" (older labkit E models, and files that do not say): masked blue, then the mask.
   The backlight seen through the drop is refracted by its far side, so a "backlight" E still reads
   depth from it (87 % turn accuracy on the test views); a "silhouette" E cannot.
 
