@@ -18,13 +18,18 @@ from labkit.config import load_rig  # noqa: E402
 from labkit.hardware.rig import open_rig  # noqa: E402
 
 
-def test_count_with_the_camera_and_a_dispense_as_a_set(tmp_path):
+def _rig(tmp_path):
+    """A connected simulated rig with a fast camera (8 frames of 48 x 40 px)."""
     p = tmp_path / "rig.yaml"
     p.write_text(yaml.safe_dump({
         "name": "bluesky rig", "simulated": True, "dispenser": {"timeout_s": 0.5},
         "camera": {"export_folder": "exports", "width": 48, "height": 40, "mm_per_px": 0.1},
         "simulation": {"camera_mode": "fast", "frames": 8, "pre_trigger_frames": 4}}))
-    rig = open_rig(load_rig(p)).connect()
+    return open_rig(load_rig(p)).connect()
+
+
+def test_count_with_the_camera_and_a_dispense_as_a_set(tmp_path):
+    rig = _rig(tmp_path)
     sim = rig.simulation
     devs = as_bluesky(rig)
     docs = []
@@ -58,12 +63,7 @@ def test_count_with_the_camera_and_a_dispense_as_a_set(tmp_path):
 
 
 def test_configuration_is_static_and_a_failing_plan_ends_in_the_rigs_safe_stop(tmp_path):
-    p = tmp_path / "rig.yaml"
-    p.write_text(yaml.safe_dump({
-        "name": "bluesky rig", "simulated": True, "dispenser": {"timeout_s": 0.5},
-        "camera": {"export_folder": "exports", "width": 48, "height": 40, "mm_per_px": 0.1},
-        "simulation": {"camera_mode": "fast", "frames": 8, "pre_trigger_frames": 4}}))
-    rig = open_rig(load_rig(p)).connect()
+    rig = _rig(tmp_path)
     devs = as_bluesky(rig)
     stops = []
     real = rig.safe_stop
