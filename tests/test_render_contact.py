@@ -49,7 +49,8 @@ def test_downward_rays_meet_the_substrate():
     p = np.array([[0.0, 0.0, 0.05], [0.0, 0.0, 0.05]])
     d = np.array([[0.0, math.cos(0.01), -math.sin(0.01)], [0.0, math.cos(0.01), math.sin(0.01)]])
     got = _collect(opt, p, d)
-    assert got[1, 2] == pytest.approx(opt.backlight * math.exp(-0.5 * (math.degrees(0.01) / 2.0) ** 2))
+    # 0.57 deg off the axis the lens's whole cone (2.2 deg) still lies inside the backlight's disc (3 deg)
+    assert got[1, 2] == pytest.approx(opt.backlight)
     assert got[0, 2] == pytest.approx(0.25 * got[1, 2])  # the substrate's mirror image, its reflectance
     opt.substrate = False
     assert _collect(opt, p, d)[0, 2] == pytest.approx(got[1, 2])
@@ -135,3 +136,84 @@ def test_sub_pixel_samples_count_a_thin_feature_by_its_area():
     np.testing.assert_array_equal(a.radiance, again.radiance)
     centre = render(drop, opt, spp=1, noise=False, counts=False)  # spp 1: the pixel centre, as before
     assert (centre.radiance[50, :, 2] == opt.backlight).all()
+
+
+def test_fresnel_reflectance_known_values():
+    from labkit.synth.render import fresnel_reflectance
+
+    # normal incidence: ((n1 - n2) / (n1 + n2))^2; water over PLA
+    assert fresnel_reflectance(np.array([1.0]), 1.333, 1.46)[0] == pytest.approx((0.127 / 2.793) ** 2, rel=1e-6)
+    # an absorbing solid at normal incidence: ((n - 1)^2 + k^2) / ((n + 1)^2 + k^2)
+    n = complex(3.88, 0.019)
+    want = ((n.real - 1) ** 2 + n.imag ** 2) / ((n.real + 1) ** 2 + n.imag ** 2)
+    assert fresnel_reflectance(np.array([1.0]), 1.0, n)[0] == pytest.approx(want, rel=1e-6)
+    # beyond the critical angle of water in air: total internal reflection
+    assert fresnel_reflectance(np.array([math.cos(math.radians(60))]), 1.333, 1.0)[0] == pytest.approx(1.0)
+    # grazing incidence reflects everything, and the curve rises monotonically towards it
+    r = fresnel_reflectance(np.linspace(1.0, 0.0, 50), 1.333, 1.46)
+    assert r[-1] == pytest.approx(1.0) and np.all(np.diff(r) >= -1e-12)
+
+
+def test_disc_overlap_geometry():
+    from labkit.synth.render import disc_overlap
+
+    r = 2.0
+    # two equal discs one radius apart: r^2 (2 pi / 3 - sqrt(3) / 2)
+    assert disc_overlap(np.array([r]), r, r)[0] == pytest.approx(r * r * (2 * math.pi / 3 - math.sqrt(3) / 2))
+    # a small disc inside a large one: its own area; apart: nothing
+    assert disc_overlap(np.array([0.5]), 3.0, 1.0)[0] == pytest.approx(math.pi)
+    assert disc_overlap(np.array([4.01]), 3.0, 1.0)[0] == 0.0
+    # continuous across the point where the small disc starts to leave the large one
+    a = disc_overlap(np.array([2.0 - 1e-6, 2.0 + 1e-6]), 3.0, 1.0)
+    assert abs(a[0] - a[1]) < 1e-4
+
+
+def test_wetted_base_reflects_the_backlight_by_fresnel():
+    """A thin lamella on PLA: the backlight's strongest point sits just above the wetted base (the
+    backlight reflected at grazing incidence by the water-PLA interface, seen through the rim);
+    a black base has none."""
+    from scipy import ndimage
+
+    drop = impact.sequence_for("PLA").shape_at(3e-3).mesh()
+    cam = Camera.square(128)
+    fres = render(drop, RigOptics.paper(camera=cam, substrate_material="PLA"), spp=4, noise=False, counts=False)
+    black = render(drop, RigOptics.paper(camera=cam, substrate_reflectance=0.0), spp=4, noise=False, counts=False)
+    inside = ndimage.binary_erosion(fres.mask, iterations=1)
+    _, z_rows = cam.world_of(0.0, np.arange(128))
+    near_base = inside & (z_rows < 0.3)[:, None]
+    b_fres = fres.radiance[..., 2][near_base].max()
+    assert b_fres > 0.1 * RigOptics().backlight
+    assert black.radiance[..., 2][near_base].max() < 0.02 * b_fres
+    # the brightest blue inside the drop is that point
+    assert fres.radiance[..., 2][inside].max() == pytest.approx(b_fres)
+
+
+def test_dry_substrate_reflects_by_fresnel_for_air_over_it():
+    from labkit.synth.render import fresnel_reflectance
+
+    opt = RigOptics.paper(camera=Camera.square(32), lateral=False, substrate_material="SiOx")
+    p = np.array([[0.0, 0.0, 0.05], [0.0, 0.0, 0.05]])
+    a = math.radians(2.0)
+    d = np.array([[0.0, math.cos(a), -math.sin(a)], [0.0, math.cos(a), math.sin(a)]])
+    got = _collect(opt, p, d)
+    want = fresnel_reflectance(np.array([math.sin(a)]), 1.0, complex(3.88, 0.019))[0]
+    assert got[0, 2] == pytest.approx(want * got[1, 2])
+    assert 0.7 < want < 1.0  # a wafer at grazing incidence is nearly a mirror
+
+
+def test_refined_samples_keep_contact_line_points_near_the_converged_render():
+    """The training setting (4 jittered samples and adaptive refinement) puts every glare point of
+    the lateral LEDs within 1 px of a 256-sample render; one sample per pixel makes spikes."""
+    from scipy import ndimage
+
+    from labkit.synth.glare import glare_points, match
+
+    drop = impact.sequence_for("PDMS").shape_at(1.8e-3).mesh()
+    opt = RigOptics.paper(camera=Camera.square(128), substrate_material="PDMS")
+    ref = render(drop, opt, spp=256, noise=False, counts=False, seed=5).radiance
+    got = render(drop, opt, spp=4, noise=False, counts=False, seed=1).radiance
+    for ch in (0, 1):
+        a = glare_points(ndimage.gaussian_filter(ref[..., ch], 0.7), min_area=1)
+        b = glare_points(ndimage.gaussian_filter(got[..., ch], 0.7), min_area=1)
+        pairs = match(b, a, max_px=3.0)
+        assert pairs and all(p["distance_px"] is not None and p["distance_px"] <= 1.0 for p in pairs), pairs

@@ -26,16 +26,25 @@ def synth():
               help="Samples per pixel (stratified).")
 @click.option("--scattering", default=95.6, show_default=True, help="Scattering angle of the LEDs, deg.")
 @click.option("--elevation", default=45.0, show_default=True, help="Elevation of the LEDs, deg.")
+@click.option("--substrate", "material", default=None,
+              help="Substrate material (labkit.synth.substrates: SiOx, PLA, PDMS, glass, black) "
+                   "[default: a CASE@T_MS shape's own, else black].")
 @click.option("--json", "as_json", is_flag=True, help="Write a sidecar OUT.json with the camera and lights.")
-def synth_render(shape, size, fov, out, no_lateral, spp, scattering, elevation, as_json):
+def synth_render(shape, size, fov, out, no_lateral, spp, scattering, elevation, material, as_json):
     """Render one image of SHAPE (sphere, spheroid, cap, CASE@T_MS or a mesh file)."""
+    from ..errors import LabkitError
     from ..synth.files import shape_from_spec, write_png
     from ..synth.optics import Camera, RigOptics
     from ..synth.render import render
+    from ..synth.substrates import MATERIALS, material_name_for
 
     sh = shape_from_spec(shape)
+    if material is None:
+        material = material_name_for(shape.split("@", 1)[0]) if "@" in shape else "black"
+    if material not in MATERIALS:
+        raise LabkitError(f"--substrate {material!r}: unknown; known: {', '.join(sorted(MATERIALS))}")
     optics = RigOptics.paper(camera=Camera.square(size, fov), lateral=not no_lateral,
-                             scattering_deg=scattering, elevation_deg=elevation)
+                             scattering_deg=scattering, elevation_deg=elevation, substrate_material=material)
     r = render(sh, optics, spp=int(spp))
     write_png(r.counts, optics.sensor.bits, out)
     if as_json:
@@ -113,13 +122,19 @@ def _augmentation(preset_or_file: str, overrides: dict) -> dict:
 @click.option("--noise", type=RANGE, help="Factor on read and shot noise, LOW:HIGH.")
 @click.option("--bits", help="Bit depths to draw from, e.g. 8,10,12,16 (each with its own dark level).")
 @click.option("--diffuse-fraction", type=float, help="Share of images with a diffuse backlight (dark drop).")
-@click.option("--substrate-reflectance", type=RANGE, help="Substrate reflectance, LOW:HIGH (0 black).")
+@click.option("--substrate-index", type=RANGE,
+              help="Refractive index of dielectric substrates, LOW:HIGH, in place of the material's "
+                   "(labkit.synth.substrates; wafers keep theirs).")
+@click.option("--substrate-reflectance", type=RANGE,
+              help="A constant substrate reflectance, LOW:HIGH, in place of Fresnel's (0:0 Fresnel).")
+@click.option("--spp", type=click.Choice(["1", "4", "16"]), default=None,
+              help="Samples per pixel of the renders [default: labkit.synth.dataset.TRAIN_SPP, 4].")
 @click.option("--D0-range", "d0_range", type=RANGE,
               help="Drop diameters in mm, LOW:HIGH (log-uniform); the view follows the drop.")
 @click.option("--mono-fraction", type=float, help="Share of images from a mono camera.")
 def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick, part, cases_file, augment,
-                  backlight_level, backlight_profile, blur_px, noise, bits, diffuse_fraction, substrate_reflectance,
-                  d0_range, mono_fraction):
+                  backlight_level, backlight_profile, blur_px, noise, bits, diffuse_fraction, substrate_index,
+                  substrate_reflectance, spp, d0_range, mono_fraction):
     """Render a labelled training dataset into folder OUT (resumable: run again to continue)."""
     from ..errors import LabkitError
     from ..synth.dataset import DatasetConfig, build_dataset
@@ -133,9 +148,12 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
     aug = _augmentation(augment, {
         "backlight_level": backlight_level, "backlight_profile": backlight_profile, "blur_px": blur_px,
         "noise": noise, "bits": bits, "diffuse_fraction": diffuse_fraction,
-        "substrate_reflectance": substrate_reflectance, "D0_mm": d0_range, "mono_fraction": mono_fraction})
+        "substrate_index": substrate_index, "substrate_reflectance": substrate_reflectance, "D0_mm": d0_range,
+        "mono_fraction": mono_fraction})
     cfg = DatasetConfig(size_px=size, time_steps=time_steps, rotations=rotations, points=points, seed=seed,
                         augment=aug)
+    if spp is not None:
+        cfg.spp = int(spp)
     if cases_file is not None:
         cfg.cases = load_cases(cases_file)
     if quick:

@@ -18,7 +18,10 @@ What varies (ranges are uniform unless said; `D0_mm` log-uniform):
   their own depth;
 - diffuse backlight: a share `diffuse_fraction` of the images sees no backlight through the drop
   (a uniformly dark silhouette, as with diffuse backlights);
-- substrate reflectance: the substrate's specular reflectance (a black substrate to a wafer);
+- substrate index: the refractive index of a dielectric substrate (PLA, PDMS, glass, a black
+  support: labkit.synth.substrates), drawn over `substrate_index` in place of the material's; a
+  mirror-like substrate (a wafer) keeps its own. `substrate_reflectance`, when its range is not
+  (0, 0), replaces Fresnel reflection at the substrate by a constant (RigOptics);
 - drop size: D0 (mm) of the simulated drop; the view follows the drop (labkit.recon.pipeline's
   scale-free view: side fov_mm x D0 / D0_ref), so the shard stores the drop rendered and sampled
   in the reference view, scaled by D0_ref / D0, with `view_scale` = D0 / D0_ref;
@@ -38,6 +41,7 @@ import numpy as np
 
 from ..errors import ModelError
 from .optics import RigOptics, Sensor
+from .substrates import material
 
 BITS = (8, 10, 12, 16)
 
@@ -55,6 +59,7 @@ class Augment:
     substrate_reflectance: tuple = (0.0, 0.0)
     D0_mm: tuple | None = None
     mono_fraction: float = 0.0
+    substrate_index: tuple = (0.0, 0.0)
 
     @classmethod
     def from_dict(cls, d: dict | None, where: str = "augment") -> "Augment":
@@ -86,6 +91,8 @@ class Augment:
         pair("blur_px", lambda x: 0.0 <= x <= 10.0)
         pair("noise", lambda x: 0.0 <= x <= 20.0)
         pair("substrate_reflectance", lambda x: 0.0 <= x <= 1.0)
+        if tuple(self.substrate_index) != (0.0, 0.0):
+            pair("substrate_index", lambda x: 1.0 <= x <= 2.5)
         if self.D0_mm is not None:
             pair("D0_mm", lambda x: 0.1 <= x <= 10.0)
         if not 0.0 <= self.backlight_profile <= 0.9:
@@ -105,7 +112,7 @@ class Augment:
 
     def draw(self, rng: np.random.Generator) -> dict:
         """One image's settings. Always draws the same numbers from `rng`, whatever the ranges."""
-        u = rng.uniform(size=9)
+        u = rng.uniform(size=10)
 
         def lerp(v, t):
             return float(v[0] + (v[1] - v[0]) * t)
@@ -120,6 +127,7 @@ class Augment:
             "diffuse": bool(u[6] < self.diffuse_fraction),
             "substrate_reflectance": lerp(self.substrate_reflectance, u[7]),
             "mono": bool(u[8] < self.mono_fraction),
+            "substrate_index": lerp(self.substrate_index, u[9]),
         }
 
 
@@ -127,7 +135,7 @@ class Augment:
 PRESETS = {
     "none": Augment(),
     "real": Augment(backlight_level=(0.6, 1.1), backlight_profile=0.25, blur_px=(0.0, 1.2), noise=(0.7, 3.0),
-                    bits=BITS, diffuse_fraction=0.15, substrate_reflectance=(0.0, 0.4), D0_mm=(0.3, 4.0),
+                    bits=BITS, diffuse_fraction=0.15, substrate_index=(1.38, 1.60), D0_mm=(0.3, 4.0),
                     mono_fraction=0.25),
 }
 
@@ -137,10 +145,13 @@ def json_ready(d: dict) -> dict:
 
 
 def apply_optics(optics: RigOptics, p: dict) -> RigOptics:
-    """The optics of one image: backlight level, diffuse backlight, substrate reflectance."""
+    """The optics of one image: backlight level, diffuse backlight, substrate index or reflectance."""
     optics.backlight = optics.backlight * p["backlight_level"]
     optics.backlight_through = 0.0 if p["diffuse"] else 1.0
-    optics.substrate_reflectance = p["substrate_reflectance"]
+    if p.get("substrate_reflectance", 0.0) > 0.0:
+        optics.substrate_reflectance = p["substrate_reflectance"]
+    if p.get("substrate_index", 0.0) > 0.0 and not material(optics.substrate_material).mirror_like:
+        optics.substrate_index = complex(p["substrate_index"], 0.0)
     return optics
 
 

@@ -20,6 +20,7 @@ from ..io.photron_write import MrawWriter
 from .impact import ImpactSequence
 from .optics import Camera, RigOptics, Sensor
 from .render import render
+from .substrates import material_name_for
 
 #: the camera name in every export labkit's simulated camera writes: how a recording is known to be
 #: simulated (labkit.analysis.session_ops.is_simulated), so no other writer may use it
@@ -69,7 +70,7 @@ def record_impact(path: str | Path, seq: ImpactSequence, settings: CameraSetting
     s = seq.substrate
     optics = RigOptics.paper(camera=cam, lateral=lateral, groove_pitch_mm=s.groove_pitch_mm,
                              groove_depth_mm=s.groove_depth_mm, alpha_deg=seq.alpha_deg,
-                             sensor=Sensor(bits=st.bits))
+                             sensor=Sensor(bits=st.bits), substrate_material=material_name_for(s.name))
     top_mm = st.substrate_row * st.mm_per_px
     truth = {"format": "labkit-truth", "format_version": 1, "sequence": {"D0_mm": seq.D0_mm, "U0_m_s": seq.U0_m_s, "case": s.name, "alpha_deg": seq.alpha_deg,
                           "liquid": asdict(seq.liquid), "oscillation": seq.oscillation, "phase": seq.phase},

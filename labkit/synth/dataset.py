@@ -55,8 +55,14 @@ from .augment import Augment
 from .impact import ImpactSequence, sequence_for
 from .optics import Camera, RigOptics
 from .render import render, sensor_counts, turned_mesh
+from .substrates import material_name_for
 
 SPLITS = ("train", "val", "test")
+
+#: Samples per pixel of the training images (jittered 2 x 2 grid): a contact-line glare point a
+#: fraction of a pixel wide is counted by its area, not as a single-pixel spike (BENCHMARKS.md,
+#: "Synthetic datasets", gives the cost).
+TRAIN_SPP = 4
 
 
 @dataclass
@@ -87,6 +93,7 @@ class DatasetConfig:
     val_every: int = 10  # time step k is val if k % val_every == 7 and test if == 3
     D0_mm: float = 2.1  # the reference drop diameter: the view (fov_mm, z_bottom_mm) is for this D0
     augment: dict = field(default_factory=lambda: Augment().to_dict())  # see labkit.synth.augment
+    spp: int = TRAIN_SPP  # samples per pixel of the renders (labkit.synth.render.render)
 
     def split_of(self, k: int) -> str:
         r = k % self.val_every
@@ -159,7 +166,8 @@ def check_cases(cases: list) -> list:
 def optics_for(seq: ImpactSequence, camera: Camera, lateral: bool = True) -> RigOptics:
     s = seq.substrate
     return RigOptics.paper(camera=camera, lateral=lateral, groove_pitch_mm=s.groove_pitch_mm,
-                           groove_depth_mm=s.groove_depth_mm, alpha_deg=seq.alpha_deg)
+                           groove_depth_mm=s.groove_depth_mm, alpha_deg=seq.alpha_deg,
+                           substrate_material=material_name_for(s.name))
 
 
 def grid_points(cfg: DatasetConfig) -> np.ndarray:
@@ -240,7 +248,7 @@ def build_shard(job: dict, cfg: DatasetConfig, out: Path) -> str:
         opt.alpha_deg = (seq.alpha_deg + a) % 180.0
         p = aug.draw(np.random.default_rng(_seed_of(seed, f"aug:{r}")))
         aug_mod.apply_optics(opt, p)
-        ren = render(mesh, opt, spp=1, noise=False, counts=False)
+        ren = render(mesh, opt, spp=cfg.spp, noise=False, counts=False, seed=seed + r)
         rad = aug_mod.radiance_for(ren.radiance, p)
         opt.sensor = aug_mod.sensor_for(p)
         arr["counts_C"][r] = aug_mod.to_reference_counts(sensor_counts(rad, opt, noise=True, seed=seed + r),

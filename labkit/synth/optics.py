@@ -17,6 +17,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .substrates import material
+
 TO_CAMERA = np.array([0.0, -1.0, 0.0])
 
 
@@ -37,12 +39,27 @@ def light_direction(scattering_deg: float, elevation_deg: float, side: float) ->
 
 @dataclass
 class Light:
-    """A lateral LED: travel direction, divergence half-angle (deg), intensity (relative)."""
+    """A lateral LED: a disc emitter seen from the drop.
+
+    `direction` is the light's unit travel direction; the emitter, of diameter `diameter_mm`, sits
+    `distance_mm` from the drop against it, so the drop sees it as a disc of angular radius
+    `angular_radius_deg`. `divergence_deg` is the beam's full divergence (the paper's 4 deg): the
+    drop sits on the beam's axis and the 5 mm field is lit evenly, so it does not weight the image.
+    `intensity` is relative: at 1 the LED's radiance is set so that its reflected energy matches
+    the rig's empirical brightness (glare points that clip the sensor, as in the rig's images).
+    """
 
     name: str
     direction: tuple[float, float, float]
     divergence_deg: float = 4.0
     intensity: float = 1.0
+    distance_mm: float = 1000.0
+    diameter_mm: float = 35.0
+
+    @property
+    def angular_radius_deg(self) -> float:
+        """Angular radius (deg) of the emitter as seen from the drop."""
+        return math.degrees(math.atan2(0.5 * self.diameter_mm, self.distance_mm))
 
 
 @dataclass
@@ -51,8 +68,12 @@ class Camera:
 
     Pixel (row r, col c) looks along +y through x = x0_mm + (c + 0.5) * mm_per_px and
     z = z1_mm - (r + 0.5) * mm_per_px (rows grow downwards). `focus_y_mm` is the plane in focus;
-    `blur_px_per_mm` the defocus blur radius per mm off that plane; `acceptance_deg` the lens's
-    acceptance half-angle for the backlight.
+    `blur_px_per_mm` the defocus blur radius per mm off that plane. `acceptance_deg` is the
+    half-angle of the cone of rays the lens accepts from one object point, as a disc of the
+    aperture's area: the paper's pentagon of 10.6 mm circumdiameter at a 120 mm working distance
+    (60 mm lens at 1:1) spans 2.53 deg to its corners, 2.2 deg as the disc of equal area. A
+    light's specular image is seen where this cone overlaps the light's disc
+    (`labkit.synth.render.disc_overlap`).
     """
 
     width: int = 256
@@ -62,7 +83,7 @@ class Camera:
     z1_mm: float = 4.5
     focus_y_mm: float = 0.0
     blur_px_per_mm: float = 0.0
-    acceptance_deg: float = 2.0
+    acceptance_deg: float = 2.2
 
     @classmethod
     def square(cls, size_px: int, fov_mm: float = 4.8, z_bottom_mm: float = -0.3, **kw) -> "Camera":
@@ -101,12 +122,17 @@ class RigOptics:
     """The whole optical setup: camera, lateral lights, backlight, sensor, substrate.
 
     The substrate (when `substrate` is set) is an opaque solid below z = 0 that hides the
-    backlight there; its top face, and the wetted base of a drop sitting on it, reflect
-    specularly a share `substrate_reflectance` of the light that meets them (0: black, absorbing;
-    the rest is absorbed) over |y| <= `substrate_half_length_mm`. `max_bounces` bounds the
-    internal reflections traced inside the drop. `backlight_through` scales the backlight seen
-    through the drop (1: a parallel backlight's bright centre and glow; 0: a diffuse backlight's
-    uniformly dark silhouette).
+    backlight there, over |y| <= `substrate_half_length_mm`. Its top is an optical interface of
+    the material `substrate_material` (labkit.synth.substrates: complex index, source): its dry
+    top reflects by Fresnel's equations for air over the material, the wetted base of a drop for
+    the liquid over it; the transmitted rest is absorbed. `substrate_index` overrides the
+    material's index; `substrate_reflectance`, when set, replaces Fresnel by a constant specular
+    reflectance at both (a measured value, or a test's). `max_bounces` bounds the internal
+    reflections traced inside the drop. The backlight is parallel: a disc of angular radius
+    `backlight_radius_deg` about the camera axis as seen from the drop (a diffuser behind a
+    collimator), of radiance `backlight`. `backlight_through` scales the backlight seen through
+    the drop (1: a parallel backlight's bright centre and glow; 0: a diffuse backlight's uniformly
+    dark silhouette).
     """
 
     camera: Camera = field(default_factory=Camera)
@@ -118,10 +144,23 @@ class RigOptics:
     groove_pitch_mm: float = 0.0
     groove_depth_mm: float = 0.0
     alpha_deg: float = 0.0
-    substrate_reflectance: float = 0.0
+    substrate_material: str = "black"
+    substrate_index: complex | None = None
+    substrate_reflectance: float | None = None
     substrate_half_length_mm: float = 10.0
     max_bounces: int = 10
     backlight_through: float = 1.0
+    backlight_radius_deg: float = 3.0
+
+    def __post_init__(self):
+        material(self.substrate_material)  # an unknown name fails here, naming the known ones
+
+    @property
+    def substrate_n(self) -> complex:
+        """Complex refractive index of the substrate (the override, or the material's)."""
+        if self.substrate_index is not None:
+            return complex(self.substrate_index)
+        return material(self.substrate_material).index
 
     @classmethod
     def paper(cls, camera: Camera | None = None, lateral: bool = True, scattering_deg: float = 95.6,
@@ -146,8 +185,10 @@ class RigOptics:
                        "crosstalk": np.asarray(self.sensor.crosstalk).tolist()},
             "substrate": self.substrate, "groove_pitch_mm": self.groove_pitch_mm,
             "groove_depth_mm": self.groove_depth_mm, "alpha_deg": self.alpha_deg,
+            "substrate_material": self.substrate_material,
+            "substrate_index": [self.substrate_n.real, self.substrate_n.imag],
             "substrate_reflectance": self.substrate_reflectance,
             "substrate_half_length_mm": self.substrate_half_length_mm, "max_bounces": self.max_bounces,
-            "backlight_through": self.backlight_through,
+            "backlight_through": self.backlight_through, "backlight_radius_deg": self.backlight_radius_deg,
             "frame": "x right, z up, y away from the camera; rows grow downwards",
         }

@@ -4,18 +4,24 @@ For each camera ray (orthographic, along +y; light paths are traced backwards fr
 - blue backlight (p=1 and higher orders): the reflection at the first surface, and the refracted
   ray inside the drop, split by Fresnel at every further hit into a ray that leaves the drop and
   one reflected back in (total internal reflection keeps all of it), for a bounded number of
-  internal hits. A leaving ray collects the backlight with a Gaussian fall-off in its angle to the
-  lens axis (the lens's acceptance); a ray heading down meets the substrate first. At the wetted
-  base (the water-substrate interface) the substrate reflects or absorbs, as `RigOptics` says. A
-  ray that misses the drop sees the backlight, unless the substrate is in the way: the dark
-  silhouette with a bright centre and, over a flat base, the glow of the internally reflected rays.
-- lateral LEDs (p=0): the LED's light is reflected at the first surface point (Fresnel
-  reflectance); the pixel is lit with a smooth fall-off in the angle between the reflected ray
-  and the direction to the camera, over the LED's divergence.
+  internal hits. At the wetted base (the liquid-substrate interface) the ray is reflected by
+  Fresnel's equations for the liquid over the substrate's complex index (labkit.synth.substrates)
+  and the rest is absorbed; a ray leaving the drop downwards meets the dry substrate top, which
+  reflects by Fresnel for air over the substrate. A leaving ray collects the light of every
+  source it points at: the backlight is a disc about the camera axis, each LED a disc in its
+  direction (`Light.angular_radius_deg`), and the lens accepts a cone (`Camera.acceptance_deg`),
+  so a source is seen with the share of the lens's cone that overlaps its disc (`disc_overlap`).
+  A ray that misses the drop sees the backlight, unless the substrate is in the way.
+- lateral LEDs (p=0): the LED's light reflected at the first surface point (Fresnel reflectance),
+  seen with the same overlap of the lens's cone and the LED's disc.
 Then the camera: defocus by depth (pentagon aperture), crosstalk between channels, shot and read
 noise, bit depth and saturation. Shading normals are interpolated from per-corner normals that are
 smooth across the free surface (so glare points do not jump between facets) but creased at the
 contact line: the wetted base keeps its exact normal -z (`crease_normals`).
+
+Pixels are sampled on a jittered k x k grid (`render(spp=k*k)`); the training datasets use
+labkit.synth.dataset.TRAIN_SPP samples so that glare points thinner than a pixel (at the contact
+line) are counted by their area rather than as single-pixel spikes.
 
 Measured cost: benchmarks/bench_synth.py, figures in BENCHMARKS.md.
 """
@@ -76,6 +82,68 @@ def _fresnel_unpolarised(cos_i: np.ndarray, n1: float, n2: float) -> tuple[np.nd
     rp = ((n1 * cos_t - n2 * cos_i) / (n1 * cos_t + n2 * cos_i + 1e-12)) ** 2
     R = np.where(tir, 1.0, 0.5 * (rs + rp))
     return R, np.where(tir, np.nan, cos_t)
+
+
+def fresnel_reflectance(cos_i: np.ndarray, n1: float, n2: complex) -> np.ndarray:
+    """Unpolarised Fresnel reflectance of light in a medium of real index n1 meeting one of
+    complex index n2 = n + ik (a dielectric, k = 0, or an absorbing solid) at incidence cosine
+    `cos_i` (n,). Total internal reflection (real n2 < n1 beyond the critical angle) gives 1."""
+    c = np.clip(np.asarray(cos_i, np.float64), 0.0, 1.0).astype(np.complex128)
+    n2 = complex(n2)
+    cos_t = np.sqrt(1.0 - (n1 / n2) ** 2 * (1.0 - c ** 2))
+    rs = (n1 * c - n2 * cos_t) / (n1 * c + n2 * cos_t + 1e-300)
+    rp = (n2 * c - n1 * cos_t) / (n2 * c + n1 * cos_t + 1e-300)
+    return np.clip(0.5 * (np.abs(rs) ** 2 + np.abs(rp) ** 2), 0.0, 1.0)
+
+
+def disc_overlap(d_deg: np.ndarray, r1_deg: float, r2_deg: float) -> np.ndarray:
+    """Area (deg^2) where two discs of radii r1, r2 overlap, their centres `d_deg` apart.
+
+    Used on the sphere of directions at small angles (a few deg, where it is flat to < 0.1 %):
+    the lens's acceptance cone against a source's disc.
+    """
+    d = np.abs(np.asarray(d_deg, np.float64))
+    r1, r2 = float(r1_deg), float(r2_deg)
+    out = np.zeros_like(d)
+    inside = d <= abs(r1 - r2)
+    out[inside] = math.pi * min(r1, r2) ** 2
+    part = ~inside & (d < r1 + r2)
+    if part.any():
+        dp = d[part]
+        a1 = np.arccos(np.clip((dp ** 2 + r1 ** 2 - r2 ** 2) / (2 * dp * r1), -1.0, 1.0))
+        a2 = np.arccos(np.clip((dp ** 2 + r2 ** 2 - r1 ** 2) / (2 * dp * r2), -1.0, 1.0))
+        k = (-dp + r1 + r2) * (dp + r1 - r2) * (dp - r1 + r2) * (dp + r1 + r2)
+        out[part] = r1 ** 2 * a1 + r2 ** 2 * a2 - 0.5 * np.sqrt(np.clip(k, 0.0, None))
+    return out
+
+
+#: Reflected energy (radiance x deg^2 of direction) of an LED of intensity 1: the rig's empirical
+#: brightness, at which a p=0 glare point (Fresnel R ~ 0.05) clips the sensor as in the rig's images.
+LED_ENERGY = 480.0 * math.pi
+
+
+def led_radiance(ang_deg: np.ndarray, light, acceptance_deg: float) -> np.ndarray:
+    """(n,) radiance from an LED seen along rays `ang_deg` (deg) from the direction to its
+    centre: its radiance times the share of the lens's cone that overlaps its disc."""
+    a = max(light.angular_radius_deg, 1e-3)
+    acc = max(acceptance_deg, 1e-3)
+    L = light.intensity * LED_ENERGY / (math.pi * a * a)
+    return L * disc_overlap(ang_deg, acc, a) / (math.pi * acc * acc)
+
+
+def backlight_radiance(ang_deg: np.ndarray, optics: RigOptics) -> np.ndarray:
+    """(n,) backlight seen along rays `ang_deg` from the camera axis: `optics.backlight` on the
+    axis (the background), falling off as the lens's cone leaves the backlight's disc."""
+    acc = max(optics.camera.acceptance_deg, 1e-3)
+    b = max(optics.backlight_radius_deg, 1e-3)
+    return optics.backlight * disc_overlap(ang_deg, acc, b) / disc_overlap(np.zeros(1), acc, b)[0]
+
+
+def _substrate_R(optics: RigOptics, cos_i: np.ndarray, n_outside: float) -> np.ndarray:
+    """(n,) specular reflectance of the substrate top met from a medium of index `n_outside`."""
+    if optics.substrate_reflectance is not None:
+        return np.full(np.shape(cos_i), float(optics.substrate_reflectance))
+    return fresnel_reflectance(cos_i, n_outside, optics.substrate_n)
 
 
 def _refract(d: np.ndarray, n: np.ndarray, eta: float, cos_t: np.ndarray) -> np.ndarray:
@@ -238,12 +306,12 @@ def _collect(optics: RigOptics, p: np.ndarray, d: np.ndarray, leds: bool = True)
     """(n, 3) light [red LED, green LED, backlight] that a ray leaving the drop at p (mm) in
     direction d collects (traced backwards: d points towards where the light comes from).
 
-    The backlight is parallel and lies far along +y; the lens accepts it with a Gaussian fall-off
-    of `acceptance_deg` about the axis. An LED is seen with a Gaussian fall-off over its
-    divergence about the direction to its source (as its p=0 glare points). A ray heading down
-    meets the substrate's top (z = 0, over |y| <= substrate_half_length_mm) first: it collects,
-    times `substrate_reflectance`, what its mirror image (z flipped) collects. `leds=False`
-    leaves out the LEDs seen directly (the mirrored ones stay).
+    The backlight is a disc about +y far away, each LED a disc about the direction to its source;
+    each is seen with the share of the lens's cone that overlaps it (`backlight_radiance`,
+    `led_radiance`). A ray heading down meets the dry substrate top (z = 0, over
+    |y| <= substrate_half_length_mm) first: it collects, times the top's Fresnel reflectance for
+    air over the substrate, what its mirror image (z flipped) collects. `leds=False` leaves out
+    the LEDs seen directly (the mirrored ones stay).
     """
     out = np.zeros((len(d), 3))
     down = np.zeros(len(d), bool)
@@ -251,17 +319,18 @@ def _collect(optics: RigOptics, p: np.ndarray, d: np.ndarray, leds: bool = True)
         t = np.where(d[:, 2] < 0, np.clip(p[:, 2], 0.0, None) / np.maximum(-d[:, 2], 1e-12), np.inf)
         down = (d[:, 2] < 0) & (np.abs(p[:, 1] + t * d[:, 1]) <= optics.substrate_half_length_mm)
     ang = np.degrees(np.arccos(np.clip(d[:, 1], -1.0, 1.0)))  # the same for the mirror image
-    out[:, 2] = optics.backlight * np.exp(-0.5 * (ang / optics.camera.acceptance_deg) ** 2)
+    out[:, 2] = backlight_radiance(ang, optics)
     if optics.lights and (leds or down.any()):
         dm = d.copy()
         dm[down, 2] *= -1.0
         for k, light in enumerate(optics.lights[:2]):
             src = -np.asarray(light.direction, float)
             ang = np.degrees(np.arccos(np.clip(dm @ src, -1.0, 1.0)))
-            out[:, k] = light.intensity * 60.0 * np.exp(-0.5 * (ang / max(light.divergence_deg / 2, 1e-3)) ** 2)
+            out[:, k] = led_radiance(ang, light, optics.camera.acceptance_deg)
             if not leds:
                 out[~down, k] = 0.0
-    out[down] *= optics.substrate_reflectance
+    if down.any():
+        out[down] *= _substrate_R(optics, -d[down, 2], 1.0)[:, None]
     return out
 
 
@@ -274,8 +343,8 @@ def _through_drop(scene: "_Scene", loc: np.ndarray, n: np.ndarray, d: np.ndarray
     refracted ray inside the drop, which at every further hit splits by Fresnel into a ray leaving
     the drop (collecting backlight and LEDs, `_collect`) and one reflected back in (all of it under
     total internal reflection), for at most `optics.max_bounces` internal hits. At the wetted base
-    (the water-substrate interface) the ray is reflected with `substrate_reflectance` and the rest
-    absorbed. Paths that carry less than 1e-3 of the ray, or leave towards the drop again, end.
+    (the water-substrate interface) the ray is reflected and the rest absorbed. Paths that carry less than 1e-3 of the ray, or leave towards the drop again, end.
+    (The wetted base reflects by Fresnel for the liquid over the substrate, `_substrate_R`.)
     """
     m = optics.refractive_index
     out = np.zeros((len(loc), 3))
@@ -308,7 +377,8 @@ def _through_drop(scene: "_Scene", loc: np.ndarray, n: np.ndarray, d: np.ndarray
             got *= ~_leaves_into_drop(scene, p2[leave], d_out, got.max(1))[:, None]
             np.add.at(out, idx[leave], got)
         # what stays inside: Fresnel (or total) reflection, or the substrate's at the wetted base
-        keep_w = np.where(wet, weight * optics.substrate_reflectance, weight * R2)
+        R_wet = _substrate_R(optics, cos2, m) if wet.any() else 0.0
+        keep_w = np.where(wet, weight * R_wet, weight * R2)
         n_ref = np.where(wet[:, None], np.array([0.0, 0.0, 1.0]), n_in)
         dirs = _reflect(dv, n_ref)
         alive = keep_w > 1e-3
@@ -325,8 +395,53 @@ def _leaves_into_drop(scene: "_Scene", p: np.ndarray, d: np.ndarray, w: np.ndarr
     return res
 
 
+def _shade(scene: "_Scene", optics: RigOptics, x: np.ndarray, z: np.ndarray, y0: float):
+    """(n, 3) light [red, green, blue] of camera rays through world points (x, z) (n,), mm.
+
+    Also returns the indices of the rays that hit the drop and their first-hit points.
+    """
+    cam = optics.camera
+    m = optics.refractive_index
+    origins = np.stack([x, np.full_like(x, y0), z], 1)
+    dirs = np.tile([0.0, 1.0, 0.0], (len(x), 1))
+    sample = np.zeros((len(x), 3))
+    ray, loc, n, _ = scene.first_hit(origins, dirs)
+    # --- p=0 glare points of the lateral lights
+    for k, light in enumerate(optics.lights[:2]):
+        L = np.asarray(light.direction, float)
+        cos_i = -(n @ L)
+        lit = cos_i > 0
+        R, _ = _fresnel_unpolarised(cos_i, 1.0, m)
+        refl = L[None, :] - 2 * (n @ L)[:, None] * n
+        ang = np.degrees(np.arccos(np.clip(refl @ TO_CAMERA, -1.0, 1.0)))
+        got = np.where(lit, R * led_radiance(ang, light, cam.acceptance_deg), 0.0)
+        # the LED must reach the point: not through the drop itself (e.g. a rim's shadow)
+        got *= ~_leaves_into_drop(scene, loc, np.broadcast_to(-L, loc.shape), got)
+        sample[ray, k] += got
+    # --- p=1 of the backlight, and every light's internally reflected paths
+    through = _through_drop(scene, loc, n, dirs[ray], optics)
+    blocked = _substrate_blocks(optics, x, z)
+    sample[:, 2] = np.where(blocked, 0.0, optics.backlight)
+    sample[ray, :2] += through[:, :2]
+    sample[ray, 2] = np.where(blocked[ray], 0.0, through[:, 2] * optics.backlight_through)
+    return sample, ray, loc
+
+
+#: Adaptive refinement (spp > 1): a pixel whose samples differ by more than `REFINE_SPREAD` in any
+#: channel (radiance units; the backlight is ~0.85), and its 8 neighbours, are sampled again on a
+#: jittered `REFINE_K` x `REFINE_K` grid, which replaces their value. Thin bright slivers at the
+#: contact line (a path LED -> drop -> substrate -> camera over ~1 % of a pixel) are then counted by
+#: their area instead of by how many of the few samples happened to land on them.
+REFINE_SPREAD = 0.2
+REFINE_K = 8
+#: The contact-line band: pixels of the drop (dilated by 2 px) whose centre lies less than this many
+#: pixels above the substrate plane are always refined (the slivers there are thinner than the base
+#: grid's cells and may be missed by all of its samples).
+CONTACT_BAND_PX = 4.0
+
+
 def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, seed: int = 0,
-           counts: bool = True) -> Render:
+           counts: bool = True, refine: bool = True) -> Render:
     """Render one frame of a droplet shape (or trimesh) with the rig's optics.
 
     Parameters
@@ -336,16 +451,19 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
     optics : RigOptics
         Camera, lights, sensor and substrate.
     spp : {1, 4, 16, 64, 256}
-        Samples per pixel. 1: the pixel centre (the training datasets and the simulated camera).
-        More: one sample in each cell of a k x k grid, jittered within its cell per pixel (seeded by
-        `seed`, so deterministic). Jitter matters at the contact line: a path there (LED -> drop ->
-        wetted base -> back surface -> camera) lights a sliver about 0.5 % of a pixel's area; on a
-        fixed grid the cells' centres either miss it or count it with a whole cell's weight (a
-        glare point 20x too bright at spp 64 that a path tracer does not show).
+        Samples per pixel. 1: the pixel centre (the simulated camera). More: one sample in each
+        cell of a k x k grid, jittered within its cell per pixel (seeded by `seed`, so
+        deterministic), then adaptive refinement (`refine`). Jitter matters at the contact line: a
+        path there (LED -> drop -> wetted base -> back surface -> camera) lights a sliver about
+        0.5-2 % of a pixel's area; on a fixed grid the cells' centres either miss it or count it
+        with a whole cell's weight.
     noise : bool
         Add shot and read noise (seeded by `seed`).
     counts : bool
         Also run the sensor (counts, image); False leaves them None (for callers with their own).
+    refine : bool
+        With spp > 1: pixels whose samples disagree (`REFINE_SPREAD`), and their neighbours, are
+        sampled again with REFINE_K^2 jittered samples.
     """
     mesh = shape_or_mesh if isinstance(shape_or_mesh, trimesh.Trimesh) else shape_or_mesh.mesh()
     cam = optics.camera
@@ -353,51 +471,50 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
     if spp not in _SPP:
         raise ValueError(f"spp must be one of {sorted(_SPP)}, got {spp}")
     scene = _Scene(mesh)
-    m = optics.refractive_index
     radiance = np.zeros((H * W, 3), np.float64)
+    lo = np.full((H * W, 3), np.inf)
+    hi = np.full((H * W, 3), -np.inf)
     depth = np.full(H * W, np.nan)
     mask = np.zeros(H * W, bool)
+    hit = np.zeros(H * W, bool)
     rows, cols = np.mgrid[0:H, 0:W]
+    cols, rows = cols.ravel(), rows.ravel()
     y0 = float(mesh.bounds[0, 1]) - 1.0
-    blur_layers: list[tuple[np.ndarray, float]] = []
     jitter = np.random.default_rng([seed, 0x5EED])
     half = 0.5 / math.isqrt(spp)
     for (dx, dz) in _SPP[spp]:
         if spp > 1:
             dx = dx + jitter.uniform(-half, half, H * W)
             dz = dz + jitter.uniform(-half, half, H * W)
-        x, z = cam.world_of(cols.ravel() + dx, rows.ravel() + dz)
-        origins = np.stack([x, np.full_like(x, y0), z], 1)
-        dirs = np.tile([0.0, 1.0, 0.0], (len(x), 1))
-        sample = np.zeros((H * W, 3))
-        ray, loc, n, _ = scene.first_hit(origins, dirs)
+        x, z = cam.world_of(cols + dx, rows + dz)
+        sample, ray, loc = _shade(scene, optics, x, z, y0)
         if spp == 1:
             depth[ray] = loc[:, 1]
             mask[ray] = True
-        # --- p=0 glare points of the lateral lights
-        for k, light in enumerate(optics.lights[:2]):
-            L = np.asarray(light.direction, float)
-            cos_i = -(n @ L)
-            lit = cos_i > 0
-            R, _ = _fresnel_unpolarised(cos_i, 1.0, m)
-            refl = L[None, :] - 2 * (n @ L)[:, None] * n
-            ang = np.degrees(np.arccos(np.clip(refl @ TO_CAMERA, -1.0, 1.0)))
-            w = np.exp(-0.5 * (ang / max(light.divergence_deg / 2, 1e-3)) ** 2)
-            # LEDs are bright: R ~ 0.05 at these incidences gives a glare point that clips the sensor,
-            # and its fall-off tail makes the spot a few pixels wide, as in the rig's images
-            got = np.where(lit, light.intensity * 60.0 * R * w, 0.0)
-            # the LED must reach the point: not through the drop itself (e.g. a rim's shadow)
-            got *= ~_leaves_into_drop(scene, loc, np.broadcast_to(-L, loc.shape), got)
-            sample[ray, k] += got
-        # --- p=1 of the backlight, and every light's internally reflected paths
-        through = _through_drop(scene, loc, n, dirs[ray], optics)
-        blocked = _substrate_blocks(optics, x, z)
-        sample[:, 2] = np.where(blocked, 0.0, optics.backlight)
-        sample[ray, :2] += through[:, :2]
-        sample[ray, 2] = np.where(blocked[ray], 0.0, through[:, 2] * optics.backlight_through)
         radiance += sample / len(_SPP[spp])
+        np.minimum(lo, sample, out=lo)
+        np.maximum(hi, sample, out=hi)
+        hit[ray] = True
+    if spp > 1 and refine:
+        spread = ((hi - lo).max(1) > REFINE_SPREAD).reshape(H, W)
+        todo = cv2.dilate(spread.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        if optics.substrate:
+            near = cv2.dilate(hit.reshape(H, W).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+            _, zc = cam.world_of(0.0, np.arange(H))
+            band = (zc >= -0.5 * cam.mm_per_px) & (zc <= CONTACT_BAND_PX * cam.mm_per_px)
+            todo |= near & band[:, None]
+        todo = np.flatnonzero(todo.ravel())
+        if len(todo):
+            cells = np.asarray(_SPP[REFINE_K * REFINE_K])
+            n = len(cells)
+            hk = 0.5 / REFINE_K
+            dx = np.tile(cells[:, 0], len(todo)) + jitter.uniform(-hk, hk, n * len(todo))
+            dz = np.tile(cells[:, 1], len(todo)) + jitter.uniform(-hk, hk, n * len(todo))
+            x, z = cam.world_of(np.repeat(cols[todo], n) + dx, np.repeat(rows[todo], n) + dz)
+            sample, _, _ = _shade(scene, optics, x, z, y0)
+            radiance[todo] = sample.reshape(len(todo), n, 3).mean(1)
     if spp > 1:  # silhouette and depth from the pixel centres
-        x, z = cam.world_of(cols.ravel(), rows.ravel())
+        x, z = cam.world_of(cols, rows)
         ray, loc, _, _ = scene.first_hit(np.stack([x, np.full_like(x, y0), z], 1),
                                       np.tile([0.0, 1.0, 0.0], (len(x), 1)))
         depth[ray] = loc[:, 1]
