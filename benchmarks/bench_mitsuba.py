@@ -1,327 +1,717 @@
-"""Benchmark: labkit's renderer against Mitsuba 3 (a physically based path tracer) on the same scenes.
+"""Benchmark: labkit's renderer against an independent Mitsuba 3 reference of the rig, by glare points.
 
-Each scene (a drop shape, the rig's lights, the substrate) is rendered by labkit (noise-free
-radiance, `--labkit-spp` samples per pixel, jittered in their cells) and by Mitsuba 3's `scalar_rgb` path tracer (needs no LLVM; `pip install
-labkit[mitsuba]`), with one colour per light (red LED, green LED, blue backlight) so that each
-channel holds one light's radiance. The Mitsuba scene is built independently of labkit's tracer:
+What it does
+------------
+For each scene (a drop shape from `labkit.synth.impact.sequence_for` at one time, on one
+substrate) it renders the drop twice with Mitsuba 3's `scalar_rgb` path tracer (two independent
+seeds of `--spp` samples per pixel each: their difference is the Monte-Carlo noise) and with
+labkit's `render` at the dataset's training spp (`labkit.synth.dataset.TRAIN_SPP`, 4 when absent)
+and at the CLI's 4 spp. Each channel holds one light: red LED, green LED, blue backlight. Glare
+points are detected per channel with this file's own code (`glare_points`), each Mitsuba point is
+paired with labkit's nearest and each of labkit's with Mitsuba's nearest (`pair_points`), and a
+table (scene, channel, point, positions, distance, paired within 1 px) is printed; the JSON goes to
+benchmarks/results/mitsuba.json, side-by-side PNGs (labkit | Mitsuba) to benchmarks/results/mitsuba/.
 
-- orthographic camera along +y over labkit's view, box pixel filter;
-- the free surface a `dielectric` (water 1.333 in air) with Mitsuba's own smooth vertex normals;
-  the wetted base a separate shape (the water-substrate interface): black diffuse where the
-  substrate absorbs, a specular mirror of the substrate's reflectance otherwise;
-- the substrate an opaque black box below z = 0 (its top a mirror of that reflectance);
-- the lights one environment map (`_sky`): the parallel backlight along +y and the LEDs in their
-  source directions, each with labkit's angular profile (Gaussian acceptance / divergence).
+What it shares with labkit: ONLY THE MESH (`shape.mesh()`, world mm). The Mitsuba scene, its
+emitters, materials, shading normals, the silhouette, the glare-point detection and thresholds are
+written here from the rig's description (the numbers below, with their sources); nothing of
+labkit's optics, renderer or glare code is imported for the reference. labkit's own `Camera` and
+`RigOptics` are used only to drive labkit's side.
 
-Glare points are detected per channel (labkit.synth.glare: regions above 10 % of the channel's
-peak and above 1 % of the backlight, the backlight's only inside the silhouette less its edge
-pixels, both images smoothed by 1 px, one threshold for both images) and each Mitsuba glare point
-is paired with labkit's nearest, and each of labkit's with Mitsuba's nearest, the partner looked for
-among the other image's points above half the threshold (hysteresis: a point at 11 % of the peak
-in one renderer and 9 % in the other is one point, compared by position; the count with the same
-threshold on both sides is printed too). Printed per scene and colour: the largest distance
-(px) over the paired points above 10 % of the peak, unpaired points, and the blue energy ratio
-labkit / Mitsuba inside the silhouette near the base (z < 0.25 mm) and over the whole silhouette.
-Side-by-side PNGs go to benchmarks/results/mitsuba/, the table to benchmarks/results/mitsuba.json.
+The rig (world frame in mm: x right in the image, z up, y along the camera axis away from the
+camera; the substrate top is z = 0):
 
-    python benchmarks/bench_mitsuba.py [--size 160] [--spp 1024] [--labkit-spp 256] [--scenes spheroid,...]
-        [--reflectance 0.0,0.3] [--baseline 8150e3a]
+- Camera: a square view 4.8 mm wide centred on x = 0 with its bottom at z = -0.3 mm, `--size`
+  px (256). Pixel (row r, col c) centre: x = -2.4 + (c + 0.5) 4.8/N, z = 4.5 - (r + 0.5) 4.8/N.
+  Lens (Dreisbach et al. 2023): 60 mm plano-convex lens, regular-pentagon aperture of
+  circumdiameter 10.6 mm, 1:1 imaging at a 120 mm working distance: rays within atan(5.3/120) =
+  2.53 deg of the axis reach the corners; the disc of equal area has a half-angle of 2.2 deg.
+  Modelled as a Mitsuba `thinlens` camera `CAM_DISTANCE_MM` (20 m) away on the axis, focused on
+  y = 0, with aperture radius distance * tan(2.2 deg): each object point sends the same 2.2 deg
+  cone into the lens as on the rig, so the defocus is the real lens's: a blur circle of radius
+  |dy| tan(2.2 deg) mm at depth dy, i.e. `blur_px_per_mm()` = 2.05 px per mm of depth at 256 px.
+  Perspective at 20 m: a depth of 1.5 mm changes the magnification by 1.5/20000, 0.2 um (0.01 px)
+  at the view's edge; the chief rays are within 0.007 deg of +y.
+- Lateral LEDs (paper): red (~632 nm) on +x, green (~521 nm) on -x, scattering angle theta =
+  95.6 deg between the light's travel direction and the direction to the camera (-y), elevation
+  Phi = 45 deg. Source direction (drop -> LED): (side sqrt(1 - cos^2 theta - sin^2 Phi), cos theta,
+  sin Phi). Each a Lambertian disc (Mitsuba `area` emitter on a `disc`) of diameter 35 mm at
+  1000 mm, facing the drop (its 4 deg beam divergence does not matter on its axis).
+- Backlight: parallel blue, on the camera axis behind the drop: a disc emitter 1000 mm behind,
+  of angular radius 3.0 deg seen from the drop (diameter 2 * 1000 * tan 3 deg), facing -y.
+- Drop: water n = 1.333 (Hale & Querry 1973, Appl. Opt. 12, 555: 1.332 at 630 nm, 1.333 at
+  589 nm) in air, a smooth `dielectric`, with this file's shading normals (`split_base`): smooth
+  vertex normals over the free surface; the wetted base (faces with all three vertices at |z| <=
+  1e-6 mm and their normal down) is a separate shape, its vertices not averaged into the free
+  surface's, so the contact line is a crease.
+- Substrates (`SUBSTRATES`): the wetted base is the water-substrate interface, the dry top (a
+  20 x 20 mm rectangle 1 um below z = 0) the air-substrate one, everything below opaque (a black
+  box). PLA and PDMS: Fresnel reflection at a dielectric interface with the transmitted rest
+  absorbed (Mitsuba `plastic` with a black diffuse layer, int_ior = n, ext_ior = 1.333 at the
+  base, 1.0 at the dry top). SiOx: a silicon wafer with a native / thermal oxide a few nm thick
+  (optically thin at 600 nm), i.e. silicon: a `conductor` of eta + ik relative to the medium
+  outside (divided by 1.333 under the drop).
+
+Glare points (this file's `glare_points`): per channel, both images smoothed by the same Gaussian
+(sigma `SMOOTH_PX` = 0.7 px) against Monte-Carlo noise; a point is a connected component
+(8-connected) of the pixels above `FRACTION` (10 %) of the channel's peak, its position the
+intensity-weighted centroid (smoothed values less the threshold), its energy the sum of the unsmoothed radiance over
+the component. The blue channel only inside the drop's silhouette less `EDGE_PX` (2 px) (the
+background is bright), its peak taken there; the silhouette is the pixels whose centre ray along +y
+meets the mesh (trimesh), the same mask for both images. Hysteresis, the same for both sides: a
+point above 10 % in one image may be paired with a weaker one in the other, down to `LOW_FRACTION`
+(5 %) of that image's peak, so that a point at 11 % in one and 9 % in the other is compared by
+position instead of counted as missing (`via_weak` marks such pairs). A point is paired when its
+partner lies within `PAIR_PX` (1 px); the points without a partner within 1 px are the unpaired
+ones. The Monte-Carlo noise is reported as the same pairing between the two Mitsuba halves, and as
+their RMS pixel difference over the channel's peak.
+
+Monte-Carlo noise of the LED glare points: a camera sample lights one only if its reflected ray
+meets the LED (1 deg angular radius) through the 2.2 deg aperture, and Mitsuba's dielectric takes
+the reflection with probability R ~ 0.03: at 512 spp a glare pixel gets a handful of such samples
+and the peaks of two halves differed by 2x. So the red and green channels are rendered again
+inside boxes around every LED candidate (`led_roi`: above 2 % of the peak, 4 px margin) at
+`--roi-factor` (16) x `--spp` per half with other seeds, and combined sample-weighted with the
+full image there (`mitsuba_halves`); the backlight channel is well sampled without it.
+
+The substrate is 20 mm deep along the camera axis, as described, so its front edge (y = -10 mm)
+is 10 mm out of focus (a blur radius of 20 px) and cuts off the upper part of the aperture for
+object points near z = 0: rows within ~0.4 mm above the substrate are seen through part of the
+lens only. That is the rig's physics for that substrate, not a Mitsuba artefact.
+
+Run (needs `pip install mitsuba==3.6.4`, the `mitsuba` extra; `scalar_rgb` needs no LLVM):
+
+    nice -n 19 python benchmarks/bench_mitsuba.py [--scenes sioX_thick,...] [--spp 512] [--size 256]
+        [--labkit-spp 16,4] [--roi-factor 16]
+
+`--spp` is per half (two halves). Mitsuba renders are cached under `--cache` (keyed by scene,
+mesh, size, spp, seed and this file's Mitsuba scene code) so that a rerun against a changed
+labkit renders labkit only. All 8 scenes take about 15 minutes on 2 busy cores.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
+import subprocess
 import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
-import trimesh
 
-from labkit.synth import impact, shapes
-from labkit.synth.glare import glare_points, match
-from labkit.synth.optics import Camera, RigOptics
-from labkit.synth.render import crease_normals, render
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
 
-HERE = Path(__file__).parent
-BASE_BAND_MM = 0.25
+# ---------------------------------------------------------------- the rig, from its description
+FOV_MM = 4.8  # square view, centred on x = 0
+Z_BOTTOM_MM = -0.3  # bottom of the view
+WATER_N = 1.333  # Hale & Querry 1973 (589 nm)
+LENS_HALF_ANGLE_DEG = 2.2  # disc of the pentagon's area: circumradius atan(5.3 / 120) = 2.53 deg
+CAM_DISTANCE_MM = 20000.0  # thin-lens camera far away: negligible perspective
+SCATTERING_DEG = 95.6  # theta, paper
+ELEVATION_DEG = 45.0  # Phi, paper
+LED_DIAMETER_MM = 35.0
+LED_DISTANCE_MM = 1000.0
+BACKLIGHT_DISTANCE_MM = 1000.0
+BACKLIGHT_RADIUS_DEG = 3.0
+SUBSTRATE_HALF_MM = 10.0  # the dry top's half side (x and y)
+DRY_TOP_Z_MM = -1e-3  # a hair below the wetted base at z = 0 (no coplanar faces)
+BASE_TOL_MM = 1e-6  # a wetted-base face has all three vertices within this of z = 0
 
+#: Substrate optics at ~590-630 nm: (kind, n, k, source).
+SUBSTRATES = {
+    "SiOx": ("conductor", 3.88, 0.02,
+             "silicon (the oxide is a few nm: optically thin); Aspnes & Studna 1983, Phys. Rev. B 27, 985: "
+             "n = 3.882, k = 0.019 at 632.8 nm; Green 2008, Sol. Energy Mater. Sol. Cells 92, 1305: 3.94 + 0.020i "
+             "at 600 nm"),
+    "PLA": ("dielectric", 1.46, 0.0,
+            "Cauchy fit n = 1.445 + 4892 nm^2 / lambda^2 (ellipsometry), J. Polym. Environ. 14, 119 (2006), "
+            "doi:10.1007/s10924-006-0001-z: 1.459 at 600 nm, 1.457 at 632 nm"),
+    "PDMS": ("dielectric", 1.41, 0.0,
+             "Sylgard 184: n = 1.4118 at 589 nm (Dow Sylgard 184 technical data sheet); about 1.41 at 632 nm "
+             "(Schneider et al. 2009, J. Micromech. Microeng. 19, 065015)"),
+}
 
-def _tilted_ellipsoid() -> shapes.MeshShape:
-    m = trimesh.creation.icosphere(subdivisions=5)
-    m.apply_scale((1.15, 0.8, 0.95))
-    R = trimesh.transformations.euler_matrix(math.radians(20), math.radians(-15), math.radians(35), "sxyz")
-    m.apply_transform(R)
-    m.apply_translation((0.1, 0.0, 1.6))
-    return shapes.MeshShape(m, "tilted tri-axial ellipsoid 1.15 x 0.8 x 0.95 mm")
+# ---------------------------------------------------------------- glare-point detection
+SMOOTH_PX = 0.7
+FRACTION = 0.10
+LOW_FRACTION = 0.05
+EDGE_PX = 2
+PAIR_PX = 1.0
+ROI_FRACTION = 0.02  # LED-channel pixels above this share of the peak are rendered again ...
+ROI_PAD_PX = 4  # ... with this margin
+ROI_FACTOR = 16  # ... at this many times --spp
+CHANNELS = ("red", "green", "blue")
 
 
 def scenes() -> dict:
-    """name -> (shape, description). Times in s after first contact."""
-    flat = impact.sequence_for("flat", U0_m_s=0.7)
-    pdms = impact.sequence_for("PDMS", U0_m_s=0.7, alpha_deg=0.0)
+    """name -> (case, substrate material, t in s, description). Water, D0 2.1 mm, U0 0.7 m/s, alpha 0."""
     return {
-        "spheroid": (shapes.Spheroid(1.1, 0.9, (0.0, 0.0, 1.5)), "spheroid a 1.1, b 0.9 mm above the substrate"),
-        "ellipsoid": (_tilted_ellipsoid(), "tilted tri-axial ellipsoid above the substrate"),
-        "spread_early": (flat.shape_at(0.6e-3), "flat SiOx, U0 0.7 m/s, t 0.6 ms (spreading)"),
-        "spread_late": (flat.shape_at(1.8e-3), "flat SiOx, U0 0.7 m/s, t 1.8 ms (spreading)"),
-        "receding": (pdms.shape_at(5.0e-3), "PDMS alpha 0, U0 0.7 m/s, t 5 ms (receding)"),
+        "sioX_thick": ("flat", "SiOx", 0.6e-3, "SiOx, 0.6 ms: early spreading, thick lamella"),
+        "sioX_thin": ("flat", "SiOx", 2.2e-3, "SiOx, 2.2 ms: near maximum spreading, thin lamella"),
+        "pla_thick": ("PLA", "PLA", 0.6e-3, "PLA, 0.6 ms: thick lamella"),
+        "pla_thin": ("PLA", "PLA", 2.2e-3, "PLA, 2.2 ms: thin lamella"),
+        "pdms_thick": ("PDMS", "PDMS", 0.6e-3, "PDMS, 0.6 ms: thick lamella"),
+        "pdms_thin": ("PDMS", "PDMS", 2.2e-3, "PDMS, 2.2 ms: thin lamella"),
+        "pdms_receding": ("PDMS", "PDMS", 5.0e-3, "PDMS, 5 ms: receding"),
+        "pdms_jet": ("PDMS", "PDMS", 12.0e-3, "PDMS, 12 ms: receded body and the jet droplet above it"),
     }
 
 
-def _sky(optics: RigOptics, width: int = 1440) -> np.ndarray:
-    """The lights as one environment map: (H, W, 3) radiance over the directions light comes from.
+def scene_mesh(name: str):
+    """The one input shared with labkit: the scene's trimesh in world mm."""
+    from labkit.synth.impact import sequence_for
 
-    Mitsuba's envmap looks up a local direction d at u = atan2(d.x, -d.z) / 2 pi, v = acos(d.y) / pi;
-    the map is turned by `_SKY_TURN` (local +z -> world +y) so that the backlight's direction lies
-    on the equator, away from the poles. Each light is labkit's angular profile: the backlight a
-    Gaussian of sigma `acceptance_deg` about +y, an LED one of sigma `divergence_deg / 2` about
-    its source, 60 x its intensity (as labkit's glare points). 0.25 deg per pixel at width 1440.
+    case, _, t, _ = scenes()[name]
+    return sequence_for(case, U0_m_s=0.7, alpha_deg=0.0).shape_at(t).mesh()
+
+
+def pixel_centres(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """World x (size,) of the columns' and z (size,) of the rows' pixel centres, mm."""
+    p = FOV_MM / size
+    c = np.arange(size) + 0.5
+    return -FOV_MM / 2 + c * p, Z_BOTTOM_MM + FOV_MM - c * p
+
+
+def blur_px_per_mm(size: int) -> float:
+    """Defocus blur radius (px) per mm of depth off y = 0 of the thin-lens camera: tan(2.2 deg) / pixel."""
+    return math.tan(math.radians(LENS_HALF_ANGLE_DEG)) / (FOV_MM / size)
+
+
+def source_direction(side: float) -> np.ndarray:
+    """Unit direction from the drop to a lateral LED (side +1: red on +x, -1: green on -x)."""
+    cy = math.cos(math.radians(SCATTERING_DEG))
+    sz = math.sin(math.radians(ELEVATION_DEG))
+    return np.array([side * math.sqrt(1.0 - cy * cy - sz * sz), cy, sz])
+
+
+# ---------------------------------------------------------------- mesh: crease at the contact line
+def split_base(verts: np.ndarray, faces: np.ndarray):
+    """Split a closed drop mesh into its free surface (smooth normals) and its wetted base.
+
+    verts (V, 3) mm, faces (F, 3) int, wound outwards. The wetted base is the faces with all three
+    vertices at |z| <= BASE_TOL_MM whose normal points down. Returns (free_v (Vf, 3), free_f (Ff, 3),
+    free_n (Vf, 3) unit vertex normals, base_v (Vb, 3), base_f (Fb, 3)): each part with its own
+    vertices (re-indexed), so the free surface's normals average only free faces (angle-weighted):
+    the contact line is a crease. The base is returned wound upwards (normal +z, into the water).
     """
-    H = width // 2
-    u = (np.arange(width) + 0.5) / width
-    v = (np.arange(H) + 0.5) / H
-    phi, th = np.meshgrid(2 * np.pi * u, np.pi * v)
-    local = np.stack([np.sin(th) * np.sin(phi), np.cos(th), -np.sin(th) * np.cos(phi)], -1)
-    world = np.stack([local[..., 0], local[..., 2], -local[..., 1]], -1)  # rotation about x by -90 deg
-    sky = np.zeros((H, width, 3), np.float32)
-    ang = np.degrees(np.arccos(np.clip(world[..., 1], -1, 1)))
-    sky[..., 2] = optics.backlight * np.exp(-0.5 * (ang / optics.camera.acceptance_deg) ** 2)
-    for k, light in enumerate(optics.lights[:2]):
-        src = -np.asarray(light.direction, float)
-        ang = np.degrees(np.arccos(np.clip(world @ src, -1, 1)))
-        sky[..., k] = 60.0 * light.intensity * np.exp(-0.5 * (ang / (light.divergence_deg / 2)) ** 2)
-    return sky
+    verts = np.asarray(verts, np.float64)
+    faces = np.asarray(faces, np.int64)
+    tri = verts[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    base = (np.abs(tri[..., 2]) <= BASE_TOL_MM).all(1) & (fn[:, 2] < 0)
+
+    def sub(fs):
+        used, inv = np.unique(fs.ravel(), return_inverse=True)
+        return verts[used], inv.reshape(fs.shape)
+
+    fv, ff = sub(faces[~base])
+    t = fv[ff]
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    acc = np.zeros_like(fv)
+    for i in range(3):  # angle at corner i weights the face's normal at that vertex
+        a = t[:, (i + 1) % 3] - t[:, i]
+        b = t[:, (i + 2) % 3] - t[:, i]
+        cosang = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+        np.add.at(acc, ff[:, i], n * np.arccos(np.clip(cosang, -1, 1))[:, None])
+    fnorm = acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-300)
+    bv, bf = sub(faces[base])
+    return fv, ff, fnorm, bv, bf[:, ::-1].copy()
 
 
-def _write_ply(path: Path, verts: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> None:
-    """A PLY of the faces; with `normals` (one per vertex) Mitsuba shades with them, else with its own."""
-    sub = trimesh.Trimesh(verts, faces, vertex_normals=normals, process=False)
-    used = np.unique(faces)
-    sub.update_vertices(np.isin(np.arange(len(verts)), used))  # Mitsuba warns on vertices without faces
-    path.write_bytes(trimesh.exchange.ply.export_ply(sub, encoding="binary", vertex_normal=normals is not None))
+def write_ply(path: Path, verts: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> None:
+    """Binary little-endian PLY of a triangle mesh, with per-vertex normals when given."""
+    props = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals is not None else [])
+    head = ["ply", "format binary_little_endian 1.0", f"element vertex {len(verts)}"]
+    head += [f"property float {p}" for p in props]
+    head += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header", ""]
+    vdata = np.asarray(verts, "<f4") if normals is None else np.hstack([verts, normals]).astype("<f4")
+    fdata = np.zeros(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    fdata["n"] = 3
+    fdata["i"] = faces
+    path.write_bytes("\n".join(head).encode() + vdata.tobytes() + fdata.tobytes())
 
 
-def mitsuba_render(mesh: trimesh.Trimesh, optics: RigOptics, spp: int, tmp: Path, seed: int = 0,
-                   our_normals: bool = False) -> np.ndarray:
-    """(H, W, 3) radiance [red LED, green LED, backlight] from Mitsuba 3 scalar_rgb."""
+def silhouette(mesh, size: int) -> np.ndarray:
+    """(size, size) bool: pixels whose centre ray along +y meets the mesh."""
+    x, z = pixel_centres(size)
+    X, Z = np.meshgrid(x, z)
+    o = np.stack([X.ravel(), np.full(X.size, float(mesh.bounds[0, 1]) - 1.0), Z.ravel()], 1)
+    d = np.tile([0.0, 1.0, 0.0], (len(o), 1))
+    return mesh.ray.intersects_any(o, d).reshape(size, size)
+
+
+# ---------------------------------------------------------------- Mitsuba
+def mitsuba_scene(mesh, material: str, size: int, spp: int, seed: int, tmp: Path) -> dict:
+    """The Mitsuba scene dict of one drop on `material`; radiance RGB = [red LED, green LED, backlight]."""
+    import mitsuba as mi
+
+    T = mi.ScalarTransform4f
+    fv, ff, fn, bv, bf = split_base(mesh.vertices, mesh.faces)
+    write_ply(tmp / "free.ply", fv, ff, fn)
+    zc = Z_BOTTOM_MM + FOV_MM / 2
+    D = CAM_DISTANCE_MM
+    kind, n, k, _ = SUBSTRATES[material]
+
+    def interface(ext: float) -> dict:
+        if kind == "conductor":
+            return {"type": "conductor", "eta": n / ext, "k": k / ext}
+        return {"type": "plastic", "int_ior": n, "ext_ior": ext, "nonlinear": False,
+                "diffuse_reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
+
+    def disc(centre, radius, rgb):
+        centre = np.asarray(centre, float)
+        up = [0, 0, 1] if abs(centre[2]) < 0.9 * np.linalg.norm(centre) else [1, 0, 0]
+        return {"type": "disk", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": rgb}},
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0, 0, 0]}},
+                "to_world": T().look_at(origin=centre.tolist(), target=[0.0, 0.0, 0.0], up=up)
+                @ T().scale([radius, radius, 1.0])}
+
+    black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
+    L = SUBSTRATE_HALF_MM
+    scene = {
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": 32, "rr_depth": 32},
+        "sensor": {
+            "type": "thinlens",
+            "to_world": T().look_at(origin=[0.0, -D, zc], target=[0.0, 0.0, zc], up=[0, 0, 1]),
+            "fov": 2 * math.degrees(math.atan(FOV_MM / 2 / D)), "fov_axis": "x",
+            "aperture_radius": D * math.tan(math.radians(LENS_HALF_ANGLE_DEG)), "focus_distance": D,
+            "near_clip": 1.0, "far_clip": 10 * D,
+            "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "box"},
+                     "pixel_format": "rgb"},
+            "sampler": {"type": "independent", "sample_count": spp, "seed": seed}},
+        "drop": {"type": "ply", "filename": str(tmp / "free.ply"),
+                 "bsdf": {"type": "dielectric", "int_ior": WATER_N, "ext_ior": 1.0}},
+        "red": disc(LED_DISTANCE_MM * source_direction(+1), LED_DIAMETER_MM / 2, [1.0, 0.0, 0.0]),
+        "green": disc(LED_DISTANCE_MM * source_direction(-1), LED_DIAMETER_MM / 2, [0.0, 1.0, 0.0]),
+        "backlight": {"type": "disk",
+                      "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [0.0, 0.0, 1.0]}},
+                      "bsdf": black,
+                      "to_world": T().look_at(origin=[0.0, BACKLIGHT_DISTANCE_MM, zc], target=[0.0, 0.0, zc],
+                                              up=[0, 0, 1])
+                      @ T().scale([BACKLIGHT_DISTANCE_MM * math.tan(math.radians(BACKLIGHT_RADIUS_DEG))] * 2 + [1.0])},
+        "dry_top": {"type": "rectangle", "bsdf": interface(1.0),
+                    "to_world": T().translate([0.0, 0.0, DRY_TOP_Z_MM]) @ T().scale([L, L, 1.0])},
+        "below": {"type": "cube", "bsdf": black,
+                  "to_world": T().translate([0.0, 0.0, DRY_TOP_Z_MM - 1e-5 - 5.0]) @ T().scale([L, L, 5.0])},
+    }
+    if len(bf):
+        write_ply(tmp / "base.ply", bv, bf)
+        scene["base"] = {"type": "ply", "filename": str(tmp / "base.ply"), "face_normals": True,
+                         "bsdf": interface(WATER_N)}
+    return scene
+
+
+def mitsuba_render(mesh, material: str, size: int, spp: int, seed: int, crop=None) -> np.ndarray:
+    """(size, size, 3) float64 radiance [red LED, green LED, backlight] from Mitsuba 3 scalar_rgb.
+
+    crop (row0, col0, height, width) renders only that window of the film: (height, width, 3).
+    """
     import mitsuba as mi
 
     mi.set_variant("scalar_rgb")
-    T = mi.ScalarTransform4f
-    cam = optics.camera
-    fov = cam.width * cam.mm_per_px
-    xc = cam.x0_mm + fov / 2
-    zc = cam.z1_mm - cam.height * cam.mm_per_px / 2
-    cn, wetted = crease_normals(mesh)
-    if not optics.substrate:
-        wetted[:] = False
-    vn = None
-    if our_normals:  # labkit's shading normals (one per vertex on the free surface)
-        vn = np.zeros_like(mesh.vertices)
-        vn[mesh.faces[~wetted].ravel()] = cn[~wetted].reshape(-1, 3)
-    _write_ply(tmp / "free.ply", mesh.vertices, mesh.faces[~wetted], vn)
-    Rs = optics.substrate_reflectance
-    mirror = {"type": "twosided", "bsdf": {"type": "conductor", "material": "none", "specular_reflectance": Rs}}
-    black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0, 0, 0]}}
-    scene = {
-        "type": "scene",
-        "integrator": {"type": "path", "max_depth": 24, "rr_depth": 24},
-        "sensor": {"type": "orthographic",
-                   "to_world": T().look_at(origin=[xc, -40.0, zc], target=[xc, 0, zc], up=[0, 0, 1]) @ T().scale(
-                       [fov / 2, fov / 2, 1]),
-                   "film": {"type": "hdrfilm", "width": cam.width, "height": cam.height, "rfilter": {"type": "box"},
-                            "pixel_format": "rgb"},
-                   "sampler": {"type": "independent", "sample_count": spp, "seed": seed}},
-        "drop": {"type": "ply", "filename": str(tmp / "free.ply"),
-                 "bsdf": {"type": "dielectric", "int_ior": optics.refractive_index, "ext_ior": 1.0}},
-        "lights": {"type": "envmap", "bitmap": mi.Bitmap(_sky(optics)), "to_world": T().rotate([1, 0, 0], -90.0)},
-    }
-    if optics.substrate:
-        L = optics.substrate_half_length_mm
-        scene["substrate"] = {"type": "cube", "bsdf": black,
-                              "to_world": T().translate([0, 0, -10.0 - 2e-3]) @ T().scale([50.0, L, 10.0])}
-        if Rs > 0:
-            scene["substrate_top"] = {"type": "rectangle", "bsdf": mirror,
-                                      "to_world": T().translate([0, 0, -1e-3]) @ T().scale([50.0, L, 1.0])}
-        if wetted.any():
-            _write_ply(tmp / "base.ply", mesh.vertices, mesh.faces[wetted])
-            scene["base"] = {"type": "ply", "filename": str(tmp / "base.ply"), "bsdf": mirror if Rs > 0 else black}
-    return np.array(mi.render(mi.load_dict(scene)), np.float64)
+    with tempfile.TemporaryDirectory() as tmp:
+        d = mitsuba_scene(mesh, material, size, spp, seed, Path(tmp))
+        if crop is not None:
+            r0, c0, h, w = (int(v) for v in crop)
+            d["sensor"]["film"].update(crop_offset_x=c0, crop_offset_y=r0, crop_width=w, crop_height=h)
+        return np.array(mi.render(mi.load_dict(d), seed=seed), np.float64)
 
 
-def _png(img: np.ndarray, scale: float) -> np.ndarray:
-    """Display: each channel / scale, gamma 1/2.2, as uint8 BGR for OpenCV."""
-    v = np.clip(img / scale, 0, 1) ** (1 / 2.2)
-    return (v[..., ::-1] * 255).astype(np.uint8)
+def led_roi(img: np.ndarray, fraction: float = ROI_FRACTION, pad: int = ROI_PAD_PX) -> list:
+    """Boxes (row0, col0, height, width) around every LED glare candidate of an image (H, W, 3).
 
-
-def _peak(channel: np.ndarray, region) -> float:
+    The pixels of the red or green channel, smoothed as for detection, above `fraction` of that
+    channel's peak, and their mirror images x -> -x (the rig is mirror-symmetric: red on +x, green
+    on -x at the same angles, and the scenes' drops too, so a point one LED shows has a twin of the
+    other's; a faint one found by a few samples in one channel is then refined in both), dilated by
+    `pad` px; one box per connected region.
+    """
     from scipy import ndimage
 
-    c = ndimage.gaussian_filter(np.asarray(channel, np.float64), 1.0)
-    return float((c if region is None else np.where(region, c, 0.0)).max())
+    m = np.zeros(img.shape[:2], bool)
+    for k in (0, 1):
+        c = ndimage.gaussian_filter(img[..., k], SMOOTH_PX)
+        if c.max() > 0:
+            m |= c > fraction * c.max()
+    m |= m[:, ::-1]
+    m = ndimage.binary_dilation(m, iterations=pad)
+    lab, _ = ndimage.label(m, np.ones((3, 3), bool))
+    return [(sl[0].start, sl[1].start, sl[0].stop - sl[0].start, sl[1].stop - sl[1].start)
+            for sl in ndimage.find_objects(lab)]
 
 
-def _side_by_side(ours: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    rr, cc = np.nonzero(cv2.dilate(mask.astype(np.uint8), np.ones((9, 9), np.uint8)))
-    if len(rr) == 0:
-        rr, cc = np.array([0, mask.shape[0] - 1]), np.array([0, mask.shape[1] - 1])
-    box = (slice(rr.min(), rr.max() + 1), slice(cc.min(), cc.max() + 1))
-    peak = np.maximum(np.where(mask[..., None], ours, 0).max((0, 1)), np.where(mask[..., None], ref, 0).max((0, 1)))
-    a, b = _png(ours[box], np.maximum(peak, 1e-6)), _png(ref[box], np.maximum(peak, 1e-6))
-    out = np.concatenate([a, np.full((a.shape[0], 2, 3), 255, np.uint8), b], 1)
-    f = max(1, int(1000 // out.shape[1]))
-    return cv2.resize(out, None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST)
+_MITSUBA_SRC = None
 
 
-def baseline_renderer(rev: str):
-    """labkit's `render` as of git revision `rev` (e.g. the renderer before the contact-line fixes)."""
-    import importlib.util
-    import subprocess
-    import sys
-
-    src = subprocess.run(["git", "show", f"{rev}:labkit/synth/render.py"], capture_output=True, text=True,
-                         check=True, cwd=HERE.parent).stdout
-    path = Path(tempfile.mkdtemp(prefix="labkit_baseline_")) / "render.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("labkit.synth._render_baseline", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod.render
+def _key(*parts) -> str:
+    """Cache key: the parts, the mesh arrays among them, and this file's Mitsuba code."""
+    global _MITSUBA_SRC
+    if _MITSUBA_SRC is None:
+        src = Path(__file__).read_bytes()
+        _MITSUBA_SRC = src[src.index(b"def mitsuba_scene"):src.index(b"def led_roi")]
+    h = hashlib.sha1(_MITSUBA_SRC)
+    for p in parts:
+        h.update(np.ascontiguousarray(p).tobytes() if isinstance(p, np.ndarray) else repr(p).encode())
+    return h.hexdigest()[:12]
 
 
-def compare(name: str, shape, desc: str, size: int, spp: int, reflectance: float, outdir: Path,
-            labkit_spp: int = 4, renderer=render, tag_suffix: str = "", ref_cache: dict | None = None) -> dict:
-    cam = Camera.square(size, fov_mm=4.8, z_bottom_mm=-0.3)
-    optics = RigOptics.paper(camera=cam, substrate_reflectance=reflectance)
-    mesh = shape.mesh()
+def _cached(f: Path, fn) -> tuple:
+    """(image, seconds it took to render): from the cache file `f` when there, else rendered and stored."""
+    t_file = f.with_suffix(".seconds")
+    if f.exists():
+        return np.load(f), (float(t_file.read_text()) if t_file.exists() else None)
     t = time.perf_counter()
-    ours = renderer(shape, optics, spp=labkit_spp, noise=False)
-    t_ours = time.perf_counter() - t
-    key = (name, reflectance, size, spp)
-    if ref_cache is not None and key in ref_cache:
-        ref, t_ref = ref_cache[key]
-    else:
-        with tempfile.TemporaryDirectory() as tmp:
-            t = time.perf_counter()
-            ref = mitsuba_render(mesh, optics, spp, Path(tmp))
-            t_ref = time.perf_counter() - t
-        if ref_cache is not None:
-            ref_cache[key] = (ref, t_ref)
-    mask = ours.mask
-    inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # no edge pixels
-    rows = {}
-    worst = 0.0
-    for k, colour in enumerate(("red", "green", "blue")):
-        region = inner if k == 2 else None
-        # one absolute threshold for both images: 10 % of the reference's peak for the points that
-        # must be found in labkit's image, 10 % of labkit's peak for the reverse check; points
-        # dimmer than 1 % of the backlight are no glare points (nothing a camera would see)
-        pk_ref = _peak(ref[..., k], region)
-        pk_ours = _peak(ours.radiance[..., k], region)
-        floor = 0.01 * optics.backlight
-        thr = max(0.1 * pk_ref, floor)
-        def points(img, t):
-            return glare_points(img, region, 1.0, smooth_px=1.0, peak=t)
-        # hysteresis: a point above the threshold in one image is looked for among the other
-        # image's points above half of it, so that one glare point at 11 % of the peak in one
-        # renderer and 9 % in the other is compared by position instead of counted as missing
-        # (the strict count, same threshold on both sides, is kept beside it)
-        b = points(ref[..., k], thr)
-        a = points(ours.radiance[..., k], thr)
-        pairs_strict = match(a, b)
-        pairs = match(points(ours.radiance[..., k], thr / 2), b)
-        thr2 = max(0.1 * pk_ours, floor)
-        a2 = points(ours.radiance[..., k], thr2)
-        back_strict = match(points(ref[..., k], thr2), a2)
-        back = match(points(ref[..., k], thr2 / 2), a2)
-        d = [p["distance_px"] for p in pairs if p["distance_px"] is not None]
-        d += [p["distance_px"] for p in back if p["distance_px"] is not None]
-        rows[colour] = {"mitsuba_points": len(b), "labkit_points": len(a), "threshold": thr,
-                        "max_distance_px": max(d) if d else None,
-                        "unpaired_mitsuba": sum(p["distance_px"] is None for p in pairs),
-                        "unpaired_labkit": sum(p["distance_px"] is None for p in back),
-                        "unpaired_strict": sum(p["distance_px"] is None for p in pairs_strict + back_strict),
-                        "pairs": pairs, "pairs_labkit": back}
-        if d:
-            worst = max(worst, max(d))
-    zpix = cam.world_of(np.zeros(size), np.arange(size))[1]
-    near = mask & (zpix[:, None] < BASE_BAND_MM) & (zpix[:, None] > 0)
-    e_ours_base, e_ref_base = float(ours.radiance[..., 2][near].sum()), float(ref[..., 2][near].sum())
-    e_ours, e_ref = float(ours.radiance[..., 2][mask].sum()), float(ref[..., 2][mask].sum())
-    # side by side, labkit | Mitsuba: the drop's box, each channel scaled to its peak on the drop
-    both = _side_by_side(ours.radiance, ref, mask)
-    outdir.mkdir(parents=True, exist_ok=True)
-    tag = f"{name}_R{reflectance:g}{tag_suffix}"
-    cv2.imwrite(str(outdir / f"{tag}.png"), both)
-    return {"scene": name, "description": desc, "substrate_reflectance": reflectance, "size_px": size,
-            "labkit_spp": labkit_spp,
-            "mitsuba_spp": spp, "labkit_s": t_ours, "mitsuba_s": t_ref, "max_distance_px": worst,
-            "colours": rows,
-            "blue_energy_ratio_near_base": e_ours_base / e_ref_base if e_ref_base > 0 else None,
-            "blue_energy_near_base": {"labkit": e_ours_base, "mitsuba": e_ref_base},
-            "blue_energy_ratio_silhouette": e_ours / e_ref if e_ref > 0 else None, "png": f"mitsuba/{tag}.png"}
+    img = fn()
+    dt = time.perf_counter() - t
+    f.parent.mkdir(parents=True, exist_ok=True)
+    np.save(f, img)
+    t_file.write_text(f"{dt:.3f}")
+    return img, dt
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--size", type=int, default=160)
-    ap.add_argument("--spp", type=int, default=1024, help="Mitsuba's samples per pixel")
-    ap.add_argument("--scenes", default=",".join(scenes()))
-    ap.add_argument("--labkit-spp", type=int, default=256,
-                    help="labkit's samples per pixel (1, 4, 16, 64, 256); a 4 spp row is added for comparison")
-    ap.add_argument("--baseline", default=None,
-                    help="also compare labkit's renderer at this git revision (e.g. 8150e3a, before the fixes)")
-    ap.add_argument("--reflectance", default="0.0,0.3", help="substrate reflectances to run, comma-separated")
+def mitsuba_halves(name: str, mesh, material: str, size: int, spp: int, roi_factor: int, cache: Path):
+    """Two independent Mitsuba images (seeds 0 and 1) of `spp` each, their LED channels refined.
+
+    A glare point of an LED is lit by few samples (the reflected ray must meet the 1 deg LED
+    through the 2.2 deg aperture, and Mitsuba's dielectric reflects with probability R ~ 0.03), so
+    the red and green channels are rendered again with `roi_factor` x `spp` samples inside the
+    boxes of `led_roi` (found on the mean of the two halves) and combined sample-weighted with the
+    full image there. Returns ([half0, half1], {"full": [s, s], "roi": [s, s]} render seconds per
+    half (None where a cached render's time is unknown), roi boxes).
+    """
+    mk = _key(mesh.vertices, mesh.faces, material, size, spp)
+    halves, times = [], {"full": [], "roi": [0.0, 0.0]}
+    for seed in (0, 1):
+        img, dt = _cached(cache / f"{name}_{size}_{spp}_s{seed}_{mk}.npy",
+                          lambda: mitsuba_render(mesh, material, size, spp, seed))
+        halves.append(img)
+        times["full"].append(dt)
+    boxes = led_roi(0.5 * (halves[0] + halves[1])) if roi_factor > 1 else []
+    for i, seed in enumerate((2, 3)):
+        for (r0, c0, h, w) in boxes:
+            crop, dt = _cached(cache / f"{name}_{size}_{spp}x{roi_factor}_s{seed}_{r0}_{c0}_{h}_{w}_{mk}.npy",
+                               lambda: mitsuba_render(mesh, material, size, spp * roi_factor, seed,
+                                                      (r0, c0, h, w)))
+            win = halves[i][r0:r0 + h, c0:c0 + w, :2]
+            win[:] = (win + roi_factor * crop[..., :2]) / (1 + roi_factor)
+            times["roi"][i] = None if dt is None or times["roi"][i] is None else times["roi"][i] + dt
+    return halves, times, boxes
+
+
+# ---------------------------------------------------------------- glare points and pairing
+def glare_points(channel: np.ndarray, region: np.ndarray | None = None, fraction: float = FRACTION,
+                 low_fraction: float = LOW_FRACTION, smooth_px: float = SMOOTH_PX) -> tuple[list, list, float]:
+    """Glare points of one channel (H, W): (strong, weak, peak).
+
+    strong: the 8-connected components of the smoothed channel above `fraction` of its peak
+    (inside `region` when given: the channel is zeroed outside it before and after smoothing, so that
+    a bright background does not bleed into its edge; the peak taken there too); weak: those above `low_fraction` that
+    hold no strong pixel (the hysteresis partners). Each point a dict: row, col (px, the
+    intensity-weighted centroid, weights the smoothed value less the threshold: plain values bias a
+    1 px spot's centroid by up to 0.05 px towards the pixel grid through the mask's pixel edge,
+    these by under 0.02 px), energy (sum of the unsmoothed channel over
+    the component), peak_fraction (its maximum / the channel's peak), pixels (its area, px).
+    """
+    from scipy import ndimage
+
+    img = np.asarray(channel, np.float64)
+    s = img if region is None else np.where(region, img, 0.0)  # nothing from outside leaks in
+    s = ndimage.gaussian_filter(s, smooth_px) if smooth_px > 0 else s.copy()
+    if region is not None:
+        s = np.where(region, s, 0.0)
+    peak = float(s.max())
+    if peak <= 0:
+        return [], [], 0.0
+    eight = np.ones((3, 3), bool)
+    strong_mask = s > fraction * peak
+
+    def comps(thr, keep):
+        lab, n = ndimage.label(s > thr, eight)
+        out = []
+        for i, sl in enumerate(ndimage.find_objects(lab), 1):
+            m = lab[sl] == i
+            if not keep(m, sl):
+                continue
+            w = (s[sl] - thr) * m
+            rr, cc = np.mgrid[sl[0], sl[1]]
+            tot = w.sum()
+            out.append({"row": float((w * rr).sum() / tot), "col": float((w * cc).sum() / tot),
+                        "energy": float(img[sl][m].sum()), "peak_fraction": float(s[sl][m].max() / peak),
+                        "pixels": int(m.sum()), "_mask": (sl, m)})
+        return out
+
+    strong = comps(fraction * peak, lambda m, sl: True)
+    weak = comps(low_fraction * peak, lambda m, sl: not strong_mask[sl][m].any())
+    return strong, weak, peak
+
+
+def pair_points(a: list, b_strong: list, b_weak: list, tol: float = PAIR_PX) -> list:
+    """For each point of `a`, its nearest partner among `b_strong` + `b_weak`.
+
+    Returns one dict per point of a: distance_px (None when b has no point), partner index into
+    b_strong (or None), via_weak (the nearest partner is one of b's weak points), paired
+    (distance <= tol).
+    """
+    cand = [(p, False, i) for i, p in enumerate(b_strong)] + [(p, True, None) for p in b_weak]
+    out = []
+    for p in a:
+        best = None
+        for q, weak, i in cand:
+            d = math.hypot(p["row"] - q["row"], p["col"] - q["col"])
+            if best is None or d < best[0]:
+                best = (d, weak, i, q)
+        if best is None:
+            out.append({"distance_px": None, "partner": None, "via_weak": False, "paired": False, "partner_rc": None})
+        else:
+            out.append({"distance_px": best[0], "partner": best[2], "via_weak": best[1], "paired": best[0] <= tol,
+                        "partner_rc": [best[3]["row"], best[3]["col"]]})
+    return out
+
+
+def _public(p: dict) -> dict:
+    return {k: v for k, v in p.items() if not k.startswith("_")}
+
+
+def compare_channel(ref: np.ndarray, ours: np.ndarray, region: np.ndarray | None) -> dict:
+    """Glare points of both images of one channel, paired both ways (see the module docstring)."""
+    rs, rw, rpk = glare_points(ref, region)
+    os_, ow, opk = glare_points(ours, region)
+    fwd = pair_points(rs, os_, ow)
+    back = pair_points(os_, rs, rw)
+    # energies of paired points over the same pixels (the union of both components)
+    for p, m in zip(rs, fwd):
+        if m["paired"] and not m["via_weak"]:
+            q = os_[m["partner"]]
+            u = np.zeros(ref.shape, bool)
+            for (sl, mk) in (p["_mask"], q["_mask"]):
+                u[sl] |= mk
+            m["energy_union"] = {"mitsuba": float(ref[u].sum()), "labkit": float(ours[u].sum())}
+    points = []
+    for p, m in zip(rs, fwd):
+        points.append({"side": "mitsuba", **_public(p), **m})
+    for p, m in zip(os_, back):
+        points.append({"side": "labkit", **_public(p), **m})
+    return {"mitsuba_peak": rpk, "labkit_peak": opk, "points": points,
+            "unpaired_mitsuba": sum(not m["paired"] for m in fwd),
+            "unpaired_labkit": sum(not m["paired"] for m in back),
+            "max_distance_px": max([m["distance_px"] for m in fwd + back if m["distance_px"] is not None],
+                                   default=None)}
+
+
+# ---------------------------------------------------------------- labkit's side
+def labkit_render(mesh, material: str, size: int, spp: int) -> tuple[np.ndarray, dict]:
+    """labkit's noise-free radiance (size, size, 3) of the mesh on `material` and what its optics were."""
+    from labkit.synth.optics import Camera, RigOptics
+    from labkit.synth.render import render
+
+    cam = Camera.square(size)
+    api = "substrate_material"
+    try:
+        opt = RigOptics.paper(camera=cam, substrate_material=material)
+    except TypeError:  # a labkit before its Fresnel substrates: its default substrate
+        opt = RigOptics.paper(camera=cam)
+        api = "legacy (no substrate_material)"
+    t = time.perf_counter()
+    r = render(mesh, opt, spp=spp, noise=False, counts=False)
+    info = {"api": api, "seconds": time.perf_counter() - t, "acceptance_deg": getattr(cam, "acceptance_deg", None),
+            "blur_px_per_mm": getattr(cam, "blur_px_per_mm", None),
+            "backlight": getattr(opt, "backlight", None),
+            "backlight_radius_deg": getattr(opt, "backlight_radius_deg", None),
+            "lights": [{"distance_mm": getattr(li, "distance_mm", None),
+                        "diameter_mm": getattr(li, "diameter_mm", None)} for li in opt.lights]}
+    return np.asarray(r.radiance, np.float64), info
+
+
+def train_spp() -> int:
+    try:
+        from labkit.synth.dataset import TRAIN_SPP
+        return int(TRAIN_SPP)
+    except ImportError:
+        return 4
+
+
+# ---------------------------------------------------------------- images
+def side_by_side(ours: np.ndarray, ref: np.ndarray, mask: np.ndarray, points: dict) -> np.ndarray:
+    """BGR uint8: labkit | Mitsuba over the drop's box down to the view's bottom (the substrate's
+    mirror images), each image's channel / its own peak on the drop (the renderers' LED units
+    differ), gamma 2.2; glare points marked (labkit's +, Mitsuba's x, in both halves)."""
+    import cv2
+
+    rr, cc = np.nonzero(mask)
+    pad = 8
+    r0, r1 = max(rr.min() - pad, 0), mask.shape[0]
+    c0, c1 = max(cc.min() - pad, 0), min(cc.max() + pad + 1, mask.shape[1])
+
+    def png(img):
+        peak = np.maximum(np.where(mask[..., None], img, 0).max((0, 1)), 1e-12)
+        v = np.clip(img[r0:r1, c0:c1] / peak, 0, 1) ** (1 / 2.2)
+        return np.ascontiguousarray((v[..., ::-1] * 255).astype(np.uint8))
+
+    f = max(1, int(round(900 / (2 * (c1 - c0)))))
+    halves = [cv2.resize(png(x), None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST) for x in (ours, ref)]
+    for h in halves:
+        for ch, pts in points.items():
+            for p in pts:
+                y, x = int((p["row"] - r0 + 0.5) * f), int((p["col"] - c0 + 0.5) * f)
+                mark = cv2.MARKER_CROSS if p["side"] == "labkit" else cv2.MARKER_TILTED_CROSS
+                cv2.drawMarker(h, (x, y), (255, 255, 255), mark, 2 * f + 4, 1)
+    return np.concatenate([halves[0], np.full((halves[0].shape[0], 3, 3), 255, np.uint8), halves[1]], 1)
+
+
+def _git(*args) -> str:
+    try:
+        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+    except OSError:
+        return ""
+
+
+# ---------------------------------------------------------------- main
+def run_scene(name: str, size: int, spp: int, labkit_spps: list, cache: Path, outdir: Path,
+              roi_factor: int = ROI_FACTOR) -> dict:
+    from scipy import ndimage
+    import cv2
+
+    case, material, t_s, desc = scenes()[name]
+    mesh = scene_mesh(name)
+    halves, times, boxes = mitsuba_halves(name, mesh, material, size, spp, roi_factor, cache)
+    ref = 0.5 * (halves[0] + halves[1])
+    mask = silhouette(mesh, size)
+    inner = ndimage.binary_erosion(mask, iterations=EDGE_PX)
+    regions = (None, None, inner)
+    # Monte-Carlo noise: the two halves against each other, and their pixel difference
+    noise = {}
+    for k, ch in enumerate(CHANNELS):
+        c = compare_channel(halves[0][..., k], halves[1][..., k], regions[k])
+        reg = np.ones(mask.shape, bool) if regions[k] is None else regions[k]
+        pk = max(float(halves[0][..., k][reg].max()), 1e-30)
+        sm = [ndimage.gaussian_filter(h[..., k], SMOOTH_PX) for h in halves]
+        noise[ch] = {"max_distance_px": c["max_distance_px"], "unpaired": c["unpaired_mitsuba"] + c["unpaired_labkit"],
+                     "points": sum(p["side"] == "mitsuba" for p in c["points"]),
+                     "rms_diff_over_peak":
+                         float(np.sqrt(np.mean((halves[0][..., k] - halves[1][..., k])[reg] ** 2)) / pk),
+                     "rms_diff_over_peak_smoothed": float(np.sqrt(np.mean((sm[0] - sm[1])[reg] ** 2)) / pk)}
+    out = {"scene": name, "description": desc, "case": case, "substrate": material, "t_ms": t_s * 1e3,
+           "size_px": size, "mitsuba_spp": [spp, spp], "mitsuba_s": times,
+           "led_roi": {"boxes": [list(map(int, b)) for b in boxes], "spp": [spp * roi_factor] * 2},
+           "mc_noise": noise, "labkit": {}}
+    for lspp in labkit_spps:
+        ours, info = labkit_render(mesh, material, size, lspp)
+        chans = {ch: compare_channel(ref[..., k], ours[..., k], regions[k]) for k, ch in enumerate(CHANNELS)}
+        # blue in units of each image's direct backlight (its median in the view's top rows, off the drop)
+        top = np.zeros(mask.shape, bool)
+        top[: size // 10] = True
+        top &= ~ndimage.binary_dilation(mask, iterations=10)
+        bl = {"mitsuba": float(np.median(ref[..., 2][top])) if top.any() else None,
+              "labkit": float(np.median(ours[..., 2][top])) if top.any() else None}
+        tot = {"mitsuba": ref.reshape(-1, 3).sum(0).tolist(), "labkit": ours.reshape(-1, 3).sum(0).tolist()}
+        out["labkit"][str(lspp)] = {"info": info, "channels": chans, "backlight_level": bl, "channel_totals": tot}
+        pts = {ch: chans[ch]["points"] for ch in CHANNELS}
+        outdir.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(outdir / f"{name}_labkit{lspp}spp.png"), side_by_side(ours, ref, mask, pts))
+        out["labkit"][str(lspp)]["png"] = f"mitsuba/{name}_labkit{lspp}spp.png"
+    return out
+
+
+def print_table(results: list) -> None:
+    f2 = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    print(f"{'scene':14s} {'lk spp':>6s} {'ch':5s} {'#':>2s} {'side':7s} {'row,col':>15s} {'partner row,col':>15s} "
+          f"{'d px':>5s} {'paired':6s} {'weak':4s} {'E frac':>7s}")
+    for r in results:
+        for lspp, lk in r["labkit"].items():
+            for ch, c in lk["channels"].items():
+                for i, p in enumerate(c["points"]):
+                    rc = f"{p['row']:.2f},{p['col']:.2f}"
+                    prc = "-" if p["partner_rc"] is None else f"{p['partner_rc'][0]:.2f},{p['partner_rc'][1]:.2f}"
+                    print(f"{r['scene']:14s} {lspp:>6s} {ch:5s} {i:2d} {p['side']:7s} {rc:>15s} {prc:>15s} "
+                          f"{f2(p['distance_px']):>5s} {'yes' if p['paired'] else 'NO':6s} "
+                          f"{'w' if p['via_weak'] else '':4s} {p['peak_fraction']:7.2f}")
+                if not c["points"]:
+                    print(f"{r['scene']:14s} {lspp:>6s} {ch:5s}  - no glare points on either side")
+
+
+def print_summary(results: list) -> None:
+    """Per scene, labkit spp and channel: point counts, unpaired, worst distance, energy ratios.
+
+    E ratio: labkit / Mitsuba energy of each paired point over the union of both components (blue
+    in units of each image's direct backlight; red and green in each renderer's own LED units, so
+    only their spread across points and scenes compares the renderers).
+    """
+    f2 = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    print(f"{'scene':14s} {'lk spp':>6s} {'ch':5s} {'n mi':>4s} {'n lk':>4s} {'unp mi':>6s} {'unp lk':>6s} "
+          f"{'max d':>5s} {'MC d':>5s} {'E ratio (paired points)':s}")
+    for r in results:
+        for lspp, lk in r["labkit"].items():
+            bl = lk["backlight_level"]
+            for ch, c in lk["channels"].items():
+                scale = (bl["mitsuba"] / bl["labkit"]) if ch == "blue" and bl["labkit"] else 1.0
+                ratios = [p["energy_union"]["labkit"] * scale / p["energy_union"]["mitsuba"]
+                          for p in c["points"] if "energy_union" in p and p["energy_union"]["mitsuba"] > 0]
+                n_mi = sum(p["side"] == "mitsuba" for p in c["points"])
+                print(f"{r['scene']:14s} {lspp:>6s} {ch:5s} {n_mi:4d} {len(c['points']) - n_mi:4d} "
+                      f"{c['unpaired_mitsuba']:6d} {c['unpaired_labkit']:6d} {f2(c['max_distance_px']):>5s} "
+                      f"{f2(r['mc_noise'][ch]['max_distance_px']):>5s} " + " ".join(f"{v:.2f}" for v in ratios))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", default=",".join(scenes()), help="comma-separated, from: " + ", ".join(scenes()))
+    ap.add_argument("--spp", type=int, default=512, help="Mitsuba samples per pixel per half (two halves, seeds 0, 1)")
+    ap.add_argument("--size", type=int, default=256, help="image side, px")
+    ap.add_argument("--labkit-spp", default=None,
+                    help="labkit spp values, comma-separated (default: TRAIN_SPP and the CLI's 4)")
+    ap.add_argument("--roi-factor", type=int, default=ROI_FACTOR,
+                    help="LED glare regions rendered again at this many times --spp (1: off)")
+    ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "labkit_bench_mitsuba"))
     ap.add_argument("--out", default=str(HERE / "results" / "mitsuba.json"))
-    args = ap.parse_args()
-    all_scenes = scenes()
+    args = ap.parse_args(argv)
+    names = [s for s in args.scenes.split(",") if s]
+    unknown = [s for s in names if s not in scenes()]
+    if unknown:
+        raise SystemExit(f"unknown scene(s) {', '.join(unknown)}; known: {', '.join(scenes())}")
+    lspps = ([int(v) for v in args.labkit_spp.split(",")] if args.labkit_spp
+             else sorted({train_spp(), 4}, reverse=True))
+    outdir = Path(args.out).parent / "mitsuba"
     results = []
-    print(f"{'scene':14s} {'R_sub':>5s} {'red px':>7s} {'green px':>8s} {'blue px':>7s} {'unpaired':>8s} "
-          f"{'E_base':>7s} {'E_sil':>6s} {'labkit s':>8s} {'mitsuba s':>9s}")
-    # (label, renderer, its spp, file tag): this renderer at --labkit-spp and at the dataset's 4 or
-    # fewer, and the baseline revision (which has 1 and 4 spp only)
-    renderers = [("labkit", render, args.labkit_spp, "")]
-    if args.labkit_spp != 4:
-        renderers.append(("labkit 4spp", render, 4, "_4spp"))
-    if args.baseline:
-        renderers.append((f"labkit@{args.baseline}", baseline_renderer(args.baseline), 4, f"_{args.baseline}"))
-    cache: dict = {}
-    for refl in [float(v) for v in args.reflectance.split(",")]:
-        for name in args.scenes.split(","):
-            shape, desc = all_scenes[name]
-            for who, fn, lspp, suffix in renderers:
-                r = compare(name, shape, desc, args.size, args.spp, refl, Path(args.out).parent / "mitsuba",
-                            lspp, fn, suffix, cache)
-                r["renderer"] = who
-                results.append(r)
-                c = r["colours"]
-                fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
-                unp = sum(c[k]["unpaired_mitsuba"] + c[k]["unpaired_labkit"] for k in c)
-                label = name if who == "labkit" else f"  {who}"
-                print(f"{label:14s} {refl:5.2f} {fmt(c['red']['max_distance_px']):>7s} "
-                      f"{fmt(c['green']['max_distance_px']):>8s} {fmt(c['blue']['max_distance_px']):>7s} {unp:8d} "
-                      f"{fmt(r['blue_energy_ratio_near_base']):>7s} {fmt(r['blue_energy_ratio_silhouette']):>6s} "
-                      f"{r['labkit_s']:8.2f} {r['mitsuba_s']:9.1f}")
-    results_new = [r for r in results if r["renderer"] == "labkit"]
-    worst = max(r["max_distance_px"] for r in results_new)
-    unpaired = sum(r["colours"][k]["unpaired_mitsuba"] + r["colours"][k]["unpaired_labkit"]
-                   for r in results_new for k in r["colours"])
-    strict = sum(r["colours"][k]["unpaired_strict"] for r in results_new for k in r["colours"])
-    summary = {"target_px": 1.0, "worst_distance_px": worst, "unpaired_points": unpaired,
-               "unpaired_points_same_threshold": strict,
-               "met": bool(worst <= 1.0 and unpaired == 0), "command": "python benchmarks/bench_mitsuba.py "
-               + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k != "out")}
-    print(f"worst distance {worst:.2f} px (target <= 1 px), {unpaired} glare points without a partner above "
-          f"half the threshold ({strict} without one above the same threshold): "
-          f"{'met' if summary['met'] else 'NOT met'}")
+    for name in names:
+        r = run_scene(name, args.size, args.spp, lspps, Path(args.cache), outdir, args.roi_factor)
+        results.append(r)
+        ts = "; ".join(f"{k} " + ", ".join("?" if t is None else f"{t:.1f} s" for t in v)
+                       for k, v in r["mitsuba_s"].items())
+        print(f"{name}: Mitsuba {ts}; MC noise (half vs half) max "
+              + ", ".join(f"{ch} {r['mc_noise'][ch]['max_distance_px'] or 0:.2f} px" for ch in CHANNELS), flush=True)
+    print_table(results)
+    print_summary(results)
+    summary = {}
+    for lspp in lspps:
+        rows = [(r["scene"], ch, c) for r in results for ch, c in r["labkit"][str(lspp)]["channels"].items()]
+        d = [c["max_distance_px"] for _, _, c in rows if c["max_distance_px"] is not None]
+        summary[str(lspp)] = {"worst_distance_px": max(d, default=None),
+                              "unpaired_mitsuba": sum(c["unpaired_mitsuba"] for _, _, c in rows),
+                              "unpaired_labkit": sum(c["unpaired_labkit"] for _, _, c in rows),
+                              "points_mitsuba": sum(p["side"] == "mitsuba" for _, _, c in rows for p in c["points"]),
+                              "points_labkit": sum(p["side"] == "labkit" for _, _, c in rows for p in c["points"])}
+        s = summary[str(lspp)]
+        s["met"] = s["unpaired_mitsuba"] == 0 and s["unpaired_labkit"] == 0
+        print(f"labkit {lspp} spp: {s['points_mitsuba']} Mitsuba / {s['points_labkit']} labkit points, unpaired "
+              f"{s['unpaired_mitsuba']} / {s['unpaired_labkit']} (target 0 / 0: {'met' if s['met'] else 'NOT met'}), "
+              f"worst nearest distance {s['worst_distance_px']}")
+    meta = {"labkit_commit": _git("rev-parse", "--short", "HEAD"),
+            "labkit_synth_dirty": bool(_git("status", "--porcelain", "--", "labkit/synth")),
+            "blur_px_per_mm_mitsuba_camera": blur_px_per_mm(args.size),
+            "lens_half_angle_deg": LENS_HALF_ANGLE_DEG, "substrates": {k: list(v) for k, v in SUBSTRATES.items()},
+            "detection": {"smooth_px": SMOOTH_PX, "fraction": FRACTION, "low_fraction": LOW_FRACTION,
+                          "edge_px": EDGE_PX, "pair_px": PAIR_PX},
+            "command": "python benchmarks/bench_mitsuba.py --scenes " + ",".join(names)
+            + f" --spp {args.spp} --size {args.size} --labkit-spp {','.join(map(str, lspps))}"
+            + f" --roi-factor {args.roi_factor}"}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"summary": summary, "scenes": results}, indent=1))
+    Path(args.out).write_text(json.dumps({"meta": meta, "summary": summary, "scenes": results}, indent=1))
 
 
 if __name__ == "__main__":
