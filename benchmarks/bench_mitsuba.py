@@ -63,8 +63,9 @@ point above 10 % in one image may be paired with a weaker one in the other, down
 (5 %) of that image's peak, so that a point at 11 % in one and 9 % in the other is compared by
 position instead of counted as missing (`via_weak` marks such pairs). A point is paired when its
 partner lies within `PAIR_PX` (1 px); the points without a partner within 1 px are the unpaired
-ones. The Monte-Carlo noise is reported as the same pairing between the two Mitsuba halves, and as
-their RMS pixel difference over the channel's peak.
+ones. The Monte-Carlo noise is reported as the same pairing between the two Mitsuba halves, as
+the relative differences of their channel peaks and paired points' energies, and as their RMS
+pixel difference over the channel's peak.
 
 Monte-Carlo noise of the LED glare points: a camera sample lights one only if its reflected ray
 meets the LED (1 deg angular radius) through the 2.2 deg aperture, and Mitsuba's dielectric takes
@@ -591,7 +592,13 @@ def run_scene(name: str, size: int, spp: int, labkit_spps: list, cache: Path, ou
         reg = np.ones(mask.shape, bool) if regions[k] is None else regions[k]
         pk = max(float(halves[0][..., k][reg].max()), 1e-30)
         sm = [ndimage.gaussian_filter(h[..., k], SMOOTH_PX) for h in halves]
+        e = [abs(p["energy_union"]["mitsuba"] - p["energy_union"]["labkit"])
+             / (0.5 * (p["energy_union"]["mitsuba"] + p["energy_union"]["labkit"]))
+             for p in c["points"] if "energy_union" in p and p["energy_union"]["mitsuba"] > 0]
         noise[ch] = {"max_distance_px": c["max_distance_px"], "unpaired": c["unpaired_mitsuba"] + c["unpaired_labkit"],
+                     "peak_rel_diff": abs(c["mitsuba_peak"] - c["labkit_peak"])
+                     / max(0.5 * (c["mitsuba_peak"] + c["labkit_peak"]), 1e-30),
+                     "max_point_energy_rel_diff": max(e, default=None),
                      "points": sum(p["side"] == "mitsuba" for p in c["points"]),
                      "rms_diff_over_peak":
                          float(np.sqrt(np.mean((halves[0][..., k] - halves[1][..., k])[reg] ** 2)) / pk),
@@ -684,7 +691,11 @@ def main(argv=None):
         ts = "; ".join(f"{k} " + ", ".join("?" if t is None else f"{t:.1f} s" for t in v)
                        for k, v in r["mitsuba_s"].items())
         print(f"{name}: Mitsuba {ts}; MC noise (half vs half) max "
-              + ", ".join(f"{ch} {r['mc_noise'][ch]['max_distance_px'] or 0:.2f} px" for ch in CHANNELS), flush=True)
+              + ", ".join(f"{ch} {r['mc_noise'][ch]['max_distance_px'] or 0:.2f} px" for ch in CHANNELS)
+              + "; peak / point energy differences "
+              + ", ".join(f"{ch} {100 * r['mc_noise'][ch]['peak_rel_diff']:.1f} / "
+                          f"{100 * (r['mc_noise'][ch]['max_point_energy_rel_diff'] or 0):.1f} %" for ch in CHANNELS),
+              flush=True)
     print_table(results)
     print_summary(results)
     summary = {}

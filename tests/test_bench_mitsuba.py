@@ -160,3 +160,16 @@ def test_mitsuba_tiny_render_orientation(bm):
     assert blue[r, int(np.argmin(abs(x - 1.0)))] < 0.9  # the drop sits at +x, z 1.5: right of centre
     assert blue[r, int(np.argmin(abs(x + 1.0)))] == pytest.approx(1.0, abs=0.02)
     assert blue[-1].max() < 0.5  # below the substrate: dark
+
+
+def test_led_roi_boxes_cover_both_mirror_twins(bm):
+    img = np.zeros((64, 64, 3))
+    img[..., 0] = _spots((64, 64), [(20, 10, 1.0, 1.0)])  # red only: its green twin at col 53 is unseen
+    img[..., 1] = _spots((64, 64), [(40, 30, 1.0, 1.0)])
+    boxes = bm.led_roi(img, fraction=0.02, pad=2)
+
+    def covered(r, c):
+        return any(r0 <= r < r0 + h and c0 <= c < c0 + w for r0, c0, h, w in boxes)
+
+    assert covered(20, 10) and covered(20, 53) and covered(40, 30) and covered(40, 33)
+    assert not covered(5, 32)
