@@ -567,3 +567,26 @@ def test_marching_cubes_on_the_box_is_the_whole_grid():
     assert m.is_watertight and len(m.faces) == len(faces)
     np.testing.assert_allclose(np.sort(m.vertices, 0), np.sort(whole, 0), atol=1e-5)
     assert len(infer.mesh_from_field(infer.FieldResult(np.zeros_like(v), 0, n), view).faces) == 0
+
+
+def test_training_starts_from_a_model_files_weights(tiny_dataset, tmp_path):
+    """--init: a run starts where a model file left off (its first-epoch loss is that model's, not a
+    random network's), records the file's sha256, and refuses a file of another network."""
+    from labkit.fileutil import file_sha256
+
+    cfg = TrainConfig(variant="C", epochs=2, milestones=[], batch=4, points_per_sample=256, eval_samples=4,
+                      threads=1, seed=1)
+    first = train(tiny_dataset, tmp_path / "a", cfg, log=lambda m: None)
+    lr0 = TrainConfig(**{**cfg.__dict__, "epochs": 1, "lr": 1e-12})  # no learning: the loss shows the start
+    train(tiny_dataset, tmp_path / "scratch", lr0, log=lambda m: None)
+    train(tiny_dataset, tmp_path / "init", TrainConfig(**{**lr0.__dict__, "init": str(first)}), log=lambda m: None)
+    scratch = json.loads((tmp_path / "scratch" / "model.json").read_text())["history"][0]["loss"]
+    init = json.loads((tmp_path / "init" / "model.json").read_text())["history"][0]["loss"]
+    trained = json.loads((tmp_path / "a" / "model.json").read_text())["history"][-1]["loss"]
+    assert init < scratch
+    assert abs(init - trained) < abs(scratch - trained)
+    saved = torch.load(tmp_path / "init" / "model.pt", map_location="cpu", weights_only=True)
+    assert file_sha256(first) in json.dumps(saved, default=str)
+    other = TrainConfig(**{**lr0.__dict__, "hg_depth": 1, "init": str(first)})
+    with pytest.raises(ModelError, match="differs from this run's in"):
+        train(tiny_dataset, tmp_path / "other", other, log=lambda m: None)

@@ -57,9 +57,12 @@ def _check_points(dataset: Path, points: int) -> None:
 @click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt.")
 @click.option("--max-minutes", type=float, help="Stop (resumably) after this long.")
 @click.option("--threads", type=int, help="CPU threads for torch.")
+@click.option("--init", "init", type=click.Path(exists=True, dir_okay=False),
+              help="Start from the weights of this model file (same network), e.g. a bundled model, "
+                   "to fine-tune it on a new dataset.")
 def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, feature_stride, rotation_stride, turn_views,
           hg_depth, global_channels, turn_weight, canonical_turn, glare_gain, glare_dilate, e_input, seed, resume, max_minutes,
-          threads):
+          threads, init):
     """Train a PIFu model on a synthetic DATASET (the paper's schedule by default)."""
     from ..recon.train import TrainConfig
     from ..recon.train import train as run_training
@@ -70,7 +73,8 @@ def train(dataset, variant, out, size, epochs, milestones, lr, batch, points, fe
                       points_per_sample=points, feature_stride=int(feature_stride), hg_depth=hg_depth,
                       global_channels=global_channels, turn_weight=turn_weight, rotation_stride=rotation_stride, turn_views=turn_views,
                       canonical_turn=canonical_turn,
-                      glare_gain=glare_gain, glare_dilate_px=glare_dilate, e_input=e_input, seed=seed, max_minutes=max_minutes, threads=threads)
+                      glare_gain=glare_gain, glare_dilate_px=glare_dilate, e_input=e_input, seed=seed, max_minutes=max_minutes, threads=threads,
+                      init=str(init) if init else None)
     run_training(dataset, out, cfg, resume=resume, log=lambda m: err_console.print(plain(m), highlight=False))
 
 

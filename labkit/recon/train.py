@@ -56,6 +56,7 @@ class TrainConfig:
     checkpoint_minutes: float = 5.0
     max_minutes: float | None = None  # stop (resumable) after this long
     threads: int | None = None
+    init: str | None = None  # a model file whose weights the run starts from (same network), else random
 
 
 def footprint_axes(grid_packed: np.ndarray, g: int, chunk: int = 256) -> np.ndarray:
@@ -197,6 +198,33 @@ def _write_log(history: list, path: Path) -> None:
             f.create_dataset(key, data=np.array([h.get(key, np.nan) for h in history], float))
 
 
+def _init_weights(model: PIFu, path: str, log) -> str:
+    """Load the occupancy network of model file `path` into `model`, whose network must be the
+    same; returns the file's sha256. The turn classifier comes along where it reads the same
+    channels; one refitted on other channels (`labkit train-turn --channels`) is left to train
+    from scratch."""
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+        sd = saved["state_dict"]
+    except Exception as exc:
+        raise ModelError(f"--init {path}: not a labkit model file ({str(exc).splitlines()[0]})") from None
+    mine = model.cfg.to_dict()
+    theirs = saved.get("config", {})
+    diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k) and k != "turn_channels")
+    if diff:
+        raise ModelError(f"--init {path}: its network differs from this run's in {', '.join(diff)}")
+    if mine.get("turn_channels") != theirs.get("turn_channels"):
+        sd = {k: v for k, v in sd.items() if not k.startswith("turn_classifier.")}
+        log(f"  {path}: its turn classifier reads other channels; this run's starts from scratch")
+    missing, unexpected = model.load_state_dict(sd, strict=False)
+    if unexpected or any(not k.startswith("turn_classifier.") for k in missing):
+        raise ModelError(f"--init {path}: its weights do not fit this network "
+                         f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+    sha = file_sha256(path)
+    log(f"  weights initialised from {path} (sha256 {sha[:12]})")
+    return sha
+
+
 def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool = False, log=print) -> Path:
     """Train a model on `dataset`, writing checkpoints and logs to `out`; returns OUT/model.pt."""
     out = Path(out)
@@ -225,9 +253,10 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
                                canonical_turn=cfg.canonical_turn) if cfg.size == "small" else PIFuConfig(
         in_channels=train_data.inputs.shape[1], variant=cfg.variant, canonical_turn=cfg.canonical_turn)
     model = PIFu(net_cfg).to(device)
+    init_sha = _init_weights(model, cfg.init, log) if cfg.init and not (resume and ckpt_path.exists()) else None
     opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=cfg.milestones, gamma=0.1)
-    state = {"epoch": 0, "pos": 0, "perm": None, "history": [], "elapsed_s": 0.0}
+    state = {"epoch": 0, "pos": 0, "perm": None, "history": [], "elapsed_s": 0.0, "init_sha256": init_sha}
     if resume and ckpt_path.exists():
         try:  # plain data only: a checkpoint cannot run code on load
             ck = torch.load(ckpt_path, map_location=device, weights_only=True)
@@ -339,8 +368,12 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
         _write_log(state["history"], out / "train_log.h5")
         _plot(state["history"], out / "training.png")
     state["elapsed_s"] += time.time() - checkpoint.t0
-    sha = save_model(model, out / "model.pt", view, cfg, manifest, state["history"],
-                     {"training_time_s": state["elapsed_s"], "device": str(device)})
+    if cfg.init:
+        init_sha = state.setdefault("init_sha256", init_sha)
+    extra = {"training_time_s": state["elapsed_s"], "device": str(device)}
+    if cfg.init:
+        extra["init_sha256"] = state.get("init_sha256")
+    sha = save_model(model, out / "model.pt", view, cfg, manifest, state["history"], extra)
     (out / "model.json").write_text(json.dumps({"sha256": sha, "history": state["history"],
                                                 "training_time_s": state["elapsed_s"], "device": str(device),
                                                 "train_config": asdict(cfg)}, indent=1))
