@@ -6,8 +6,13 @@
 Each recording's run is written by labkit.analysis.runs.RunWriter (the layout is described
 there and in the README): per frame one atomic store of its row (frame, t_s, ok, reason,
 volume_mm3, area_mm2, iou, true_volume_mm3, queries, seconds, checks, reproj_iou, depth_ratio,
-volume_ratio) and its in-plane and out-of-plane sections; per run its spec, set-up, geometry and
-summary. The run is named by its spec, so resuming with other settings starts a new run.
+volume_ratio, and the surface quantities of labkit.analysis.surface: footprint, spreading ratios,
+apex height, contact angles around the contact line, detached / break-up flags) and its in-plane
+and out-of-plane sections, footprint and contact angle per azimuth; per run its spec, set-up,
+geometry and summary (with the per-recording surface quantities: beta_max, t_max, contact-line
+speed, advancing and receding angles, outcome, time to rest). The surface quantities are measured
+on each frame's mesh; without `out_dir` the mesh goes to a temporary file, deleted once measured.
+The run is named by its spec, so resuming with other settings starts a new run.
 
 What a command is given (`--mm-per-px`, `--dark`, substrate kind and line, liquid) is stored with
 the recording first (labkit.analysis.session_ops.inputs_for), so later commands use it too.
@@ -20,12 +25,15 @@ read from beside the export.
 
 from __future__ import annotations
 
+import contextlib
+import tempfile
 from pathlib import Path
 from typing import Callable
 
 from ..errors import LabkitError
 from ..io.session import Session
-from .runs import RunSpec, RunWriter, default_variant, read_run, runs_of  # noqa: F401  (read_run, runs_of: API)
+from .runs import RunSpec, RunWriter, default_variant, surface_frames
+from .runs import read_run, runs_of  # noqa: F401  (API)
 from .session_ops import inputs_for, named, open_export
 
 
@@ -140,24 +148,33 @@ def _reconstruct_one(session, rid, rec, model, options, inp, frames, out_dir, tr
     writer = RunWriter(session, rid, spec, (a, min(b, n)))
     done = writer.begin()
     mesh_dir = Path(out_dir) / rid if out_dir else None
+    scratch = contextlib.ExitStack()
+    # without out_dir the meshes are measured from temporary files, deleted once measured
+    work_dir = mesh_dir or Path(scratch.enter_context(tempfile.TemporaryDirectory(prefix="labkit_mesh_")))
 
     def store(fr):
-        writer.store([fr])  # one transaction: the row (checks, reason), contours and mesh reference
+        surface = writer.surface_of(fr)  # from the frame's mesh file
+        if mesh_dir is None and fr.mesh_path:
+            Path(fr.mesh_path).unlink(missing_ok=True)
+            fr.mesh_path = ""  # the session names no temporary file
+        writer.store([fr], [surface])  # one transaction: the row (checks, reason, surface), contours, mesh
         if on_frame:
             on_frame(rid, fr)
 
     interrupted = False
     try:
-        reconstruct_recording(rec, model, inp.calibration.mm_per_px, options,
-                              crosstalk=inp.calibration.crosstalk, frames=frames,
-                              out_dir=mesh_dir, evaluator=evaluator, done=done, on_frame=store,
-                              on_setup=lambda prep: writer.describe(prep.describe()))
+        with scratch:
+            reconstruct_recording(rec, model, inp.calibration.mm_per_px, options,
+                                  crosstalk=inp.calibration.crosstalk, frames=frames,
+                                  out_dir=work_dir, evaluator=evaluator, done=done, on_frame=store,
+                                  on_setup=lambda prep: writer.describe(prep.describe()))
     except KeyboardInterrupt:
         interrupted = True
     finally:  # the summary of what is stored, also after Ctrl-C
         summary = writer.finish()
     summary.update({"meshes": str(mesh_dir) if mesh_dir else None, "session": str(session.path),
-                    "notes": writer.notes, "stored_now": writer.stored})
+                    "notes": writer.notes, "stored_now": writer.stored,
+                    "surface_frames": surface_frames(session, writer.where)})
     if interrupted:
         raise RunInterrupted({**summaries, rid: summary})
     return summary

@@ -24,6 +24,14 @@ Run group attributes (JSON where structured): spec, spec_digest, variant, resolu
 model_sha256, model_path, labkit_version, frames_requested [A, B), setup, view, model_view,
 geometry, V_GT_mm3 (when the drop was measured), summary, and the sources (mm_per_px_source,
 crosstalk_source, dark_source).
+
+Each frame's row also holds the quantities of its reconstructed surface
+(labkit.analysis.surface.FRAME_QUANTITIES: footprint, spreading ratios over D0, apex height,
+contact angles around the contact line, detached / break-up flags), computed from the frame's
+mesh file when the writer stores it; its contours group holds the footprint and the contact angle
+per azimuth. The summary's "surface" holds the per-recording quantities
+(labkit.analysis.surface.RECORDING_QUANTITIES) on the time axis of labkit.plotting, and
+"surface_quantities" their units and descriptions.
 """
 
 from __future__ import annotations
@@ -144,13 +152,41 @@ def _short(v: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def frame_row(fr) -> dict[str, Any]:
-    """One FrameResult as the row stored in a run (units in the names; reason as text)."""
+def frame_row(fr, surface_row: dict | None = None) -> dict[str, Any]:
+    """One FrameResult as the row stored in a run (units in the names; reason as text), with its
+    surface quantities `surface_row` (labkit.analysis.surface; None: not known, NaN / 0 / False)."""
+    from .surface import FRAME_QUANTITIES, empty_row
+
+    surf = {**empty_row(), **(surface_row or {})}
     return {"frame": int(fr.index), "t_s": float(fr.t_s), "ok": bool(fr.ok), "reason": str(fr.reason),
             "volume_mm3": float(fr.volume_mm3), "area_mm2": float(fr.area_mm2), "iou": float(fr.iou),
             "true_volume_mm3": float(fr.true_volume_mm3), "queries": int(fr.queries), "seconds": float(fr.seconds),
             "checks": int(fr.checks),
-            **{k: float(fr.checks_values.get(k, float("nan"))) for k in ("reproj_iou", "depth_ratio", "volume_ratio")}}
+            **{k: float(fr.checks_values.get(k, float("nan"))) for k in ("reproj_iou", "depth_ratio", "volume_ratio")},
+            **{k: (bool(surf[k]) if k == "detached" else int(surf[k]) if k in ("components", "airborne")
+                   else float(surf[k])) for k in FRAME_QUANTITIES}}
+
+
+def groove_azimuth(session: Session, rec_id: str) -> float | None:
+    """The grooves' azimuth alpha (deg from the camera axis) of a recording on a grooved substrate:
+    its metadata's alpha_deg, None when unknown or when its substrate is known to be flat."""
+    from ..synth.impact import SUBSTRATES
+
+    try:
+        rec = session.recording(rec_id)
+    except SessionError:
+        return None
+    sub = SUBSTRATES.get(str(rec.get("substrate", "")))
+    if sub is not None and not sub.grooved:
+        return None
+    return rec.get("alpha_deg")
+
+
+def load_mesh(path: str):
+    """A frame's mesh file (ply, stl, obj, glb) as one trimesh, vertices as written."""
+    import trimesh
+
+    return trimesh.load(path, force="mesh", process=False)
 
 
 def runs_of(session: Session, rec_id: str) -> list[str]:
@@ -181,6 +217,7 @@ class RunWriter:
         self._attrs: dict[str, Any] = {}
         self._attrs_dirty = False
         self._measurement: dict = {}
+        self.alpha_deg = groove_azimuth(session, rec_id)
 
     def begin(self) -> set[int]:
         """Prepare the run: drop partial frames, record the spec and the requested span, and note how
@@ -231,12 +268,48 @@ class RunWriter:
             self._attrs["V_GT_mm3"] = float(V)
         self._attrs_dirty = True
 
-    def store(self, frames: Iterable) -> None:
-        """Store FrameResults in one transaction (each frame with its row, contours and mesh)."""
+    def voxel_mm(self) -> float | None:
+        """The reconstruction's grid cell (view side / resolution, mm) once the set-up is described."""
+        view = (self._attrs.get("setup") or {}).get("view") or self._attrs.get("view") or {}
+        fov = view.get("fov_mm")
+        return float(fov) / self.spec.resolution if fov else None
+
+    def surface_of(self, fr, mesh=None):
+        """The surface quantities of a FrameResult (labkit.analysis.surface.FrameSurface) from `mesh`
+        or its mesh file; None for a flagged frame, one without a mesh, or before the set-up (D0)
+        is described."""
+        from ..errors import LabkitError
+        from .surface import frame_surface
+
+        D0 = (self._attrs.get("setup") or {}).get("D0_view_mm")
+        if not fr.ok or not D0:
+            return None
+        if mesh is None:
+            if not fr.mesh_path:
+                return None
+            try:
+                mesh = load_mesh(fr.mesh_path)
+            except (OSError, ValueError) as exc:
+                self.notes.append(f"frame {fr.index}: mesh {fr.mesh_path} unreadable, no surface quantities ({exc})")
+                return None
+        try:
+            return frame_surface(mesh, float(D0), self.voxel_mm(), self.alpha_deg)
+        except LabkitError:
+            return None  # an empty mesh: nothing to measure
+
+    def store(self, frames: Iterable, surfaces: list | None = None) -> None:
+        """Store FrameResults in one transaction (each frame with its row, contours and mesh).
+
+        `surfaces`: each frame's `surface_of` (None: computed here from its mesh file)."""
         frames = list(frames)
+        if surfaces is None:
+            surfaces = [self.surface_of(fr) for fr in frames]
         attrs = self._attrs if self._attrs_dirty else None  # attributes only when they changed
-        self.session.store_frames(self.where, [(frame_row(fr), fr.contours if fr.ok else None, fr.mesh_path or None)
-                                               for fr in frames], run_attrs=attrs)
+        stored = []
+        for fr, surf in zip(frames, surfaces):
+            contours = ({**fr.contours, **(surf.tables() if surf is not None else {})}) if fr.ok else None
+            stored.append((frame_row(fr, surf.row() if surf is not None else None), contours, fr.mesh_path or None))
+        self.session.store_frames(self.where, stored, run_attrs=attrs)
         self._attrs_dirty = False
         self.stored += len(frames)
 
@@ -320,7 +393,63 @@ def summarize_run(session: Session, where: str) -> dict:
         "dark_counts": _dark_of(setup), "substrate_line": setup.get("substrate_line"), "setup": setup,
         "flag_reasons": {int(i): str(r) for i, r, g in zip(frames, reasons, ok) if not g},
         "check_reasons": {int(i): str(r) for i, r, g, c in zip(frames, reasons, ok, checks) if g and c},
+        **surface_summary(session, where, arrays, setup, attrs.get("resolution")),
     })
+
+
+def _surface_axis(session: Session, where: str, arrays: dict, setup: dict, resolution) -> tuple:
+    """(t_ms (n,), its label, sigma_r_mm) of a run's rows: the recording's one time axis
+    (labkit.plotting.time_axis; the rows' t_s without a frame rate) and half a grid cell."""
+    from ..plotting import time_axis
+
+    frames = arrays["frame"].astype(int)
+    ax = time_axis(session, where.split("/")[1])
+    if ax.fps > 0:
+        t_ms, label = ax.ms(frames), ax.label
+    else:  # no frame rate in the header: the rows' own times
+        t_ms, label = np.asarray(arrays["t_s"], float) * 1e3, "t_s of the rows (ms)"
+    fov = (setup.get("view") or {}).get("fov_mm")
+    sigma_r = 0.5 * float(fov) / int(resolution) if fov and resolution else 0.0
+    return t_ms, label, sigma_r
+
+
+def surface_summary(session: Session, where: str, arrays: dict, setup: dict, resolution) -> dict:
+    """The summary's "surface" (RECORDING_QUANTITIES of the stored rows, or None for a run stored
+    without them), its time axis ("surface_time_axis") and "surface_quantities" ({name: [unit,
+    description]} of every surface quantity)."""
+    from .surface import QUANTITIES, recording_surface
+
+    out = {"surface": None, "surface_time_axis": None,
+           "surface_quantities": {k: list(v) for k, v in QUANTITIES.items()}}
+    if "footprint_area_mm2" not in arrays or not len(arrays.get("frame", ())):
+        return out
+    t_ms, label, sigma_r = _surface_axis(session, where, arrays, setup, resolution)
+    rec = recording_surface(t_ms, arrays, sigma_r)
+    rec.pop("series", None)  # per frame: `surface_frames` (the stored attributes stay small)
+    out.update(surface=rec, surface_time_axis=label)
+    return out
+
+
+def surface_frames(session: Session, where: str) -> dict | None:
+    """A stored run's per-frame surface quantities as lists, in frame order: frame, t_ms (the
+    summary's time axis), ok and the FRAME_QUANTITIES columns, and the contact-line speed of the
+    frames in contact (contact_t_ms, U_cl_mm_s, sigma_U_cl_mm_s); None for a run without them."""
+    from .surface import FRAME_QUANTITIES, recording_surface
+
+    arrays, attrs = session.read_group(where)
+    if "footprint_area_mm2" not in arrays or not len(arrays.get("frame", ())):
+        return None
+    setup = attrs.get("setup") or {}
+    if isinstance(setup, str):
+        setup = json.loads(setup)
+    t_ms, _, sigma_r = _surface_axis(session, where, arrays, setup, attrs.get("resolution"))
+    order = np.argsort(arrays["frame"], kind="stable")
+    out = {"frame": arrays["frame"][order].astype(int).tolist(), "t_ms": t_ms[order].tolist(),
+           "ok": arrays["ok"][order].astype(bool).tolist()}
+    out.update({k: arrays[k][order].tolist() for k in FRAME_QUANTITIES if k in arrays})
+    series = recording_surface(t_ms, arrays, sigma_r)["series"]
+    out.update(contact_t_ms=series["t_ms"], U_cl_mm_s=series["U_cl_mm_s"], sigma_U_cl_mm_s=series["sigma_U_cl_mm_s"])
+    return jsonutil.jsonable(out)
 
 
 def _dark_of(setup: dict) -> float | None:

@@ -16,8 +16,9 @@ Layout (format_version 2; documented in notes/campaign.md and README.md, "The se
     /measurements/<rec_id>  per-recording measurement datasets + attrs
     /reconstruction/<rec_id>/<run>  one row per frame (resizable datasets of equal length): frame,
                             t_s, ok (bool), reason (why a frame was flagged, '' when ok), ...
-    /reconstruction/<rec_id>/<run>_contours/frame_NNNNN  the frame's sections; attrs: mesh (path
-                            relative to the session file), reason
+    /reconstruction/<rec_id>/<run>_contours/frame_NNNNN  the frame's sections, its footprint and
+                            contact angle per azimuth; attrs: mesh (path relative to the session
+                            file), reason
 
 Every dataset carries `units` (a string; for 2-D tables one string per column) and a
 `description`; 2-D tables carry `columns` (one name per column). A dimensionless quantity has
@@ -53,6 +54,7 @@ import numpy as np
 
 from .. import __version__
 from .. import jsonutil
+from ..analysis.surface import FRAME_QUANTITIES
 from ..errors import SessionError
 from ..fileutil import atomic_path, file_sha256
 from . import store
@@ -87,6 +89,7 @@ _KNOWN: dict[str, tuple[str | list[str], str]] = {
     "frames": ("DN", "camera frames, digital numbers (counts)"),
     "journal": ("", "protocol runner events, one JSON object per entry"),
     "pending": ("", "metadata of protocol steps waiting for an export, one JSON object per entry"),
+    **FRAME_QUANTITIES,  # the reconstructed surface's footprint, spreading, apex, contact angles, flags
 }
 _TABLES: dict[str, tuple[list[str], list[str], str]] = {
     "beta": (["frame", "beta"], ["1", "1"], "spreading ratio beta = wetted diameter / D0 per frame after contact"),
@@ -96,6 +99,10 @@ _TABLES: dict[str, tuple[list[str], list[str], str]] = {
                     "in-plane (x-z, image plane) section: segment end points, rows 2k and 2k+1 form segment k"),
     "out_of_plane_yz": (["y_mm", "z_mm"], ["mm", "mm"],
                         "out-of-plane (y-z, along the camera axis) section: rows 2k and 2k+1 form segment k"),
+    "footprint_xy": (["x_mm", "y_mm"], ["mm", "mm"],
+                     "wetted footprint (section just above the surface's base): rows 2k and 2k+1 form segment k"),
+    "contact_angle_azimuth": (["azimuth_deg", "theta_deg"], ["deg", "deg"],
+                              "contact angle per azimuth bin about the footprint's centroid (from +x towards +y)"),
 }
 _SUFFIX_UNITS = (("_mm3", "mm^3"), ("_mm2", "mm^2"), ("_mm", "mm"), ("_ul", "uL"), ("_um", "um"), ("_m_s", "m/s"),
                  ("_deg", "deg"), ("_px", "px"), ("_hz", "Hz"), ("_s", "s"))
