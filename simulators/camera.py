@@ -39,6 +39,9 @@ class SimulatedCamera:
     # injected faults (CAMERA_FAULTS): "no_reply" = the camera records nothing when triggered (not
     # armed, trigger cable off, download failed); "garbage" = it writes an export that is not one
     faults: set = field(default_factory=set)
+    # flawed drops ("fast" mode): export number (1 = this camera's first) -> "satellite" (a small
+    # second drop follows the drop) or "late_trigger" (the clip starts at contact)
+    drop_faults: dict = field(default_factory=dict)
 
     def __post_init__(self):
         # a camera killed mid-download (kill -9 of the host) leaves its own partial files; it
@@ -87,7 +90,7 @@ class SimulatedCamera:
                 record_impact(stem, seq, self.settings, lateral=lights.get("red", False) or lights.get("green", False),
                               seed=self.count)
             else:
-                self._fast(stem, D0, U0)
+                self._fast(stem, D0, U0, self.drop_faults.get(self.count, ""))
         except Exception as exc:  # reported by the rig; a camera thread must not die silently
             self.errors.append(f"{stem.name}: {exc}")
 
@@ -113,14 +116,15 @@ class SimulatedCamera:
                         rad[..., k] = 0.8 * spot
                 w.append(self._out(rad))
 
-    def _fast(self, stem, D0, U0):
+    def _fast(self, stem, D0, U0, flaw=""):
         st = self.settings
+        pre = 0 if flaw == "late_trigger" else st.pre_trigger_frames
         R_px = D0 / 2 / st.mm_per_px
         cx = st.width / 2
         with self._writer(stem) as w:
             yy, xx = np.mgrid[0:st.height, 0:st.width]
             for i in range(st.frames):
-                t = (i - st.pre_trigger_frames) / st.fps
+                t = (i - pre) / st.fps
                 rad = np.zeros((st.height, st.width, 3), np.float32)
                 rad[..., 2] = 0.85
                 rad[int(st.substrate_row):, :, 2] = 0.0
@@ -128,6 +132,8 @@ class SimulatedCamera:
                     gap = (-U0 * t - 4.905 * t * t) * 1e3 / st.mm_per_px
                     cy = st.substrate_row - R_px - gap
                     inside = (xx - cx) ** 2 + (yy - cy) ** 2 <= R_px ** 2
+                    if flaw == "satellite":
+                        inside |= (xx - cx) ** 2 + (yy - cy + 1.6 * R_px) ** 2 <= (R_px / 3) ** 2
                 else:
                     beta = min(1.0 + 0.8 * math.sqrt(t / 2.4e-3), 1.8)
                     a = beta * R_px

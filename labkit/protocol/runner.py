@@ -21,6 +21,13 @@ the travel counts from the plunger's position at connect).
 Without a terminal to answer (stdin closed or not a TTY) and the default `confirm`, a run whose
 units would ask the operator anything is refused before any device is touched.
 
+Each drop is judged once its export is registered (labkit.protocol.judge): one line in the log
+with D0, U0, We, V_GT, the contact frame and any failed check, and the verdict stored on the
+recording (judge_* attributes, `judged_bad` = the reason on a bad drop). A block's `repeat_bad:
+N` records a bad drop again, up to N times, under the same unit id: every recording is kept
+(the repeat's metadata says `attempt` and `repeat_of`), the unit is done after the last one.
+`Runner(judge=False)` turns the judging off.
+
 Any fault or Ctrl-C: motion stopped, LEDs off, complete exports registered, the fault journaled,
 then a clear one-line LabkitError for the CLI. Only expected faults (LabkitError, Ctrl-C, serial
 errors) become that one line; anything else is a bug and is re-raised as it is, after the same
@@ -42,6 +49,7 @@ from ..hardware.grbl import SyringeConfig
 from ..hardware.manual import ExportFolderCamera
 from ..hardware.rig import Rig
 from ..io.session import Session
+from . import judge as drop_judge
 from .schema import MAX_UNITS, Protocol
 
 
@@ -95,7 +103,7 @@ def expand(protocol: Protocol) -> list[Unit]:
             for k in range(s.drops):
                 uid = f"{base}.drop{k}"
                 units.append(Unit(uid, "drop", {"leds": _led_settings(s.leds), "pause_s": s.pause_s,
-                                                "wait_export": s.wait_export},
+                                                "wait_export": s.wait_export, "repeat_bad": s.repeat_bad},
                                   {"substrate": s.substrate, "alpha_deg": s.alpha_deg, "drop_index": k,
                                    "protocol_step": uid}))
         elif step.campaign:
@@ -112,7 +120,7 @@ def expand(protocol: Protocol) -> list[Unit]:
                         for k in range(c.drops):
                             uid = f"{tag}.rep{rep}.drop{k}"
                             units.append(Unit(uid, "drop", {"leds": _led_settings(c.leds), "pause_s": 0.0,
-                                                            "wait_export": True},
+                                                            "wait_export": True, "repeat_bad": c.repeat_bad},
                                               {"substrate": sub, "alpha_deg": alpha, "drop_index": n,
                                                "repetition": rep, "protocol_step": uid},
                                               setup=f"{tag}.mount" if c.prompt_mount else None))
@@ -162,6 +170,7 @@ class RunReport:
     recordings: list
     seconds: float
     repeated: int = 0  # set-up prompts asked again on resume
+    judged_bad: list = field(default_factory=list)  # ids of the recordings judged bad
 
 
 class Runner:
@@ -170,7 +179,7 @@ class Runner:
     def __init__(self, protocol: Protocol, rig: Rig, session: Session, resume: bool = False,
                  confirm: Callable[[str], None] | None = None, log: Callable[[str], None] = print,
                  progress: Callable[[int, int, str], None] | None = None,
-                 resume_hint: str = "Resume with --resume.", refilled: bool = False):
+                 resume_hint: str = "Resume with --resume.", refilled: bool = False, judge: bool = True):
         self.protocol, self.rig, self.session = protocol, rig, session
         self.resume = resume
         self.refilled = refilled  # the syringe is full now: the session's plunger record is not restored
@@ -184,13 +193,21 @@ class Runner:
         self._ignored: set = set()
         self._known: set | None = None  # resolved header paths registered in the session
         self.ignored_exports: list[str] = []
+        self.judge = judge  # judge each drop as it is registered (labkit.protocol.judge)
+        self.judged_bad: list[str] = []
 
     # ------------------------------------------------------------ planning
     def done_units(self) -> set[str]:
         done = {e["unit"] for e in self.session.journal() if e.get("event") == "unit_done"}
+        allowed = {u.id: int(u.params.get("repeat_bad", 0)) for u in self.units if u.kind == "drop"}
+        tries: dict[str, int] = {}
         for r in self.session.recordings():  # exports registered without their journal entry
             uid = r.get("protocol_step")
-            if uid:
+            if not uid:
+                continue
+            tries[uid] = tries.get(uid, 0) + 1
+            # a drop judged bad with repeats left is not done: the resumed run records it again
+            if not r.get("judged_bad") or tries[uid] > allowed.get(uid, 0):
                 done.add(uid)
         return done
 
@@ -360,6 +377,10 @@ class Runner:
                 rid = self._unit(u)
                 if rid:
                     recs.append(rid)
+                    if u.kind == "drop":
+                        more = self._judge_and_repeat(u, rid)
+                        recs += more
+                        rid = more[-1] if more else rid
                 if u.repeated:
                     self.session.journal_append({"event": "prompt_repeated", "unit": u.id})
                     continue
@@ -406,7 +427,7 @@ class Runner:
                 pass
         self.session.journal_append({"event": "run_end", "protocol": self.protocol.name})
         return RunReport(len(plan), len(todo), len(plan) - len(todo), recs, time.monotonic() - t0,
-                         sum(u.repeated for u in steps))
+                         sum(u.repeated for u in steps), list(self.judged_bad))
 
     def _register_leftovers(self) -> list[str]:
         """After a fault: the export of a drop already triggered, if it arrives and fits."""
@@ -488,10 +509,51 @@ class Runner:
         return rid
 
     def _flush_inflight(self) -> None:
-        """Register the exports of earlier drops that did not wait for theirs (wait_export: false)."""
+        """Register (and judge) the exports of earlier drops that did not wait for theirs (wait_export: false)."""
         while self._inflight:
             u, t = self._inflight[0]
-            self._wait_export(u, t)
+            rid = self._wait_export(u, t)
+            if u.kind == "drop":
+                self._judge_drop(u, rid)
+
+    def _judge_drop(self, u: Unit, rid: str) -> "drop_judge.Verdict | None":
+        """Judge a registered drop, log its line, store the verdict with it; None when judging is
+        off or the recording cannot be judged (said in the log, the run goes on)."""
+        if not self.judge:
+            return None
+        try:
+            v = drop_judge.judge_recording(self.session, rid)
+        except LabkitError as exc:
+            self.log(f"{rid} {u.id}: not judged ({' '.join(str(exc).split())})")
+            return None
+        drop_judge.store_verdict(self.session, rid, v)
+        if not v.ok:
+            self.judged_bad.append(rid)
+        self.log(v.line(f"{rid} {u.id}"))
+        return v
+
+    def _judge_and_repeat(self, u: Unit, rid: str) -> list[str]:
+        """Judge drop `u`'s recording `rid`; while it is bad and the block's repeat_bad allows,
+        record the drop again (same unit id, metadata attempt and repeat_of). Returns the repeats'
+        recording ids."""
+        out: list[str] = []
+        most = int(u.params.get("repeat_bad", 0))
+        attempt = 0
+        while True:
+            v = self._judge_drop(u, rid)
+            if v is None or v.ok or attempt >= most:
+                return out
+            attempt += 1
+            self.log(f"{u.id}: repeating the drop ({attempt} of at most {most}), {rid} judged bad: {v.reason}")
+            again = Unit(u.id, "drop", dict(u.params),
+                         {**{k: x for k, x in u.meta.items() if k not in ("pushed_ul", "devices")},
+                          "attempt": attempt, "repeat_of": rid}, setup=u.setup)
+            entry = {"event": "drop_repeat", "unit": u.id, "attempt": attempt, "judged_bad": rid, "reason": v.reason}
+            if self._plunger() is not None:
+                entry["plunger"] = {**self._plunger(), "pending_mm": self._pending_mm(again)}
+            self.session.journal_append(entry)
+            rid = self._unit(again)
+            out.append(rid)
 
     def _wait_export(self, u: Unit, t_trigger: float) -> str:
         cam = self.rig.config.camera

@@ -6,7 +6,11 @@
       - prime: {volume_ul: 10}
       - crosstalk: {frames: 5}                       # each LED alone, then all on
       - drop_series: {drops: 5, substrate: SiOx, alpha_deg: 0}
-      - campaign: {substrates: [PLA, PDMS], alphas_deg: [0, 45, 90], repetitions: 2, drops: 3}
+      - campaign: {substrates: [PLA, PDMS], alphas_deg: [0, 45, 90], repetitions: 2, drops: 3, repeat_bad: 1}
+
+`repeat_bad: N` (drop_series, campaign; default 0): a drop that fails a check of
+labkit.protocol.judge is recorded again, up to N times; every recording is kept, the bad ones
+labelled with their reason.
 
 Each step is a mapping with exactly one key. An error names its place, e.g.
 `protocols/x.yaml: steps[3].drop_series.drops: Input should be greater than 0`.
@@ -71,6 +75,10 @@ class Crosstalk(Strict):
     lights: list[Name] = Field(["red", "green", "blue"], max_length=64)
 
 
+#: most repeats of one bad drop (repeat_bad)
+MAX_REPEAT_BAD = 100
+
+
 class DropSeries(Strict):
     drops: int = Field(gt=0, le=MAX_UNITS)
     substrate: Name = "SiOx"
@@ -78,6 +86,13 @@ class DropSeries(Strict):
     leds: dict[Name, LedSetting] = {}
     wait_export: bool = True
     pause_s: float = Field(0.0, ge=0, le=86_400, description="wait between drops (surface drying, camera download)")
+    repeat_bad: int = Field(0, ge=0, le=MAX_REPEAT_BAD, description="repeat a drop that fails a check up to N times")
+
+    @model_validator(mode="after")
+    def _judged(self):
+        if self.repeat_bad and not self.wait_export:
+            raise ValueError("repeat_bad needs wait_export: true (a drop is judged once its export is registered)")
+        return self
 
 
 class Campaign(Strict):
@@ -88,6 +103,7 @@ class Campaign(Strict):
     drops: int = Field(1, gt=0, le=MAX_UNITS)
     leds: dict[Name, LedSetting] = {}
     prompt_mount: bool = True
+    repeat_bad: int = Field(0, ge=0, le=MAX_REPEAT_BAD, description="repeat a drop that fails a check up to N times")
 
 
 class Step(Strict):
