@@ -19,6 +19,20 @@ noise, bit depth and saturation. Shading normals are interpolated from per-corne
 smooth across the free surface (so glare points do not jump between facets) but creased at the
 contact line: the wetted base keeps its exact normal -z (`crease_normals`).
 
+Aperture models (`render(aperture=...)`): "overlap" (the default, above) traces one orthographic
+ray per sample and weights each source by the overlap of the lens's cone with its disc, then blurs
+the image by depth (the small-aperture limit: every ray of the cone is assumed to be bent like the
+chief ray). "traced" makes each sample a thin-lens ray instead: through a point of the focal plane
+y = `Camera.focus_y_mm` (the pixel's jittered sample) in a direction drawn uniformly over the disc
+of half-angle `Camera.acceptance_deg` about +y (stratified with the pixel's samples), traced
+backwards through the scene (`_trace`): the drop (Fresnel split at every hit, the wetted base), the
+substrate's dry top (z = 0 for |y| <= substrate_half_length_mm, Fresnel of air over the material,
+before or after the drop: the mirror images below z = 0), its front face (y = -half length, which
+hides rays of the cone that come from below its top edge); a ray that leaves sees each source as a
+plain disc (`_disc_sources`). Defocus, the glare points' shift by the rays of the cone that the drop
+bends differently, and the substrate's mirror images come out of the tracing; no depth blur is
+added on top.
+
 Pixels are sampled on a jittered k x k grid (`render(spp=k*k)`); the training datasets use
 labkit.synth.dataset.TRAIN_SPP samples so that glare points thinner than a pixel (at the contact
 line) are counted by their area rather than as single-pixel spikes.
@@ -427,6 +441,180 @@ def _shade(scene: "_Scene", optics: RigOptics, x: np.ndarray, z: np.ndarray, y0:
     return sample, ray, loc
 
 
+#: Camera models of `render(aperture=...)` (see the module docstring).
+APERTURES = ("overlap", "traced")
+
+
+def _cone_directions(u: np.ndarray, v: np.ndarray, half_angle_deg: float) -> np.ndarray:
+    """(n, 3) unit directions about +y, uniform over the disc of half-angle `half_angle_deg`.
+
+    (u, v) (n,) in [0, 1)^2 map onto the unit disc by Shirley's concentric map (strata of the
+    square stay compact on the disc), the disc onto the plane y = 1 scaled by tan(half angle): a
+    thin lens's uniform aperture seen from a point of its focal plane.
+    """
+    a, b = 2.0 * u - 1.0, 2.0 * v - 1.0
+    first = np.abs(a) > np.abs(b)
+    r = np.where(first, a, b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        phi = np.where(first, 0.25 * math.pi * b / a, 0.5 * math.pi - 0.25 * math.pi * a / b)
+    phi = np.where(r == 0, 0.0, phi)
+    t = math.tan(math.radians(half_angle_deg))
+    d = np.stack([t * r * np.cos(phi), np.ones_like(r), t * r * np.sin(phi)], 1)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _disc_sources(optics: RigOptics, d: np.ndarray) -> np.ndarray:
+    """(n, 3) light [red LED, green LED, backlight] seen along rays leaving the scene in unit
+    directions d (n, 3): each source a plain disc, no overlap with the lens's cone (the traced
+    aperture samples the cone itself). The backlight: `optics.backlight` within
+    `backlight_radius_deg` of +y; an LED: its radiance (`led_radiance`'s, LED_ENERGY spread over
+    its disc) within its angular radius of the direction to it."""
+    out = np.zeros((len(d), 3))
+    out[:, 2] = np.where(d[:, 1] >= math.cos(math.radians(max(optics.backlight_radius_deg, 1e-3))),
+                         optics.backlight, 0.0)
+    for k, light in enumerate(optics.lights[:2]):
+        a = max(light.angular_radius_deg, 1e-3)
+        src = -np.asarray(light.direction, float)
+        src = src / np.linalg.norm(src)
+        L = light.intensity * LED_ENERGY / (math.pi * a * a)
+        out[:, k] = np.where(d @ src >= math.cos(math.radians(a)), L, 0.0)
+    return out
+
+
+def _trace(scene: "_Scene", optics: RigOptics, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """(n, 3) light [red, green, blue] seen along rays from origins o (n, 3) mm in unit directions
+    d (n, 3), traced backwards through drop and substrate (the traced aperture).
+
+    Every ray is followed to its next event: the drop (outside: Fresnel's reflected and refracted
+    parts both followed; inside: the part leaving and the part reflected back in, all of it under
+    total internal reflection, the wetted base reflecting by `_substrate_R` for the liquid and
+    absorbing the rest), the substrate's dry top (a ray heading down meets z = 0 over
+    |y| <= substrate_half_length_mm and goes on mirrored, times `_substrate_R` for air), or
+    nothing: then it collects the sources it points at (`_disc_sources`; the backlight seen after
+    the drop times `backlight_through`). Paths end below 1e-3 of their ray's weight, after
+    `optics.max_bounces` internal hits, or on escaping from inside (a leak of an open mesh).
+    """
+    m = optics.refractive_index
+    half = optics.substrate_half_length_mm
+    out = np.zeros((len(o), 3))
+    idx = np.arange(len(o))
+    w = np.ones(len(o))
+    inside = np.zeros(len(o), bool)
+    touched = np.zeros(len(o), bool)  # has met the drop (for backlight_through)
+    bounces = np.zeros(len(o), np.int64)
+    fn = scene.mesh.face_normals
+    up = np.array([0.0, 0.0, 1.0])
+    for _ in range(2 * max(int(optics.max_bounces), 1) + 8):
+        if len(idx) == 0:
+            break
+        hit, loc, nrm, tri = scene.first_hit(o, d)
+        t_mesh = np.full(len(o), np.inf)
+        t_mesh[hit] = ((loc - o[hit]) * d[hit]).sum(1)
+        t_plane = np.full(len(o), np.inf)
+        if optics.substrate:
+            down = ~inside & (d[:, 2] < 0)
+            tp = np.clip(o[:, 2], 0.0, None) / np.maximum(-d[:, 2], 1e-12)
+            ok = down & (np.abs(o[:, 1] + tp * d[:, 1]) <= half)
+            t_plane[ok] = tp[ok]
+        row = np.full(len(o), -1)
+        row[hit] = np.arange(len(hit))
+        on_plane = t_plane < t_mesh
+        on_mesh = (row >= 0) & ~on_plane
+        esc = ~on_plane & ~on_mesh & ~inside
+        if esc.any():
+            got = w[esc, None] * _disc_sources(optics, d[esc])
+            got[:, 2] *= np.where(touched[esc], optics.backlight_through, 1.0)
+            np.add.at(out, idx[esc], got)
+        new = []  # (idx, origin, direction, weight, inside, touched, bounces)
+        sel = np.flatnonzero(on_plane)
+        if len(sel):
+            p = o[sel] + t_plane[sel, None] * d[sel]
+            p[:, 2] = 0.0
+            dm = d[sel] * np.array([1.0, 1.0, -1.0])
+            new.append((idx[sel], p, dm, w[sel] * _substrate_R(optics, -d[sel, 2], 1.0),
+                        inside[sel], touched[sel], bounces[sel]))
+        # drop from outside: reflected and refracted parts
+        sel = np.flatnonzero(on_mesh & ~inside)
+        if len(sel):
+            r = row[sel]
+            n = nrm[r]
+            dv = d[sel]
+            bad = (dv * n).sum(1) >= 0  # a shading normal turned away from the ray: the face's
+            n[bad] = fn[tri[r][bad]]
+            cos1 = -(dv * n).sum(1)
+            R1, cos_t1 = _fresnel_unpolarised(cos1, 1.0, m)
+            p = loc[r]
+            t_in = np.ones(len(sel), bool)
+            new.append((idx[sel], p, _reflect(dv, n), w[sel] * R1, ~t_in, t_in, bounces[sel]))
+            ok = ~np.isnan(cos_t1)
+            if ok.any():
+                new.append((idx[sel][ok], p[ok], _refract(dv[ok], n[ok], 1.0 / m, cos_t1[ok]),
+                            w[sel][ok] * (1.0 - R1[ok]), t_in[ok], t_in[ok], bounces[sel][ok]))
+        # drop from inside: the part leaving and the part kept in (or the wetted base's reflection)
+        sel = np.flatnonzero(on_mesh & inside & (bounces < max(int(optics.max_bounces), 1)))
+        if len(sel):
+            r = row[sel]
+            n_in = -nrm[r]
+            dv = d[sel]
+            bad = (dv * n_in).sum(1) >= 0
+            n_in[bad] = -fn[tri[r][bad]]
+            wet = scene.wetted[tri[r]] & optics.substrate
+            cos2 = -(dv * n_in).sum(1)
+            R2, cos_t2 = _fresnel_unpolarised(cos2, m, 1.0)
+            p = loc[r]
+            b = bounces[sel] + 1
+            leave = ~np.isnan(cos_t2) & ~wet
+            t_in = np.ones(len(sel), bool)
+            if leave.any():
+                new.append((idx[sel][leave], p[leave], _refract(dv[leave], n_in[leave], m, cos_t2[leave]),
+                            w[sel][leave] * (1.0 - R2[leave]), ~t_in[leave], t_in[leave], b[leave]))
+            R_wet = _substrate_R(optics, cos2, m) if wet.any() else 0.0
+            keep = np.where(wet, R_wet, R2)
+            n_ref = np.where(wet[:, None], up, n_in)
+            new.append((idx[sel], p, _reflect(dv, n_ref), w[sel] * keep, t_in, t_in, b))
+        if not new:
+            break
+        idx, o, d, w, inside, touched, bounces = (np.concatenate(c) for c in zip(*new))
+        alive = w > 1e-3
+        idx, o, d, w, inside, touched, bounces = (a[alive] for a in (idx, o, d, w, inside, touched, bounces))
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        o = o + d * 1e-5
+    return out
+
+
+def _shade_traced(scene: "_Scene", optics: RigOptics, x: np.ndarray, z: np.ndarray, u: np.ndarray,
+                  v: np.ndarray, y0: float) -> np.ndarray:
+    """(n, 3) light [red, green, blue] of thin-lens camera rays (the traced aperture).
+
+    Each ray passes through the focal-plane point (x, camera.focus_y_mm, z) (n,) mm in the
+    direction `_cone_directions(u, v)` (u, v (n,) in [0, 1)); it starts on the plane y = y0 (in
+    front of the drop and of the substrate). A ray that crosses the substrate's front face
+    (y = -substrate_half_length_mm) below its top (`_substrate_blocks`) is stopped there: black.
+    """
+    cam = optics.camera
+    d = _cone_directions(u, v, cam.acceptance_deg)
+    fy = float(cam.focus_y_mm)
+    o = np.stack([x, np.full_like(x, fy), z], 1) + ((y0 - fy) / d[:, 1])[:, None] * d
+    sample = np.zeros((len(x), 3))
+    live = np.ones(len(x), bool)
+    if optics.substrate:
+        t = (-optics.substrate_half_length_mm - fy) / d[:, 1]
+        live = ~_substrate_blocks(optics, x + t * d[:, 0], z + t * d[:, 2])
+    sample[live] = _trace(scene, optics, o[live], d[live])
+    return sample
+
+
+def _direction_strata(rng: np.random.Generator, n_pix: int, k: int) -> np.ndarray:
+    """(n_pix, k*k) int: for each pixel a random permutation of the k x k direction strata, so that
+    a pixel's i-th position sample gets the pixel's i-th direction stratum (both stratified)."""
+    return rng.permuted(np.tile(np.arange(k * k), (n_pix, 1)), axis=1)
+
+
+def _stratum_uv(rng: np.random.Generator, cell: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) uniform within the direction strata `cell` (n,) of a k x k grid over [0, 1)^2."""
+    return (cell % k + rng.random(len(cell))) / k, (cell // k + rng.random(len(cell))) / k
+
+
 #: Adaptive refinement (spp > 1): a pixel whose samples differ by more than `REFINE_SPREAD` in any
 #: channel (radiance units; the backlight is ~0.85), and its 8 neighbours, are sampled again on a
 #: jittered `REFINE_K` x `REFINE_K` grid, which replaces their value. Thin bright slivers at the
@@ -441,7 +629,7 @@ CONTACT_BAND_PX = 4.0
 
 
 def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, seed: int = 0,
-           counts: bool = True, refine: bool = True) -> Render:
+           counts: bool = True, refine: bool = True, aperture: str = "overlap") -> Render:
     """Render one frame of a droplet shape (or trimesh) with the rig's optics.
 
     Parameters
@@ -463,13 +651,26 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
         Also run the sensor (counts, image); False leaves them None (for callers with their own).
     refine : bool
         With spp > 1: pixels whose samples disagree (`REFINE_SPREAD`), and their neighbours, are
-        sampled again with REFINE_K^2 jittered samples.
+        sampled again with REFINE_K^2 jittered samples ("overlap": they replace the pixel's value;
+        "traced": they are added to its samples).
+    aperture : {"overlap", "traced"}
+        The camera model (module docstring). "overlap" (default; the training datasets and the
+        bundled models were made with it): one orthographic ray per sample, sources weighted by the
+        overlap of the lens's cone with their discs, then the depth blur (`Camera.blur_px_per_mm`).
+        "traced": thin-lens rays through the focal plane y = `Camera.focus_y_mm` in directions
+        stratified over the cone of half-angle `Camera.acceptance_deg`, sources as plain discs, the
+        substrate's mirror images and front face; no depth blur on top (defocus is traced). Noisier
+        per sample: the LEDs' glare points are lit by the share of the cone that meets the LED's
+        disc (about (1 deg / 2.2 deg)^2 of the samples).
     """
     mesh = shape_or_mesh if isinstance(shape_or_mesh, trimesh.Trimesh) else shape_or_mesh.mesh()
     cam = optics.camera
     H, W = cam.height, cam.width
     if spp not in _SPP:
         raise ValueError(f"spp must be one of {sorted(_SPP)}, got {spp}")
+    if aperture not in APERTURES:
+        raise ValueError(f"aperture must be one of {', '.join(APERTURES)}, got {aperture!r}")
+    traced = aperture == "traced"
     scene = _Scene(mesh)
     radiance = np.zeros((H * W, 3), np.float64)
     lo = np.full((H * W, 3), np.inf)
@@ -482,19 +683,31 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
     y0 = float(mesh.bounds[0, 1]) - 1.0
     jitter = np.random.default_rng([seed, 0x5EED])
     half = 0.5 / math.isqrt(spp)
-    for (dx, dz) in _SPP[spp]:
+    if traced:  # directions: their own stream, so the positions' jitter is the default mode's
+        dir_rng = np.random.default_rng([seed, 0xA9E7])
+        y_start = min(y0, -optics.substrate_half_length_mm - 1.0) if optics.substrate else y0
+        strata = _direction_strata(dir_rng, H * W, math.isqrt(spp))
+        x, z = cam.world_of(cols, rows)  # the chief rays: the contact band's pixels of the drop
+        ray, _, _, _ = scene.first_hit(np.stack([x, np.full_like(x, y0), z], 1),
+                                       np.tile([0.0, 1.0, 0.0], (len(x), 1)))
+        hit[ray] = True
+    for s, (dx, dz) in enumerate(_SPP[spp]):
         if spp > 1:
             dx = dx + jitter.uniform(-half, half, H * W)
             dz = dz + jitter.uniform(-half, half, H * W)
         x, z = cam.world_of(cols + dx, rows + dz)
-        sample, ray, loc = _shade(scene, optics, x, z, y0)
-        if spp == 1:
-            depth[ray] = loc[:, 1]
-            mask[ray] = True
+        if traced:
+            u, v = _stratum_uv(dir_rng, strata[:, s], math.isqrt(spp))
+            sample = _shade_traced(scene, optics, x, z, u, v, y_start)
+        else:
+            sample, ray, loc = _shade(scene, optics, x, z, y0)
+            if spp == 1:
+                depth[ray] = loc[:, 1]
+                mask[ray] = True
+            hit[ray] = True
         radiance += sample / len(_SPP[spp])
         np.minimum(lo, sample, out=lo)
         np.maximum(hi, sample, out=hi)
-        hit[ray] = True
     if spp > 1 and refine:
         spread = ((hi - lo).max(1) > REFINE_SPREAD).reshape(H, W)
         todo = cv2.dilate(spread.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
@@ -511,16 +724,23 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
             dx = np.tile(cells[:, 0], len(todo)) + jitter.uniform(-hk, hk, n * len(todo))
             dz = np.tile(cells[:, 1], len(todo)) + jitter.uniform(-hk, hk, n * len(todo))
             x, z = cam.world_of(np.repeat(cols[todo], n) + dx, np.repeat(rows[todo], n) + dz)
-            sample, _, _ = _shade(scene, optics, x, z, y0)
-            radiance[todo] = sample.reshape(len(todo), n, 3).mean(1)
-    if spp > 1:  # silhouette and depth from the pixel centres
+            if traced:
+                cell = _direction_strata(dir_rng, len(todo), REFINE_K).ravel()
+                u, v = _stratum_uv(dir_rng, cell, REFINE_K)
+                sample = _shade_traced(scene, optics, x, z, u, v, y_start)
+                radiance[todo] = (radiance[todo] * spp + sample.reshape(len(todo), n, 3).sum(1)) / (spp + n)
+            else:
+                sample, _, _ = _shade(scene, optics, x, z, y0)
+                radiance[todo] = sample.reshape(len(todo), n, 3).mean(1)
+    if spp > 1 or traced:  # silhouette and depth from the pixel centres
         x, z = cam.world_of(cols, rows)
         ray, loc, _, _ = scene.first_hit(np.stack([x, np.full_like(x, y0), z], 1),
                                       np.tile([0.0, 1.0, 0.0], (len(x), 1)))
         depth[ray] = loc[:, 1]
         mask[ray] = True
     radiance = radiance.reshape(H, W, 3).astype(np.float32)
-    radiance = _defocus(radiance, depth.reshape(H, W), cam)
+    if not traced:  # the traced aperture's rays carry the defocus already
+        radiance = _defocus(radiance, depth.reshape(H, W), cam)
     if not counts:
         return Render(radiance, None, None, mask.reshape(H, W), depth.reshape(H, W).astype(np.float32))
     cts = sensor_counts(radiance, optics, noise=noise, seed=seed)
