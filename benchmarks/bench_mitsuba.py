@@ -83,7 +83,11 @@ lens only. That is the rig's physics for that substrate, not a Mitsuba artefact.
 Run (needs `pip install mitsuba==3.6.4`, the `mitsuba` extra; `scalar_rgb` needs no LLVM):
 
     nice -n 19 python benchmarks/bench_mitsuba.py [--scenes sioX_thick,...] [--spp 512] [--size 256]
-        [--labkit-spp 16,4] [--roi-factor 16]
+        [--labkit-spp 16,4] [--roi-factor 16] [--labkit-aperture overlap,traced]
+
+`--labkit-aperture` picks labkit's camera model(s) (`render(aperture=...)`: "overlap", the default,
+or "traced", the thin-lens rays through the 2.2 deg cone); each labkit spp is rendered with each.
+Results of the traced mode are keyed "<spp>t" (e.g. "16t"), of the overlap mode "<spp>".
 
 `--spp` is per half (two halves). Mitsuba renders are cached under `--cache` (keyed by scene,
 mesh, size, spp, seed and this file's Mitsuba scene code) so that a rerun against a changed
@@ -506,7 +510,7 @@ def compare_channel(ref: np.ndarray, ours: np.ndarray, region: np.ndarray | None
 
 
 # ---------------------------------------------------------------- labkit's side
-def labkit_render(mesh, material: str, size: int, spp: int) -> tuple[np.ndarray, dict]:
+def labkit_render(mesh, material: str, size: int, spp: int, aperture: str = "overlap") -> tuple[np.ndarray, dict]:
     """labkit's noise-free radiance (size, size, 3) of the mesh on `material` and what its optics were."""
     from labkit.synth.optics import Camera, RigOptics
     from labkit.synth.render import render
@@ -519,8 +523,10 @@ def labkit_render(mesh, material: str, size: int, spp: int) -> tuple[np.ndarray,
         opt = RigOptics.paper(camera=cam)
         api = "legacy (no substrate_material)"
     t = time.perf_counter()
-    r = render(mesh, opt, spp=spp, noise=False, counts=False)
-    info = {"api": api, "seconds": time.perf_counter() - t, "acceptance_deg": getattr(cam, "acceptance_deg", None),
+    kw = {} if aperture == "overlap" else {"aperture": aperture}  # a labkit before the option: overlap
+    r = render(mesh, opt, spp=spp, noise=False, counts=False, **kw)
+    info = {"api": api, "aperture": aperture, "seconds": time.perf_counter() - t,
+            "acceptance_deg": getattr(cam, "acceptance_deg", None),
             "blur_px_per_mm": getattr(cam, "blur_px_per_mm", None),
             "backlight": getattr(opt, "backlight", None),
             "backlight_radius_deg": getattr(opt, "backlight_radius_deg", None),
@@ -574,7 +580,7 @@ def _git(*args) -> str:
 
 # ---------------------------------------------------------------- main
 def run_scene(name: str, size: int, spp: int, labkit_spps: list, cache: Path, outdir: Path,
-              roi_factor: int = ROI_FACTOR) -> dict:
+              roi_factor: int = ROI_FACTOR, apertures=("overlap",)) -> dict:
     from scipy import ndimage
     import cv2
 
@@ -607,8 +613,9 @@ def run_scene(name: str, size: int, spp: int, labkit_spps: list, cache: Path, ou
            "size_px": size, "mitsuba_spp": [spp, spp], "mitsuba_s": times,
            "led_roi": {"boxes": [list(map(int, b)) for b in boxes], "spp": [spp * roi_factor] * 2},
            "mc_noise": noise, "labkit": {}}
-    for lspp in labkit_spps:
-        ours, info = labkit_render(mesh, material, size, lspp)
+    for lspp, aperture in [(v, a) for v in labkit_spps for a in apertures]:
+        key = run_key(lspp, aperture)
+        ours, info = labkit_render(mesh, material, size, lspp, aperture)
         chans = {ch: compare_channel(ref[..., k], ours[..., k], regions[k]) for k, ch in enumerate(CHANNELS)}
         # blue in units of each image's direct backlight (its median in the view's top rows, off the drop)
         top = np.zeros(mask.shape, bool)
@@ -617,12 +624,17 @@ def run_scene(name: str, size: int, spp: int, labkit_spps: list, cache: Path, ou
         bl = {"mitsuba": float(np.median(ref[..., 2][top])) if top.any() else None,
               "labkit": float(np.median(ours[..., 2][top])) if top.any() else None}
         tot = {"mitsuba": ref.reshape(-1, 3).sum(0).tolist(), "labkit": ours.reshape(-1, 3).sum(0).tolist()}
-        out["labkit"][str(lspp)] = {"info": info, "channels": chans, "backlight_level": bl, "channel_totals": tot}
+        out["labkit"][key] = {"info": info, "channels": chans, "backlight_level": bl, "channel_totals": tot}
         pts = {ch: chans[ch]["points"] for ch in CHANNELS}
         outdir.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(outdir / f"{name}_labkit{lspp}spp.png"), side_by_side(ours, ref, mask, pts))
-        out["labkit"][str(lspp)]["png"] = f"mitsuba/{name}_labkit{lspp}spp.png"
+        cv2.imwrite(str(outdir / f"{name}_labkit{key}spp.png"), side_by_side(ours, ref, mask, pts))
+        out["labkit"][key]["png"] = f"mitsuba/{name}_labkit{key}spp.png"
     return out
+
+
+def run_key(lspp: int, aperture: str) -> str:
+    """Key of one labkit render in the results: its spp, with "t" appended for the traced aperture."""
+    return str(lspp) if aperture == "overlap" else f"{lspp}{aperture[0]}"
 
 
 def print_table(results: list) -> None:
@@ -674,6 +686,8 @@ def main(argv=None):
                     help="labkit spp values, comma-separated (default: TRAIN_SPP and the CLI's 4)")
     ap.add_argument("--roi-factor", type=int, default=ROI_FACTOR,
                     help="LED glare regions rendered again at this many times --spp (1: off)")
+    ap.add_argument("--labkit-aperture", default="overlap",
+                    help="labkit's camera model(s), comma-separated: overlap (default), traced")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "labkit_bench_mitsuba"))
     ap.add_argument("--out", default=str(HERE / "results" / "mitsuba.json"))
     args = ap.parse_args(argv)
@@ -683,10 +697,14 @@ def main(argv=None):
         raise SystemExit(f"unknown scene(s) {', '.join(unknown)}; known: {', '.join(scenes())}")
     lspps = ([int(v) for v in args.labkit_spp.split(",")] if args.labkit_spp
              else sorted({train_spp(), 4}, reverse=True))
+    apertures = [a for a in args.labkit_aperture.split(",") if a]
+    if not apertures or any(a not in ("overlap", "traced") for a in apertures):
+        raise SystemExit(f"--labkit-aperture takes overlap and/or traced, got {args.labkit_aperture!r}")
+    keys = [run_key(v, a) for v in lspps for a in apertures]
     outdir = Path(args.out).parent / "mitsuba"
     results = []
     for name in names:
-        r = run_scene(name, args.size, args.spp, lspps, Path(args.cache), outdir, args.roi_factor)
+        r = run_scene(name, args.size, args.spp, lspps, Path(args.cache), outdir, args.roi_factor, apertures)
         results.append(r)
         ts = "; ".join(f"{k} " + ", ".join("?" if t is None else f"{t:.1f} s" for t in v)
                        for k, v in r["mitsuba_s"].items())
@@ -699,15 +717,15 @@ def main(argv=None):
     print_table(results)
     print_summary(results)
     summary = {}
-    for lspp in lspps:
-        rows = [(r["scene"], ch, c) for r in results for ch, c in r["labkit"][str(lspp)]["channels"].items()]
+    for lspp in keys:
+        rows = [(r["scene"], ch, c) for r in results for ch, c in r["labkit"][lspp]["channels"].items()]
         d = [c["max_distance_px"] for _, _, c in rows if c["max_distance_px"] is not None]
-        summary[str(lspp)] = {"worst_distance_px": max(d, default=None),
+        summary[lspp] = {"worst_distance_px": max(d, default=None),
                               "unpaired_mitsuba": sum(c["unpaired_mitsuba"] for _, _, c in rows),
                               "unpaired_labkit": sum(c["unpaired_labkit"] for _, _, c in rows),
                               "points_mitsuba": sum(p["side"] == "mitsuba" for _, _, c in rows for p in c["points"]),
                               "points_labkit": sum(p["side"] == "labkit" for _, _, c in rows for p in c["points"])}
-        s = summary[str(lspp)]
+        s = summary[lspp]
         s["met"] = s["unpaired_mitsuba"] == 0 and s["unpaired_labkit"] == 0
         print(f"labkit {lspp} spp: {s['points_mitsuba']} Mitsuba / {s['points_labkit']} labkit points, unpaired "
               f"{s['unpaired_mitsuba']} / {s['unpaired_labkit']} (target 0 / 0: {'met' if s['met'] else 'NOT met'}), "
@@ -720,7 +738,7 @@ def main(argv=None):
                           "edge_px": EDGE_PX, "pair_px": PAIR_PX},
             "command": "python benchmarks/bench_mitsuba.py --scenes " + ",".join(names)
             + f" --spp {args.spp} --size {args.size} --labkit-spp {','.join(map(str, lspps))}"
-            + f" --roi-factor {args.roi_factor}"}
+            + f" --roi-factor {args.roi_factor} --labkit-aperture {','.join(apertures)}"}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"meta": meta, "summary": summary, "scenes": results}, indent=1))
 
