@@ -125,3 +125,87 @@ def test_reconstruct_cli_writes_plots_and_refuses_frames_outside(export, tiny_mo
         assert p.endswith(".png") and (tmp_path / "r" / p.split("/")[-1]).stat().st_size > 5000
     r = CliRunner().invoke(cli, args + ["--frames", "70:80"])
     assert isinstance(r.exception, LabkitError) and "outside the recording's 58 frames" in str(r.exception)
+
+
+def _shadowgraph(H, W, line, drop=None, hemisphere=None, ss=4, seed=0):
+    """A 12-bit mono shadowgraph drawn with numpy alone (not labkit's renderer): bright backlight,
+    dark substrate below row `line`, a dark ellipse `drop` = (col, row, a, b) px with a bright
+    centre, or a `hemisphere` = (col, R) px standing on the line."""
+    o = (np.arange(ss) + 0.5) / ss - 0.5
+    y = (np.arange(H)[:, None] + o).ravel()[:, None]
+    x = (np.arange(W)[:, None] + o).ravel()[None, :]
+    cover = np.zeros((H * ss, W * ss))
+    spot = np.zeros_like(cover)
+    if drop is not None:
+        cx, cy, a, b = drop
+        cover = (((x - cx) / a) ** 2 + ((y - cy) / b) ** 2 <= 1).astype(float)
+        spot = (((x - cx) / (0.15 * a)) ** 2 + ((y - cy) / (0.15 * b)) ** 2 <= 1).astype(float)
+    if hemisphere is not None:
+        cx, R = hemisphere
+        cover = (((x - cx) ** 2 + (y - line) ** 2 <= R * R) & (y < line)).astype(float)
+    below = (y >= line) * np.ones_like(x)
+    cover, spot, below = (v.reshape(H, ss, W, ss).mean((1, 3)) for v in (cover, spot, below))
+    bg, dark = 0.75, 0.012
+    img = bg - (bg - dark) * cover
+    img = np.maximum(img, 0.5 * bg * spot)  # the backlight seen through the drop's centre
+    img = img * (1 - below) + dark * below
+    img += np.random.default_rng(seed).normal(0, 0.003, img.shape)
+    return np.round(np.clip(img, 0, 1) * 4095).astype(np.uint16)
+
+
+@pytest.fixture(scope="module")
+def flying_export(tmp_path_factory):
+    """A 0.6 mm drop 30 px across, 8 D0 above the substrate line on its axis, then 5 D0 above it
+    12 px to the right of the axis, then resting on the substrate (3 frames)."""
+    H, W, line, mpp, D0 = 400, 96, 360.0, 0.02, 0.6
+    R = 0.5 * D0 / mpp
+    frames = np.stack([_shadowgraph(H, W, line, drop=(47.8, line - 16 * R - R, R, R), seed=1),
+                       _shadowgraph(H, W, line, drop=(59.8, line - 10 * R - R, R, R), seed=3),
+                       _shadowgraph(H, W, line, hemisphere=(47.8, R * 2 ** (1 / 3)), seed=2)])
+    hp = photron.write(tmp_path_factory.mktemp("fly") / "fly", frames, fps=4000.0, bit_depth=12)
+    return hp, {"mm_per_px": mpp, "D0_mm": D0, "gap_mm": (16 * R * mpp, 10 * R * mpp), "x_mm": (0.0, 12 * mpp)}
+
+
+def test_drop_high_above_the_substrate_gets_its_own_view(flying_export, tmp_path):
+    """A drop far above the line is reconstructed in a view lifted to it, at its true height in
+    world mm; the drop resting on the substrate keeps the view standing on the line."""
+    import trimesh
+
+    from labkit.recon.infer import load_model
+    from labkit.recon.options import ReconOptions
+    from labkit.recon.pipeline import prepare_sequence, reconstruct_recording
+
+    hp, g = flying_export
+    model = load_model("bundled-E")
+    opts = ReconOptions(resolution=32, coarse=32)
+    res = reconstruct_recording(photron.open(hp), model, g["mm_per_px"], opts, out_dir=tmp_path)
+    tol = max(res.view.fov_mm / 32, 2 * g["mm_per_px"])  # a grid cell (mm) or two camera pixels
+    V = np.pi / 6 * g["D0_mm"] ** 3
+    for fr, gap, x in zip(res.frames, g["gap_mm"], g["x_mm"]):
+        assert fr.ok, fr.reason
+        (x0, _, z0), (x1, _, z1) = trimesh.load(fr.mesh_path).bounds
+        assert z0 == pytest.approx(gap, abs=tol) and z1 == pytest.approx(gap + g["D0_mm"], abs=tol)
+        assert 0.5 * (x0 + x1) == pytest.approx(x, abs=tol)
+        assert fr.volume_mm3 == pytest.approx(V, rel=0.1)
+    assert res.frames[2].ok, res.frames[2].reason
+    prep = prepare_sequence(photron.open(hp), model, g["mm_per_px"], None, opts)
+    assert prep.placement(0).flight is not None and prep.placement(0).view.z_bottom_mm > 0
+    standing = prep.placement(2)
+    assert standing.flight is None and standing.view == prep.view and prep.view.z_bottom_mm < 0
+    fixed = prepare_sequence(photron.open(hp), model, g["mm_per_px"], None, opts.replace(scale_free=False))
+    assert fixed.flights == {} and fixed.placement(0).view == model.view  # --fixed-view: always standing
+
+
+def test_flight_crop_and_frame_to_world_agree_on_a_tilted_line():
+    """A flying view's crop puts its centre where frame_to_world says the drop is, tilt included."""
+    from labkit.calib.substrate import SubstrateLine
+    from labkit.recon.sequence import Flight, flight_view, frame_to_world
+
+    line = SubstrateLine(300.0, 0.05, 0.1, 1.0)
+    view = flight_view(View(1.2, -0.075, 64), 0.5, Flight(0.3, 2.0, 1.7))
+    crop = make_crop(view, 0.01, 100.0, line, x_mm=0.3)
+    col, row = crop.matrix @ np.array([31.5, 31.5, 1.0])  # the view's centre in the frame
+    x, z = frame_to_world(line, 100.0, 0.01, col, row)
+    assert x == pytest.approx(0.3, abs=1e-9) and z == pytest.approx(view.z_center, abs=1e-9)
+    # the drop's centre (z 2.0 mm) lies (1/3 + 1/2) D0 above where the standing view has z = 0
+    assert 2.0 - view.z_bottom_mm == pytest.approx((1 / 3 + 0.5) * 0.5 + 0.075, abs=1e-9)

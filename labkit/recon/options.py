@@ -36,7 +36,8 @@ class ReconOptions:
 
     resolution : grid cells per axis of the model's view (32 x a power of two).
     carve : cut the occupancy to the silhouette's cylinder (orthographic camera: nothing outside it).
-    scale_free : the view follows the drop's D0 (False: the model's fixed training view in mm).
+    scale_free : the view follows the drop: scaled to its D0, and moved to it in free flight
+        (labkit.recon.sequence); False: the model's fixed training view in mm, on the substrate.
     substrate_kind : "auto" (detected), "dark", "grey" or "mirror" (labkit.calib.substrate).
     line_row : the substrate line's row in camera px (None: detected).
     liquid : density, surface tension and viscosity (for We, Re, Oh in the drop measurement).

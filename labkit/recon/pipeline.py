@@ -5,7 +5,8 @@
 The parts, each in its own module:
 
 - preparing the sequence (labkit.recon.sequence): camera levels, substrate line, drop
-  measurement, the scale-free view and its crop, the same for every frame;
+  measurement, the scale-free view and its crop, standing on the substrate line, and for each
+  frame whose drop is in free flight a view of its own, centred on the drop;
 - gating a frame (labkit.recon.gating): no drop in the view, drop touching the border or leaving
   the camera frame, saturated glare: flagged with the reason, not reconstructed;
 - reconstructing a frame (`reconstruct_frame` here): network input, occupancy (carved to the
@@ -40,17 +41,17 @@ from .data import View
 from .evaluate import FrameEvaluator
 from .gating import SATURATION_MARGIN, gate_frame
 from .infer import BUNDLED, LoadedModel, carve_field, contours, extract_narrow_band, mesh_from_field, network_field, \
-    silhouette_field
+    occupancy_iou, silhouette_field
 from .levels import TRAINING_BACKGROUND, CameraLevels, camera_levels, estimate_dark, is_mono  # noqa: F401
 from .options import ReconOptions
 from .preprocess import input_options, network_input, unmix
-from .sequence import (MIN_DROP_PX, Crop, PreparedSequence, SequenceCalibration, calibrate,  # noqa: F401
-                       calibrate_sequence, extent_D0_mm, make_crop, prepare_sequence, scaled_view, size_problem,
-                       training_D0_mm)
+from .sequence import (FLIGHT_GAP_D0, MIN_DROP_PX, Crop, Flight, Placement, PreparedSequence,  # noqa: F401
+                       SequenceCalibration, calibrate, calibrate_sequence, extent_D0_mm, find_flight, flight_view,
+                       make_crop, prepare_sequence, scaled_view, size_problem, training_D0_mm)
 
 #: the version of the reconstruction code's results: part of every run's spec, raised whenever a
 #: change here, in the model input or in the extraction changes what a frame gives
-RECON_CODE_VERSION = 4
+RECON_CODE_VERSION = 5
 
 
 @dataclass
@@ -101,9 +102,14 @@ class SequenceResult:
 def reconstruct_frame(raw: np.ndarray, prep: PreparedSequence, model: LoadedModel, options: ReconOptions,
                       fr: "FrameResult", evaluator: FrameEvaluator | None = None,
                       mesh_path: Path | None = None) -> None:
-    """Gate and reconstruct one camera frame `raw` ((H, W) or (H, W, 3) counts) into `fr` (in place)."""
-    lv, view, S = prep.levels, prep.view, prep.view.size_px
-    cropped = prep.crop.apply(raw.astype(np.float32), S)
+    """Gate and reconstruct one camera frame `raw` ((H, W) or (H, W, 3) counts) into `fr` (in place).
+
+    The frame is cropped to its placement (`PreparedSequence.placement(fr.index)`: the standing
+    view, or a drop in free flight's own); the mesh is in world mm either way.
+    """
+    lv, place = prep.levels, prep.placement(fr.index)
+    view, S = place.view, place.view.size_px
+    cropped = place.crop.apply(raw.astype(np.float32), S)
     if lv.mono:
         sat = cropped >= lv.saturation * SATURATION_MARGIN
         lights = np.zeros(cropped.shape + (3,), np.float32)
@@ -111,7 +117,7 @@ def reconstruct_frame(raw: np.ndarray, prep: PreparedSequence, model: LoadedMode
     else:
         lights, sat = unmix(cropped, prep.crosstalk, lv.dark, saturation=lv.saturation * SATURATION_MARGIN)
     blue = lights[..., 2]
-    mask, bg, fr.reason = gate_frame(blue, sat, prep.inside_frame, view.substrate_row)
+    mask, bg, fr.reason = gate_frame(blue, sat, place.inside_frame, view.substrate_row)
     if fr.reason:
         return
     x = network_input(lights, mask, model.variant, lv.gain, **input_options(model.meta["preprocess"]))
@@ -121,6 +127,8 @@ def reconstruct_frame(raw: np.ndarray, prep: PreparedSequence, model: LoadedMode
         field_fn = carve_field(field_fn, sil)
     res = extract_narrow_band(field_fn, options.resolution, coarse=min(options.coarse, options.resolution))
     mesh = mesh_from_field(res, view)
+    if place.x_mm and len(mesh.faces):
+        mesh.apply_translation((place.x_mm, 0.0, 0.0))  # the view's centre is off the axis
     fr.ok = True
     fr.queries = res.queries
     fr.volume_mm3 = float(mesh.volume) if len(mesh.faces) else 0.0
@@ -129,7 +137,11 @@ def reconstruct_frame(raw: np.ndarray, prep: PreparedSequence, model: LoadedMode
     fr.checks_values, fr.checks, fr.reason = check_frame(res, mesh, sil, prep.V_GT_mm3)
     if evaluator is not None:
         fr.true_volume_mm3 = evaluator.true_volume_mm3(fr.index)
-        fr.iou = evaluator.iou(fr.index, res, view)
+        inside = evaluator.contains(fr.index) if place.x_mm else None
+        if inside is not None:  # the truth is in world mm, the grid in the view's: move it by x_mm
+            fr.iou = occupancy_iou(res, view, lambda p: inside(np.asarray(p) + (place.x_mm, 0.0, 0.0)))
+        else:
+            fr.iou = evaluator.iou(fr.index, res, view)
     if mesh_path is not None and len(mesh.faces):
         mesh.export(mesh_path)
         fr.mesh_path = str(mesh_path)
