@@ -217,3 +217,81 @@ def test_refined_samples_keep_contact_line_points_near_the_converged_render():
         b = glare_points(ndimage.gaussian_filter(got[..., ch], 0.7), min_area=1)
         pairs = match(b, a, max_px=3.0)
         assert pairs and all(p["distance_px"] is not None and p["distance_px"] <= 1.0 for p in pairs), pairs
+
+
+# ---------------------------------------------------------------- the traced aperture
+def _fingerprint(r) -> str:
+    import hashlib
+
+    return hashlib.sha256(r.radiance.tobytes() + r.counts.tobytes() + r.mask.tobytes()).hexdigest()[:16]
+
+
+def test_default_aperture_is_unchanged_by_the_traced_option():
+    """The default ("overlap") renders are bit-identical to those made before the traced aperture
+    existed (the training datasets and bundled models were made with them): fingerprints recorded
+    then, for a thin lamella on SiOx at 4 spp (jitter, refinement) and on black at 1 spp."""
+    mesh = impact.sequence_for("flat", U0_m_s=0.7, alpha_deg=0.0).shape_at(2.2e-3).mesh()
+    want = {("SiOx", 4): ("94a24f599760e363", 2933.29541015625), ("black", 1): ("e9707f833f2b3d5a", 2930.8798828125)}
+    for (mat, spp), (fp, total) in want.items():
+        opt = RigOptics.paper(camera=Camera.square(64), substrate_material=mat)
+        r = render(mesh, opt, spp=spp, noise=True, seed=3)
+        assert float(r.radiance.sum()) == pytest.approx(total, rel=1e-6)
+        assert _fingerprint(r) == fp
+        assert _fingerprint(render(mesh, opt, spp=spp, noise=True, seed=3, aperture="overlap")) == fp
+
+
+def test_unknown_aperture_is_refused(cap):
+    with pytest.raises(ValueError, match="aperture"):
+        render(cap, RigOptics.paper(camera=Camera.square(16)), aperture="pinhole")
+
+
+def test_traced_sphere_in_air_keeps_the_glare_point_geometry():
+    """Both apertures put the p=0 points of an isolated sphere at R cos(theta/2) from its centre,
+    and the background at the backlight's radiance (the cone lies inside the backlight's disc)."""
+    cam = Camera.square(128, fov_mm=4.8, z_bottom_mm=-0.3)
+    opt = RigOptics.paper(camera=cam, substrate=False)
+    sphere = shapes.Sphere(1.0, (0.0, 0.0, 1.5))
+    want = math.cos(math.radians(95.6) / 2)
+    for aperture in ("overlap", "traced"):
+        r = render(sphere, opt, spp=16, noise=False, counts=False, aperture=aperture)
+        for k in (0, 1):
+            g = glare_points(r.radiance[..., k], rel=0.3, smooth_px=0.7, min_area=1)[0]
+            x, z = cam.world_of(g.col, g.row)
+            assert abs(math.hypot(x, z - 1.5) - want) / cam.mm_per_px < 0.5, aperture
+        far = ~r.mask
+        far[45:115, 29:99] = False  # the sphere (rows 53-106, cols 37-90) and 8 px about it
+        assert np.all(np.abs(r.radiance[..., 2][far] - opt.backlight) < 1e-6), aperture
+
+
+def test_traced_aperture_shows_the_substrate_mirror_image():
+    """On a mirror-like SiOx wafer rays of the cone aimed below z = 0 meet the dry top in front of
+    the drop and see the drop's glare points mirrored there; a substrate that reflects nothing
+    shows nothing below z = 0, nor does the overlap aperture (its rays along +y never meet the top)."""
+    shape = impact.sequence_for("flat", U0_m_s=0.7, alpha_deg=0.0).shape_at(2.2e-3)
+    cam = Camera.square(96, z_bottom_mm=-0.6)
+    z = cam.world_of(np.zeros(96), np.arange(96))[1]
+    below = z < -0.12  # deeper than the defocus blur of the lamella's front (<= 0.1 mm)
+    got = {}
+    for key, kw, ap in (("sio", dict(substrate_material="SiOx"), "traced"),
+                        ("none", dict(substrate_reflectance=0.0), "traced"),
+                        ("overlap", dict(substrate_material="SiOx"), "overlap")):
+        r = render(shape, RigOptics.paper(camera=cam, **kw), spp=16, noise=False, counts=False, aperture=ap,
+                   refine=False, seed=0)
+        got[key] = r.radiance[below].sum((0, 1))
+    sio_below, none_below, ov_below = got["sio"], got["none"], got["overlap"]
+    assert np.all(none_below == 0.0) and np.all(ov_below == 0.0)
+    # the LEDs' points, mirrored: seen only by the steepest rays of the cone, so spp 16
+    assert sio_below[0] + sio_below[1] > 0.0
+    assert sio_below[2] > 1.0  # the backlight reflected in the dry top
+
+
+def test_traced_aperture_adds_no_depth_blur(cap):
+    """The traced rays carry the defocus: the camera's image-space blur is not applied on top."""
+    cam = Camera.square(48)
+    sharp = render(cap, RigOptics.paper(camera=cam), spp=4, noise=False, counts=False, aperture="traced")
+    cam_b = Camera.square(48, blur_px_per_mm=3.0)
+    blurred = render(cap, RigOptics.paper(camera=cam_b), spp=4, noise=False, counts=False, aperture="traced")
+    assert np.array_equal(sharp.radiance, blurred.radiance)
+    over = render(cap, RigOptics.paper(camera=cam_b), spp=4, noise=False, counts=False)
+    assert not np.array_equal(over.radiance, render(cap, RigOptics.paper(camera=cam), spp=4, noise=False,
+                                                    counts=False).radiance)
