@@ -1,0 +1,219 @@
+"""Campaign tables (labkit.campaign.tables): recordings grouped by model, substrate and orientation,
+mean, sample std and n of each surface quantity, NaN left out, files read back with the csv module,
+and `labkit report --table` on the command line. The sessions are built here through the run
+writer from per-frame surface rows whose per-recording answers are known in closed form."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from labkit.analysis.runs import RunSpec, RunWriter
+from labkit.analysis.surface import FrameSurface, empty_row
+from labkit.campaign.tables import QUANTITIES, mean_std_n, recording_rows, table, table_columns, write_table
+from labkit.errors import SessionError
+from labkit.io import photron
+from labkit.io.session import Session
+from labkit.recon.pipeline import FrameResult
+
+FPS = 10000.0
+CONTACT = 1          # export index of the contact frame
+PEAK = 4             # export index of the widest footprint
+D0 = 2.0             # mm
+PROFILE = np.array([0.25, 0.5, 0.75, 1.0, 0.75, 0.5, 0.25])  # r / r_max of frames 1 ... 7
+T_MAX_MS = (PEAK - CONTACT) / FPS * 1e3
+
+
+def _spec(variant="C", resolution=128):
+    return RunSpec(variant, "0" * 64, {"fov_mm": 2.56, "z_bottom_mm": -0.2, "size_px": 128},
+                   {"resolution": resolution}, 0.01, None, 4)
+
+
+def add_recording(s, tmp_path, substrate, alpha, beta, aniso=1.0, theta_adv=110.0, theta_rec=60.0,
+                  volumes=(4.0, 4.0), V_GT=4.0, recede=True, variant="C", resolution=128, rec_id=None):
+    """Register a tiny export and store one run whose frames spread to beta_A = `beta` at frame PEAK
+    (beta_x / beta_y = `aniso` throughout), with theta_adv while the footprint grows and theta_rec
+    while it shrinks (`recede` False: it stops growing and never recedes); frame 0 is flagged.
+    Returns the recording id."""
+    if rec_id is None:
+        k = len(list(tmp_path.glob("export_*")))
+        hp = photron.write(tmp_path / f"export_{k:03d}", np.full((2, 16, 24), 3000, np.uint16), fps=FPS, bit_depth=12)
+        rec_id, _ = s.add_recording(hp, {"substrate": substrate, "alpha_deg": alpha})
+        s.write_group(f"measurements/{rec_id}", {}, {"V_GT_mm3": V_GT, "contact_frame": CONTACT})
+    w = RunWriter(s, rec_id, _spec(variant, resolution), (0, 1 + len(PROFILE)))
+    w.begin()
+    w.describe({"setup": {"D0_view_mm": D0}, "measurement": {"V_GT_mm3": V_GT}})
+    profile = PROFILE if recede else np.maximum.accumulate(PROFILE)  # grows, then stays
+    frames, surfaces = [FrameResult(0, 0.0, False, "no drop in the view")], [None]
+    vols = np.resize(np.asarray(volumes, float), len(profile))
+    for i, p in enumerate(profile, start=1):
+        r = beta * D0 / 2 * p
+        b = 2 * r / D0
+        grow = i <= PEAK
+        v = {**empty_row(), "footprint_area_mm2": math.pi * r * r, "footprint_radius_mm": r, "beta_A": b,
+             "beta_x": b * math.sqrt(aniso), "beta_y": b / math.sqrt(aniso), "theta_mean_deg":
+             theta_adv if grow else theta_rec, "detached": False, "components": 1, "airborne": 0}
+        frames.append(FrameResult(i, i / FPS, True, "", volume_mm3=float(vols[i - 1])))
+        surfaces.append(FrameSurface(v))
+    w.store(frames, surfaces)
+    w.finish()
+    return rec_id
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    """PLA at 0 deg (three drops), PLA at 90 deg (two), PDMS of unknown orientation (one); built once
+    (the tests only read it)."""
+    tmp_path = tmp_path_factory.mktemp("campaign")
+    s = Session.create(tmp_path / "campaign.h5")
+    for beta, a in ((1.5, 1.2), (1.6, 1.3), (1.7, 1.4)):
+        add_recording(s, tmp_path, "PLA", 0.0, beta, aniso=a, theta_adv=100.0 + 10 * (beta - 1.5) / 0.1)
+    add_recording(s, tmp_path, "PLA", 90.0, 2.0, aniso=0.8, volumes=(3.0, 5.0))
+    add_recording(s, tmp_path, "PLA", 90.0, 2.2, aniso=0.9, recede=False)
+    add_recording(s, tmp_path, "PDMS", None, 1.9)
+    return s
+
+
+def test_mean_std_n_leaves_out_nan_and_none():
+    assert mean_std_n([1.0, 2.0, 3.0]) == (2.0, 1.0, 3)  # sample std (ddof = 1)
+    m, sd, n = mean_std_n([4.0, None, float("nan"), 6.0])
+    assert (m, n) == (5.0, 2) and sd == pytest.approx(math.sqrt(2.0))
+    m, sd, n = mean_std_n([7.0])
+    assert m == 7.0 and math.isnan(sd) and n == 1
+    m, sd, n = mean_std_n([None, float("nan")])
+    assert math.isnan(m) and math.isnan(sd) and n == 0
+
+
+def test_groups_of_substrate_and_orientation(campaign):
+    rows = recording_rows(campaign)
+    assert len(rows) == 6
+    groups = table(rows)
+    assert [(g["substrate"], g["alpha_deg"], g["recordings"]) for g in groups] == \
+        [("PDMS", None, 1), ("PLA", 0.0, 3), ("PLA", 90.0, 2)]
+    pdms, pla0, pla90 = groups
+    assert pla0["beta_max_mean"] == pytest.approx(1.6) and pla0["beta_max_std"] == pytest.approx(0.1)
+    assert pla0["beta_max_n"] == 3
+    assert pla0["anisotropy_mean"] == pytest.approx(1.3) and pla0["anisotropy_std"] == pytest.approx(0.1)
+    assert pla0["beta_x_max_mean"] == pytest.approx(np.mean([b * math.sqrt(a) for b, a in
+                                                             ((1.5, 1.2), (1.6, 1.3), (1.7, 1.4))]))
+    assert pla0["theta_adv_deg_mean"] == pytest.approx(110.0) and pla0["theta_adv_deg_std"] == pytest.approx(10.0)
+    assert pla0["theta_rec_deg_mean"] == pytest.approx(60.0) and pla0["theta_rec_deg_std"] == pytest.approx(0.0)
+    assert pla0["t_max_ms_mean"] == pytest.approx(T_MAX_MS) and pla0["t_max_ms_n"] == 3
+    assert pla0["delta_V_mean"] == 0.0 and pla0["outcomes"] == "deposition 3"
+    assert pla90["beta_max_mean"] == pytest.approx(2.1) and pla90["anisotropy_mean"] == pytest.approx(0.85)
+    # the drop that never recedes has no receding angle: n = 1 there, 2 for the advancing one
+    assert pla90["theta_rec_deg_n"] == 1 and pla90["theta_adv_deg_n"] == 2
+    assert math.isnan(pla90["theta_rec_deg_std"])
+    # volumes 3, 5, 3, 5, ... of V_GT = 4 for one drop (mean 4 - 1/7 over 7 frames), exact for the other
+    vols = np.resize([3.0, 5.0], 7)
+    dv = abs(4.0 - vols.mean()) / 4.0
+    assert pla90["delta_V_mean"] == pytest.approx(dv / 2) and pla90["delta_V_std"] == pytest.approx(dv / math.sqrt(2))
+    assert pla90["sigma_V_mean"] == pytest.approx(vols.std() / 4.0 / 2)
+    assert pdms["recordings"] == 1 and pdms["beta_max_mean"] == pytest.approx(1.9)
+    assert math.isnan(pdms["beta_max_std"]) and pdms["beta_max_n"] == 1
+    assert list(groups[0]) == table_columns()
+
+
+def test_several_sessions_pool_into_one_table(campaign, tmp_path):
+    (tmp_path / "b").mkdir()
+    other = Session.create(tmp_path / "b" / "more.h5")
+    add_recording(other, tmp_path / "b", "PLA", 0.0, 1.8, aniso=1.5)
+    g = {(x["substrate"], x["alpha_deg"]): x for x in table(recording_rows([campaign, other]))}
+    assert g[("PLA", 0.0)]["recordings"] == 4
+    assert g[("PLA", 0.0)]["beta_max_mean"] == pytest.approx(np.mean([1.5, 1.6, 1.7, 1.8]))
+    assert g[("PLA", 0.0)]["beta_max_std"] == pytest.approx(np.std([1.5, 1.6, 1.7, 1.8], ddof=1))
+
+
+def test_a_recording_counts_once_per_model(tmp_path):
+    s = Session.create(tmp_path / "s.h5")
+    rid = add_recording(s, tmp_path, "PLA", 45.0, 1.5)
+    add_recording(s, tmp_path, "PLA", 45.0, 1.7, resolution=64, rec_id=rid)   # the same model again
+    add_recording(s, tmp_path, "PLA", 45.0, 1.9, variant="E", rec_id=rid)     # another model
+    rows = recording_rows(s)
+    assert [(r["variant"], r["recording"]) for r in rows] == [("C", rid), ("E", rid)]
+    assert rows[0]["other_runs"] and rows[0]["other_runs"] != rows[0]["run"]
+    assert rows[0]["run"] == max(rows[0]["run"], rows[0]["other_runs"])  # both complete and whole: the last name
+    groups = table(rows)
+    assert [(g["variant"], g["recordings"]) for g in groups] == [("C", 1), ("E", 1)]
+    assert groups[1]["beta_max_mean"] == pytest.approx(1.9)
+
+
+def test_csv_round_trip_with_the_csv_module(campaign, tmp_path):
+    rows = recording_rows(campaign)
+    groups = table(rows)
+    paths, note = write_table(groups, rows, tmp_path / "out" / "campaign.csv")
+    names = [p.name for p in paths]
+    assert names[:3] == ["campaign.csv", "campaign_recordings.csv", "campaign.units.csv"]
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        assert "pyarrow is not installed" in note and len(paths) == 3
+    else:
+        assert note == "" and names[3:] == ["campaign.parquet", "campaign_recordings.parquet"]
+    with open(paths[0], newline="") as fh:
+        back = list(csv.DictReader(fh))
+    assert list(back[0]) == table_columns() and len(back) == len(groups)
+    for g, b in zip(groups, back):
+        for c in table_columns():
+            v = g[c]
+            if isinstance(v, float) and math.isnan(v) or v is None:
+                assert b[c] == ""  # missing: an empty field
+            elif isinstance(v, float):
+                assert float(b[c]) == v  # full precision
+            else:
+                assert b[c] == str(v)
+    with open(paths[1], newline="") as fh:
+        recs = list(csv.DictReader(fh))
+    assert len(recs) == 6 and {r["substrate"] for r in recs} == {"PLA", "PDMS"}
+    assert sorted(float(r["beta_max"]) for r in recs if r["alpha_deg"] == "0.0") == pytest.approx([1.5, 1.6, 1.7])
+    with open(paths[2], newline="") as fh:
+        units = {(r["file"], r["column"]): r["unit"] for r in csv.DictReader(fh)}
+    assert units[("campaign.csv", "t_max_ms_mean")] == "ms" and units[("campaign.csv", "theta_adv_deg_std")] == "deg"
+    assert units[("campaign.csv", "beta_max_n")] == "1" and units[("campaign_recordings.csv", "t_max_ms")] == "ms"
+    assert set(QUANTITIES) <= {c for f, c in units if f == "campaign_recordings.csv"}
+
+
+def test_parquet_round_trip(campaign, tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet", reason="pyarrow is not installed")
+    rows = recording_rows(campaign)
+    paths, _ = write_table(table(rows), rows, tmp_path / "campaign.csv")
+    t = pq.read_table(paths[3]).to_pylist()
+    assert t[1]["beta_max_mean"] == pytest.approx(1.6) and t[0]["beta_max_std"] is None  # NaN: null
+    assert t[0]["alpha_deg"] is None and t[1]["beta_max_n"] == 3
+    import json
+
+    assert json.loads(pq.read_schema(paths[3]).metadata[b"labkit.units"])["t_max_ms_mean"] == "ms"
+    recs = pq.read_table(paths[4]).to_pylist()
+    assert len(recs) == 6 and recs[0]["complete"] is True and recs[0]["outcome"] == "deposition"
+
+
+def test_sessions_without_runs_or_surface_quantities_are_refused(tmp_path):
+    s = Session.create(tmp_path / "empty.h5")
+    s.add_recording(photron.write(tmp_path / "x", np.full((2, 16, 24), 3000, np.uint16), fps=FPS, bit_depth=12),
+                    {"substrate": "PLA", "alpha_deg": 0.0})
+    with pytest.raises(SessionError, match="no reconstruction runs; run 'labkit reconstruct'"):
+        recording_rows(s)
+    s.store_frame("reconstruction/rec_00001/C_old", {"frame": 0, "t_s": 0.0, "ok": True, "reason": "",
+                                                     "volume_mm3": 4.0}, {"in_plane_xz": np.zeros((0, 2))})
+    with pytest.raises(SessionError, match="hold no surface quantities"):
+        recording_rows(s)
+    with pytest.raises(SessionError, match="no reconstruction runs named 'nope'"):
+        recording_rows(s, run="nope")
+
+
+def test_report_cli_writes_and_prints_the_table(campaign, tmp_path):
+    from click.testing import CliRunner
+
+    from labkit.cli import cli
+
+    out = tmp_path / "tables" / "campaign.csv"
+    r = CliRunner().invoke(cli, ["report", str(campaign.path), "--out", str(tmp_path / "rep"), "--table", str(out)],
+                           env={"COLUMNS": "250"})
+    assert r.exit_code == 0, r.output
+    assert out.exists() and (tmp_path / "tables" / "campaign_recordings.csv").exists()
+    assert "1.600±0.100 (3)" in r.output and "110.0±10.0 (3)" in r.output and str(out) in r.output
+    empty = Session.create(tmp_path / "empty.h5")
+    r = CliRunner().invoke(cli, ["report", str(empty.path), "--table", str(tmp_path / "t.csv")])
+    assert r.exit_code != 0 and "no reconstruction runs" in str(r.exception or r.output)
+    assert not (tmp_path / "t.csv").exists()
