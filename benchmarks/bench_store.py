@@ -8,8 +8,11 @@ reconstruction stores them; built in batches of 1,000 frames per commit), then `
 single-frame commits are timed (`Session.store_frame`: one transaction each, fsync included).
 The reference in the same run is what labkit did before the page journal: copy the whole file,
 change the copy, fsync, rename over the original; its time is measured on the same file right
-after. The store's share of a reprocess is the commit time at 20,000 frames over the measured
-time of reconstructing one frame at 128^3 with the bundled C model on this machine.
+after. Then `--batch-commits` commits of k frames each are timed, k the frames `labkit
+reconstruct` gathers into one commit (labkit.analysis.runs.COMMIT_EVERY_S over the measured time
+of reconstructing one frame at 128^3 with the bundled C model on this machine). The store's share
+of a run at 20,000 frames: commit time over the frames' reconstruction time, for one commit per
+frame and for the batched commits.
 Writes benchmarks/results/store.json.
 """
 
@@ -81,11 +84,18 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[10, 1000, 10000, 20000, 50000])
     ap.add_argument("--commits", type=int, default=20, help="Single-frame commits timed per size.")
     ap.add_argument("--reference-commits", type=int, default=5, help="Copy-on-commit commits timed per size.")
+    ap.add_argument("--batch-commits", type=int, default=10, help="Commits of k frames (reconstruct's) timed per size.")
     ap.add_argument("--run-frames", type=int, default=0,
                     help="Spread the frames over runs of this many frames each, as a campaign of many recordings "
                          "does (default 0: all in one run, the worst case).")
     a = ap.parse_args()
+    from labkit.analysis.runs import COMMIT_EVERY_S
     from labkit.io.session import Session
+
+    recon = _recon_seconds_per_frame()
+    k_batch = max(1, round(COMMIT_EVERY_S / recon))
+    print(f"reconstruction at 128^3: {recon:.2f} s/frame; reconstruct commits {k_batch} frames at a time "
+          f"(COMMIT_EVERY_S {COMMIT_EVERY_S:g} s)", flush=True)
 
     tmp = Path(tempfile.mkdtemp(prefix="labkit_bench_store_"))
     s = Session.create(tmp / "s.h5")
@@ -106,6 +116,12 @@ def main() -> None:
             s.store_frame(where(stored), *_frame(stored)[:2])
             times.append(time.perf_counter() - t0)
             stored += 1
+        batch = []
+        for j in range(a.batch_commits):
+            t0 = time.perf_counter()
+            s.store_frames(where(stored), [_frame(i) for i in range(stored, stored + k_batch)])
+            batch.append(time.perf_counter() - t0)
+            stored += k_batch
         ref = []
         for j in range(a.reference_commits):
             t0 = time.perf_counter()
@@ -114,25 +130,34 @@ def main() -> None:
             stored += 1
         size = s.path.stat().st_size
         rows.append({"frames": n, "commit_ms": 1e3 * statistics.median(times), "commit_ms_max": 1e3 * max(times),
+                     "batch_commit_ms": 1e3 * statistics.median(batch) if batch else None,
                      "copy_commit_ms": 1e3 * statistics.median(ref), "file_MB": size / 1e6})
         r = rows[-1]
-        print(f"{n:>7} frames: commit {r['commit_ms']:7.2f} ms (max {r['commit_ms_max']:6.1f}), copy-on-commit "
+        print(f"{n:>7} frames: commit {r['commit_ms']:7.2f} ms (max {r['commit_ms_max']:6.1f}), "
+              + (f"{k_batch} frames {r['batch_commit_ms']:7.2f} ms, " if batch else "") + "copy-on-commit "
               f"{r['copy_commit_ms']:8.1f} ms, file {r['file_MB']:7.1f} MB", flush=True)
     assert s.frame_status(where(stored - 1)).clean
     before, after = s.compact()
-    recon = _recon_seconds_per_frame()
     base = rows[0]["commit_ms"]
     at = {r["frames"]: r for r in rows}
     share = at[20000]["commit_ms"] / 1e3 / recon if 20000 in at else None
+    share_batch = (at[20000]["batch_commit_ms"] / 1e3 / (k_batch * recon)
+                   if 20000 in at and at[20000]["batch_commit_ms"] is not None else None)
     print()
-    print(f"{'frames':>7} {'commit ms':>10} {'x of 10':>8} {'copy ms':>9} {'copy / journal':>15} {'file MB':>8}")
+    bbase = rows[0]["batch_commit_ms"]
+    print(f"{'frames':>7} {'commit ms':>10} {'x of 10':>8} {f'{k_batch} frames ms':>13} {'x of 10':>8} "
+          f"{'copy ms':>9} {'copy / journal':>15} {'file MB':>8}")
     for r in rows:
-        print(f"{r['frames']:>7} {r['commit_ms']:>10.2f} {r['commit_ms'] / base:>8.2f} {r['copy_commit_ms']:>9.1f} "
-              f"{r['copy_commit_ms'] / r['commit_ms']:>15.1f} {r['file_MB']:>8.1f}")
+        bm = r["batch_commit_ms"]
+        print(f"{r['frames']:>7} {r['commit_ms']:>10.2f} {r['commit_ms'] / base:>8.2f} "
+              + (f"{bm:>13.2f} {bm / bbase:>8.2f} " if bm is not None else f"{'-':>13} {'-':>8} ")
+              + f"{r['copy_commit_ms']:>9.1f} {r['copy_commit_ms'] / r['commit_ms']:>15.1f} {r['file_MB']:>8.1f}")
     print(f"compact: {before / 1e6:.1f} MB -> {after / 1e6:.1f} MB; reconstruction at 128^3: {recon:.2f} s/frame"
-          + (f"; store's share at 20,000 frames: {100 * share:.2f} %" if share is not None else ""))
+          + (f"; store's share at 20,000 frames: {100 * share:.2f} % committing each frame" if share is not None else "")
+          + (f", {100 * share_batch:.2f} % committing {k_batch} at a time" if share_batch is not None else ""))
     out = {"rows": rows, "compact_MB": [before / 1e6, after / 1e6], "recon_s_per_frame_128": recon,
-           "store_share_at_20000": share, "flat_ratio_max_over_10": max(r["commit_ms"] for r in rows) / base,
+           "store_share_at_20000": share, "store_share_at_20000_batched": share_batch, "batch_frames": k_batch,
+           "commit_every_s": COMMIT_EVERY_S, "flat_ratio_max_over_10": max(r["commit_ms"] for r in rows) / base,
            "run_frames": a.run_frames, "machine": f"{os.cpu_count()} cores, shared (ratios only)"}
     (HERE / "results").mkdir(exist_ok=True)
     name = f"store_runs{a.run_frames}.json" if a.run_frames else "store.json"

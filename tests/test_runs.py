@@ -147,9 +147,11 @@ def test_simulated_is_decided_per_recording_from_the_camera_name(export, tmp_pat
     assert "synthetic" not in crosstalk_with_source(s, other)[2]  # a mono export: no matrix, no synthetic dark
 
 
-def test_a_killed_reconstruct_resumes_with_nothing_lost_or_doubled(export, tiny_model, tmp_path):
-    """kill -9 a reconstruction at seeded moments (between and inside frame commits), then resume:
-    every frame stored once, each whole, and the run's summary counts them all."""
+@pytest.mark.parametrize("commit_every_s", [0.0, 0.3])
+def test_a_killed_reconstruct_resumes_with_nothing_lost_or_doubled(export, tiny_model, tmp_path, commit_every_s):
+    """kill -9 a reconstruction at seeded moments (between and inside frame commits; a commit per
+    frame, and several frames per commit), then resume: every frame stored once, each whole, and
+    the run's summary counts them all."""
     import random
     import sys
     import textwrap
@@ -161,8 +163,10 @@ def test_a_killed_reconstruct_resumes_with_nothing_lost_or_doubled(export, tiny_
     s, rid = _session(tmp_path, export)
     frames = (48, 56)
     script = textwrap.dedent(f"""
+        from labkit.analysis import runs
         from labkit.analysis.reconstruct import reconstruct
         from labkit.io.session import Session
+        runs.COMMIT_EVERY_S = {commit_every_s}
         reconstruct(Session({str(s.path)!r}), [{rid!r}], {str(tiny_model)!r}, "C", {RES}, frames={frames},
                     on_frame=lambda r, fr: print(fr.index, flush=True))
         """)
@@ -180,3 +184,41 @@ def test_a_killed_reconstruct_resumes_with_nothing_lost_or_doubled(export, tiny_
     st = s.frame_status(summ["where"])
     assert st.clean and st.complete == set(range(*frames))
     assert summ["complete"] and summ["frames"] == 8 and summ["stored_now"] == 8 - stored_before
+
+
+def test_reconstruct_gathers_frames_into_timed_commits_and_keeps_them_on_ctrl_c(export, tiny_model, tmp_path,
+                                                                                monkeypatch):
+    """`RunWriter.add` commits the first frame at once and then one transaction per COMMIT_EVERY_S;
+    an interruption commits what was buffered, so every frame reported is stored whole."""
+    from labkit.analysis import runs
+    from labkit.analysis.reconstruct import RunInterrupted
+
+    monkeypatch.setattr(runs, "COMMIT_EVERY_S", 3600.0)
+    commits = []
+    real = Session.store_frames
+
+    def counting(self, where, frames, run_attrs=None):
+        if frames:
+            commits.append(len(frames))
+        return real(self, where, frames, run_attrs)
+
+    monkeypatch.setattr(Session, "store_frames", counting)
+    s, rid = _session(tmp_path, export)
+    summ = reconstruct(s, [rid], tiny_model, "C", RES, frames=FRAMES)[rid]
+    assert commits == [1, 3] and summ["stored_now"] == 4
+    assert s.frame_status(summ["where"]).complete == set(range(*FRAMES))
+
+    commits.clear()
+    s2, rid2 = _session(tmp_path, export, name="s2.h5")
+    seen = []
+
+    def stop_at_third(r, fr):
+        seen.append(fr.index)
+        if len(seen) == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(RunInterrupted):
+        reconstruct(s2, [rid2], tiny_model, "C", RES, frames=FRAMES, on_frame=stop_at_third)
+    where = f"reconstruction/{rid2}/{runs_of(s2, rid2)[0]}"
+    st = s2.frame_status(where)
+    assert st.clean and st.complete == set(seen) and commits == [1, 2]

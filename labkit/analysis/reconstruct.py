@@ -157,7 +157,7 @@ def _reconstruct_one(session, rid, rec, model, options, inp, frames, out_dir, tr
         if mesh_dir is None and fr.mesh_path:
             Path(fr.mesh_path).unlink(missing_ok=True)
             fr.mesh_path = ""  # the session names no temporary file
-        writer.store([fr], [surface])  # one transaction: the row (checks, reason, surface), contours, mesh
+        writer.add(fr, surface)  # committed with the frames of the last COMMIT_EVERY_S, each whole
         if on_frame:
             on_frame(rid, fr)
 

@@ -5,7 +5,8 @@
     done = writer.begin()                    # frames already stored whole (skipped on resume)
     writer.describe(prep.describe())         # the sequence's set-up, geometry and measurement
     writer.store(frame_results)              # one transaction per call: each frame whole
-    summary = writer.finish()                # from the stored rows, whatever stored them
+    writer.add(frame_result)                 # or: buffered, one transaction per COMMIT_EVERY_S
+    summary = writer.finish()                # flushes what is buffered; the summary from the rows
 
 A `RunSpec` holds everything that changes what a frame gives: the model file's digest, variant
 and training view, the reconstruction options (resolution, carving, view rule, substrate kind and
@@ -15,6 +16,13 @@ version of labkit's reconstruction code. Its digest names the run
 made with different ones: it starts a new run, and `RunWriter.notes` names the settings in which
 it differs from the recording's other runs. Where each value came from (scale source, crosstalk
 source, dark source, the model's path) is stored beside it but does not name the run.
+
+A commit costs tens of milliseconds whatever the frame (journal, fsyncs; benchmarks/bench_store.py),
+so `labkit reconstruct` buffers frames with `RunWriter.add` and commits them together once
+`COMMIT_EVERY_S` seconds have passed since the last commit: the store's share of the run stays
+about commit time / COMMIT_EVERY_S however fast a frame is, and a kill -9 costs at most that long
+of recomputation on resume (what was committed is never lost; a frame is stored whole or not at
+all). `labkit reprocess` commits each finished task's frames together.
 
 `labkit reconstruct` and `labkit reprocess` both store through `RunWriter`: for the same spec they
 write the same rows, attributes and summary (timing aside). The summary is computed from the
@@ -39,6 +47,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
@@ -205,11 +214,23 @@ def stored_spec(session: Session, rec_id: str, run: str) -> dict | None:
     return spec if isinstance(spec, dict) else None
 
 
-class RunWriter:
-    """Stores one run of one recording (see the module docstring)."""
+#: Seconds of frames `RunWriter.add` gathers into one commit.
+COMMIT_EVERY_S = 2.0
 
-    def __init__(self, session: Session, rec_id: str, spec: RunSpec, frames_requested: tuple[int, int]):
+
+class RunWriter:
+    """Stores one run of one recording (see the module docstring).
+
+    `commit_every_s`: how long `add` buffers frames before it commits them (0: every frame; None:
+    `COMMIT_EVERY_S`). The first frame added is committed at once."""
+
+    def __init__(self, session: Session, rec_id: str, spec: RunSpec, frames_requested: tuple[int, int],
+                 commit_every_s: float | None = None):
         self.session, self.rec_id, self.spec = session, rec_id, spec
+        self.commit_every_s = float(COMMIT_EVERY_S if commit_every_s is None else commit_every_s)
+        self._pending: list[tuple[Any, Any]] = []  # (FrameResult, surface) added, not yet committed
+        self._last_commit = -math.inf
+        self.commits = 0  # transactions that stored frames
         self.where = f"{RUNS}/{rec_id}/{spec.name}"
         self.frames_requested = (int(frames_requested[0]), int(frames_requested[1]))
         self.notes: list[str] = []
@@ -312,10 +333,30 @@ class RunWriter:
         self.session.store_frames(self.where, stored, run_attrs=attrs)
         self._attrs_dirty = False
         self.stored += len(frames)
+        self.commits += 1
+        self._last_commit = time.monotonic()
+
+    def add(self, fr, surface=None) -> bool:
+        """Buffer one FrameResult (with its `surface_of`, computed by the caller while its mesh file
+        exists) and commit the buffer once `commit_every_s` has passed since the last commit.
+        Returns True when this call committed."""
+        self._pending.append((fr, surface))
+        if time.monotonic() - self._last_commit < self.commit_every_s:
+            return False
+        self.flush()
+        return True
+
+    def flush(self) -> int:
+        """Commit the buffered frames (one transaction); returns how many."""
+        pending, self._pending = self._pending, []
+        if pending:
+            self.store([fr for fr, _ in pending], [surf for _, surf in pending])
+        return len(pending)
 
     def finish(self) -> dict:
         """Write the run's summary (from its stored rows) and the drop measurement if the session has
-        none; returns the summary. Safe to call after an interruption."""
+        none; returns the summary. Commits buffered frames first; safe to call after an interruption."""
+        self.flush()
         if self._measurement:
             store_measurement(self.session, self.rec_id, self._measurement, self.spec.mm_per_px)
         return write_summary(self.session, self.where, self._attrs)
