@@ -217,3 +217,41 @@ def test_report_cli_writes_and_prints_the_table(campaign, tmp_path):
     r = CliRunner().invoke(cli, ["report", str(empty.path), "--table", str(tmp_path / "t.csv")])
     assert r.exit_code != 0 and "no reconstruction runs" in str(r.exception or r.output)
     assert not (tmp_path / "t.csv").exists()
+
+
+def test_html_page_has_the_table_and_the_orientation_comparison(campaign, tmp_path):
+    pytest.importorskip("plotly", reason="plotly is not installed (pip install labkit[report])")
+    import re
+
+    import plotly.graph_objects as go
+
+    from labkit.campaign.html import _campaign_table, _orientation_figure, write_html
+
+    text = write_html([campaign], tmp_path / "campaign.html").read_text()
+    markup = re.sub(r"<script[^>]*>.*?</script>", "", text, flags=re.S)
+    assert "Spreading and contact angles per substrate and orientation" in markup
+    assert "<td>1.600 ± 0.100 (3)</td>" in markup and "<td>60.0 ± n/a (1)</td>" in markup
+    assert "comparison across orientations" in markup and "unknown orientation are in the table" in markup
+    groups = table(recording_rows(campaign))
+    fig = _orientation_figure(go, groups)
+    traces = {(t.name, t.xaxis): t for t in fig.data}
+    assert set(traces) == {("PLA", "x"), ("PLA", "x2")}  # PDMS has no known orientation: not plotted
+    beta, aniso = traces[("PLA", "x")], traces[("PLA", "x2")]
+    assert list(beta.x) == [0.0, 90.0] and list(beta.y) == pytest.approx([1.6, 2.1])
+    assert list(beta.error_y.array) == pytest.approx([0.1, math.sqrt(0.02)])
+    assert list(aniso.y) == pytest.approx([1.3, 0.85]) and list(aniso.error_y.array) == pytest.approx([0.1, 0.05 * math.sqrt(2)])
+    hostile = {**groups[0], "substrate": "<img src=x onerror=alert(1)>", "outcomes": "<b>1</b>"}
+    cell = _campaign_table([hostile])
+    assert "<img" not in cell and "&lt;img src=x onerror=alert(1)&gt;" in cell and "&lt;b&gt;1&lt;/b&gt;" in cell
+
+
+def test_html_section_says_why_there_is_no_table(tmp_path):
+    pytest.importorskip("plotly", reason="plotly is not installed (pip install labkit[report])")
+    from labkit.campaign.html import _campaign_section, _Figures
+
+    s = Session.create(tmp_path / "old.h5")
+    s.add_recording(photron.write(tmp_path / "x", np.full((2, 16, 24), 3000, np.uint16), fps=FPS, bit_depth=12))
+    s.store_frame("reconstruction/rec_00001/C_old", {"frame": 0, "t_s": 0.0, "ok": True, "reason": "",
+                                                     "volume_mm3": 4.0}, {"in_plane_xz": np.zeros((0, 2))})
+    parts = _campaign_section(None, _Figures(), [s], None)
+    assert len(parts) == 2 and "hold no surface quantities" in parts[1]

@@ -5,6 +5,10 @@
 What is on the page:
 - per substrate x alpha: delta_V, sigma_V and 3D-IoU (when a ground truth existed), with the
   number of recordings and whether every run is complete (an incomplete run says so);
+- the campaign table (labkit.campaign.tables): beta_max, t_max, beta_x/beta_y, the advancing and
+  receding contact angles, delta_V and sigma_V as mean +- std (n) over the repetitions of each
+  substrate x alpha, and the comparison across orientations: beta_max and beta_x/beta_y against
+  alpha, one line per substrate, with the std as error bars;
 - per recording: the reconstructed volume over time (nL below 1 uL, else uL) with the V_GT +- std
   band, the contact instant and the flagged frames marked with their reasons (hover); beta(t) and
   the contact angles (a legend each); a strip of camera frames with the reconstructed in-plane
@@ -352,6 +356,90 @@ def _group_table(groups: list[dict]) -> str:
     return "<table>" + head + "".join(body) + "</table>"
 
 
+def _pm(g: dict, q: str, scale: float = 1.0, digits: int = 3) -> str:
+    """A group's quantity `q` as "mean ± std (n)" for the page ("n/a" where no recording knows it)."""
+    if not g[f"{q}_n"]:
+        return "n/a"
+    return f"{_fmt(g[f'{q}_mean'], scale, digits)} ± {_fmt(g[f'{q}_std'], scale, digits)} ({_esc(g[f'{q}_n'])})"
+
+
+#: the campaign table's columns on the page: (header, quantity, scale, digits)
+_CAMPAIGN_COLUMNS = (("beta_max", "beta_max", 1, 3), ("t_max (ms)", "t_max_ms", 1, 3),
+                     ("beta_x / beta_y", "anisotropy", 1, 3), ("theta_adv (deg)", "theta_adv_deg", 1, 1),
+                     ("theta_rec (deg)", "theta_rec_deg", 1, 1), ("delta_V (%)", "delta_V", 100, 2),
+                     ("sigma_V (%)", "sigma_V", 100, 2))
+
+
+def _campaign_table(groups: list[dict]) -> str:
+    head = ("<tr><th class=l>model</th><th class=l>substrate</th><th>alpha (deg)</th><th>recordings</th>"
+            + "".join(f"<th>{_esc(h)}</th>" for h, *_ in _CAMPAIGN_COLUMNS) + "<th class=l>outcomes</th></tr>")
+    body = []
+    for g in groups:
+        body.append(f"<tr><td class=l>{_esc(g['variant'])}</td><td class=l>{_esc(g['substrate'])}</td>"
+                    f"<td>{_fmt(g['alpha_deg'], 1, 0)}</td><td>{_esc(g['recordings'])}</td>"
+                    + "".join(f"<td>{_pm(g, q, k, n)}</td>" for _, q, k, n in _CAMPAIGN_COLUMNS)
+                    + f"<td class=l>{_esc(g['outcomes'])}</td></tr>")
+    return '<table class="campaign">' + head + "".join(body) + "</table>"
+
+
+def _orientation_figure(go, groups: list[dict]):
+    """beta_max and beta_x/beta_y against alpha, one line per (model, substrate), the std as error
+    bars; None when no group has a known orientation and a value."""
+    from plotly.subplots import make_subplots
+
+    known = [g for g in groups if g["alpha_deg"] is not None]
+    if not any(g["beta_max_n"] or g["anisotropy_n"] for g in known):
+        return None
+    fig = make_subplots(rows=1, cols=2, subplot_titles=("maximum spreading beta_max", "anisotropy beta_x / beta_y"),
+                        horizontal_spacing=0.12)
+    lines = sorted({(g["variant"], g["substrate"]) for g in known})
+    for i, (variant, sub) in enumerate(lines):
+        gs = sorted((g for g in known if (g["variant"], g["substrate"]) == (variant, sub)), key=lambda g: g["alpha_deg"])
+        name = _esc(sub or "substrate ?") + (f" ({_esc(variant)})" if len({v for v, _ in lines}) > 1 else "")
+        colour = _COLOURS[i % len(_COLOURS)]
+        for col, q in ((1, "beta_max"), (2, "anisotropy")):
+            x = [g["alpha_deg"] for g in gs]
+            y = [g[f"{q}_mean"] for g in gs]
+            err = [g[f"{q}_std"] if math.isfinite(g[f"{q}_std"]) else 0.0 for g in gs]
+            text = [f"± {_fmt(g[f'{q}_std'], 1, 3)} (std), n = {g[f'{q}_n']}" for g in gs]
+            fig.add_trace(go.Scatter(x=x, y=y, error_y={"type": "data", "array": err, "visible": True},
+                                     mode="lines+markers", name=name, legendgroup=name, showlegend=col == 1,
+                                     line={"color": colour}, text=text,
+                                     hovertemplate="alpha = %{x:g} deg<br>%{y:.3f} %{text}<extra>" + name
+                                     + "</extra>"), 1, col)
+    fig.add_hline(y=1.0, line={"color": "grey", "dash": "dot", "width": 1}, row=1, col=2)
+    fig.update_xaxes(title_text="orientation alpha (deg)", tickvals=sorted({g["alpha_deg"] for g in known}))
+    fig.update_yaxes(title_text="beta_max (1)", row=1, col=1)
+    fig.update_yaxes(title_text="beta_x / beta_y (1)", row=1, col=2)
+    fig.update_layout(height=360, margin={"l": 60, "r": 20, "t": 40, "b": 40}, legend={"font": {"size": 10}})
+    return fig
+
+
+_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
+
+
+def _campaign_section(go, figs: "_Figures", sessions: list[Session], run: str | None) -> list[str]:
+    """The campaign table and the comparison across orientations, as HTML parts."""
+    from .tables import recording_rows, table
+
+    parts = ["<h2>Spreading and contact angles per substrate and orientation</h2>"]
+    try:
+        groups = table(recording_rows(sessions, run))
+    except SessionError as exc:
+        return parts + [f"<p>{_esc(exc)}</p>"]
+    parts.append("<p class=meta>mean ± sample std (n recordings where known) over the repetitions of each "
+                 "substrate and orientation; beta_x / beta_y = beta_x_max / beta_y_max (x across the camera "
+                 "axis, y along it); theta_adv, theta_rec: contact angles while the contact line advances, "
+                 "recedes.</p>")
+    parts.append(_campaign_table(groups))
+    fig = _orientation_figure(go, groups)
+    if fig is not None:
+        parts.append("<h3>comparison across orientations</h3>" + figs.div(fig))
+        if any(g["alpha_deg"] is None for g in groups):
+            parts.append("<p class=meta>groups of unknown orientation are in the table, not in the plot.</p>")
+    return parts
+
+
 def write_html(sessions: list[Session] | Session, out: str | Path, run: str | None = None) -> Path:
     """Write the campaign page for `sessions` to `out` (one file); returns its path."""
     go = _plotly()
@@ -366,7 +454,8 @@ def write_html(sessions: list[Session] | Session, out: str | Path, run: str | No
     parts = [f"<h1>Campaign report</h1><p class=meta>{len(sessions)} session(s), {len(rows)} reconstruction run(s); "
              f"written {_dt.datetime.now().astimezone().isoformat(timespec='seconds')} by labkit {__version__}. "
              "delta_V = |V_GT - mean V| / V_GT, sigma_V = std(V) / V_GT over the reconstructed frames.</p>",
-             "<h2>Per substrate and orientation</h2>", _group_table(groups)]
+             "<h2>Per substrate and orientation</h2>", _group_table(groups),
+             *_campaign_section(go, figs, sessions, run)]
     by_path = {str(s.path): s for s in sessions}
     for r in rows:
         s = by_path[r["session"]]
