@@ -208,3 +208,55 @@ def test_a_bad_drop_with_repeats_left_is_not_done_on_resume():
     assert Runner(proto, None, Registered([bad])).done_units() == set()  # to be recorded again
     assert Runner(proto, None, Registered([bad, dict(bad)])).done_units() == {u0}  # its one repeat was used
     assert Runner(proto, None, Registered([bad, {"protocol_step": u1}])).done_units() == {u1}
+
+
+def test_resume_after_an_interrupted_repeat_keeps_the_repeat_budget(tmp_path):
+    """A campaign of 3 drops with repeat_bad: 1 interrupted between drop1's bad recording and its
+    repeat: the resumed run records drop1 once more as its repeat (attempt 1), not as a fresh drop
+    with a new budget, so the session holds 1 + 1 recordings of drop1 and one per good drop."""
+    from labkit.config import load_rig
+    from labkit.errors import LabkitError
+    from labkit.hardware.rig import open_rig
+    from labkit.io.session import Session
+    from labkit.protocol.plan import session_rig_yaml
+    from labkit.protocol.runner import Runner
+    from test_protocol import _rig_file
+
+    text = "name: judged\nsteps:\n  - campaign: {substrates: [A], alphas_deg: [0], drops: 3, repeat_bad: 1}\n"
+    cfg = load_rig(_rig_file(tmp_path))
+    cfg.camera.export_timeout_s = 60
+    s = Session.create(tmp_path / "s.h5", name="judged", rig_yaml=session_rig_yaml(cfg))
+
+    def runner(drop_faults, resume, log):
+        rig = open_rig(cfg)
+        rig.dispenser.stall_s = 0.3
+        rig.simulation.grbl.settings[122] = "1000.000"
+        rig.simulation.camera.drop_faults = drop_faults  # export numbers count on across runs (one folder)
+        return Runner(_proto(tmp_path, text), rig, s, resume=resume, confirm=lambda m: None, log=log), rig
+
+    def interrupt_at_repeat(line):
+        if "repeating the drop" in line:
+            raise KeyboardInterrupt  # Ctrl-C just before the repeat of drop1 is triggered
+    r, rig = runner({2: "satellite"}, False, interrupt_at_repeat)
+    with pytest.raises(LabkitError, match="interrupted"):
+        r.run()
+    rig.close()
+    assert [x.get("judged_bad") for x in s.recordings()] == [None, "satellite"]
+    lines = []
+    r, rig = runner({3: "satellite"}, True, lines.append)  # the repeat is bad too: drop1 has used its budget
+    try:
+        rep = r.run()
+    finally:
+        rig.close()
+    recs = s.recordings()
+    steps = [x["protocol_step"].rsplit(".", 1)[1] for x in recs]
+    assert steps == ["drop0", "drop1", "drop1", "drop2"], steps
+    assert [x.get("judged_bad") for x in recs] == [None, "satellite", "satellite", None]
+    assert recs[2]["extra"]["attempt"] == 1 and recs[2]["extra"]["repeat_of"] == recs[1]["id"]
+    assert "attempt" not in recs[3]["extra"]
+    assert len(rep.recordings) == 2 and rep.repeats == 1
+    assert sum("repeating the drop (1 of at most 1)" in x for x in lines) == 1
+    assert any("judged bad in an earlier run" in x for x in lines)
+    rep_entries = [e for e in s.journal() if e.get("event") == "drop_repeat"]
+    assert [(e["attempt"], e["judged_bad"], e.get("resumed", False)) for e in rep_entries] == \
+        [(1, recs[1]["id"], True)]

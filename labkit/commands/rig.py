@@ -206,8 +206,9 @@ def run_cmd(protocol_file, rig_file, session_path, simulate, dry_run, resume, re
             rep = runner.run()
         finally:
             r.close()
-    console.print(f"{rep.done} unit(s) run, {rep.skipped} already done; {len(rep.recordings)} export(s) registered "
-                  f"in {plain(s.path)} ({rep.seconds:.1f} s)", soft_wrap=True)
+    again = f" ({rep.repeats} of them drops recorded again after a bad one)" if rep.repeats else ""
+    console.print(f"{rep.done} unit(s) run, {rep.skipped} already done; {len(rep.recordings)} export(s) registered"
+                  f"{again} in {plain(s.path)} ({rep.seconds:.1f} s)", soft_wrap=True)
     try:
         scale, source = scale_with_source(s)
         console.print(f"pixel scale: {scale:g} mm/px ({plain(source)})", soft_wrap=True)

@@ -26,7 +26,10 @@ with D0, U0, We, V_GT, the contact frame and any failed check, and the verdict s
 recording (judge_* attributes, `judged_bad` = the reason on a bad drop). A block's `repeat_bad:
 N` records a bad drop again, up to N times, under the same unit id: every recording is kept
 (the repeat's metadata says `attempt` and `repeat_of`), the unit is done after the last one.
-`Runner(judge=False)` turns the judging off.
+A resumed run counts the attempts the session already holds for a drop: a drop interrupted
+between a bad recording and its repeat continues at the next attempt, so a unit never has more
+than 1 + N recordings however often its block is resumed. `Runner(judge=False)` turns the
+judging off.
 
 Any fault or Ctrl-C: motion stopped, LEDs off, complete exports registered, the fault journaled,
 then a clear one-line LabkitError for the CLI. Only expected faults (LabkitError, Ctrl-C, serial
@@ -171,6 +174,7 @@ class RunReport:
     seconds: float
     repeated: int = 0  # set-up prompts asked again on resume
     judged_bad: list = field(default_factory=list)  # ids of the recordings judged bad
+    repeats: int = 0  # of `recordings`, those that record a drop again after a bad one (repeat_bad)
 
 
 class Runner:
@@ -195,6 +199,7 @@ class Runner:
         self.ignored_exports: list[str] = []
         self.judge = judge  # judge each drop as it is registered (labkit.protocol.judge)
         self.judged_bad: list[str] = []
+        self.repeats = 0  # recordings of this run that record a drop again (repeat_bad)
 
     # ------------------------------------------------------------ planning
     def done_units(self) -> set[str]:
@@ -210,6 +215,16 @@ class Runner:
             if not r.get("judged_bad") or tries[uid] > allowed.get(uid, 0):
                 done.add(uid)
         return done
+
+    def prior_attempts(self) -> dict[str, list[str]]:
+        """Per drop unit id, the ids of its recordings the session already holds, in order (on a
+        resumed run, the bad attempts of a drop that still has repeats left)."""
+        out: dict[str, list[str]] = {}
+        for r in self.session.recordings():
+            uid = r.get("protocol_step")
+            if uid:
+                out.setdefault(uid, []).append(r["id"])
+        return out
 
     def check_limits(self) -> None:
         """Refuse the protocol before anything runs if a setting exceeds a rig limit, or if it
@@ -348,6 +363,7 @@ class Runner:
         self.session.journal_append({"event": "run_start", "protocol": self.protocol.name, "units": len(plan),
                                      "todo": len(todo), "resume": self.resume, "repeated_prompts":
                                      [u.id for u in steps if u.repeated]})
+        prior = self.prior_attempts() if self.resume else {}
         recs: list[str] = []
         current = None
         stopped = False
@@ -374,11 +390,19 @@ class Runner:
                 if moves:  # should the process die during the move: what it may have pushed at most
                     self.session.journal_append({"event": "plunger", "unit": u.id, "plunger": {
                         **self._plunger(), "pending_mm": self._pending_mm(u)}})
+                first = 0  # attempts of this drop recorded by an earlier run (all judged bad)
+                if u.kind == "drop" and prior.get(u.id):
+                    first = len(prior[u.id])
+                    self.log(f"{u.id}: repeating the drop ({first} of at most {u.params.get('repeat_bad', 0)}), "
+                             f"{prior[u.id][-1]} judged bad in an earlier run")
+                    u = self._attempt(u, first, prior[u.id][-1], resumed=True)
                 rid = self._unit(u)
                 if rid:
                     recs.append(rid)
+                    if first:
+                        self.repeats += 1
                     if u.kind == "drop":
-                        more = self._judge_and_repeat(u, rid)
+                        more = self._judge_and_repeat(u, rid, first)
                         recs += more
                         rid = more[-1] if more else rid
                 if u.repeated:
@@ -427,7 +451,7 @@ class Runner:
                 pass
         self.session.journal_append({"event": "run_end", "protocol": self.protocol.name})
         return RunReport(len(plan), len(todo), len(plan) - len(todo), recs, time.monotonic() - t0,
-                         sum(u.repeated for u in steps), list(self.judged_bad))
+                         sum(u.repeated for u in steps), list(self.judged_bad), self.repeats)
 
     def _register_leftovers(self) -> list[str]:
         """After a fault: the export of a drop already triggered, if it arrives and fits."""
@@ -532,28 +556,39 @@ class Runner:
         self.log(v.line(f"{rid} {u.id}"))
         return v
 
-    def _judge_and_repeat(self, u: Unit, rid: str) -> list[str]:
-        """Judge drop `u`'s recording `rid`; while it is bad and the block's repeat_bad allows,
-        record the drop again (same unit id, metadata attempt and repeat_of). Returns the repeats'
-        recording ids."""
+    def _attempt(self, u: Unit, attempt: int, bad_rid: str, reason: str | None = None,
+                 resumed: bool = False) -> Unit:
+        """Drop `u` recorded again as attempt `attempt` (1 = the first repeat) after recording
+        `bad_rid` was judged bad (`reason`; None on resume, where it is on that recording); the
+        repeat is journaled (`drop_repeat`, `resumed` when an earlier run recorded `bad_rid`)."""
+        again = Unit(u.id, "drop", dict(u.params),
+                     {**{k: x for k, x in u.meta.items() if k not in ("pushed_ul", "devices", "attempt", "repeat_of")},
+                      "attempt": attempt, "repeat_of": bad_rid}, setup=u.setup)
+        entry = {"event": "drop_repeat", "unit": u.id, "attempt": attempt, "judged_bad": bad_rid}
+        if reason is not None:
+            entry["reason"] = reason
+        if resumed:
+            entry["resumed"] = True
+        if self._plunger() is not None:
+            entry["plunger"] = {**self._plunger(), "pending_mm": self._pending_mm(again)}
+        self.session.journal_append(entry)
+        return again
+
+    def _judge_and_repeat(self, u: Unit, rid: str, attempt: int = 0) -> list[str]:
+        """Judge drop `u`'s recording `rid` (its attempt `attempt`, 0 = the first recording); while
+        it is bad and the block's repeat_bad allows, record the drop again (same unit id, metadata
+        attempt and repeat_of). Returns the repeats' recording ids."""
         out: list[str] = []
         most = int(u.params.get("repeat_bad", 0))
-        attempt = 0
         while True:
             v = self._judge_drop(u, rid)
             if v is None or v.ok or attempt >= most:
                 return out
             attempt += 1
             self.log(f"{u.id}: repeating the drop ({attempt} of at most {most}), {rid} judged bad: {v.reason}")
-            again = Unit(u.id, "drop", dict(u.params),
-                         {**{k: x for k, x in u.meta.items() if k not in ("pushed_ul", "devices")},
-                          "attempt": attempt, "repeat_of": rid}, setup=u.setup)
-            entry = {"event": "drop_repeat", "unit": u.id, "attempt": attempt, "judged_bad": rid, "reason": v.reason}
-            if self._plunger() is not None:
-                entry["plunger"] = {**self._plunger(), "pending_mm": self._pending_mm(again)}
-            self.session.journal_append(entry)
-            rid = self._unit(again)
+            rid = self._unit(self._attempt(u, attempt, rid, v.reason))
             out.append(rid)
+            self.repeats += 1
 
     def _wait_export(self, u: Unit, t_trigger: float) -> str:
         cam = self.rig.config.camera
