@@ -10,10 +10,14 @@
 Each wrapper follows Bluesky's device protocol (name, read/describe with `<name>_<key>` keys,
 read_configuration/describe_configuration, trigger/set returning `ophyd.status.Status`, stop)
 on top of a labkit.hardware.devices object; the labkit device does the work, so limits, safe
-stops and error messages are labkit's. The configuration is the driver's static `describe()`
-(backend, port, syringe, LED limits: no device I/O). `stop()`, which the RunEngine calls on
-every device a failing or interrupted plan touched, goes through the rig's safe stop (motion
-stopped and LEDs off, confirmed), so a plan that dies leaves nothing moving or lit.
+stops and error messages are labkit's. `describe()` is the driver's static `data_keys()` (what
+`read()` returns, with dtype and units) and the configuration is its static `describe()`
+(backend, port, syringe, LED limits): neither sends anything to a device, so a RunEngine can
+describe a device that does not answer. `stop()`, which the RunEngine calls on every device a
+plan moved (`set`) when the plan ends, fails, or is paused or aborted, goes through the rig's
+safe stop (motion stopped and LEDs off, confirmed), so a plan that dies leaves nothing moving or
+lit. The RunEngine stops only devices a plan moved: one that was only triggered or read is not
+stopped by it, but the safe stop of any moved device covers the whole rig.
 """
 
 from __future__ import annotations
@@ -70,12 +74,19 @@ class BlueskyDevice:
         return {self._key(k): dict(v) for k, v in self.device.read().items()}
 
     def describe(self) -> dict:
-        out = {}
-        for k, v in self.device.read().items():
-            val = v["value"]
-            out[self._key(k)] = {"source": f"{self._source}:{self.name}.{k}", "dtype": _dtype(val),
-                                 "shape": [len(val)] if _dtype(val) == "array" and hasattr(val, "__len__") else []}
-        return out
+        """Bluesky's data keys of `read()`, from the driver's static `data_keys()` (no device I/O).
+        A driver without `data_keys()` (one registered from outside labkit) is described from one
+        `read()` instead, the only case that asks the device."""
+        keys = getattr(self.device, "data_keys", None)
+        if keys is None:
+            spec = {}
+            for k, v in self.device.read().items():
+                val = v["value"]
+                spec[k] = {"dtype": _dtype(val),
+                           "shape": [len(val)] if _dtype(val) == "array" and hasattr(val, "__len__") else []}
+        else:
+            spec = keys()
+        return {self._key(k): {"source": f"{self._source}:{self.name}.{k}", **dict(v)} for k, v in spec.items()}
 
     def _configuration(self) -> dict:
         """The driver's static description, flattened to scalars (`leds.red.channel` -> key)."""

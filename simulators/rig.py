@@ -31,7 +31,7 @@ from simulators.grbl import Syringe
 from simulators.ne1000 import NE1000Sim
 
 from labkit.hardware import backends
-from labkit.hardware.devices import Status, reading
+from labkit.hardware.devices import Status, data_key, reading
 from labkit.synth.camera import CameraSettings
 
 _ids = itertools.count(1)
@@ -244,6 +244,9 @@ class SimulatedCameraDevice:
     def read(self):
         return reading(recordings=self.rig.camera.count, triggers=self.rig.triggers)
 
+    def data_keys(self) -> dict:
+        return {"recordings": data_key("integer"), "triggers": data_key("integer")}
+
     def describe(self) -> dict:
         st = self.rig.camera_settings
         return {"backend": "simulated camera", "mode": self.rig.camera_mode, "width": st.width, "height": st.height,
@@ -274,6 +277,9 @@ class SimulatedStageDevice:
 
     def read(self):
         return reading(substrate=self.rig.substrate, alpha_deg=self.rig.alpha_deg)
+
+    def data_keys(self) -> dict:
+        return {"substrate": data_key("string"), "alpha_deg": data_key("number", "deg")}
 
     def describe(self) -> dict:
         return {"backend": "simulated stage"}

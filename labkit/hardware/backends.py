@@ -15,8 +15,9 @@ refuses before it connects) and the file its TX/RX log goes to (None: no log fil
 Every driver implements its whole device protocol (devices.py): `connect()` (returns the driver),
 `close()`, `read()` (named values with timestamps), `describe()` (a static dict of what it is and
 how it is set up: no device I/O, so `rig check` reports it even for a device that does not answer),
-`probe()` (optional: what the connected device reports now, for `rig check`; default: its
-`read()` values), `stop()` (returns only once the device confirmed it stopped, else raises
+`data_keys()` (optional: what `read()` returns, key by key, with no device I/O; labkit.bluesky
+describes the device from it), `probe()` (optional: what the connected device reports now, for
+`rig check`; default: its `read()` values), `stop()` (returns only once the device confirmed it stopped, else raises
 errors.StopNotConfirmed, or errors.LinkLost when the port itself failed) and `reconnect()`
 (reopen the port; the rig's safe stop calls it after a LinkLost and stops again).
 

@@ -5,8 +5,10 @@ A dispenser, a trigger (the LEDs' pulse generator), a camera and a stage each ha
 time.time()}}, `describe()` -> a dict of static facts (no device I/O), `stop()`, which returns
 only once the device confirmed it stopped and otherwise raises errors.StopNotConfirmed (or
 errors.LinkLost when the port itself failed), and `reconnect()`, which reopens the device's link
-after a LinkLost. A device may also have `probe()` -> a dict of what it reports now (`rig check`;
-without one its `read()` values are shown). Which driver a rig file's `backend:` builds is
+after a LinkLost. A device may also have `data_keys()` -> what `read()` returns, key by key
+({name: {"dtype", "shape", "units"}}, static: no device I/O; see `data_key`; every built-in
+driver has one, labkit.bluesky's `describe()` is made from it), and `probe()` -> a dict of
+what it reports now (`rig check`; without one its `read()` values are shown). Which driver a rig file's `backend:` builds is
 registered in labkit.hardware.backends. Actions return a `Status` that can be waited on (`status.wait()` re-raises
 the action's error), the shape ophyd/Bluesky expect. The runner and the demo use only these
 methods, so a simulated rig (built by the `simulators` package out of the same protocols) and a
@@ -78,6 +80,17 @@ def reading(**values) -> Reading:
     """A `read()` result with one timestamp for all values."""
     t = time.time()
     return {k: {"value": v, "timestamp": t} for k, v in values.items()}
+
+
+def data_key(dtype: str, units: str | None = None) -> dict:
+    """One entry of `data_keys()`: a scalar `read()` value of `dtype` ("number", "integer",
+    "string" or "boolean", Bluesky's names) in `units` (None: none)."""
+    if dtype not in ("number", "integer", "string", "boolean"):
+        raise ValueError(f"data_key: dtype {dtype!r} is not one of number, integer, string, boolean")
+    out = {"dtype": dtype, "shape": []}
+    if units:
+        out["units"] = units
+    return out
 
 
 @runtime_checkable

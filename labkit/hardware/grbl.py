@@ -891,6 +891,13 @@ class GrblDispenser:
                 "state": {"value": st.state, "timestamp": st.t},
                 "dispensed_ul": {"value": self.position_mm * self.syringe.ul_per_mm, "timestamp": st.t}}
 
+    def data_keys(self) -> dict:
+        """What `read()` returns, key by key (no device I/O)."""
+        from .devices import data_key
+
+        return {"z_mm": data_key("number", "mm"), "state": data_key("string"),
+                "dispensed_ul": data_key("number", "uL")}
+
     def describe(self) -> dict:
         """What the driver knows without asking the controller: the backend, port, syringe and
         push direction, and the firmware and settings read at the last connect (empty before)."""

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from .devices import Reading, Status, reading
+from .devices import Reading, Status, data_key, reading
 
 
 @dataclass
@@ -36,6 +36,9 @@ class ExportFolderCamera:
     def read(self) -> Reading:
         n = len(list(Path(self.export_folder).glob("*.cih*"))) if Path(self.export_folder).is_dir() else 0
         return reading(exports_in_folder=n)
+
+    def data_keys(self) -> dict:
+        return {"exports_in_folder": data_key("integer")}
 
     def describe(self) -> dict:
         return {"backend": "export folder", "export_folder": str(self.export_folder)}
@@ -70,6 +73,9 @@ class ManualStage:
 
     def read(self) -> Reading:
         return reading(substrate=self.substrate, alpha_deg=self.alpha_deg)
+
+    def data_keys(self) -> dict:
+        return {"substrate": data_key("string"), "alpha_deg": data_key("number", "deg")}
 
     def describe(self) -> dict:
         return {"backend": "manual (operator mounts the substrate)"}

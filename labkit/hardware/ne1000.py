@@ -228,6 +228,12 @@ class NE1000Pump:
         return {"status": {"value": STATUS.get(r.status, r.status), "timestamp": t},
                 "infused_ul": {"value": infused, "timestamp": t}}
 
+    def data_keys(self) -> dict:
+        """What `read()` returns, key by key (no device I/O)."""
+        from .devices import data_key
+
+        return {"status": data_key("string"), "infused_ul": data_key("number", "uL")}
+
     def describe(self) -> dict:
         """What the driver knows without asking the pump (the firmware as read at connect)."""
         return {"backend": "ne1000", "port": self.link.url, "firmware": self.version, "address": self.address,

@@ -201,6 +201,16 @@ class LedTrigger:
                                       "timestamp": time.time()}
         return out
 
+    def data_keys(self) -> dict:
+        """What `read()` returns, key by key, for the configured LEDs (no device I/O)."""
+        from .devices import data_key
+
+        out = {"running": data_key("boolean")}
+        for name in self.leds:
+            out[f"{name}_width_s"] = data_key("number", "s")
+            out[f"{name}_enabled"] = data_key("boolean")
+        return out
+
     def describe(self) -> dict:
         """What the driver knows without asking the generator (its identification as read at connect)."""
         return {"backend": "pulsegen", "port": self.gen.link.url, "idn": self.gen.idn, "fps": self.fps,
