@@ -30,21 +30,49 @@ def _spec(variant="C", resolution=128):
                    {"resolution": resolution}, 0.01, None, 4)
 
 
+#: the crop geometry of the camera runs: world (x, z) mm -> frame (col, row) px
+GEOM = {"axis_col": 64.0, "row0": 80.0, "slope": 0.0, "mm_per_px": 0.04}
+
+
+def _camera_frames(radii_mm):
+    """Camera frames drawn with numpy: a dark half disk of each radius (mm) on the substrate row
+    GEOM["row0"] at the axis column, a dark substrate below; frame 0 without a drop."""
+    rows, cols = np.mgrid[0:96, 0:128]
+    out = np.full((1 + len(radii_mm), 96, 128), 3000, np.uint16)
+    for k, r in enumerate(radii_mm, start=1):
+        rp = r / GEOM["mm_per_px"]
+        out[k][(rows - GEOM["row0"]) ** 2 + (cols - GEOM["axis_col"]) ** 2 < rp ** 2] = 300
+    out[:, int(GEOM["row0"]):] = 200
+    return out
+
+
+def _arc(r_mm, n=24):
+    """In-plane contour of a half circle of radius r (mm) on z = 0: (2n, 2) (x, z) mm segment ends."""
+    phi = np.linspace(0.0, np.pi, n + 1)
+    p = np.stack([r_mm * np.cos(phi), r_mm * np.sin(phi)], 1)
+    return np.stack([p[:-1], p[1:]], 1).reshape(-1, 2)
+
+
 def add_recording(s, tmp_path, substrate, alpha, beta, aniso=1.0, theta_adv=110.0, theta_rec=60.0,
-                  volumes=(4.0, 4.0), V_GT=4.0, recede=True, variant="C", resolution=128, rec_id=None):
+                  volumes=(4.0, 4.0), V_GT=4.0, recede=True, variant="C", resolution=128, rec_id=None,
+                  camera=False, geometry=True):
     """Register a tiny export and store one run whose frames spread to beta_A = `beta` at frame PEAK
     (beta_x / beta_y = `aniso` throughout), with theta_adv while the footprint grows and theta_rec
     while it shrinks (`recede` False: it stops growing and never recedes); frame 0 is flagged.
-    Returns the recording id."""
+    `camera`: the export holds the drop's frames and the run its in-plane contours (half circles of
+    the footprint radius) and, with `geometry`, its crop geometry. Returns the recording id."""
+    profile = PROFILE if recede else np.maximum.accumulate(PROFILE)  # grows, then stays
+    radii = beta * D0 / 2 * profile
     if rec_id is None:
         k = len(list(tmp_path.glob("export_*")))
-        hp = photron.write(tmp_path / f"export_{k:03d}", np.full((2, 16, 24), 3000, np.uint16), fps=FPS, bit_depth=12)
+        pixels = _camera_frames(radii) if camera else np.full((2, 16, 24), 3000, np.uint16)
+        hp = photron.write(tmp_path / f"export_{k:03d}", pixels, fps=FPS, bit_depth=12)
         rec_id, _ = s.add_recording(hp, {"substrate": substrate, "alpha_deg": alpha})
         s.write_group(f"measurements/{rec_id}", {}, {"V_GT_mm3": V_GT, "contact_frame": CONTACT})
     w = RunWriter(s, rec_id, _spec(variant, resolution), (0, 1 + len(PROFILE)))
     w.begin()
-    w.describe({"setup": {"D0_view_mm": D0}, "measurement": {"V_GT_mm3": V_GT}})
-    profile = PROFILE if recede else np.maximum.accumulate(PROFILE)  # grows, then stays
+    w.describe({"setup": {"D0_view_mm": D0}, "measurement": {"V_GT_mm3": V_GT},
+                **({"geometry": GEOM} if camera and geometry else {})})
     frames, surfaces = [FrameResult(0, 0.0, False, "no drop in the view")], [None]
     vols = np.resize(np.asarray(volumes, float), len(profile))
     for i, p in enumerate(profile, start=1):
@@ -54,7 +82,9 @@ def add_recording(s, tmp_path, substrate, alpha, beta, aniso=1.0, theta_adv=110.
         v = {**empty_row(), "footprint_area_mm2": math.pi * r * r, "footprint_radius_mm": r, "beta_A": b,
              "beta_x": b * math.sqrt(aniso), "beta_y": b / math.sqrt(aniso), "theta_mean_deg":
              theta_adv if grow else theta_rec, "detached": False, "components": 1, "airborne": 0}
-        frames.append(FrameResult(i, i / FPS, True, "", volume_mm3=float(vols[i - 1])))
+        v.update(theta_min_deg=v["theta_mean_deg"] - 5.0, theta_max_deg=v["theta_mean_deg"] + 5.0)
+        frames.append(FrameResult(i, i / FPS, True, "", volume_mm3=float(vols[i - 1]),
+                                  contours={"in_plane_xz": _arc(r)} if camera else {}))
         surfaces.append(FrameSurface(v))
     w.store(frames, surfaces)
     w.finish()

@@ -1,5 +1,6 @@
 """`labkit report`: delta_V, sigma_V and 3D-IoU per substrate and orientation of sessions (CSV, PNG, HTML),
-and with --table the campaign table of spreading and contact angles (mean +- std over repetitions)."""
+with --table the campaign table of spreading and contact angles (mean +- std over repetitions), and
+with --sheets one figure sheet per recording."""
 
 from __future__ import annotations
 
@@ -21,7 +22,11 @@ from ._common import console, fmt, new_table, plain, print_table
                    "receding contact angles, delta_V, sigma_V as mean, std and n per model, substrate and "
                    "orientation; beside it STEM_recordings.csv (one row per recording), STEM.units.csv, and "
                    "Parquet copies where pyarrow is installed.")
-def report_cmd(session_paths, out, html_out, run, table_out):
+@click.option("--sheets", "sheets_out", type=click.Path(file_okay=False, path_type=Path),
+              help="Also write one figure sheet (PNG, 11 x 7 in at 200 dpi) per recording and run into this "
+                   "folder: volume with the V_GT band, spreading ratios, contact angles, three camera frames "
+                   "with the reconstruction's contour.")
+def report_cmd(session_paths, out, html_out, run, table_out, sheets_out):
     """Tabulate delta_V, sigma_V and 3D-IoU per substrate and orientation of SESSION... (campaign report)."""
     from ..campaign.report import write_report
     from ..fileutil import check_output_folder, check_output_path
@@ -33,6 +38,8 @@ def report_cmd(session_paths, out, html_out, run, table_out):
         check_output_path(html_out, "HTML page")
     if table_out:
         check_output_path(table_out, "campaign table")
+    if sheets_out:
+        check_output_folder(sheets_out, "figure sheet folder")
     sessions = [Session(p) for p in session_paths]
     if table_out:  # refused before anything is written when no run holds what it tabulates
         from ..campaign.tables import recording_rows
@@ -57,6 +64,11 @@ def report_cmd(session_paths, out, html_out, run, table_out):
         from ..campaign.html import write_html
 
         console.print(str(write_html(sessions, html_out, run)), markup=False)
+    if sheets_out:
+        from ..campaign.sheets import write_sheets
+
+        sheets = write_sheets(sessions, sheets_out, run)
+        console.print(f"{len(sheets)} figure sheets in {sheets_out}", markup=False)
 
 
 def _pm(g: dict, q: str, spec: str, scale: float = 1.0) -> str:
