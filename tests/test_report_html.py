@@ -116,6 +116,40 @@ def test_page_times_and_volumes(tmp_path):
     assert "V_GT 4.190 uL (std 0.050 uL)" in markup and "t after contact = 0.000 ms" in markup
 
 
+def test_decimation_keeps_the_surface():
+    """Vertex clustering: within the face budget, no hole (area and volume of the sphere kept), the
+    same extent; a small mesh passes unchanged."""
+    from labkit.campaign.html import decimate
+
+    m = trimesh.creation.icosphere(5, radius=1.5)  # 20480 faces
+    v, f = decimate(m.vertices, m.faces, 4000)
+    d = trimesh.Trimesh(v, f, process=False)
+    assert 2000 < len(f) <= 4000
+    assert d.area / m.area == pytest.approx(1.0, abs=0.01) and d.volume / m.volume == pytest.approx(1.0, abs=0.01)
+    assert np.linalg.norm(v, axis=1) == pytest.approx(1.5, abs=0.01)
+    v2, f2 = decimate(m.vertices, m.faces, 30000)
+    assert len(f2) == len(m.faces) and np.array_equal(v2, m.vertices)
+
+
+def test_scale_bar_length_and_label():
+    """The bar is a round length near a quarter of the width and drawn that many pixels long."""
+    from labkit.campaign.html import scale_bar
+
+    img = np.zeros((240, 256, 3), np.uint8)
+    assert scale_bar(img, 0.02) == 1.0  # a quarter of 256 px x 0.02 mm = 1.28 mm -> 1 mm
+    white = (img == 255).all(axis=2)
+    row = np.flatnonzero(white.sum(axis=1) > 30)[0]
+    assert white[row].sum() == pytest.approx(1.0 / 0.02, abs=2)
+    assert scale_bar(np.zeros((240, 256, 3), np.uint8), 0.004) == 0.2  # 0.256 mm -> 0.2 mm
+
+
+def test_3d_view_has_a_substrate_plane_and_the_strip_a_legend(tmp_path):
+    text = write_html([_session(tmp_path)], tmp_path / "report.html").read_text()
+    assert text.count('"name":"substrate (z = 0)"') == 1  # once: the slider's frames replace the surface only
+    markup = re.sub(r"<script[^>]*>.*?</script>", "", text, flags=re.S)
+    assert "in-plane contour" in markup and "white bar: 1 mm" in markup
+
+
 def test_report_cli_writes_html_and_strict_json(tmp_path):
     import json
 

@@ -51,7 +51,8 @@ from .report import collect, group
 
 MAX_3D_FRAMES = 12      # meshes in the 3D view's slider (evenly spaced over the reconstructed frames)
 STRIP_FRAMES = 6        # camera frames in the contour strip
-MAX_FACES = 20000       # per mesh in the 3D view (larger meshes are subsampled by faces)
+MAX_FACES = 20000       # per mesh in the 3D view (larger meshes are decimated by vertex clustering)
+THUMB_HEIGHT_PX = 240   # camera frames in the strip are scaled up (whole pixels) to at least this
 
 
 def _plotly():
@@ -226,7 +227,7 @@ def _strip(s: Session, rec: dict, rid: str, run: str, d) -> str:
         export = open_export(s, rec["id"])
     except LabkitError as exc:
         return f"<p>Camera frames unavailable: {_esc(exc)}</p>"
-    out = []
+    out, bar_mm = [], None
     for k in _pick(ok_idx, STRIP_FRAMES):
         fr = int(rows["frame"][k])
         frame = np.asarray(export[fr], np.float32)
@@ -234,6 +235,8 @@ def _strip(s: Session, rec: dict, rid: str, run: str, d) -> str:
             frame = np.repeat(frame[..., None], 3, -1)
         top = float(np.percentile(frame, 99.5)) or 1.0
         img = (frame / top * 255).clip(0, 255).astype(np.uint8)
+        zoom = max(1, math.ceil(THUMB_HEIGHT_PX / img.shape[0]))
+        img = np.ascontiguousarray(np.repeat(np.repeat(img, zoom, 0), zoom, 1))
         try:
             c, _ = s.read_group(f"reconstruction/{rid}/{run}_contours/frame_{fr:05d}")
         except SessionError:
@@ -241,12 +244,82 @@ def _strip(s: Session, rec: dict, rid: str, run: str, d) -> str:
         seg = np.asarray(c.get("in_plane_xz", np.zeros((0, 2))), float).reshape(-1, 2, 2)
         if len(seg):
             px = world_to_frame(geom, seg.reshape(-1, 2)).reshape(-1, 2, 2)
-            sub = 8  # sub-pixel drawing (cv2 shift bits 3)
-            lines = [np.round(p * sub).astype(np.int32) for p in px]
-            cv2.polylines(img, lines, False, (255, 210, 0), 1, cv2.LINE_AA, shift=3)
+            sub = 8  # sub-pixel drawing (cv2 shift bits 3); pixel centres at (i + 0.5) * zoom
+            lines = [np.round(((p + 0.5) * zoom - 0.5) * sub).astype(np.int32) for p in px]
+            cv2.polylines(img, lines, False, CONTOUR_RGB, max(1, zoom // 2), cv2.LINE_AA, shift=3)
+        bar_mm = scale_bar(img, float(geom["mm_per_px"]) / zoom)
         out.append(f'<figure><img alt="frame {fr}" src="{_png_data_uri(img)}"><figcaption>frame {fr}, '
                    f'{_esc(_t_caption(d, k))}</figcaption></figure>')
-    return '<div class="strip">' + "".join(out) + "</div>"
+    if not out:
+        return "<p>No stored contour for the reconstructed frames.</p>"
+    legend = ('<p class="meta"><span style="color:#ffd200;background:#333;padding:0 4px">&#9472;&#9472;</span> '
+              "the reconstruction's in-plane contour (its section through the drop's axis, in the camera "
+              f"frame's pixels); white bar: {bar_mm:g} mm</p>")
+    return '<div class="strip">' + "".join(out) + "</div>" + legend
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """A coarser copy of a triangle mesh with at most `max_faces` faces, by vertex clustering: the
+    vertices (V, 3) in each cube of a grid are merged into their mean and faces (F, 3) that collapse
+    are dropped, so the surface keeps no holes (dropping every k-th face instead leaves holes, and a
+    mesh with holes shades as scales); area and volume stay within a fraction of a percent, though
+    a merged cube can join two sheets at a point (not a manifold there). The cube's edge starts at
+    the mean edge length x sqrt(F / max_faces) and grows by 1.15x until the face count fits.
+    Returns (vertices (V', 3), faces (F', 3))."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if len(f) <= max_faces:
+        return v, f
+    edge = float(np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1).mean()) or 1e-6
+    edge *= math.sqrt(len(f) / max_faces)
+    while True:
+        cell = np.floor((v - v.min(0)) / edge).astype(np.int64)
+        n = cell.max(0) + 1
+        _, inv = np.unique((cell[:, 0] * n[1] + cell[:, 1]) * n[2] + cell[:, 2], return_inverse=True)
+        inv = inv.ravel()
+        g = inv[f]
+        keep = (g[:, 0] != g[:, 1]) & (g[:, 1] != g[:, 2]) & (g[:, 0] != g[:, 2])
+        g = g[keep]
+        if len(g):  # one copy of each triangle, whatever its winding start
+            o = np.sort(g, axis=1)
+            m = int(inv.max()) + 1
+            _, first = np.unique((o[:, 0] * m + o[:, 1]) * m + o[:, 2], return_index=True)
+            g = g[np.sort(first)]
+        if len(g) <= max_faces:
+            counts = np.bincount(inv)
+            nv = np.stack([np.bincount(inv, weights=v[:, i]) for i in range(3)], 1) / counts[:, None]
+            used = np.unique(g)
+            remap = np.full(len(nv), -1, np.int64)
+            remap[used] = np.arange(len(used))
+            return nv[used], remap[g]
+        edge *= 1.15
+
+
+CONTOUR_RGB = (255, 210, 0)  # the contour over the camera frames
+
+
+def scale_bar(img: np.ndarray, mm_per_px: float) -> float:
+    """Draw a scale bar into the lower right of an RGB image (H, W, 3) uint8, in place: white with
+    a black outline, its length a round number of mm (1, 2 or 5 x 10^k) near a quarter of the
+    width, labelled. Returns that length in mm."""
+    import cv2
+
+    h, w = img.shape[:2]
+    want = 0.25 * w * mm_per_px
+    e = 10.0 ** math.floor(math.log10(want))
+    length = max(m * e for m in (1, 2, 5, 10) if m * e <= want) if want >= e else e
+    n = max(1, int(round(length / mm_per_px)))
+    x1, y = w - max(4, w // 30), h - max(6, h // 20)
+    x0, t = x1 - n, max(2, h // 80)
+    cv2.rectangle(img, (x0 - 1, y - t - 1), (x1 + 1, y + t + 1), (0, 0, 0), -1)
+    cv2.rectangle(img, (x0, y - t), (x1, y + t), (255, 255, 255), -1)
+    label = f"{length:g} mm"
+    scale = max(0.35, h / 600)
+    (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    org = (x1 - tw, y - t - 4)
+    cv2.putText(img, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return length
 
 
 def _mesh_arrays(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
@@ -259,9 +332,8 @@ def _mesh_arrays(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
     faces = np.asarray(m.faces)
     if not len(faces):
         return None
-    if len(faces) > MAX_FACES:
-        faces = faces[:: math.ceil(len(faces) / MAX_FACES)]
-    return np.asarray(m.vertices, np.float32), faces.astype(np.int32)
+    vertices, faces = decimate(np.asarray(m.vertices), faces, MAX_FACES)
+    return vertices.astype(np.float32), faces.astype(np.int32)
 
 
 def _surface_figure(go, s: Session, rid: str, run: str, d):
@@ -289,12 +361,19 @@ def _surface_figure(go, s: Session, rid: str, run: str, d):
                          opacity=1.0, flatshading=False, lighting={"ambient": 0.45, "diffuse": 0.8, "specular": 0.3},
                          name="surface")
 
+    # the substrate: a grey square at z = 0 over the surface's extent plus a quarter on each side
+    # (the second trace; the slider's frames replace only the first)
+    pad = 0.25 * float(max(hi[0] - lo[0], hi[1] - lo[1]))
+    (x0, y0), (x1, y1) = lo[:2] - pad, hi[:2] + pad
+    lo[:2], hi[:2] = (x0, y0), (x1, y1)
+    plane = go.Mesh3d(x=[x0, x1, x1, x0], y=[y0, y0, y1, y1], z=[0.0] * 4, i=[0, 0], j=[1, 2], k=[2, 3],
+                      color="#b8b8b8", opacity=0.6, flatshading=True, hoverinfo="skip", name="substrate (z = 0)")
     names = [_t_name(d, k) for k, _ in data]
-    frames = [go.Frame(data=[trace(v, fa)], name=n) for (k, (v, fa)), n in zip(data, names)]
+    frames = [go.Frame(data=[trace(v, fa)], name=n, traces=[0]) for (k, (v, fa)), n in zip(data, names)]
     steps = [{"method": "animate", "label": n,
               "args": [[n], {"mode": "immediate", "frame": {"duration": 0, "redraw": True}, "transition": {"duration": 0}}]}
              for n in names]
-    fig = go.Figure(data=[trace(*data[0][1])], frames=frames)
+    fig = go.Figure(data=[trace(*data[0][1]), plane], frames=frames)
     fig.update_layout(
         title="reconstructed surface (mm; x right, y away from the camera, z up)", height=520,
         margin={"l": 0, "r": 0, "t": 40, "b": 10},
@@ -313,7 +392,7 @@ body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:1.5em
 h1{font-size:1.5em} h2{font-size:1.2em;margin-top:2em;border-bottom:1px solid #ccc} h3{font-size:1.05em}
 table{border-collapse:collapse;margin:0.5em 0} td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
 th{background:#f3f3f3} td.l,th.l{text-align:left} .bad{color:#b00;font-weight:bold} .good{color:#070}
-.strip{display:flex;flex-wrap:wrap;gap:8px} .strip figure{margin:0} .strip img{height:180px;image-rendering:pixelated}
+.strip{display:flex;flex-wrap:wrap;gap:8px} .strip figure{margin:0} .strip img{height:240px}
 figcaption{font-size:0.8em;color:#555} .meta{color:#555;font-size:0.9em}
 """
 
