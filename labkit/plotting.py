@@ -99,6 +99,12 @@ def time_axis(session: Session, rec_id: str, meas: dict | None = None) -> TimeAx
     return TimeAxis(cf, fps if math.isfinite(fps) else 0.0, trig)
 
 
+def scale_bar_mm(want_mm: float) -> float:
+    """The round length (1, 2 or 5 x 10^k mm) nearest below `want_mm` (> 0), for scale bars."""
+    e = 10.0 ** math.floor(math.log10(want_mm))
+    return max(m * e for m in (1, 2, 5) if m * e <= want_mm * (1 + 1e-9))
+
+
 def volume_unit(ref_mm3: float) -> tuple[float, str]:
     """(factor from uL = mm^3, unit) for volumes about `ref_mm3`: nL below 1 uL, else uL."""
     ref = abs(float(ref_mm3)) if ref_mm3 is not None else float("nan")

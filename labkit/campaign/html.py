@@ -46,7 +46,7 @@ from .. import __version__
 from ..errors import LabkitError, SessionError
 from ..fileutil import atomic_write_text
 from ..io.session import Session, attrs_dict
-from ..plotting import NO_CONTACT_NOTE, time_axis, volume_data, volume_text
+from ..plotting import NO_CONTACT_NOTE, scale_bar_mm, time_axis, volume_data, volume_text
 from .report import collect, group
 
 MAX_3D_FRAMES = 12      # meshes in the 3D view's slider (evenly spaced over the reconstructed frames)
@@ -305,9 +305,7 @@ def scale_bar(img: np.ndarray, mm_per_px: float) -> float:
     import cv2
 
     h, w = img.shape[:2]
-    want = 0.25 * w * mm_per_px
-    e = 10.0 ** math.floor(math.log10(want))
-    length = max(m * e for m in (1, 2, 5, 10) if m * e <= want) if want >= e else e
+    length = scale_bar_mm(0.25 * w * mm_per_px)
     n = max(1, int(round(length / mm_per_px)))
     x1, y = w - max(4, w // 30), h - max(6, h // 20)
     x0, t = x1 - n, max(2, h // 80)

@@ -10,7 +10,8 @@ with the camera's side-view beta where measured, and beta_max at t_max marked; (
 angle around the contact line (mean over azimuth, the band from its smallest to its largest bin),
 the camera's left and right angles where measured, and the advancing and receding angles as
 lines. Bottom: three camera frames (the first in contact, the one of beta_max, the last
-reconstructed) with the reconstruction's in-plane contour drawn over them in the frame's pixels.
+reconstructed) with the reconstruction's in-plane contour drawn over them in the frame's pixels
+and a scale bar.
 
 Every time is on labkit.plotting's one axis (t = 0 at the measured contact frame, ms), the same
 as the HTML page's and the other PNGs'.
@@ -188,6 +189,19 @@ def _frame_panels(axes, session: Session, rec_id: str, run: str, d: dict, geomet
             ax.add_collection(LineCollection(px, colors=CONTOUR, linewidths=1.2))
         ax.set_xlim(-0.5, img.shape[1] - 0.5)
         ax.set_ylim(img.shape[0] - 0.5, -0.5)
+        _scale_bar(ax, img.shape, float(geometry["mm_per_px"]))
+
+
+def _scale_bar(ax, shape, mm_per_px: float) -> None:
+    """A white bar of a round length (near a quarter of the frame's width) in the lower right of a
+    frame panel, labelled in mm."""
+    from ..plotting import scale_bar_mm
+
+    h, w = shape[:2]
+    length = scale_bar_mm(0.25 * w * mm_per_px)
+    x1, y = w - 0.04 * w, h - 0.06 * h
+    ax.plot([x1 - length / mm_per_px, x1], [y, y], color="white", lw=3, solid_capstyle="butt")
+    ax.text(x1, y - 0.03 * h, f"{length:g} mm", color="white", ha="right", va="bottom", fontsize=7)
 
 
 def figure_sheet(session: Session, rec_id: str, run: str, path: str | Path, frames: int = SHEET_FRAMES,
