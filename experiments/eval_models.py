@@ -6,6 +6,12 @@
    reconstruction) per orientation alpha = 0/45/90 on the grooved substrates and on flat SiOx:
    bias delta_V and uncertainty sigma_V against V_GT measured from the falling drop, and mean
    3D-IoU against the true shape. Laid out per orientation like the paper's appendix tables.
+   Beside them the substrate's numbers from the reconstructed surface (labkit.analysis.surface)
+   against the true shape's footprint: beta_max and t_max, the footprint's extents along and
+   across the grooves and their ratio (anisotropy) at the true beta_max, and the rms error of the
+   extents over the frames in contact. The truth is read from the exact shape alone
+   (`footprint_truth`: its occupancy on a 0.01 mm grid just above z = 0), not from labkit's mesh
+   or section code.
 
     python experiments/eval_models.py --dataset DATASET [--resolution 128] [--limit N] [--variants C E]
     python experiments/eval_models.py --merge C/eval_models.json E/eval_models.json --out DIR
@@ -88,6 +94,87 @@ def test_split_iou(dataset: Path, variant: str, model, resolution: int, limit: i
             "per_orientation": _summary(per_orientation), "samples": samples}
 
 
+TRUTH_Z_MM = 0.005      # the true footprint: the shape's section this far above z = 0
+TRUTH_STEP_MM = 0.01    # grid spacing of that section
+
+
+def footprint_truth(shape, alpha_deg: float) -> dict:
+    """The exact shape's wetted footprint: its occupancy on a TRUTH_STEP_MM grid in the plane
+    z = TRUTH_Z_MM; area (mm^2) and extents (mm) along and across the grooves (alpha: the angle
+    between the grooves and the camera axis y, labkit's convention) and along x and y."""
+    b = shape.bounds()
+    half = float(max(abs(b[0][0]), abs(b[1][0]), abs(b[0][1]), abs(b[1][1]))) + 2 * TRUTH_STEP_MM
+    g = np.arange(-half, half + TRUTH_STEP_MM / 2, TRUTH_STEP_MM)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    pts = np.stack([x.ravel(), y.ravel(), np.full(x.size, TRUTH_Z_MM)], 1)
+    inside = shape.contains(pts)
+    if not inside.any():
+        return {"area_mm2": 0.0, "along_mm": 0.0, "across_mm": 0.0, "x_mm": 0.0, "y_mm": 0.0}
+    xy = pts[inside, :2]
+    a = np.radians(alpha_deg)
+    along, across = np.array([np.sin(a), np.cos(a)]), np.array([np.cos(a), -np.sin(a)])
+
+    def ext(d):
+        q = xy @ d
+        return float(q.max() - q.min() + TRUTH_STEP_MM)
+
+    return {"area_mm2": float(inside.sum() * TRUTH_STEP_MM ** 2), "along_mm": ext(along), "across_mm": ext(across),
+            "x_mm": ext(np.array([1.0, 0.0])), "y_mm": ext(np.array([0.0, 1.0]))}
+
+
+def surface_against_truth(session, rid: str, run: str, truth_file: Path, alpha_deg: float) -> dict:
+    """The run's per-frame footprint and per-recording beta_max against the exact shape's
+    (footprint_truth), over the reconstructed frames whose true shape touches the substrate."""
+    import json as _json
+
+    from labkit.analysis.runs import RUNS, surface_frames
+    from labkit.synth.camera import sequence_from_truth
+
+    truth = _json.loads(Path(truth_file).read_text())
+    seq = sequence_from_truth(truth)
+    t_of = {f["index"]: f["t_s"] for f in truth["frames"]}
+    sf = surface_frames(session, f"{RUNS}/{rid}/{run}")
+    if sf is None:
+        return {}
+    D0 = seq.D0_mm
+    rows = []
+    for k, fr in enumerate(sf["frame"]):
+        if not sf["ok"][k] or t_of.get(fr) is None or t_of[fr] < 0:
+            continue
+        ft = footprint_truth(seq.shape_at(t_of[fr]), alpha_deg)
+        if ft["area_mm2"] <= 0:
+            continue
+        rows.append({"frame": fr, "t_ms": t_of[fr] * 1e3, "true": ft,
+                     "rec": {q: sf[q][k] for q in ("footprint_area_mm2", "footprint_along_mm", "footprint_across_mm",
+                                                   "footprint_x_mm", "footprint_y_mm")}})
+    if not rows:
+        return {}
+
+    def beta(area):
+        return float(np.sqrt(4 * area / np.pi) / D0) if area and np.isfinite(area) else float("nan")
+
+    bt = np.array([beta(r["true"]["area_mm2"]) for r in rows])
+    br = np.array([beta(r["rec"]["footprint_area_mm2"]) for r in rows])
+    kt, kr = int(np.nanargmax(bt)), int(np.nanargmax(br))
+    grooved = all(r["rec"]["footprint_along_mm"] is not None and np.isfinite(r["rec"]["footprint_along_mm"])
+                  for r in rows)
+    ax = ("along", "across") if grooved else ("x", "y")
+
+    def err(q):
+        e = np.array([(r["rec"][f"footprint_{q}_mm"] or np.nan) - r["true"][f"{q}_mm"] for r in rows], float)
+        return float(np.sqrt(np.nanmean(e ** 2)))
+
+    at = rows[kt]
+    return {"frames": len(rows), "axes": ax,
+            "beta_max_true": float(bt[kt]), "beta_max_rec": float(br[kr]),
+            "t_max_true_ms": rows[kt]["t_ms"], "t_max_rec_ms": rows[kr]["t_ms"],
+            f"{ax[0]}_true_mm": at["true"][f"{ax[0]}_mm"], f"{ax[0]}_rec_mm": at["rec"][f"footprint_{ax[0]}_mm"],
+            f"{ax[1]}_true_mm": at["true"][f"{ax[1]}_mm"], f"{ax[1]}_rec_mm": at["rec"][f"footprint_{ax[1]}_mm"],
+            "anisotropy_true": at["true"][f"{ax[0]}_mm"] / at["true"][f"{ax[1]}_mm"],
+            "anisotropy_rec": (at["rec"][f"footprint_{ax[0]}_mm"] or np.nan) / (at["rec"][f"footprint_{ax[1]}_mm"] or np.nan),
+            f"rms_{ax[0]}_mm": err(ax[0]), f"rms_{ax[1]}_mm": err(ax[1])}
+
+
 def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tuple | None = None,
               only: list | None = None) -> list[dict]:
     """Simulated recordings at U0 = 0.7 m/s: flat, PLA and PDMS at alpha 0/45/90 with the contact-angle
@@ -130,11 +217,16 @@ def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tu
         rid, _ = s.add_recording(header, {"substrate": case, "alpha_deg": alpha})
         for variant, model in models.items():
             summ = reconstruct(s, [rid], model, variant, resolution, truth=truth_path_for(header))[rid]
+            surf = surface_against_truth(s, rid, summ["run"], truth_path_for(header), alpha)
             rows.append({"case": case, **extra, "alpha_deg": alpha, "variant": variant, "delta_V": summ["delta_V"],
                          "sigma_V": summ["sigma_V"], "mean_iou": summ["mean_iou"],
-                         "frames": summ["reconstructed"], "seconds_per_frame": summ["seconds_per_frame"]})
+                         "frames": summ["reconstructed"], "seconds_per_frame": summ["seconds_per_frame"],
+                         "surface": surf})
             print(f"  {case:5}{tag:11} alpha {alpha:4.0f}  {variant}: delta_V {100 * summ['delta_V']:5.2f} %  "
-                  f"sigma_V {100 * summ['sigma_V']:5.2f} %  IoU {summ['mean_iou']:.4f}", flush=True)
+                  f"sigma_V {100 * summ['sigma_V']:5.2f} %  IoU {summ['mean_iou']:.4f}  beta_max "
+                  f"{surf.get('beta_max_rec', float('nan')):.3f} (true {surf.get('beta_max_true', float('nan')):.3f})  "
+                  f"anisotropy {surf.get('anisotropy_rec', float('nan')):.3f} "
+                  f"(true {surf.get('anisotropy_true', float('nan')):.3f})", flush=True)
     return rows
 
 
@@ -179,8 +271,8 @@ def main():
         print(f"{path}: C {c:.4f}, E {e:.4f}, (1 - IoU) of C {100 * result['one_minus_iou_reduction_C_vs_E']:.1f} % "
               "below E's")
         return
-    if args.dataset is None:
-        raise SystemExit("--dataset is required")
+    if args.dataset is None and not args.skip_test:
+        raise SystemExit("--dataset is required (or --skip-test for the sequences alone)")
     t0 = time.time()
     models = {v: load_model(getattr(args, f"model_{v}"), v) for v in args.variants}
     result = json.loads(path.read_text()) if path.exists() and (len(args.variants) < 2 or args.skip_test) else {}
