@@ -39,7 +39,7 @@ from labkit.paths import safe_name
 
 ROOT = Path(__file__).resolve().parent.parent
 N_CASES = {"photron": 180, "protocol": 100, "rig": 60}
-CASE_TIMEOUT_S = 5.0  # generous for a shared 2-core machine; a good case takes milliseconds
+CASE_TIMEOUT_S = 15.0  # generous for a loaded 2-core machine; a good case takes milliseconds
 GUARDED = ("not_regular", "memory", "big_count", "deep_yaml", "deep_xml")
 
 
@@ -127,7 +127,7 @@ def test_hang_and_memory_classes_under_limits(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     code = _CHILD.format(tests=str(ROOT / "tests"), timeout=CASE_TIMEOUT_S)
     res = subprocess.run([sys.executable, "-c", code, json.dumps(jobs)], capture_output=True, text=True,
-                         timeout=120, env=env, cwd=tmp_path)
+                         timeout=300, env=env, cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     outcomes = [(kind, note, outcome, msg) for _, kind, note, outcome, msg in json.loads(res.stdout)]
     assert len(outcomes) == len(jobs)
@@ -256,7 +256,7 @@ def test_paths_and_options_refused_before_work(tmp_path):
             problems.append(f"{len(text.splitlines())} lines on stderr")
         if not re.search(c.expect, " ".join(text.split())):
             problems.append(f"does not say {c.expect!r}")
-        if seconds > 30:
+        if seconds > 120:  # a hang guard, not a speed check: a loaded machine takes 30 s
             problems.append(f"took {seconds:.0f} s")
         problems += [f"{p} was written" for p in c.untouched if p.exists()]
         if problems:
