@@ -54,9 +54,9 @@ import numpy as np
 
 from .. import __version__
 from .. import jsonutil
-from ..analysis.surface import FRAME_QUANTITIES
 from ..errors import SessionError
 from ..fileutil import atomic_path, file_sha256
+from ..quantities import FRAME_QUANTITIES
 from . import store
 
 FORMAT_VERSION = 2
