@@ -95,6 +95,9 @@ def main():
                   f"(rotation stride), seed {tc['seed']}",
                   *([f"- input: {'the silhouette alone (the mask; no glare point of any kind, as the paper' + chr(39) + 's E)' if pre['e_input'] == 'silhouette' else 'the masked backlight and the mask'} "
                      f"(`--e-input {pre['e_input']}`)"] if "e_input" in pre else []),
+                  *([f"- initialised from `{tc['init']}` (sha256 `{obj.get('init_sha256') or '?'}`): the weights of "
+                     "the model bundled before, fine-tuned on this dataset (`labkit train --init`); its own "
+                     "training is in the git history of this card"] if tc.get("init") else []),
                   f"- training time: {card['training_time_s'] / 60:.1f} min on {card['device']} "
                   "(2 shared cores, 1 torch thread, other jobs alongside)",
                   f"- last epoch: loss {h['loss']:.4f}, 3D-IoU train {h['iou_train']:.4f}, val {h['iou_val']:.4f} "
@@ -105,7 +108,9 @@ def main():
                   f"- sha256: `{card['sha256']}`",
                   f"- command: `labkit train runs/{dname} --variant {v} --out runs/{run.name} --threads 1 "
                   f"--epochs {tc['epochs']} --milestones {','.join(str(m) for m in tc['milestones'])} "
-                  f"--points {tc['points_per_sample']} --rotation-stride {tc['rotation_stride']}"
+                  + (f"--lr {tc['lr']:g} " if tc.get("lr", 1e-3) != 1e-3 else "")
+                  + (f"--init {tc['init']} " if tc.get("init") else "")
+                  + f"--points {tc['points_per_sample']} --rotation-stride {tc['rotation_stride']}"
                   + f" --feature-stride {tc.get('feature_stride', 4)}"
                   + (f" --hg-depth {tc['hg_depth']}" if tc.get("hg_depth", 2) != 2 else "")
                   + (f" --glare-gain {tc['glare_gain']:g} --glare-dilate {tc['glare_dilate_px']}" if "glare_gain" in pre else "")
