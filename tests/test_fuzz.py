@@ -560,7 +560,7 @@ import io, json, resource, signal, sys, time, traceback
 soft = int(open("/proc/self/statm").read().split()[0]) * resource.getpagesize() + 1536 * 2**20
 resource.setrlimit(resource.RLIMIT_AS, (soft, resource.RLIM_INFINITY))
 from labkit.cli import main
-import labkit.analysis.measure, labkit.campaign.report, matplotlib.pyplot  # imported before any alarm is set
+import labkit.analysis.measure, labkit.campaign.report, matplotlib.pyplot, torch  # imported before any alarm is set (an alarm inside an import leaves the module half made)
 
 class Hang(BaseException):
     pass
