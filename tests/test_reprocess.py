@@ -193,28 +193,35 @@ def test_reprocess_stores_what_reconstruct_stores(export, tiny_model, tmp_path, 
     # rows are stored as frames finish (the workers' tasks finish in any order): compare by frame
     rows_a = {k: v[np.argsort(rows_a["frame"], kind="stable")] for k, v in rows_a.items()}
     rows_b = {k: v[np.argsort(rows_b["frame"], kind="stable")] for k, v in rows_b.items()}
-    # workers run torch on one thread, this process on two: sums differ in the last bits, nothing more
+    # workers run torch on one thread, this process on two: sums differ in the last bits, nothing
+    # more; the surface quantities (sections of the mesh a quarter cell above its base) carry that
+    # into the fifth digit
+    from labkit.quantities import FRAME_QUANTITIES
+
+    assert np.isfinite(rows_b["apex_height_mm"]).all()  # the workers' frames are measured too
     for k in rows_a:
         if k != "seconds" and rows_a[k].dtype.kind == "f":
-            np.testing.assert_allclose(rows_a[k], rows_b[k], rtol=1e-6, equal_nan=True, err_msg=k)
+            np.testing.assert_allclose(rows_a[k], rows_b[k], rtol=1e-4 if k in FRAME_QUANTITIES else 1e-6,
+                                       equal_nan=True, err_msg=k)
         elif k != "seconds":
             np.testing.assert_array_equal(rows_a[k], rows_b[k], err_msg=k)
     for k in ("spec", "spec_digest", "setup", "view", "geometry", "frames_requested", "mm_per_px_source",
               "crosstalk_source", "dark_source", "V_GT_mm3"):
         assert attrs_a.get(k) == attrs_b.get(k), k
     timing = {"seconds_per_frame", "where"}
-    assert _rounded({k: v for k, v in ra.items() if k in rb and k not in timing}) == \
-        _rounded({k: v for k, v in rb.items() if k in ra and k not in timing})
+    assert _rounded({k: v for k, v in ra.items() if k in rb and k not in timing | {"surface"}}) == \
+        _rounded({k: v for k, v in rb.items() if k in ra and k not in timing | {"surface"}})
+    assert _rounded(ra["surface"], 3) == _rounded(rb["surface"], 3)  # from the surface quantities above
 
 
-def _rounded(obj):
-    """`obj` with every float rounded to 5 significant digits (for comparing summaries)."""
+def _rounded(obj, digits: int = 5):
+    """`obj` with every float rounded to `digits` significant digits (for comparing summaries)."""
     if isinstance(obj, float):
-        return float(f"{obj:.5g}")
+        return float(f"{obj:.{digits}g}")
     if isinstance(obj, dict):
-        return {k: _rounded(v) for k, v in obj.items()}
+        return {k: _rounded(v, digits) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_rounded(v) for v in obj]
+        return [_rounded(v, digits) for v in obj]
     return obj
 
 

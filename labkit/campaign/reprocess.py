@@ -191,20 +191,36 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_pe
     """Worker task: reconstruct `frames` (consecutive indices) of one export with `options`
     (labkit.recon.options.ReconOptions); returns plain results.
 
-    Returns {"frames": [FrameResult, ...], "described": PreparedSequence.describe(), "pid": int}.
-    Writes nothing but the meshes (one file per frame, named by frame, so a redone frame
-    overwrites its own file).
+    Returns {"frames": [FrameResult, ...], "described": PreparedSequence.describe(), "pid": int,
+    "meshes": {frame: trimesh.Trimesh}}; "meshes" holds the frames' meshes only when `mesh_dir` is
+    None (they were written to a temporary folder, read back and deleted here), so that the client
+    measures the surface of every frame as `labkit reconstruct` does. Writes nothing but the
+    meshes (one file per frame, named by frame, so a redone frame overwrites its own file).
     """
+    import tempfile
+
+    from ..analysis.runs import load_mesh
     from ..recon.pipeline import reconstruct_recording
 
     model = _worker_model(model_path, variant, threads)
     a, b = min(frames), max(frames) + 1
     skip = set(range(a, b)) - set(frames)
     described: dict = {}
-    res = reconstruct_recording(header, model, mm_per_px, options, crosstalk=crosstalk, frames=(a, b),
-                                out_dir=mesh_dir, done=skip,
-                                on_setup=lambda prep: described.update(prep.describe()))
-    return {"frames": res.frames, "described": described, "pid": os.getpid()}
+    meshes: dict[int, Any] = {}
+    with contextlib.ExitStack() as stack:
+        out_dir = mesh_dir or stack.enter_context(tempfile.TemporaryDirectory(prefix="labkit_mesh_"))
+        res = reconstruct_recording(header, model, mm_per_px, options, crosstalk=crosstalk, frames=(a, b),
+                                    out_dir=out_dir, done=skip,
+                                    on_setup=lambda prep: described.update(prep.describe()))
+        if mesh_dir is None:
+            for fr in res.frames:
+                if fr.mesh_path:
+                    try:
+                        meshes[fr.index] = load_mesh(fr.mesh_path)
+                    except (OSError, ValueError):
+                        pass  # measured as a frame without a mesh
+                    fr.mesh_path = ""  # the session names no temporary file
+    return {"frames": res.frames, "described": described, "pid": os.getpid(), "meshes": meshes}
 
 
 # ------------------------------------------------------------------ client side
@@ -329,7 +345,8 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
                     described.add(k)
                     w.describe(out["described"])
                 # one transaction for the task's frames: each frame whole, and one file copy per task
-                w.store(out["frames"])
+                meshes = out.get("meshes") or {}
+                w.store(out["frames"], [w.surface_of(fr, mesh=meshes.get(fr.index)) for fr in out["frames"]])
                 stored += len(out["frames"])
                 if progress:
                     progress(stored, total)
