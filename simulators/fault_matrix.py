@@ -135,9 +135,14 @@ def run_case(folder: str | Path, device: str, fault: str) -> dict:
     saved_stdin, saved_terminal = sys.stdin, runner_module.stdin_is_terminal
 
     def interrupt_prime():
-        if sim.grbl.queue:  # the prime is still moving: Ctrl-C now
+        # the prime is still moving: Ctrl-C now, and again every 0.3 s while it moves, as an
+        # operator presses it again (a KeyboardInterrupt raised while the main thread is inside a
+        # C call, such as an HDF5 write, can be swallowed there); never once the stop has begun
+        if sim.grbl.queue and sim.grbl.state == "Run" and sim.grbl.hold is None and not injected.get("over"):
             injected["done"] = True
             _thread.interrupt_main()
+            injected["timer"] = threading.Timer(0.3, interrupt_prime)
+            injected["timer"].start()
 
     def inject(k, n, uid):
         if k != 1:
@@ -171,6 +176,7 @@ def run_case(folder: str | Path, device: str, fault: str) -> dict:
         message = str(exc)
         stopped_by = "LabkitError"
     finally:
+        injected["over"] = True
         if injected["timer"] is not None:
             injected["timer"].cancel()
         sys.stdin, runner_module.stdin_is_terminal = saved_stdin, saved_terminal
