@@ -99,6 +99,21 @@ def time_axis(session: Session, rec_id: str, meas: dict | None = None) -> TimeAx
     return TimeAxis(cf, fps if math.isfinite(fps) else 0.0, trig)
 
 
+def contour_in_frame(session: Session, rec_id: str, run: str, frame: int, geometry: dict) -> np.ndarray | None:
+    """A stored frame's in-plane contour in that camera frame's pixels: (k, 2, 2) segments of
+    (col, row) px through the run's crop `geometry`; None when the frame has no stored contours."""
+    from .recon.sequence import world_to_frame
+
+    try:
+        c, _ = session.read_group(f"reconstruction/{rec_id}/{run}_contours/frame_{frame:05d}")
+    except SessionError:
+        return None
+    seg = np.asarray(c.get("in_plane_xz", np.zeros((0, 2))), float).reshape(-1, 2, 2)
+    if not len(seg):
+        return seg
+    return world_to_frame(geometry, seg.reshape(-1, 2)).reshape(-1, 2, 2)
+
+
 def scale_bar_mm(want_mm: float) -> float:
     """The round length (1, 2 or 5 x 10^k mm) nearest below `want_mm` (> 0), for scale bars."""
     e = 10.0 ** math.floor(math.log10(want_mm))

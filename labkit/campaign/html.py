@@ -46,7 +46,7 @@ from .. import __version__
 from ..errors import LabkitError, SessionError
 from ..fileutil import atomic_write_text
 from ..io.session import Session, attrs_dict
-from ..plotting import NO_CONTACT_NOTE, scale_bar_mm, time_axis, volume_data, volume_text
+from ..plotting import NO_CONTACT_NOTE, contour_in_frame, scale_bar_mm, time_axis, volume_data, volume_text
 from .report import collect, group
 
 MAX_3D_FRAMES = 12      # meshes in the 3D view's slider (evenly spaced over the reconstructed frames)
@@ -214,7 +214,6 @@ def _strip(s: Session, rec: dict, rid: str, run: str, d) -> str:
     import cv2
 
     from ..analysis.session_ops import open_export
-    from ..recon.sequence import world_to_frame
 
     geom = d["attrs"].get("geometry")
     rows = d["rows"]
@@ -237,13 +236,10 @@ def _strip(s: Session, rec: dict, rid: str, run: str, d) -> str:
         img = (frame / top * 255).clip(0, 255).astype(np.uint8)
         zoom = max(1, math.ceil(THUMB_HEIGHT_PX / img.shape[0]))
         img = np.ascontiguousarray(np.repeat(np.repeat(img, zoom, 0), zoom, 1))
-        try:
-            c, _ = s.read_group(f"reconstruction/{rid}/{run}_contours/frame_{fr:05d}")
-        except SessionError:
+        px = contour_in_frame(s, rid, run, fr, geom)
+        if px is None:
             continue
-        seg = np.asarray(c.get("in_plane_xz", np.zeros((0, 2))), float).reshape(-1, 2, 2)
-        if len(seg):
-            px = world_to_frame(geom, seg.reshape(-1, 2)).reshape(-1, 2, 2)
+        if len(px):
             sub = 8  # sub-pixel drawing (cv2 shift bits 3); pixel centres at (i + 0.5) * zoom
             lines = [np.round(((p + 0.5) * zoom - 0.5) * sub).astype(np.int32) for p in px]
             cv2.polylines(img, lines, False, CONTOUR_RGB, max(1, zoom // 2), cv2.LINE_AA, shift=3)

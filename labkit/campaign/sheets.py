@@ -143,7 +143,7 @@ def _angle_panel(ax, d: dict, meas: dict, axis, surface: dict) -> None:
 
 def _frame_panels(axes, session: Session, rec_id: str, run: str, d: dict, geometry, count: int) -> None:
     from ..io import recording
-    from ..recon.sequence import world_to_frame
+    from ..plotting import contour_in_frame
 
     picks = _pick_frames(d, count)
     try:
@@ -177,13 +177,10 @@ def _frame_panels(axes, session: Session, rec_id: str, run: str, d: dict, geomet
         if not geometry:
             ax.text(0.02, 0.02, "no crop geometry: no contour", transform=ax.transAxes, fontsize=6, color="white")
             continue
-        try:
-            c, _ = session.read_group(f"reconstruction/{rec_id}/{run}_contours/frame_{fr:05d}")
-        except SessionError:
+        px = contour_in_frame(session, rec_id, run, fr, geometry)
+        if px is None:
             continue
-        seg = np.asarray(c.get("in_plane_xz", np.zeros((0, 2))), float).reshape(-1, 2, 2)
-        if len(seg):
-            px = world_to_frame(geometry, seg.reshape(-1, 2)).reshape(-1, 2, 2)
+        if len(px):
             from matplotlib.collections import LineCollection
 
             ax.add_collection(LineCollection(px, colors=CONTOUR, linewidths=1.2))
