@@ -1,10 +1,19 @@
 """Shared fixtures: paths to the real Photron exports copied into tests/data/photron (MIT, pyMRAW)."""
 
+import signal
 from pathlib import Path
 
 import pytest
 
 DATA = Path(__file__).parent / "data"
+
+
+def pytest_configure(config):
+    """Ctrl-C as a terminal delivers it. A shell that starts pytest in the background (`cmd &` in a
+    script) ignores SIGINT, and the ignoring is inherited by every labkit process a test starts,
+    so the tests of what Ctrl-C does would see nothing happen."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
