@@ -145,3 +145,20 @@ def test_mirrored_views_swap_the_lateral_leds():
     assert mirror_order([0, 1, 2, 3], "C") == [1, 0, 2, 3]
     assert mirror_order([0, 3], "C") is None  # red without green: no valid mirror
     assert mirror_order([0, 1], "E") == [0, 1]
+
+
+def test_training_from_a_refitted_model_keeps_its_turn_classifier(grooved, tmp_path):
+    """`labkit train --init` of a model whose classifier reads the glare channels builds the same
+    classifier and starts from its weights, so the turn is decided from the first epoch on."""
+    ds, base = grooved
+    refit = tmp_path / "C_glare.pt"
+    train_turn(base, ds, refit, TurnTrainConfig(channels="glare", epochs=2, threads=1), log=lambda m: None)
+    logs = []
+    cfg = TrainConfig(epochs=1, milestones=[], batch=4, points_per_sample=256, eval_samples=2, threads=1,
+                      canonical_turn=True, lr=1e-12, init=str(refit))
+    tuned = infer.load_model(train(ds, tmp_path / "tuned", cfg, log=logs.append))
+    assert tuned.net.cfg.turn_channels == [0, 1, 3]
+    assert not any("starts from scratch" in m for m in logs)
+    so, sn = infer.load_model(refit).net.state_dict(), tuned.net.state_dict()
+    cls = [k for k in so if k.startswith("turn_classifier.")]
+    assert cls and all(torch.allclose(so[k], sn[k], atol=1e-6) for k in cls)

@@ -198,6 +198,21 @@ def _write_log(history: list, path: Path) -> None:
             f.create_dataset(key, data=np.array([h.get(key, np.nan) for h in history], float))
 
 
+def _init_turn_channels(path: str) -> list | None:
+    """The input channels the turn classifier of model file `path` reads (None: all of them).
+
+    A run started from a model file keeps them, so the classifier it carries over (one refitted on
+    the glare channels by `labkit train-turn`, say) goes on deciding the turn from the first epoch;
+    a fresh classifier would mirror about half the elongated views until it has learnt again, and
+    the validation IoU would show that rather than the occupancy network.
+    """
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ModelError(f"--init {path}: not a labkit model file ({str(exc).splitlines()[0]})") from None
+    return (saved.get("config") or {}).get("turn_channels") if isinstance(saved, dict) else None
+
+
 def _init_weights(model: PIFu, path: str, log) -> str:
     """Load the occupancy network of model file `path` into `model`, whose network must be the
     same; returns the file's sha256. The turn classifier comes along where it reads the same
@@ -252,6 +267,8 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig, resume: bool =
                                global_channels=cfg.global_channels, turn_head=cfg.turn_weight > 0,
                                canonical_turn=cfg.canonical_turn) if cfg.size == "small" else PIFuConfig(
         in_channels=train_data.inputs.shape[1], variant=cfg.variant, canonical_turn=cfg.canonical_turn)
+    if cfg.init:
+        net_cfg = replace(net_cfg, turn_channels=_init_turn_channels(cfg.init))
     model = PIFu(net_cfg).to(device)
     init_sha = _init_weights(model, cfg.init, log) if cfg.init and not (resume and ckpt_path.exists()) else None
     opt = torch.optim.RMSprop(model.parameters(), lr=cfg.lr)
