@@ -96,6 +96,12 @@ def test_partial_frame_is_redone_and_dry_run_counts_it(export, tiny_model, tmp_p
     assert jobs[0].todo == [victim] and jobs[0].partial == [victim]
     est = estimate(jobs, RES, 2)
     assert est["frames"] == 1 and est["seconds"] > 0 and "earlier frames" in est["source"]
+    # the scaling model: past the writer's rate, more workers do not shorten the plan
+    from labkit.campaign.reprocess import WORKER_STARTUP_S, WRITER_SECONDS_PER_FRAME
+
+    many = estimate(jobs, RES, 10 ** 6)
+    assert many["writer_bound"] and many["seconds"] == pytest.approx(WORKER_STARTUP_S + WRITER_SECONDS_PER_FRAME)
+    assert not est["writer_bound"] or est["seconds_per_frame"] / 2 < WRITER_SECONDS_PER_FRAME
     assert s.frame_status(where).partial == {victim}  # the dry run changed nothing
     res2 = reprocess([s.path], tiny_model, "C", RES, frames=FRAMES, client=client, mesh_root=None)
     assert res2.stored == 1
@@ -264,3 +270,25 @@ def test_a_second_reprocess_of_a_session_is_refused_not_run_twice(export, tiny_m
     assert s.path.read_bytes() == before
     res = reprocess([s.path], tiny_model, "C", RES, frames=(50, 51), client=client, mesh_root=None)
     assert _frames(s, res.summaries[str(s.path)]["rec_00001"]["where"]) == [50]
+
+
+def test_tasks_run_with_the_threads_asked_and_bad_counts_are_refused(export, tiny_model, tmp_path, client):
+    """A given client gets 1 torch thread per task unless `threads` says otherwise; 0 is refused by name."""
+    import torch
+
+    from labkit.errors import LabkitError
+
+    def in_tasks():  # read where the tasks run: each worker's executor thread
+        ws = list(client.scheduler_info()["workers"])
+        return set(client.gather([client.submit(torch.get_num_threads, pure=False, workers=[w]) for w in ws]))
+
+    s = _session(tmp_path, export)
+    with pytest.raises(LabkitError, match="threads 0"):
+        reprocess([s.path], tiny_model, "C", RES, frames=(48, 50), client=client, threads=0, mesh_root=None)
+    reprocess([s.path], tiny_model, "C", RES, frames=(48, 50), chunk=1, client=client, threads=2, mesh_root=None)
+    assert 2 in in_tasks()
+    s2 = _session(tmp_path, export, "s2.h5")
+    reprocess([s2.path], tiny_model, "C", RES, frames=(48, 52), chunk=1, client=client, mesh_root=None)
+    assert 1 in in_tasks()
+    for w in client.scheduler_info()["workers"]:  # leave the shared cluster as it was
+        client.submit(torch.set_num_threads, 1, pure=False, workers=[w]).result()

@@ -38,6 +38,11 @@ from ..io import store
 from ..io.session import Session
 
 DEFAULT_SECONDS_PER_FRAME_128 = 1.0  # s per frame at 128^3, one core, when no earlier run says better
+# The scaling model of `estimate`, measured by benchmarks/bench_reprocess.py (2-core development
+# machine, 128^3, bundled C): the client's single writer (surface measurement and HDF5 commit) per
+# stored frame, and a worker's start-up (interpreter, torch, model load) before its first frame.
+WRITER_SECONDS_PER_FRAME = 0.02
+WORKER_STARTUP_S = 5.0
 
 
 @dataclass
@@ -146,10 +151,13 @@ def plan(sessions: list[str | Path], model: str | Path | None = None, variant: s
 
 
 def estimate(jobs: list[Job], resolution: int, workers: int) -> dict[str, float]:
-    """Rough wall time of a plan: median s/frame of earlier ok frames at this resolution, else a default.
+    """Rough wall time of a plan on `workers` workers, from the scaling model of
+    benchmarks/bench_reprocess.py: a worker's start-up once, then per frame the larger of a
+    worker's share (s/frame / workers) and the single writer's cost (`WRITER_SECONDS_PER_FRAME`).
+    s/frame is the median of earlier ok frames at this resolution, else a default.
 
-    Returns {"seconds_per_frame", "frames", "seconds", "source"}; flagged frames cost far less
-    than reconstructed ones, so this is an upper estimate when many frames are flagged.
+    Returns {"seconds_per_frame", "frames", "seconds", "source", "writer_bound"}; flagged frames
+    cost far less than reconstructed ones, so this is an upper estimate when many are flagged.
     """
     seen = []
     for path in sorted({j.session for j in jobs}):
@@ -165,7 +173,10 @@ def estimate(jobs: list[Job], resolution: int, workers: int) -> dict[str, float]
     else:
         spf, source = DEFAULT_SECONDS_PER_FRAME_128 * (resolution / 128) ** 2, "default for this resolution"
     n = sum(len(j.todo) for j in jobs)
-    return {"seconds_per_frame": spf, "frames": n, "seconds": n * spf / max(workers, 1), "source": source}
+    share = spf / max(workers, 1)
+    per_frame = max(share, WRITER_SECONDS_PER_FRAME)
+    return {"seconds_per_frame": spf, "frames": n, "seconds": (WORKER_STARTUP_S + n * per_frame) if n else 0.0,
+            "source": source, "writer_bound": share < WRITER_SECONDS_PER_FRAME}
 
 
 # ------------------------------------------------------------------ worker side
@@ -173,12 +184,14 @@ _MODELS: dict[tuple[str, str], Any] = {}
 
 
 def _worker_model(path: str, variant: str, threads: int):
-    """The model, loaded once per worker process (keyed by path and variant)."""
+    """The model, loaded once per worker process (keyed by path and variant); torch set to
+    `threads` threads for the task that asks."""
+    import torch
+
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
     key = (path, variant)
     if key not in _MODELS:
-        import torch
-
-        torch.set_num_threads(threads)
         from ..recon.infer import load_model
 
         _MODELS[key] = load_model(path, variant)
@@ -272,7 +285,7 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
               frames: tuple[int, int] | None = None, chunk: int | None = None,
               mesh_root: str | Path | None = "auto", progress: Callable[[int, int], None] | None = None,
               client=None, carve: bool = True, scale_free: bool = True,
-              mesh_format: str = "ply") -> ReprocessResult:
+              mesh_format: str = "ply", threads: int | None = None) -> ReprocessResult:
     """Reconstruct every frame not yet stored in `sessions` on a Dask cluster (see the module docstring).
 
     Each run is stored through labkit.analysis.runs.RunWriter, as `labkit reconstruct` stores it:
@@ -281,19 +294,23 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
     `distributed.Client` to use (then `workers`/`scheduler` are ignored and it is kept open).
     Ctrl-C stores what had arrived, writes every touched run's summary and raises
     labkit.analysis.reconstruct.RunInterrupted. Without dask.distributed installed it raises a
-    LabkitError naming the extra, before any work.
+    LabkitError naming the extra, before any work. `threads`: torch threads per task; by default
+    a local cluster shares this machine's cores among its workers (2 cores, 1 worker: 2 threads,
+    as `labkit reconstruct` uses them) and a given client or scheduler gets 1 per task.
     """
     require_distributed()
+    if threads is not None and threads < 1:
+        raise LabkitError(f"threads {threads}: must be at least 1")
     with contextlib.ExitStack() as claims:  # a second reprocess of a session is refused, not run twice
         for p in sorted({Path(p).resolve() for p in sessions}):
             if p.exists():
                 claims.enter_context(store.claim(p, "reprocess"))
         return _reprocess(sessions, model, variant, resolution, workers, scheduler, frames, chunk, mesh_root,
-                          progress, client, carve, scale_free, mesh_format)
+                          progress, client, carve, scale_free, mesh_format, threads)
 
 
 def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames, chunk, mesh_root, progress, client,
-               carve, scale_free, mesh_format) -> ReprocessResult:
+               carve, scale_free, mesh_format, threads) -> ReprocessResult:
     """`reprocess` with its sessions claimed."""
     from distributed import as_completed
 
@@ -326,7 +343,12 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
             if client is None:
                 client, cluster = _client(workers, scheduler)
                 opened = [client] + ([cluster] if cluster is not None else [])
+                local = cluster is not None
+            else:
+                local = False
             nworkers = len(client.scheduler_info()["workers"]) or 1
+            if threads is None:
+                threads = max(1, (os.cpu_count() or 1) // nworkers) if local else 1
             size = chunk or max(1, min(16, math.ceil(total / (4 * nworkers))))
             futures = {}
             for k, j in enumerate(jobs):
@@ -335,7 +357,7 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
                 for part in _chunks(j.todo, size):
                     fut = client.submit(reconstruct_chunk, str(j.header), str(j.model_path), j.variant, j.options,
                                         cal.mm_per_px, ct, part, str(j.mesh_dir) if j.mesh_dir else None,
-                                        pure=False, retries=2)
+                                        threads, pure=False, retries=2)
                     futures[fut] = k
             for fut in as_completed(list(futures)):
                 k = futures[fut]

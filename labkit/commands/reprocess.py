@@ -37,10 +37,13 @@ from .params import FRAME_RANGE, RESOLUTION, SCHEDULER, ModelFamily
               "D0 (a run of its own).")
 @click.option("--chunk", type=click.IntRange(1, 1000), help="Frames per task (default: about 4 tasks per worker, "
               "at most 16).")
+@click.option("--threads", type=click.IntRange(1, 256), help="Torch threads per task (default: this machine's cores "
+              "shared among the local workers, so one worker uses them all as labkit reconstruct does; 1 on a "
+              "--scheduler).")
 @click.option("--dry-run", is_flag=True, help="Say what would be (re)done and roughly how long; change nothing.")
 @click.option("--json", "as_json", is_flag=True, help="Print the plan or the result as JSON.")
 def reprocess_cmd(session_paths, workers, scheduler, model, variant, resolution, frames, meshes, no_meshes,
-                  mesh_format, no_carve, fixed_view, chunk, dry_run, as_json):
+                  mesh_format, no_carve, fixed_view, chunk, threads, dry_run, as_json):
     """Reconstruct every frame of SESSION... not yet stored (resumable, idempotent, one writer per file).
 
     Each recording is reconstructed with its stored settings, exactly as `labkit reconstruct`
@@ -78,14 +81,16 @@ def reprocess_cmd(session_paths, workers, scheduler, model, variant, resolution,
         where = f"scheduler {scheduler}" if scheduler else f"{n_workers} local worker(s)"
         console.print(f"dry run: {est['frames']} frame(s) of {sum(1 for j in jobs if j.todo)} recording(s) would be "
                       f"(re)done, roughly {est['seconds'] / 60:.1f} min on {where} "
-                      f"({est['seconds_per_frame']:.2f} s per frame, {est['source']}); nothing changed")
+                      f"({est['seconds_per_frame']:.2f} s per frame, {est['source']}"
+                      + ("; bound by the single writer, more workers would not help" if est["writer_bound"] else "")
+                      + "); nothing changed")
         return
     try:
         with progress_bar() as bar:
             task = bar.add_task("frames", total=None)
             res = reprocess(list(session_paths), model, variant, resolution, workers, scheduler, frames, chunk,
                             mesh_root, progress=lambda d, n: bar.update(task, completed=d, total=n), carve=carve,
-                            scale_free=scale_free, mesh_format=mesh_format)
+                            scale_free=scale_free, mesh_format=mesh_format, threads=threads)
     except RunInterrupted as exc:
         report_interrupted(exc.kept, "run the same labkit reprocess command again (the frames stored are skipped)")
         raise
