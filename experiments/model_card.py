@@ -101,7 +101,9 @@ def main():
                   f"- training time: {card['training_time_s'] / 60:.1f} min on {card['device']} "
                   "(2 shared cores, 1 torch thread, other jobs alongside)",
                   f"- last epoch: loss {h['loss']:.4f}, 3D-IoU train {h['iou_train']:.4f}, val {h['iou_val']:.4f} "
-                  "(32^3 grid, 48 samples)",
+                  "(32^3 grid, 48 samples" + ("; with the turn classifier of the training run, not the refitted one "
+                                             "of the bundled file" if tc.get("init") and obj.get("turn_training") is None
+                                             else "") + ")",
                   *([f"- glare channels: each glare point grown by a disk of {pre['glare_dilate_px']} px and scaled "
                      f"x{pre['glare_gain']:g} (`preprocess.network_input`; stored in the model, applied to real frames "
                      "alike)"] if "glare_gain" in pre else []),
@@ -116,7 +118,8 @@ def main():
                   + (f" --glare-gain {tc['glare_gain']:g} --glare-dilate {tc['glare_dilate_px']}" if "glare_gain" in pre else "")
                   + (f" --e-input {pre['e_input']}" if "e_input" in pre else "")
                   + (" --turn-views" if tc.get("turn_views") else "")
-                  + (" --canonical-turn" if tc.get("canonical_turn") else "") + f" --max-minutes {tc.get('max_minutes') or 85:g}`",
+                  + (" --canonical-turn" if tc.get("canonical_turn") else "")
+                  + (f" --max-minutes {tc['max_minutes']:g}" if tc.get("max_minutes") else "") + "`",
                   *_turn_refit(v, card["sha256"], dname), ""]
     cases = ", ".join(f"{c['case']} {c['U0_m_s']} m/s"
                       + (f" aspect {c['aspect_eq']:g}/{c.get('aspect_spread', float('nan')):g}" if "aspect_eq" in c else "")
@@ -126,6 +129,10 @@ def main():
     aug = Augment.from_dict(dcfg.get("augment") or {})
     preset = next((k for k, a in PRESETS.items() if a == aug), None)
     aug_opt = "" if preset == "none" else f" --augment {preset}" if preset else " --augment AUGMENT.yaml"
+    from labkit.synth.dataset import DatasetConfig
+
+    if dcfg["rotations"] != DatasetConfig().rotations:
+        aug_opt += f" --rotations {dcfg['rotations']}"
     build = (f"labkit synth dataset runs/{dname} --cases {args.cases}{aug_opt}" if args.cases
              else f"labkit synth dataset runs/{dname}{aug_opt}" + ("   # the defaults" if not aug_opt else ""))
     lines += ["## Data", "", f"    {build}", "",
@@ -157,7 +164,7 @@ def main():
             sub, a = k.rsplit(" ", 1)
             lines.append(f"| {sub} | {a} | {ci:.4f} | {ei:.4f} | {100 * (1 - (1 - ci) / (1 - ei)) + 0.0:.1f} % |")
         lines.append("")
-    if "sequences" in ev:
+    if ev.get("sequences"):
         lines += ["Simulated impact sequences (simulated camera -> export -> calibration -> crop -> reconstruction), "
                   "110 frames at 7500 fps, U0 0.7 m/s; delta_V and sigma_V against V_GT from the falling drop:", "",
                   "| substrate | alpha | C: delta_V | C: sigma_V | C: 3D-IoU | E: delta_V | E: sigma_V | E: 3D-IoU |",
