@@ -292,3 +292,29 @@ def test_tasks_run_with_the_threads_asked_and_bad_counts_are_refused(export, tin
     assert 1 in in_tasks()
     for w in client.scheduler_info()["workers"]:  # leave the shared cluster as it was
         client.submit(torch.set_num_threads, 1, pure=False, workers=[w]).result()
+
+
+def test_a_workers_next_task_reuses_the_prepared_sequence(export, tiny_model, monkeypatch):
+    """The second task of a recording on a worker skips the preparation and stores what a fresh one would."""
+    import importlib
+
+    from labkit.recon import pipeline
+
+    rp = importlib.import_module("labkit.campaign.reprocess")
+    from labkit.recon.options import ReconOptions
+
+    hp, st = export
+    calls = []
+    real = pipeline.prepare_sequence
+    monkeypatch.setattr(pipeline, "prepare_sequence", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(rp, "_PREPARED", {})
+    opts = ReconOptions(resolution=RES)
+    first = rp.reconstruct_chunk(str(hp), str(tiny_model), "C", opts, st.mm_per_px, None, [50, 51], None)
+    again = rp.reconstruct_chunk(str(hp), str(tiny_model), "C", opts, st.mm_per_px, None, [52, 53], None)
+    assert len(calls) == 1 and again["described"] == first["described"]
+    rp._PREPARED.clear()
+    fresh = rp.reconstruct_chunk(str(hp), str(tiny_model), "C", opts, st.mm_per_px, None, [52, 53], None)
+    assert len(calls) == 2
+    assert [f.volume_mm3 for f in again["frames"]] == [f.volume_mm3 for f in fresh["frames"]]
+    other = rp.reconstruct_chunk(str(hp), str(tiny_model), "C", opts, st.mm_per_px * 1.1, None, [52], None)
+    assert len(calls) == 3 and other["frames"][0].volume_mm3 != fresh["frames"][0].volume_mm3

@@ -181,6 +181,16 @@ def estimate(jobs: list[Job], resolution: int, workers: int) -> dict[str, float]
 
 # ------------------------------------------------------------------ worker side
 _MODELS: dict[tuple[str, str], Any] = {}
+_PREPARED: dict[tuple, Any] = {}  # the last few prepared sequences of this worker, by what decides them
+_PREPARED_KEEP = 4
+
+
+def _prepared_key(header: str, model, options, mm_per_px: float, crosstalk) -> tuple:
+    """What a prepared sequence depends on: the export (path, size and time of its header file),
+    the model's digest, the options, the scale and the crosstalk matrix."""
+    st = os.stat(header)
+    ct = None if crosstalk is None else np.asarray(crosstalk, dtype=float).tobytes()
+    return (os.path.realpath(header), st.st_size, st.st_mtime_ns, model.sha256, repr(options), float(mm_per_px), ct)
 
 
 def _worker_model(path: str, variant: str, threads: int):
@@ -205,7 +215,9 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_pe
     (labkit.recon.options.ReconOptions); returns plain results.
 
     Returns {"frames": [FrameResult, ...], "described": PreparedSequence.describe(), "pid": int,
-    "meshes": {frame: trimesh.Trimesh}}; "meshes" holds the frames' meshes only when `mesh_dir` is
+    "meshes": {frame: trimesh.Trimesh}}. The sequence's preparation (calibration, drop measurement,
+    view: about two frames' work) is kept per worker and reused by its next tasks of the same
+    recording and settings. "meshes" holds the frames' meshes only when `mesh_dir` is
     None (they were written to a temporary folder, read back and deleted here), so that the client
     measures the surface of every frame as `labkit reconstruct` does. Writes nothing but the
     meshes (one file per frame, named by frame, so a redone frame overwrites its own file).
@@ -220,11 +232,19 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_pe
     skip = set(range(a, b)) - set(frames)
     described: dict = {}
     meshes: dict[int, Any] = {}
+    key = _prepared_key(header, model, options, mm_per_px, crosstalk)
+
+    def keep(prep):  # the next task of this recording on this worker skips the preparation
+        described.update(prep.describe())
+        _PREPARED.pop(key, None)
+        _PREPARED[key] = prep
+        while len(_PREPARED) > _PREPARED_KEEP:
+            _PREPARED.pop(next(iter(_PREPARED)))
+
     with contextlib.ExitStack() as stack:
         out_dir = mesh_dir or stack.enter_context(tempfile.TemporaryDirectory(prefix="labkit_mesh_"))
         res = reconstruct_recording(header, model, mm_per_px, options, crosstalk=crosstalk, frames=(a, b),
-                                    out_dir=out_dir, done=skip,
-                                    on_setup=lambda prep: described.update(prep.describe()))
+                                    out_dir=out_dir, done=skip, prepared=_PREPARED.get(key), on_setup=keep)
         if mesh_dir is None:
             for fr in res.frames:
                 if fr.mesh_path:

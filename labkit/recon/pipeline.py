@@ -160,13 +160,16 @@ def reconstruct_recording(source, model: LoadedModel, mm_per_px: float, options:
                           crosstalk: np.ndarray | None = None, frames: tuple[int, int] | None = None,
                           out_dir: str | Path | None = None, evaluator: FrameEvaluator | None = None,
                           done: set | None = None, on_frame: Callable[["FrameResult"], None] | None = None,
-                          on_setup: Callable[[PreparedSequence], None] | None = None) -> "SequenceResult":
+                          on_setup: Callable[[PreparedSequence], None] | None = None,
+                          prepared: PreparedSequence | None = None) -> "SequenceResult":
     """Reconstruct frames [a, b) of a recording (see the module docstring); `done` lists frames to skip.
 
     `source`: an open recording (labkit.io) or its path. `crosstalk`: (3, 3) matrix the frames
     are unmixed with (None: the model's training matrix). `evaluator`: a ground truth to compare
     with (labkit.recon.evaluate), or None. `on_setup(PreparedSequence)` is called once the
-    sequence is prepared, `on_frame(FrameResult)` after each frame.
+    sequence is prepared, `on_frame(FrameResult)` after each frame. `prepared`: the result of
+    `prepare_sequence` for this recording, model, scale, crosstalk and options, made earlier
+    (the caller vouches for that); the preparation is then skipped.
     """
     options = options or ReconOptions()
     rec = open_source(source)
@@ -180,7 +183,7 @@ def reconstruct_recording(source, model: LoadedModel, mm_per_px: float, options:
     if not 0 <= a < len(rec) or b <= a:
         raise LabkitError(f"{rec.header_path}: frames {a}:{b} are outside the recording's {len(rec)} frames")
     b = min(b, len(rec))
-    prep = prepare_sequence(rec, model, mm_per_px, crosstalk, options)
+    prep = prepared if prepared is not None else prepare_sequence(rec, model, mm_per_px, crosstalk, options)
     out = Path(out_dir) if out_dir else None
     if out:
         out.mkdir(parents=True, exist_ok=True)
