@@ -134,7 +134,7 @@ def write_export(folder: Path, name: str, frames01, camera: str, fps: float) -> 
 # ---------------------------------------------------------------- one sequence
 
 def run_case(tmp: Path, case: dict, resolution: int, models: dict) -> dict:
-    from labkit.io import photron
+    from labkit.io import recording
     from labkit.recon.options import ReconOptions
     from labkit.recon.pipeline import reconstruct_recording
 
@@ -145,7 +145,7 @@ def run_case(tmp: Path, case: dict, resolution: int, models: dict) -> dict:
                                     substrate=case.get("substrate", "dark"), seed=case.get("seed", 0))
     name = case['name'].replace('.', 'p')  # a dot would read as a file suffix
     hp = write_export(tmp, name, frames, case["camera"], fps=case.get("fps", 4000.0))
-    rec = photron.open(hp)
+    rec = recording.open(hp)
     variant = "C" if case["camera"].startswith("colour") else "E"
     T = None
     if variant == "C":
@@ -178,14 +178,14 @@ def run_case(tmp: Path, case: dict, resolution: int, models: dict) -> dict:
 
 def line_case(tmp: Path, substrate: str, camera: str, seed: int) -> dict:
     """Substrate line with no options on a mirror / grey-edge sequence (detection only)."""
-    from labkit.io import photron
+    from labkit.io import recording
     from labkit.recon.pipeline import calibrate
 
     H, W, mpp, D0 = 240, 300, 0.01, 1.2
     line = 180.37
     frames, _ = falling_sequence(D0, mpp, H, W, line, substrate=substrate, seed=seed)
     hp = write_export(tmp, f"line_{substrate}_{camera}", frames, camera, fps=4000.0)
-    cal = calibrate(photron.open(hp), mpp, np.eye(3), require_measurement=False)
+    cal = calibrate(recording.open(hp), mpp, np.eye(3), require_measurement=False)
     got = float(cal.line.row_at(W / 2))
     return {"substrate": substrate, "camera": camera, "kind_found": cal.line.kind, "line_true": line,
             "line_found": got, "error_px": got - line, "confidence": cal.line.confidence,
