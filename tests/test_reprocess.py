@@ -318,3 +318,17 @@ def test_a_workers_next_task_reuses_the_prepared_sequence(export, tiny_model, mo
     assert [f.volume_mm3 for f in again["frames"]] == [f.volume_mm3 for f in fresh["frames"]]
     other = rp.reconstruct_chunk(str(hp), str(tiny_model), "C", opts, st.mm_per_px * 1.1, None, [52], None)
     assert len(calls) == 3 and other["frames"][0].volume_mm3 != fresh["frames"][0].volume_mm3
+
+
+def test_workers_keep_their_freed_memory(export, tiny_model, tmp_path, client):
+    """After a task, each worker that ran one has its allocator's thresholds raised (glibc)."""
+    import importlib
+    import platform
+
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        pytest.skip("glibc's malloc thresholds only")
+    rp = importlib.import_module("labkit.campaign.reprocess")
+    s = _session(tmp_path, export)
+    reprocess([s.path], tiny_model, "C", RES, frames=(48, 52), chunk=1, client=client, mesh_root=None)
+    tuned = client.run(lambda: importlib.import_module("labkit.campaign.reprocess")._MALLOC_TUNED)
+    assert True in tuned.values() and rp._roomy_malloc() is True
