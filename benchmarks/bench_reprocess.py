@@ -17,9 +17,11 @@ thread. All runs must store the same volumes.
 
 The scaling model printed at the end is what `labkit reprocess --dry-run` assumes: a worker costs
 its start-up (interpreter, torch, model) once and `s/frame` per frame, the single writer in the
-client costs `writer s/frame` per stored frame (measured here around RunWriter.store, surface
-measurement included), and the frames are read by the workers (read s/frame, measured on the
-export alone). N workers deliver min(N / worker s/frame, 1 / writer s/frame) frames per second.
+client costs `writer s/frame` per stored frame (measured here around RunWriter.store and
+surface_of; with several workers the workers measure the surfaces and the writer only stores,
+beside a lone worker the client measures them), and the frames are read by the workers (read
+s/frame, measured on the export alone). N workers deliver min(N / worker s/frame, 1 / writer
+s/frame) frames per second, the writer's cost taken from the 2-worker run.
 Writes benchmarks/results/reprocess.json.
 
     python benchmarks/bench_reprocess.py [--frames 24] [--resolution 128] [--chunk 4]
@@ -195,7 +197,7 @@ def main() -> None:
     print(f"2 workers / 1 worker of 1 thread: {scaling:.2f} (target >= 1.8)")
     print(f"same volumes in every session: {same}; frame read {1e3 * read_s:.1f} ms/frame")
     t_worker = w1t1["frame_phase_s"] / w1t1["frames"]
-    t_writer = float(np.mean([r["writer_store_s_per_frame"] for r in results[1:]]))
+    t_writer = w2["writer_store_s_per_frame"]  # with several workers they measure, the writer only stores
     print("scaling model (1-thread workers of this machine's speed, one writer): frames per hour")
     model = {}
     for n in (1, 2, 8, 32, 128):

@@ -332,3 +332,29 @@ def test_workers_keep_their_freed_memory(export, tiny_model, tmp_path, client):
     reprocess([s.path], tiny_model, "C", RES, frames=(48, 52), chunk=1, client=client, mesh_root=None)
     tuned = client.run(lambda: importlib.import_module("labkit.campaign.reprocess")._MALLOC_TUNED)
     assert True in tuned.values() and rp._roomy_malloc() is True
+
+
+def test_a_task_measured_here_or_by_the_client_gives_the_same_surfaces(export, tiny_model):
+    """measure=False returns the meshes for the client; measuring them gives the worker's figures."""
+    import importlib
+
+    from labkit.analysis.runs import measure_surface
+    from labkit.recon.options import ReconOptions
+
+    rp = importlib.import_module("labkit.campaign.reprocess")
+    hp, st = export
+    opts = ReconOptions(resolution=RES)
+    here = rp.reconstruct_chunk(str(hp), str(tiny_model), "C", opts, st.mm_per_px, None, [52, 53], None)
+    there = rp.reconstruct_chunk(str(hp), str(tiny_model), "C", opts, st.mm_per_px, None, [52, 53], None,
+                                 measure=False)
+    assert "meshes" not in here and "surfaces" not in there
+    setup = there["described"]["setup"]
+    measured = 0
+    for fr in there["frames"]:
+        a = here["surfaces"][fr.index]
+        b = measure_surface(fr, there["meshes"].get(fr.index), setup, RES, None)
+        assert (a is None) == (b is None)
+        if a is not None:
+            measured += 1
+            assert a.row() == pytest.approx(b.row(), rel=1e-9, nan_ok=True)
+    assert measured  # the drop is in view: some frames have surfaces

@@ -218,6 +218,40 @@ def stored_spec(session: Session, rec_id: str, run: str) -> dict | None:
 COMMIT_EVERY_S = 2.0
 
 
+def voxel_mm(setup: dict, resolution: int, view: dict | None = None) -> float | None:
+    """A run's grid cell (view side / resolution, mm) from its described set-up (or its view)."""
+    fov = ((setup or {}).get("view") or view or {}).get("fov_mm")
+    return float(fov) / resolution if fov else None
+
+
+def measure_surface(fr, mesh, setup: dict, resolution: int, alpha_deg: float | None,
+                    notes: list | None = None, view: dict | None = None):
+    """The surface quantities of a FrameResult (labkit.analysis.surface.FrameSurface) from `mesh`
+    or its mesh file, as the run writer stores them; None for a flagged frame, one without a
+    mesh, or without the set-up's D0. `setup`: `PreparedSequence.describe()["setup"]`; an
+    unreadable mesh file is named in `notes`. Plain data in and out, so a reprocess worker
+    measures its own frames and the single writer only stores them."""
+    from ..errors import LabkitError
+    from .surface import frame_surface
+
+    D0 = (setup or {}).get("D0_view_mm")
+    if not fr.ok or not D0:
+        return None
+    if mesh is None:
+        if not fr.mesh_path:
+            return None
+        try:
+            mesh = load_mesh(fr.mesh_path)
+        except (OSError, ValueError) as exc:
+            if notes is not None:
+                notes.append(f"frame {fr.index}: mesh {fr.mesh_path} unreadable, no surface quantities ({exc})")
+            return None
+    try:
+        return frame_surface(mesh, float(D0), voxel_mm(setup, resolution, view), alpha_deg)
+    except LabkitError:
+        return None  # an empty mesh: nothing to measure
+
+
 class RunWriter:
     """Stores one run of one recording (see the module docstring).
 
@@ -291,32 +325,14 @@ class RunWriter:
 
     def voxel_mm(self) -> float | None:
         """The reconstruction's grid cell (view side / resolution, mm) once the set-up is described."""
-        view = (self._attrs.get("setup") or {}).get("view") or self._attrs.get("view") or {}
-        fov = view.get("fov_mm")
-        return float(fov) / self.spec.resolution if fov else None
+        return voxel_mm(self._attrs.get("setup") or {}, self.spec.resolution, self._attrs.get("view"))
 
     def surface_of(self, fr, mesh=None):
         """The surface quantities of a FrameResult (labkit.analysis.surface.FrameSurface) from `mesh`
         or its mesh file; None for a flagged frame, one without a mesh, or before the set-up (D0)
         is described."""
-        from ..errors import LabkitError
-        from .surface import frame_surface
-
-        D0 = (self._attrs.get("setup") or {}).get("D0_view_mm")
-        if not fr.ok or not D0:
-            return None
-        if mesh is None:
-            if not fr.mesh_path:
-                return None
-            try:
-                mesh = load_mesh(fr.mesh_path)
-            except (OSError, ValueError) as exc:
-                self.notes.append(f"frame {fr.index}: mesh {fr.mesh_path} unreadable, no surface quantities ({exc})")
-                return None
-        try:
-            return frame_surface(mesh, float(D0), self.voxel_mm(), self.alpha_deg)
-        except LabkitError:
-            return None  # an empty mesh: nothing to measure
+        return measure_surface(fr, mesh, self._attrs.get("setup") or {}, self.spec.resolution, self.alpha_deg,
+                               self.notes, self._attrs.get("view"))
 
     def store(self, frames: Iterable, surfaces: list | None = None) -> None:
         """Store FrameResults in one transaction (each frame with its row, contours and mesh).

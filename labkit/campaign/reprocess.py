@@ -39,9 +39,10 @@ from ..io.session import Session
 
 DEFAULT_SECONDS_PER_FRAME_128 = 1.0  # s per frame at 128^3, one core, when no earlier run says better
 # The scaling model of `estimate`, measured by benchmarks/bench_reprocess.py (2-core development
-# machine, 128^3, bundled C): the client's single writer (surface measurement and HDF5 commit) per
-# stored frame, and a worker's start-up (interpreter, torch, model load) before its first frame.
-WRITER_SECONDS_PER_FRAME = 0.067
+# machine, 128^3, bundled C): the client's single writer per stored frame (the HDF5 commit; the
+# workers measure the surfaces when there are several), and a worker's start-up (interpreter,
+# torch, model load) before its first frame.
+WRITER_SECONDS_PER_FRAME = 0.04
 WORKER_STARTUP_S = 4.0
 
 
@@ -238,28 +239,34 @@ def _worker_model(path: str, variant: str, threads: int):
 
 def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_per_px: float,
                       crosstalk: np.ndarray | None, frames: list[int], mesh_dir: str | None,
-                      threads: int = 1) -> dict[str, Any]:
+                      threads: int = 1, alpha_deg: float | None = None, measure: bool = True) -> dict[str, Any]:
     """Worker task: reconstruct `frames` (consecutive indices) of one export with `options`
     (labkit.recon.options.ReconOptions); returns plain results.
 
     Returns {"frames": [FrameResult, ...], "described": PreparedSequence.describe(), "pid": int,
-    "meshes": {frame: trimesh.Trimesh}}. The sequence's preparation (calibration, drop measurement,
-    view: about two frames' work) is kept per worker and reused by its next tasks of the same
-    recording and settings. "meshes" holds the frames' meshes only when `mesh_dir` is
-    None (they were written to a temporary folder, read back and deleted here), so that the client
-    measures the surface of every frame as `labkit reconstruct` does. Writes nothing but the
-    meshes (one file per frame, named by frame, so a redone frame overwrites its own file).
+    "surfaces": {frame: FrameSurface or None}, "notes": [str]}: each frame's surface quantities
+    measured here from its mesh (labkit.analysis.runs.measure_surface, `alpha_deg` the grooves'
+    azimuth), exactly as `labkit reconstruct` measures them, so the single writer only stores.
+    The sequence's preparation (calibration, drop measurement, view: about two frames' work) is
+    kept per worker and reused by its next tasks of the same recording and settings. Writes
+    nothing but the meshes under `mesh_dir` (one file per frame, named by frame, so a redone
+    frame overwrites its own file); without `mesh_dir` they go to a temporary folder, deleted
+    here, and the session names no mesh file. With `measure` False the frames are not measured
+    here: "surfaces" is absent and "meshes" holds {frame: trimesh.Trimesh} of the temporary
+    meshes, for a client that measures them itself (beside a lone worker the client is
+    otherwise idle).
     """
     import tempfile
 
-    from ..analysis.runs import load_mesh
+    from ..analysis.runs import load_mesh, measure_surface
     from ..recon.pipeline import reconstruct_recording
 
     model = _worker_model(model_path, variant, threads)
     a, b = min(frames), max(frames) + 1
     skip = set(range(a, b)) - set(frames)
     described: dict = {}
-    meshes: dict[int, Any] = {}
+    surfaces: dict[int, Any] = {}
+    notes: list[str] = []
     key = _prepared_key(header, model, options, mm_per_px, crosstalk)
 
     def keep(prep):  # the next task of this recording on this worker skips the preparation
@@ -273,15 +280,20 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_pe
         out_dir = mesh_dir or stack.enter_context(tempfile.TemporaryDirectory(prefix="labkit_mesh_"))
         res = reconstruct_recording(header, model, mm_per_px, options, crosstalk=crosstalk, frames=(a, b),
                                     out_dir=out_dir, done=skip, prepared=_PREPARED.get(key), on_setup=keep)
-        if mesh_dir is None:
-            for fr in res.frames:
-                if fr.mesh_path:
-                    try:
-                        meshes[fr.index] = load_mesh(fr.mesh_path)
-                    except (OSError, ValueError):
-                        pass  # measured as a frame without a mesh
-                    fr.mesh_path = ""  # the session names no temporary file
-    return {"frames": res.frames, "described": described, "pid": os.getpid(), "meshes": meshes}
+        setup = described.get("setup") or {}
+        meshes: dict[int, Any] = {}
+        for fr in res.frames:
+            if measure:
+                surfaces[fr.index] = measure_surface(fr, None, setup, options.resolution, alpha_deg, notes)
+            elif mesh_dir is None and fr.mesh_path:
+                try:
+                    meshes[fr.index] = load_mesh(fr.mesh_path)
+                except (OSError, ValueError):
+                    pass  # measured as a frame without a mesh
+            if mesh_dir is None:
+                fr.mesh_path = ""  # the session names no temporary file
+    out = {"frames": res.frames, "described": described, "pid": os.getpid(), "notes": notes}
+    return {**out, "surfaces": surfaces} if measure else {**out, "meshes": meshes}
 
 
 # ------------------------------------------------------------------ client side
@@ -397,6 +409,9 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
             nworkers = len(client.scheduler_info()["workers"]) or 1
             if threads is None:
                 threads = max(1, (os.cpu_count() or 1) // nworkers) if local else 1
+            # the workers measure their frames' surfaces, so the single writer only stores; beside a
+            # lone worker the client has time to spare, and measuring there runs in parallel
+            measure = nworkers > 1
             size = chunk or max(1, min(16, math.ceil(total / (4 * nworkers))))
             futures = {}
             for k, j in enumerate(jobs):
@@ -405,7 +420,7 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
                 for part in _chunks(j.todo, size):
                     fut = client.submit(reconstruct_chunk, str(j.header), str(j.model_path), j.variant, j.options,
                                         cal.mm_per_px, ct, part, str(j.mesh_dir) if j.mesh_dir else None,
-                                        threads, pure=False, retries=2)
+                                        threads, writers[k].alpha_deg, measure, pure=False, retries=2)
                     futures[fut] = k
             for fut in as_completed(list(futures)):
                 k = futures[fut]
@@ -414,9 +429,13 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
                 if k not in described:
                     described.add(k)
                     w.describe(out["described"])
-                # one transaction for the task's frames: each frame whole, and one file copy per task
-                meshes = out.get("meshes") or {}
-                w.store(out["frames"], [w.surface_of(fr, mesh=meshes.get(fr.index)) for fr in out["frames"]])
+                # one transaction for the task's frames, each frame whole, measured by the worker
+                w.notes += out.get("notes") or []
+                if "surfaces" in out:
+                    surfaces = [out["surfaces"].get(fr.index) for fr in out["frames"]]
+                else:
+                    surfaces = [w.surface_of(fr, mesh=out["meshes"].get(fr.index)) for fr in out["frames"]]
+                w.store(out["frames"], surfaces)
                 stored += len(out["frames"])
                 if progress:
                     progress(stored, total)
