@@ -39,16 +39,14 @@ import numpy as np
 from ..errors import SessionError
 from ..fileutil import atomic_path, atomic_write_text
 from ..io.session import Session
+from ..quantities import RECORDING_QUANTITIES
 
-#: the tabulated quantities: name -> (unit, description); "1" is dimensionless
+#: the tabulated quantities: name -> (unit, description); "1" is dimensionless. The surface's
+#: figures are labkit.quantities' own entries, so a table says what the session says.
 QUANTITIES: dict[str, tuple[str, str]] = {
-    "beta_max": ("1", "maximum spreading ratio beta_A = sqrt(4 A / pi) / D0 over the frames in contact"),
-    "t_max_ms": ("ms", "time of beta_max after contact"),
-    "beta_x_max": ("1", "maximum spreading ratio along x (across the camera axis)"),
-    "beta_y_max": ("1", "maximum spreading ratio along y (along the camera axis)"),
+    **{k: RECORDING_QUANTITIES[k] for k in ("beta_max", "t_max_ms", "beta_x_max", "beta_y_max")},
     "anisotropy": ("1", "beta_x_max / beta_y_max (1: isotropic spreading)"),
-    "theta_adv_deg": ("deg", "advancing contact angle (mean over frames whose contact line advances)"),
-    "theta_rec_deg": ("deg", "receding contact angle (mean over frames whose contact line recedes)"),
+    **{k: RECORDING_QUANTITIES[k] for k in ("theta_adv_deg", "theta_rec_deg")},
     "delta_V": ("1", "volume bias |V_GT - mean V_R| / V_GT"),
     "sigma_V": ("1", "volume uncertainty std(V_R) / V_GT"),
 }
