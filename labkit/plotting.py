@@ -104,9 +104,8 @@ def contour_in_frame(session: Session, rec_id: str, run: str, frame: int, geomet
     (col, row) px through the run's crop `geometry`; None when the frame has no stored contours."""
     from .recon.sequence import world_to_frame
 
-    try:
-        c, _ = session.read_group(f"reconstruction/{rec_id}/{run}_contours/frame_{frame:05d}")
-    except SessionError:
+    c = session.sections(f"reconstruction/{rec_id}/{run}", frame)
+    if c is None:
         return None
     seg = np.asarray(c.get("in_plane_xz", np.zeros((0, 2))), float).reshape(-1, 2, 2)
     if not len(seg):
@@ -262,7 +261,7 @@ def contour_plot(session: Session, rec_id: str, run: str, path: Path, count: int
     cmap = plt.get_cmap("viridis")
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), sharey=True)
     for n, k in enumerate(pick):
-        c, _ = session.read_group(f"reconstruction/{rec_id}/{run}_contours/frame_{int(arrays['frame'][k]):05d}")
+        c = session.sections(f"reconstruction/{rec_id}/{run}", int(arrays["frame"][k])) or {}
         colour = cmap(n / max(len(pick) - 1, 1))
         for ax, key in zip(axes, ("in_plane_xz", "out_of_plane_yz")):
             seg = c[key].reshape(-1, 2, 2)  # line segments (a, b) of the section

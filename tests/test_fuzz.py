@@ -458,8 +458,14 @@ def _structure_mutations():
     out.append(("run_table", "reconstruction/rec_00001 is a dataset",
                 lambda f: _replace(f, "reconstruction/rec_00001"), "rec_00001"))
     out.append(("contours", "run_a_contours is a dataset", lambda f: _replace(f, f"{RUN}_contours"), "contours"))
-    out.append(("contours", "a frame's sections are a dataset",
-                lambda f: _replace(f, f"{RUN}_contours/frame_00001"), "frame_00001"))
+    out.append(("contours", "a section's index is text",
+                lambda f: _replace(f, f"{RUN}_contours/in_plane_xz_index", np.array(["a", "b", "c"],
+                                   dtype=h5py.string_dtype())), "in_plane_xz_index"))
+    out.append(("contours", "a section's index has too few entries",
+                lambda f: _replace(f, f"{RUN}_contours/out_of_plane_yz_index", np.zeros((1, 2), int)),
+                "out_of_plane_yz_index"))
+    out.append(("contours", "the sections' mesh list is missing",
+                lambda f: f.__delitem__(f"{RUN}_contours/mesh"), "mesh"))
     out.append(("calibration", "calibration/scale is a dataset", lambda f: _replace(f, "calibration/scale"), "scale"))
     out.append(("calibration", "settings/rec_00001 is a dataset", lambda f: _replace(f, "settings/rec_00001"),
                 "settings"))

@@ -174,8 +174,11 @@ def test_reconstruct_repairs_a_partial_frame_and_report_says_so(export, tiny_mod
     assert collect(s)[0]["complete"]
     arrays, _ = s.read_group(where)
     victim = int(arrays["frame"][arrays["ok"]][-1])
-    with h5py.File(s.path, "r+") as f:  # the kill -9 between row and contours of format 1
-        del f[f"{where}_contours/frame_{victim:05d}"]
+    with h5py.File(s.path, "r+") as f:  # what a kill -9 between row and contours left in format 1
+        from labkit.io.session import _drop_entries
+
+        cg = f[f"{where}_contours"]
+        _drop_entries(cg, [int(np.flatnonzero(cg["frame"][()] == victim)[0])])
     row = collect(s)[0]
     assert not row["complete"] and row["partial_frames"] == [victim]
     reconstruct(s, ["rec_00001"], tiny_model, "C", RES, frames=FRAMES)

@@ -32,13 +32,17 @@ def test_a_clean_file_has_only_the_old_run_warning(tmp_path):
 def test_broken_files_are_named(tmp_path):
     s = _session(tmp_path)
     with h5py.File(s.path, "r+") as f:  # what another program could do to the file
-        del f[f"{WHERE}_contours/frame_00002"]
+        cg = f[f"{WHERE}_contours"]
+        for k in ("frame", "mesh", "in_plane_xz_index"):  # frame 4 loses its sections
+            cg[k].resize((4,) + cg[k].shape[1:])
+        cg["in_plane_xz_index"][0] = (0, 99)  # and frame 0's point past the stored points
         del f[WHERE]["volume_mm3"].attrs["units"]
         f[WHERE].attrs["spec"] = "json:{not json"
         f.create_dataset("recordings/x", data=[1])
     problems = {(p.level, p.where, p.what.split(":")[0]) for p in check_session(s)}
     assert ("error", WHERE, "partial frames (a row without sections)") in problems
     assert ("error", f"/{WHERE}/volume_mm3", "dataset without a 'units' attribute") in problems
+    assert ("error", f"{WHERE}_contours/in_plane_xz_index", "rows outside the 20 points of in_plane_xz") in problems
     assert any(lvl == "error" and "not JSON" in what for lvl, _, what in
                {(p.level, p.where, p.what) for p in check_session(s)})
     r = CliRunner().invoke(cli, ["session", "check", str(s.path), "--json"])

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from labkit import jsonutil
+from labkit.errors import SessionError
 from labkit.io import photron
-from labkit.io.session import FORMAT_VERSION, Session
+from labkit.io.session import FORMAT_VERSION, Session, _label
 
 from killing import kill_writer
 
@@ -36,7 +37,7 @@ def test_every_dataset_has_units_and_tables_have_columns(tmp_path):
                                                    "volume_mm3": 4.6},
                   {"in_plane_xz": np.zeros((6, 2)), "out_of_plane_yz": np.zeros((4, 2))}, mesh=tmp_path / "m.ply")
     with h5py.File(s.path, "r") as f:
-        assert f.attrs["format_version"] == FORMAT_VERSION == 2
+        assert f.attrs["format_version"] == FORMAT_VERSION == 3
         prov = json.loads(f.attrs["provenance"][5:])
         assert {"command_line", "labkit_version", "numpy_version", "torch_version"} <= set(prov)
         assert f.attrs["created"][-6] in "+-" and f.attrs["created"][-3] == ":"  # ISO offset +HH:MM
@@ -53,8 +54,11 @@ def test_every_dataset_has_units_and_tables_have_columns(tmp_path):
         assert f["reconstruction/rec_00001/run/volume_mm3"].attrs["units"] == "mm^3"
         assert f["reconstruction/rec_00001/run/t_s"].attrs["units"] == "s"
         assert f["reconstruction/rec_00001/run/ok"].dtype == bool
-        assert list(f["reconstruction/rec_00001/run_contours/frame_00000/in_plane_xz"].attrs["columns"]) == ["x_mm", "z_mm"]
-        assert f["reconstruction/rec_00001/run_contours/frame_00000"].attrs["mesh"] == "m.ply"  # relative
+        cg = f["reconstruction/rec_00001/run_contours"]  # every frame's sections in one dataset each
+        assert list(cg["in_plane_xz"].attrs["columns"]) == ["x_mm", "z_mm"] and cg["in_plane_xz"].shape == (6, 2)
+        assert cg["in_plane_xz_index"][0].tolist() == [0, 6] and cg["out_of_plane_yz_index"][0].tolist() == [0, 4]
+        assert list(cg["in_plane_xz_index"].attrs["columns"]) == ["start", "stop"]
+        assert cg["frame"][()].tolist() == [0] and cg["mesh"].asstr()[0] == "m.ply"  # relative
         rec = f["recordings/rec_00001"].attrs
         assert rec["header_path"] == "a.cihx" and "header_path_abs" not in rec
         assert rec["frames_file"] == "s.frames/rec_00001.h5"
@@ -98,9 +102,89 @@ def test_store_frame_is_idempotent(tmp_path):
     arrays, _ = s.read_group(w)
     assert list(arrays["frame"]) == [3, 1] and list(arrays["volume_mm3"][1:]) == [2.5]
     assert list(arrays["reason"]) == ["no drop in the view", ""]
-    assert s.read_group(w + "_contours/frame_00001")[0]["in_plane_xz"].shape == (4, 2)
+    assert s.sections(w, 1)["in_plane_xz"].shape == (4, 2) and s.sections(w, 3) is None
     st = s.frame_status(w)
     assert st.complete == {1, 3} and st.clean
+
+
+def test_a_batch_of_frames_is_stored_as_the_frames_one_by_one(tmp_path):
+    """store_frames (one resize and write per column) stores what store_frame does frame by frame:
+    replacements, a frame given twice in a batch (the last wins), a column first seen mid-run,
+    defaults for missing values of each type."""
+    w = "reconstruction/rec_00001/run"
+    first = [{"frame": 0, "ok": True, "reason": "", "volume_mm3": 1.0, "components": 1},
+             {"frame": 1, "ok": False, "reason": "no drop in the view", "volume_mm3": np.nan}]
+    batch = [({"frame": 2, "ok": True, "reason": "", "volume_mm3": 3.0, "detached": True, "note": "x"},
+              {"in_plane_xz": np.full((4, 2), 2.0)}, None),
+             ({"frame": 0, "ok": True, "reason": "", "volume_mm3": 1.5, "components": 2},
+              {"in_plane_xz": np.ones((2, 2))}, None),
+             ({"frame": 3, "ok": True, "reason": "", "volume_mm3": 4.0}, {"in_plane_xz": np.ones((6, 2))}, None),
+             ({"frame": 2, "ok": True, "reason": "", "volume_mm3": 3.5, "detached": True, "note": "y"},
+              {"in_plane_xz": np.full((8, 2), 2.0)}, None)]
+    one, many = Session.create(tmp_path / "one.h5"), Session.create(tmp_path / "many.h5")
+    for s in (one, many):
+        for row in first:
+            s.store_frame(w, row, {"in_plane_xz": np.zeros((2, 2))} if row["ok"] else None)
+    for row, contours, mesh in batch:
+        one.store_frame(w, row, contours, mesh)
+    assert many.store_frames(w, batch) == 4
+    a, b = one.read_group(w)[0], many.read_group(w)[0]
+    assert sorted(a) == sorted(b)
+    for k in a:
+        assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
+    assert list(b["frame"]) == [0, 1, 2, 3] and list(b["volume_mm3"][[0, 2, 3]]) == [1.5, 3.5, 4.0]
+    assert list(b["note"]) == ["", "", "y", ""] and list(b["detached"]) == [False, False, True, False]
+    assert list(b["components"]) == [2, 0, 0, 0]
+    assert many.sections(w, 2)["in_plane_xz"].tolist() == np.full((8, 2), 2.0).tolist()
+    for fr in range(4):
+        x, y = one.sections(w, fr), many.sections(w, fr)
+        assert (x is None) == (y is None) and (x is None or {k: v.tolist() for k, v in x.items()} ==
+                                               {k: v.tolist() for k, v in y.items()}), fr
+    assert many.frame_status(w).clean and many.frame_status(w).complete == {0, 1, 2, 3}
+
+
+def test_a_frame_stored_again_flagged_loses_its_sections_and_shapes_are_checked(tmp_path):
+    w = "reconstruction/rec_00001/run"
+    s = Session.create(tmp_path / "s.h5")
+    s.store_frames(w, [({"frame": i, "ok": True, "reason": "", "volume_mm3": 1.0},
+                        {"in_plane_xz": np.full((2 + i, 2), float(i))}, tmp_path / f"m{i}.ply") for i in range(3)])
+    s.store_frame(w, {"frame": 1, "ok": False, "reason": "no drop in the view"})
+    assert s.sections(w, 1) is None and s.sections(w, 2)["in_plane_xz"].tolist() == [[2.0, 2.0]] * 4
+    assert s.section_meshes(w) == {0: "m0.ply", 2: "m2.ply"} and s.frame_status(w).clean
+    with pytest.raises(SessionError, match="in_plane_xz"):
+        s.store_frame(w, {"frame": 5, "ok": True, "reason": ""}, {"in_plane_xz": np.ones((4, 3))})
+    assert s.frame_status(w).complete == {0, 1, 2}  # the refused frame left nothing behind
+
+
+def test_a_run_begun_in_format_2_keeps_its_layout(tmp_path):
+    """A run whose frames' sections are groups (format 2, written here with h5py's high-level
+    calls, as format 2 wrote them) gets its next frames in that layout, their attributes of the
+    same HDF5 types; both layouts read back alike."""
+    w = "reconstruction/rec_00001/run"
+    s = Session.create(tmp_path / "s.h5")
+    s.store_frame(w, {"frame": 0, "ok": True, "reason": "", "volume_mm3": 1.0})
+    with h5py.File(s.path, "r+") as f:
+        r = f.create_group(w + "_contours/frame_00000")
+        _label(r.create_dataset("in_plane_xz", data=np.arange(8.0).reshape(4, 2)))
+        _label(r.create_dataset("footprint_xy", data=np.zeros((0, 2))))
+        r.attrs["mesh"], r.attrs["reason"] = "meshes/m.ply", ""
+    s.store_frame(w, {"frame": 1, "ok": True, "reason": "", "volume_mm3": 1.0},
+                  {"in_plane_xz": np.arange(8.0).reshape(4, 2), "footprint_xy": np.zeros((0, 2))},
+                  mesh=tmp_path / "meshes" / "m.ply")
+    assert s.frame_status(w).complete == {0, 1} and s.frame_status(w).clean
+    assert s.section_meshes(w) == {0: "meshes/m.ply", 1: "meshes/m.ply"}
+    assert {k: v.tolist() for k, v in s.sections(w, 1).items()} == {k: v.tolist() for k, v in s.sections(w, 0).items()}
+    with h5py.File(s.path, "r") as f:
+        g, ref = f[w + "_contours/frame_00001"], f[w + "_contours/frame_00000"]
+        for obj, want in [(g, ref)] + [(g[k], ref[k]) for k in ref]:
+            assert sorted(obj.attrs) == sorted(want.attrs), obj.name
+            for name in obj.attrs:
+                got_t, want_t = (h5py.h5a.open(o.id, name.encode()).get_type() for o in (obj, want))
+                assert got_t == want_t, f"{obj.name}@{name}"
+                assert np.array_equal(np.asarray(obj.attrs[name], dtype=object),
+                                      np.asarray(want.attrs[name], dtype=object)), f"{obj.name}@{name}"
+        for k in ref:
+            assert g[k].dtype == ref[k].dtype and g[k].shape == ref[k].shape
 
 
 def test_partial_frame_from_format_1_is_found_and_repaired(tmp_path):

@@ -336,9 +336,9 @@ def test_run_rows_and_summary_carry_the_surface_quantities(tmp_path):
         g = f[w.where]
         assert g["beta_A"].attrs["units"] == "1" and g["footprint_area_mm2"].attrs["units"] == "mm^2"
         assert g["detached"].dtype == bool
-        c = f[f"{w.where}_contours/frame_00002"]
+        c = f[f"{w.where}_contours"]
         assert list(c["footprint_xy"].attrs["columns"]) == ["x_mm", "y_mm"]
-        assert c["contact_angle_azimuth"].shape == (ANGLE_BINS, 2)
+    assert s.sections(w.where, 2)["contact_angle_azimuth"].shape == (ANGLE_BINS, 2)
     for d in (summary, stored):
         assert d["surface"]["beta_max"] == pytest.approx(1.0, abs=0.01)
         assert d["surface"]["outcome"] == "deposition"

@@ -62,7 +62,7 @@ def evaluate_run(session: Session, rec_id: str, truth, run: str | None = None, s
     frames = rows.get("frame", np.zeros(0, int)).astype(int)
     ok = rows.get("ok", np.zeros(len(frames), bool)).astype(bool)
     vols = rows.get("volume_mm3", np.full(len(frames), np.nan))
-    meshes = _mesh_files(session, f"{RUNS}/{rec_id}/{run}_contours")
+    meshes = {fr: session.resolve(m) for fr, m in session.section_meshes(f"{RUNS}/{rec_id}/{run}").items()}
     true_v = np.array([ev.true_volume_mm3(i) for i in frames], float)
     iou = np.full(len(frames), np.nan)
     no_mesh = 0
@@ -92,20 +92,6 @@ def evaluate_run(session: Session, rec_id: str, truth, run: str | None = None, s
     return result
 
 
-def _mesh_files(session: Session, contours_where: str) -> dict[int, Path]:
-    """{frame: mesh file} of a run's stored frames that name a mesh."""
-    out = {}
-    with session.read() as f:
-        g = f.get(contours_where)
-        if g is None:
-            return out
-        for name, cg in g.items():
-            mesh = cg.attrs.get("mesh", "")
-            if isinstance(mesh, bytes):
-                mesh = mesh.decode()
-            if mesh:
-                out[int(name.rsplit("_", 1)[-1])] = session.resolve(mesh)
-    return out
 
 
 def read_evaluation(session: Session, rec_id: str, run: str) -> tuple[dict, dict] | None:

@@ -17,10 +17,11 @@ made with different ones: it starts a new run, and `RunWriter.notes` names the s
 it differs from the recording's other runs. Where each value came from (scale source, crosstalk
 source, dark source, the model's path) is stored beside it but does not name the run.
 
-A commit costs tens of milliseconds whatever the frame (journal, fsyncs; benchmarks/bench_store.py),
-so `labkit reconstruct` buffers frames with `RunWriter.add` and commits them together once
-`COMMIT_EVERY_S` seconds have passed since the last commit: the store's share of the run stays
-about commit time / COMMIT_EVERY_S however fast a frame is, and a kill -9 costs at most that long
+A commit costs about 25 ms however few frames it holds (an append per column and per section,
+the journal, three fsyncs) and about 1.5 ms more per frame (benchmarks/bench_store.py), so
+`labkit reconstruct` buffers frames with `RunWriter.add` and commits them together once
+`COMMIT_EVERY_S` seconds have passed since the last commit: the fixed part of the store's share
+stays about 25 ms / COMMIT_EVERY_S however fast a frame is, and a kill -9 costs at most that long
 of recomputation on resume (what was committed is never lost; a frame is stored whole or not at
 all). `labkit reprocess` commits each finished task's frames together.
 
@@ -215,7 +216,7 @@ def stored_spec(session: Session, rec_id: str, run: str) -> dict | None:
 
 
 #: Seconds of frames `RunWriter.add` gathers into one commit.
-COMMIT_EVERY_S = 2.0
+COMMIT_EVERY_S = 5.0
 
 
 def voxel_mm(setup: dict, resolution: int, view: dict | None = None) -> float | None:

@@ -197,6 +197,9 @@ def _check_run(s: Session, f: h5py.File, where: str, out: list) -> None:
                 out.append(Problem("error", where, f"the run's name does not follow from its spec ({rs.name})"))
     cg = f.get(f"{where}_contours")
     missing = 0
+    if cg is not None and "frame" in cg:  # the ragged layout (format 3)
+        _check_ragged(s, cg, where, out)
+        cg = None
     for fr_name, c in (cg.items() if cg is not None else []):
         if not isinstance(c, h5py.Group):
             out.append(Problem("error", f"{where}_contours/{fr_name}", "is a dataset, expected a group (the frame's "
@@ -210,6 +213,39 @@ def _check_run(s: Session, f: h5py.File, where: str, out: list) -> None:
             continue
         if mesh and not s.resolve(mesh).exists():
             missing += 1
+    if missing:
+        out.append(Problem("warning", where, f"{missing} mesh file(s) named by its frames are missing"))
+
+
+def _check_ragged(s: Session, cg: h5py.Group, where: str, out: list) -> None:
+    """A run's sections in the ragged layout: one entry per frame in 'frame' and 'mesh', and for
+    each section an index of [start, stop) rows that lie inside its points."""
+    cw = f"{where}_contours"
+    n = None
+    for k in ("frame", "mesh"):
+        ds = cg.get(k)
+        if not isinstance(ds, h5py.Dataset) or ds.ndim != 1:
+            out.append(Problem("error", f"{cw}/{k}", "missing or not a 1-D dataset (one entry per frame)"))
+            return
+        n = ds.shape[0] if n is None else n
+        if ds.shape[0] != n:
+            out.append(Problem("error", cw, "'frame' and 'mesh' differ in length"))
+            return
+    frames = cg["frame"][()].astype(int)
+    if len(set(frames.tolist())) != len(frames):
+        out.append(Problem("error", f"{cw}/frame", "a frame has more than one entry"))
+    for name in [k[:-6] for k in cg if k.endswith("_index")]:
+        ix, pts = cg.get(name + "_index"), cg.get(name)
+        if not isinstance(pts, h5py.Dataset):
+            out.append(Problem("error", f"{cw}/{name}", "the index names points that are not stored"))
+            continue
+        if not isinstance(ix, h5py.Dataset) or ix.shape != (n, 2):
+            out.append(Problem("error", f"{cw}/{name}_index", f"expected ({n}, 2) [start, stop) rows"))
+            continue
+        spans = ix[()]
+        if len(spans) and ((spans[:, 0] > spans[:, 1]).any() or spans.min() < 0 or spans.max() > pts.shape[0]):
+            out.append(Problem("error", f"{cw}/{name}_index", f"rows outside the {pts.shape[0]} points of {name}"))
+    missing = sum(1 for m in cg["mesh"].asstr()[()] if m and not s.resolve(m).exists())
     if missing:
         out.append(Problem("warning", where, f"{missing} mesh file(s) named by its frames are missing"))
 

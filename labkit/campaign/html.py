@@ -45,7 +45,7 @@ import numpy as np
 from .. import __version__
 from ..errors import LabkitError, SessionError
 from ..fileutil import atomic_write_text
-from ..io.session import Session, attrs_dict
+from ..io.session import Session
 from ..plotting import NO_CONTACT_NOTE, contour_in_frame, scale_bar_mm, time_axis, volume_data, volume_text
 from .report import collect, group
 
@@ -334,15 +334,8 @@ def _surface_figure(go, s: Session, rid: str, run: str, d):
     """Mesh3d of the reconstructed surface; a slider steps through time (plotly animation frames)."""
     rows = d["rows"]
     ok_idx = np.flatnonzero(rows["ok"].astype(bool))
-    meshes = []
-    with s.read() as f:
-        cg = f.get(f"reconstruction/{rid}/{run}_contours")
-        for k in ok_idx:
-            fr = int(rows["frame"][k])
-            g = cg.get(f"frame_{fr:05d}") if cg is not None else None
-            mesh = attrs_dict(g).get("mesh", "") if g is not None else ""
-            if mesh:
-                meshes.append((k, s.resolve(mesh)))
+    stored = s.section_meshes(f"reconstruction/{rid}/{run}")
+    meshes = [(k, s.resolve(stored[int(rows["frame"][k])])) for k in ok_idx if int(rows["frame"][k]) in stored]
     meshes = [meshes[i] for i in _pick(np.arange(len(meshes)), MAX_3D_FRAMES)] if meshes else []
     data = [(k, arr) for k, p in meshes if (arr := _mesh_arrays(p)) is not None]
     if not data:

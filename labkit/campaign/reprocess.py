@@ -17,7 +17,7 @@ loses less when a worker dies.
 
 The default cluster is a `distributed.LocalCluster` of `workers` processes with one thread each
 (and one torch thread each). Any running scheduler works by address (`scheduler="tcp://host:8786"`),
-e.g. one started by dask-jobqueue on a SLURM cluster (see notes/campaign.md); its workers must see
+e.g. one started by dask-jobqueue on a SLURM cluster (README.md, "Scaling out"); its workers must see
 the exports, the model file and the mesh folder at the same paths.
 """
 

@@ -141,12 +141,13 @@ def session_list(session_path, as_json):
         return
     rows = []
     for r in recs:
-        h = r["header"]
+        h = r.get("header") or {}  # absent only in a damaged file: blanks (`session check` names it)
         runs = "\n".join(f"{d['run']}: " + ("complete" if d["complete"] else
                                             f"{d['frames']}/{d['frames_expected']} (incomplete)")
                          for d in r["runs"]) or "-"
-        rows.append({"id": r["id"], "export": Path(r["header_path"]).name, "frames": h["frames"],
-                     "size": f"{h['width']}x{h['height']}", "fps": f"{h['fps']:g}", "substrate": r["substrate"],
+        rows.append({"id": r["id"], "export": Path(r["header_path"]).name, "frames": h.get("frames", ""),
+                     "size": f"{h['width']}x{h['height']}" if "width" in h and "height" in h else "",
+                     "fps": f"{h['fps']:g}" if isinstance(h.get("fps"), (int, float)) else "", "substrate": r["substrate"],
                      "alpha": "" if r["alpha_deg"] is None else f"{r['alpha_deg']:g}",
                      "drop": "" if r["drop_index"] is None else r["drop_index"], "step": r["protocol_step"] or "",
                      "runs": runs if r["runs"] else ""})

@@ -1,6 +1,6 @@
 """The HDF5 session store: one file per capture session, readable on its own in HDFView or h5web.
 
-Layout (format_version 2; documented in notes/campaign.md and README.md, "The session file"):
+Layout (format_version 3; documented in README.md, "The session file"):
 
     /                       attrs: format_version, labkit_version, name, created (ISO 8601 with
                             offset), rig_yaml, provenance (JSON: command line, versions of labkit,
@@ -16,9 +16,14 @@ Layout (format_version 2; documented in notes/campaign.md and README.md, "The se
     /measurements/<rec_id>  per-recording measurement datasets + attrs
     /reconstruction/<rec_id>/<run>  one row per frame (resizable datasets of equal length): frame,
                             t_s, ok (bool), reason (why a frame was flagged, '' when ok), ...
-    /reconstruction/<rec_id>/<run>_contours/frame_NNNNN  the frame's sections, its footprint and
-                            contact angle per azimuth; attrs: mesh (path relative to the session
-                            file), reason
+    /reconstruction/<rec_id>/<run>_contours  the frames' sections (in-plane, out-of-plane, the
+                            footprint, contact angle per azimuth) as contiguous ragged arrays: per
+                            entry `frame` and `mesh` (path relative to the session file), per
+                            section `<name>` (k, ...) the points of every entry and `<name>_index`
+                            (entries, 2) the [start, stop) rows of each. One append per section per
+                            commit whatever the frames in it (format 2 kept a group of datasets
+                            and text attributes per frame: `<run>_contours/frame_NNNNN`, attrs
+                            mesh, reason; read as before, and a run begun so keeps that layout)
 
 Every dataset carries `units` (a string; for 2-D tables one string per column) and a
 `description`; 2-D tables carry `columns` (one name per column). A dimensionless quantity has
@@ -59,8 +64,8 @@ from ..fileutil import atomic_path, file_sha256
 from ..quantities import FRAME_QUANTITIES
 from . import store
 
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 _STR = h5py.string_dtype()
 
 ABOUT = ("labkit session file: Photron recordings of droplet impacts, their calibration, measurements "
@@ -134,6 +139,46 @@ def _label(ds: h5py.Dataset, units: dict[str, Any] | None = None) -> None:
             ds.attrs.create(k, v, dtype=_STR)
         else:
             ds.attrs[k] = v
+
+
+# text as h5py stores it (variable-length UTF-8), for HDF5's own calls: the type in the file, and
+# the one that converts from Python str objects in memory
+_VSTR_FILE = h5py.h5t.py_create(_STR, logical=True)
+_VSTR_MEM = h5py.h5t.py_create(_STR)
+_F64 = h5py.h5t.py_create(np.dtype(float))
+
+
+def _new_attr(oid: h5py.h5o.ObjectID, name: str, value: Any) -> None:
+    """Attribute `name` = `value` on an object `oid` that does not have it, by HDF5's own calls.
+
+    Stored as h5py's `attrs[name] = value` stores it (text as variable-length UTF-8, scalar or
+    1-D), at about 0.4 of its cost: a frame's sections carry 14 attributes, so this is most of
+    what storing a frame costs."""
+    if isinstance(value, str) or (isinstance(value, np.ndarray) and value.dtype.kind in "OU"):
+        data, ftype, mtype = np.array(value, dtype=_STR), _VSTR_FILE, _VSTR_MEM
+    else:
+        data = np.asarray(value)
+        ftype = mtype = h5py.h5t.py_create(data.dtype)
+    space = h5py.h5s.create_simple(data.shape) if data.shape else h5py.h5s.create(h5py.h5s.SCALAR)
+    h5py.h5a.create(oid, name.encode(), ftype, space).write(data, mtype=mtype)
+
+
+def _new_sections(parent: h5py.Group, name: str, sections: dict[str, Any], attrs: dict[str, str]) -> None:
+    """Group `parent/name` of float64 datasets `sections` (each labelled as `_label` does) and
+    text attributes `attrs`, by HDF5's own calls (what `create_group`, `create_dataset`, `_label`
+    and `attrs[...]` write, at about 0.4 of their cost)."""
+    gid = h5py.h5g.create(parent.id, name.encode())
+    dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+    dcpl.set_obj_track_times(False)  # as h5py's create_dataset
+    for k, v in sections.items():
+        a = np.ascontiguousarray(v, dtype=float)
+        did = h5py.h5d.create(gid, k.encode(), _F64, h5py.h5s.create_simple(a.shape), dcpl=dcpl)
+        if a.size:
+            did.write(h5py.h5s.ALL, h5py.h5s.ALL, a)
+        for an, av in units_for(k, a.ndim, a.shape[1] if a.ndim == 2 else None).items():
+            _new_attr(did, an, av)
+    for an, av in attrs.items():
+        _new_attr(gid, an, str(av))
 
 
 def now_iso() -> str:
@@ -298,7 +343,7 @@ def structure_problems(f: h5py.File, first_only: bool = False) -> list[tuple[str
     `labkit session check`. `first_only`: stop at the first problem.
     """
     out: list[tuple[str, str]] = []
-    H, D = h5py.h5o.TYPE_GROUP, h5py.h5o.TYPE_DATASET
+    D = h5py.h5o.TYPE_DATASET
 
     def add(where: str, what: str | None) -> bool:
         if what:
@@ -356,6 +401,10 @@ def structure_problems(f: h5py.File, first_only: bool = False) -> list[tuple[str
             what = _member(rg, f"reconstruction/{rid}", run)
             if add(where, what):
                 return out
+            if what is None and run.endswith("_contours"):
+                for w2, what2 in _ragged_problems(h5py.h5g.open(rg, run.encode()), where):
+                    if add(w2, what2):
+                        return out
             if what is not None or run.endswith("_contours"):
                 continue
             g = h5py.h5g.open(rg, run.encode())
@@ -385,6 +434,45 @@ def structure_problems(f: h5py.File, first_only: bool = False) -> list[tuple[str
             elif len(set(lengths.values())) > 1:
                 if add(where, f"the columns of '{where}' differ in length ({lengths})"):
                     return out
+    return out
+
+
+def _ragged_problems(gid: h5py.h5g.GroupID, where: str) -> list[tuple[str, str]]:
+    """Breaks of the ragged sections layout in `<run>_contours` (headers only): 'frame' a 1-D
+    number and 'mesh' a 1-D text dataset of one length, each `<name>_index` an (entries, 2)
+    integer dataset beside a dataset `<name>` of points. A group per frame (format 2) is not
+    looked into (`labkit session check` reads it)."""
+    D = h5py.h5o.TYPE_DATASET
+    if not gid.links.exists(b"frame"):
+        return []
+    out = []
+    lengths = {}
+    for col, kinds, what in (("frame", "iu", "integers"), ("mesh", "OS", "text")):
+        bad = _member(gid, where, col, D)
+        if bad is None:
+            ds = h5py.h5d.open(gid, col.encode())
+            if len(ds.shape) != 1 or ds.dtype.kind not in kinds or \
+                    (ds.dtype.kind == "O" and not h5py.check_string_dtype(ds.dtype)):
+                bad = f"'{where}/{col}' is a {len(ds.shape)}-D dataset of {ds.dtype}, expected 1-D {what} (one per entry)"
+            else:
+                lengths[col] = ds.shape[0]
+        if bad:
+            out.append((f"{where}/{col}", bad))
+    if out:
+        return out
+    if len(set(lengths.values())) > 1:
+        return [(where, f"'frame' and 'mesh' of '{where}' differ in length ({lengths})")]
+    for name in _names(gid):
+        if not name.endswith(_INDEX):
+            continue
+        bad = _member(gid, where, name, D) or _member(gid, where, name[:-len(_INDEX)], D)
+        if bad is None:
+            ds = h5py.h5d.open(gid, name.encode())
+            if ds.shape != (lengths["frame"], 2) or ds.dtype.kind not in "iu":
+                bad = (f"'{where}/{name}' is a dataset of shape {ds.shape} and {ds.dtype}, expected "
+                       f"({lengths['frame']}, 2) integers ([start, stop) rows per entry)")
+        if bad:
+            out.append((f"{where}/{name}", bad))
     return out
 
 
@@ -798,15 +886,19 @@ class Session:
         """Store one frame's results as one atomic unit; returns the number of frames in the run.
 
         `row` holds the frame's scalars ('frame' required; 'reason' text; 'ok' bool); `contours`
-        its sections (name -> (k, 2) mm), written to `<where>_contours/frame_NNNNN` with the mesh
-        path (stored relative to the session file) and the reason. Idempotent: storing a frame
-        that the run holds already replaces its row and contours, so a frame is never stored twice.
+        its sections (name -> (k, 2) mm), appended to `<where>_contours` (module docstring) with
+        the mesh path (stored relative to the session file). Idempotent: storing a frame that the
+        run holds already replaces its row and contours, so a frame is never stored twice.
         """
         return self.store_frames(where, [(row, contours, mesh)], run_attrs)
 
     def store_frames(self, where: str, frames: list[tuple[dict[str, Any], dict | None, str | Path | None]],
                      run_attrs: dict[str, Any] | None = None) -> int:
-        """`store_frame` for several frames (row, contours, mesh) in one transaction (all or none)."""
+        """`store_frame` for several frames (row, contours, mesh) in one transaction (all or none).
+
+        Costs about what one frame's commit does plus the frames' data: each column and each
+        section gets one append for all the frames (measured: 25 ms for 10 frames, 22 ms for one;
+        BENCHMARKS.md "Session store")."""
         for row, _, _ in frames:
             if "frame" not in row:
                 raise SessionError(f"{self.path}: store_frame at {where}: the row has no 'frame'")
@@ -814,23 +906,39 @@ class Session:
             g = f.require_group(where)
             if run_attrs is not None or "written_at" not in g.attrs:
                 _set_attrs(g, run_attrs)
-            n = len(g["frame"]) if "frame" in g else 0
-            parent = None  # the run's _contours group, looked up once (a name lookup in it is O(log n))
-            for row, contours, mesh in frames:
-                frame = int(row["frame"])
-                n = _put_row(g, row, frame)
-                name = f"frame_{frame:05d}"
-                if parent is None and (contours is not None or f"{where}_contours" in f):
-                    parent = f.require_group(f"{where}_contours")
-                if parent is not None and name in parent:
-                    del parent[name]
-                if contours is not None:
-                    cg = parent.create_group(name)
-                    for k, v in contours.items():
-                        _label(cg.create_dataset(k, data=np.asarray(v, float)))
-                    cg.attrs["mesh"] = self.relpath(mesh) if mesh else ""
-                    cg.attrs["reason"] = str(row.get("reason", ""))
+            last = {int(row["frame"]): (row, contours, mesh) for row, contours, mesh in frames}  # of one frame, the last
+            frames = list(last.values())
+            n = _put_rows(g, [row for row, _, _ in frames]) if frames else (len(g["frame"]) if "frame" in g else 0)
+            cw = f"{where}_contours"
+            cg = f.get(cw)
+            layout = _sections_layout(cg)
+            if layout == "groups":  # a run begun by format 2: it keeps its layout
+                for row, contours, mesh in frames:
+                    name = f"frame_{int(row['frame']):05d}"
+                    if name in cg:
+                        del cg[name]
+                    if contours is not None:
+                        _new_sections(cg, name, contours, {"mesh": self.relpath(mesh) if mesh else "",
+                                                           "reason": str(row.get("reason", ""))})
+            elif layout == "ragged" or any(c is not None for _, c, _ in frames):
+                if cg is None:
+                    cg = f.create_group(cw)
+                    if _format_version(f.attrs.get("format_version")) != FORMAT_VERSION:
+                        f.attrs["format_version"] = FORMAT_VERSION  # it now holds a format 3 run
+                _put_sections(cw, cg, [(int(row["frame"]), contours, self.relpath(mesh) if mesh else "")
+                                       for row, contours, mesh in frames])
             return n
+
+    def sections(self, where: str, frame: int) -> dict[str, np.ndarray] | None:
+        """A stored frame's sections {name: array} of run `where` (None: the frame has none)."""
+        with self.read() as f:
+            return _frame_sections(f, where, int(frame))
+
+    def section_meshes(self, where: str) -> dict[int, str]:
+        """{frame: mesh file as stored (relative to the session file)} of run `where`'s frames
+        that name a mesh; `resolve` turns one into a path."""
+        with self.read() as f:
+            return _section_meshes(f.get(f"{where}_contours"))
 
     def frame_status(self, where: str) -> "FrameStatus":
         """Which frames of a run are complete, partial (ok row without contours) or stored twice."""
@@ -884,14 +992,14 @@ def _frame_status(f: h5py.File, where: str) -> FrameStatus:
     g = f[where]
     frames = g["frame"][()].astype(int)
     ok = g["ok"][()].astype(bool) if "ok" in g else np.ones(len(frames), bool)
-    cg = f.get(f"{where}_contours")
+    have = _sectioned_frames(f.get(f"{where}_contours"))
     seen: set[int] = set()
     for fr, good in zip(frames, ok):
         fr = int(fr)
         if fr in seen:
             st.duplicates.append(fr)
         seen.add(fr)
-        if good and (cg is None or f"frame_{fr:05d}" not in cg):
+        if good and fr not in have:
             st.partial.add(fr)
     st.complete = seen - st.partial
     return st
@@ -936,31 +1044,233 @@ def _default_for(dtype: np.dtype):
     return 0
 
 
+def _append(ds: h5py.Dataset, values: Any) -> tuple[int, int]:
+    """Append `values` (along the first axis) to a resizable dataset; returns the rows [start, stop)
+    they went to. By HDF5's own calls: h5py's resize and slice assignment cost about 0.4 ms a
+    dataset, and a commit appends to about 40."""
+    n, rest = ds.shape[0], ds.shape[1:]
+    dtype = ds.dtype
+    text = h5py.check_string_dtype(dtype) is not None
+    arr = (np.array([str(v) for v in values], dtype=object) if text else
+           np.ascontiguousarray(values, dtype=dtype) if dtype.kind in "fb" else
+           np.ascontiguousarray(np.asarray(values).astype(dtype)))
+    m = len(arr)
+    if not m:
+        return n, n
+    if arr.shape[1:] != rest:
+        raise SessionError(f"{ds.file.filename}: {ds.name} holds rows of shape {rest}, "
+                           f"not {arr.shape[1:]}")
+    did = ds.id
+    did.set_extent((n + m,) + rest)
+    fspace = did.get_space()
+    fspace.select_hyperslab((n,) + (0,) * len(rest), (m,) + rest)
+    did.write(h5py.h5s.create_simple(arr.shape), fspace, arr, mtype=_VSTR_MEM if text else h5py.h5t.py_create(dtype))
+    return n, n + m
+
+
+_INDEX = "_index"  # suffix of a section's (entries, 2) [start, stop) rows
+
+
+def _sections_layout(cg: h5py.Group | None) -> str:
+    """How a run's `<run>_contours` holds its frames' sections: 'ragged' (format 3: one dataset of
+    points per section for the whole run, indexed per frame), 'groups' (format 2: a group per
+    frame), or 'empty'."""
+    if cg is None:
+        return "empty"
+    if "frame" in cg:
+        return "ragged"
+    return "groups" if len(cg) else "empty"
+
+
+def _section_names(cg: h5py.Group) -> list[str]:
+    return [k[:-len(_INDEX)] for k in cg if k.endswith(_INDEX) and k[:-len(_INDEX)] in cg]
+
+
+def _put_sections(where: str, cg: h5py.Group, items: list[tuple[int, dict | None, str]]) -> None:
+    """Store frames' sections in the ragged layout (module docstring): `items` (frame, {name:
+    array} or None for a frame stored without sections, mesh path as stored). A frame stored
+    before gets its new sections (its index rows point at them; the old points stay until
+    `compact`), one now without sections loses its entry."""
+    if "frame" not in cg:
+        for k, dtype in (("frame", np.int64), ("mesh", _STR)):
+            _label(cg.create_dataset(k, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(1024,)),
+                   {"description": "frame index of each entry" if k == "frame" else
+                    "mesh file of each entry, relative to the session file ('' none)"})
+    n = cg["frame"].shape[0]
+    stored = cg["frame"][()].astype(int) if n else np.zeros(0, int)
+    at = {int(fr): i for i, fr in enumerate(stored)}
+    gone = [at[fr] for fr, sec, _ in items if sec is None and fr in at]
+    if gone:
+        _drop_entries(cg, gone)
+        n = cg["frame"].shape[0]
+        stored = cg["frame"][()].astype(int) if n else np.zeros(0, int)
+        at = {int(fr): i for i, fr in enumerate(stored)}
+    items = [it for it in items if it[1] is not None]
+    if not items:
+        return
+    names = _section_names(cg)
+    for _, sec, _ in items:
+        names += [k for k in sec if k not in names]
+    new = [it for it in items if it[0] not in at]
+    old = [it for it in items if it[0] in at]
+    for name in names:
+        arrays = [np.asarray(sec[name], float) if name in sec else None for _, sec, _ in items]
+        if name not in cg:
+            first = next(a for a in arrays if a is not None)
+            rest = first.shape[1:]
+            _label(cg.create_dataset(name, shape=(0,) + rest, maxshape=(None,) + rest, dtype=float,
+                                     chunks=(max(1, 1024 // max(1, int(np.prod(rest)))),) + rest))
+            _label(cg.create_dataset(name + _INDEX, data=np.zeros((n, 2), np.int64), maxshape=(None, 2),
+                                     chunks=(512, 2)),
+                   {"columns": np.array(["start", "stop"], dtype=object), "units": np.array(["1", "1"], dtype=object),
+                    "description": f"rows [start, stop) of {name} holding each entry's {name}"})
+        ds, ix = cg[name], cg[name + _INDEX]
+        end = ds.shape[0]
+        present = [a for a in arrays if a is not None]
+        if present:
+            try:
+                _append(ds, np.concatenate(present) if len(present) > 1 else present[0])
+            except (ValueError, SessionError) as exc:
+                raise SessionError(f"{where}_contours/{name}: a frame's {name} does not match the "
+                                   f"{ds.shape[1:]}-shaped rows stored ({exc})") from None
+        spans, pos = [], end
+        for a in arrays:
+            k = len(a) if a is not None else 0
+            spans.append((pos, pos + k))
+            pos += k
+        by_frame = dict(zip([it[0] for it in items], spans))
+        if new:
+            _append(ix, np.array([by_frame[fr] for fr, _, _ in new], np.int64).reshape(-1, 2))
+        for fr, _, _ in old:
+            ix[at[fr]] = by_frame[fr]
+    if new:
+        _append(cg["frame"], np.array([fr for fr, _, _ in new], np.int64))
+        _append(cg["mesh"], [mesh for _, _, mesh in new])
+    for fr, _, mesh in old:
+        cg["mesh"][at[fr]] = mesh
+
+
+def _drop_entries(cg: h5py.Group, drop: list[int]) -> None:
+    """Remove entries (positions) from the ragged layout's per-entry datasets (rare: a frame
+    stored again as flagged); the points they indexed stay until `compact`."""
+    keep = np.ones(cg["frame"].shape[0], bool)
+    keep[drop] = False
+    for k in ["frame", "mesh"] + [name + _INDEX for name in _section_names(cg)]:
+        ds = cg[k]
+        data = ds.asstr()[()] if h5py.check_string_dtype(ds.dtype) else ds[()]
+        data = data[keep]
+        ds.resize((len(data),) + ds.shape[1:])
+        if len(data):
+            ds[...] = data
+
+
+def _sectioned_frames(cg: h5py.Group | None) -> set[int]:
+    """The frames that have sections stored in `<run>_contours` (either layout)."""
+    layout = _sections_layout(cg)
+    if layout == "ragged":
+        return {int(x) for x in cg["frame"][()]}
+    if layout == "groups":
+        return {int(k.rsplit("_", 1)[-1]) for k in cg if k.startswith("frame_")}
+    return set()
+
+
+def _frame_sections(f: h5py.File, where: str, frame: int) -> dict[str, np.ndarray] | None:
+    cg = f.get(f"{where}_contours")
+    layout = _sections_layout(cg)
+    if layout == "groups":
+        g = cg.get(f"frame_{frame:05d}")
+        return {k: v[()] for k, v in g.items() if isinstance(v, h5py.Dataset)} if g is not None else None
+    if layout != "ragged":
+        return None
+    hits = np.flatnonzero(cg["frame"][()].astype(int) == frame)
+    if not len(hits):
+        return None
+    i = int(hits[-1])
+    out = {}
+    for name in _section_names(cg):
+        a, b = (int(x) for x in cg[name + _INDEX][i])
+        pts = cg[name]
+        if not 0 <= a <= b <= pts.shape[0]:
+            raise SessionError(f"{f.filename}: {cg.name}/{name}{_INDEX} gives frame {frame} the rows "
+                               f"[{a}, {b}) of {pts.shape[0]}; run `labkit session check`")
+        out[name] = pts[a:b]
+    return out
+
+
+def _section_meshes(cg: h5py.Group | None) -> dict[int, str]:
+    layout = _sections_layout(cg)
+    out: dict[int, str] = {}
+    if layout == "ragged":
+        for fr, mesh in zip(cg["frame"][()], cg["mesh"].asstr()[()]):
+            if mesh:
+                out[int(fr)] = str(mesh)
+    elif layout == "groups":
+        for k, g in cg.items():
+            if k.startswith("frame_") and isinstance(g, h5py.Group):
+                mesh = g.attrs.get("mesh", "")
+                mesh = mesh.decode(errors="replace") if isinstance(mesh, bytes) else mesh
+                if isinstance(mesh, str) and mesh:
+                    out[int(k.rsplit("_", 1)[-1])] = mesh
+    return out
+
+
 def _put_row(g: h5py.Group, row: dict[str, Any], frame: int | None) -> int:
     """Write `row` into the equal-length column datasets of `g`; returns the number of rows.
 
     With `frame` given and already present, its row is overwritten; otherwise the row is appended.
     Columns missing from `row` get a default (NaN, '', 0, False) so every column keeps one length.
     """
-    cols = {k: d for k, d in g.items() if isinstance(d, h5py.Dataset) and d.ndim == 1}  # each opened once
+    return _put_rows(g, [row], by_frame=frame is not None)
+
+
+def _put_rows(g: h5py.Group, rows: list[dict[str, Any]], by_frame: bool = True) -> int:
+    """Write `rows` into the equal-length column datasets of `g`; returns the number of rows.
+
+    With `by_frame`, a row whose 'frame' the group holds already overwrites that frame's (last)
+    row, and of rows given for one frame the last wins; the others are appended together, one
+    resize and one write per column whatever their number, so a commit of k frames costs about
+    what one frame's costs. Columns missing from a row get a default (NaN, '', 0, False) so every
+    column keeps one length; a column first seen in `rows` is created with defaults before.
+    """
+    cols = _columns(g)
     n = cols["frame"].shape[0] if "frame" in cols else max((d.shape[0] for d in cols.values()), default=0)
-    idx = None
-    if frame is not None and "frame" in cols and n:
-        hits = np.flatnonzero(cols["frame"][()].astype(int) == frame)
-        idx = int(hits[-1]) if len(hits) else None
-    for k, v in row.items():
-        if k not in cols:
-            dtype = _STR if isinstance(v, str) else np.asarray(v).dtype
-            ds = cols[k] = g.create_dataset(k, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(1024,))
-            if n:
-                ds[...] = _default_for(ds.dtype)
-            _label(ds)
-    if idx is not None:
+    if by_frame:
+        rows = list({int(r["frame"]): r for r in rows}.values())  # one row per frame, the last given
+    at: dict[int, int] = {}  # frame -> index of its stored row
+    if by_frame and n and "frame" in cols and rows:
+        stored = cols["frame"][()].astype(int)
+        for i in np.flatnonzero(np.isin(stored, [int(r["frame"]) for r in rows])):
+            at[int(stored[i])] = int(i)  # ascending: the last stored row of a frame wins
+    for row in rows:
+        for k, v in row.items():
+            if k not in cols:
+                dtype = _STR if isinstance(v, str) else np.asarray(v).dtype
+                ds = cols[k] = g.create_dataset(k, shape=(n,), maxshape=(None,), dtype=dtype, chunks=(1024,))
+                if n:
+                    ds[...] = _default_for(ds.dtype)
+                _label(ds)
+    new = []
+    for row in rows:
+        idx = at.get(int(row["frame"])) if by_frame else None
+        if idx is None:
+            new.append(row)
+            continue
         for k, v in row.items():
             cols[k][idx] = v
+    if not new:
         return n
     for k, ds in cols.items():
         if ds.shape[0] == n:
-            ds.resize((n + 1,))
-            ds[n] = row[k] if k in row else _default_for(ds.dtype)
-    return n + 1
+            default = _default_for(ds.dtype)
+            _append(ds, [r[k] if k in r else default for r in new])
+    return n + len(new)
+
+
+def _columns(g: h5py.Group) -> dict[str, h5py.Dataset]:
+    """The 1-D datasets of a run's group by name (each opened once)."""
+    out = {}
+    for name in g.id:  # h5o.open rather than g[name]: a third of the cost, for ~30 columns a commit
+        oid = h5py.h5o.open(g.id, name)
+        if isinstance(oid, h5py.h5d.DatasetID) and oid.rank == 1:
+            out[name.decode()] = h5py.Dataset(oid)
+    return out
