@@ -13,7 +13,9 @@ file per configuration, and the same frames are reconstructed with the bundled C
 Throughput is frames per hour of wall time over the frame phase (first frame started or first task
 submitted, to the last frame stored); the cluster's start-up and model load are reported apart.
 Targets: `reprocess 1 worker` within 10 % of `reconstruct`, 2 workers >= 1.8x one worker of one
-thread. All runs must store the same volumes.
+thread. All runs must store the same volumes. The reference for the second: two plain loops of
+one thread side by side against one alone, what two processes of this work get from this
+machine at all.
 
 The scaling model printed at the end is what `labkit reprocess --dry-run` assumes: a worker costs
 its start-up (interpreter, torch, model) once and `s/frame` per frame, the single writer in the
@@ -48,6 +50,8 @@ PLAIN_LOOP = r"""
 import json, sys, time
 import torch
 torch.set_num_threads(int(sys.argv[4]))
+from labkit.recon.device import roomy_malloc
+roomy_malloc()  # as the `labkit reconstruct` command does
 from labkit.analysis.reconstruct import reconstruct
 from labkit.io.session import Session
 from labkit.recon.infer import load_model
@@ -74,6 +78,26 @@ def plain_loop(session_path: Path, resolution: int, frames: tuple[int, int], thr
     phase = st[-1] - st[0]
     return {"config": f"reconstruct ({threads} threads)", "workers": 0, "threads": threads, "frames": n,
             "startup_s": d["startup_s"], "frame_phase_s": phase, "frames_per_hour": 3600 * n / phase}
+
+
+def plain_pair(paths: tuple[Path, Path], resolution: int, frames: tuple[int, int]) -> dict:
+    """Two of `labkit reconstruct`'s loops of one thread each, side by side (one session each):
+    what two processes of this work deliver together on this machine, the ceiling of any two
+    workers here (memory bandwidth and caches are shared even where the cores are not)."""
+    env = dict(os.environ)
+    env.pop("OMP_NUM_THREADS", None)
+    procs = [subprocess.Popen([sys.executable, "-c", PLAIN_LOOP, str(p), str(resolution), json.dumps(list(frames)), "1"],
+                              stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env) for p in paths]
+    outs = [pr.communicate()[0] for pr in procs]
+    if any(pr.returncode for pr in procs):
+        raise RuntimeError("a plain loop of the side-by-side pair failed")
+    rates, n = [], 0
+    for out in outs:
+        st = json.loads(out.strip().splitlines()[-1])["stamps"]
+        rates.append(3600 * (len(st) - 1) / (st[-1] - st[0]))
+        n += len(st) - 1
+    return {"config": "2 x reconstruct (1 thread) side by side", "workers": 0, "threads": 1, "frames": n,
+            "startup_s": float("nan"), "frame_phase_s": float("nan"), "frames_per_hour": sum(rates)}
 
 
 def cluster_run(session_path: Path, workers: int, threads: int, resolution: int, frames: tuple[int, int],
@@ -175,6 +199,10 @@ def main() -> None:
         r = cluster_run(session(name), workers, threads, a.resolution, frames, a.chunk)
         r["session"] = name
         results.append(r)
+    alone = plain_loop(session("alone.h5"), a.resolution, frames, 1)
+    alone["config"] = "reconstruct (1 thread)"
+    pair = plain_pair((session("pair_a.h5"), session("pair_b.h5")), a.resolution, frames)
+    ceiling = pair["frames_per_hour"] / alone["frames_per_hour"]
     vols = []
     for r, name in zip(results, ["plain.h5"] + [r.get("session") for r in results[1:]]):
         with Session(tmp / name).read() as f:
@@ -190,11 +218,12 @@ def main() -> None:
           f"(load average {os.getloadavg()[0]:.1f} at the end)")
     print(f"{'configuration':<34} {'startup s':>9} {'frames s':>9} {'frames/h':>9} {'worker CPU s/frame':>18} "
           f"{'writer s/frame':>14}")
-    for r in results:
+    for r in results + [alone, pair]:
         print(f"{r['config']:<34} {r['startup_s']:>9.1f} {r['frame_phase_s']:>9.1f} {r['frames_per_hour']:>9.0f} "
               f"{r.get('worker_cpu_s_per_frame', float('nan')):>18.3f} {r.get('writer_store_s_per_frame', float('nan')):>14.4f}")
     print(f"reprocess 1 worker / reconstruct: {vs_plain:.2f} (target >= 0.90)")
-    print(f"2 workers / 1 worker of 1 thread: {scaling:.2f} (target >= 1.8)")
+    print(f"2 workers / 1 worker of 1 thread: {scaling:.2f} (target >= 1.8); two plain 1-thread loops side by "
+          f"side / one alone: {ceiling:.2f} (this machine's ceiling for two processes of this work)")
     print(f"same volumes in every session: {same}; frame read {1e3 * read_s:.1f} ms/frame")
     t_worker = w1t1["frame_phase_s"] / w1t1["frames"]
     t_writer = w2["writer_store_s_per_frame"]  # with several workers they measure, the writer only stores
@@ -206,6 +235,7 @@ def main() -> None:
         print(f"  {n:>4} workers: {fph:>10.0f}" + ("  (writer-bound)" if n / t_worker > 1 / t_writer else ""))
     out = {"frames": a.frames, "resolution": a.resolution, "chunk": a.chunk, "cores": cores, "runs": results,
            "reprocess_1_worker_over_reconstruct": vs_plain, "two_workers_over_one": scaling,
+           "plain_alone_1_thread": alone, "plain_pair_1_thread": pair, "two_processes_ceiling": ceiling,
            "read_s_per_frame": read_s, "worker_s_per_frame_1_thread": t_worker, "writer_s_per_frame": t_writer,
            "model_frames_per_hour": model, "load_average_1min": os.getloadavg()[0], "same_volumes": same,
            "machine": f"{cores} cores, shared with other work (ratios only)"}

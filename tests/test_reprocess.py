@@ -330,11 +330,11 @@ def test_workers_keep_their_freed_memory(export, tiny_model, tmp_path, client):
 
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         pytest.skip("glibc's malloc thresholds only")
-    rp = importlib.import_module("labkit.campaign.reprocess")
+    device = importlib.import_module("labkit.recon.device")
     s = _session(tmp_path, export)
     reprocess([s.path], tiny_model, "C", RES, frames=(48, 52), chunk=1, client=client, mesh_root=None)
-    tuned = client.run(lambda: importlib.import_module("labkit.campaign.reprocess")._MALLOC_TUNED)
-    assert True in tuned.values() and rp._roomy_malloc() is True
+    tuned = client.run(lambda: importlib.import_module("labkit.recon.device")._MALLOC_TUNED)
+    assert True in tuned.values() and device.roomy_malloc() is True
 
 
 def test_a_task_measured_here_or_by_the_client_gives_the_same_surfaces(export, tiny_model):

@@ -42,7 +42,7 @@ DEFAULT_SECONDS_PER_FRAME_128 = 1.0  # s per frame at 128^3, one core, when no e
 # machine, 128^3, bundled C): the client's single writer per stored frame (the HDF5 commit; the
 # workers measure the surfaces when there are several), and a worker's start-up (interpreter,
 # torch, model load) before its first frame.
-WRITER_SECONDS_PER_FRAME = 0.04
+WRITER_SECONDS_PER_FRAME = 0.012
 WORKER_STARTUP_S = 4.0
 
 
@@ -194,38 +194,14 @@ def _prepared_key(header: str, model, options, mm_per_px: float, crosstalk) -> t
     return (os.path.realpath(header), st.st_size, st.st_mtime_ns, model.sha256, repr(options), float(mm_per_px), ct)
 
 
-_MALLOC_TUNED: bool | None = None  # None: not tried yet in this process
-
-
-def _roomy_malloc() -> bool:
-    """Let this worker process keep the memory it frees for its next frame (glibc only).
-
-    Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, and setting any glibc malloc
-    variable also fixes the mmap threshold at 128 kB: every tensor of a frame is then a fresh
-    mmap, and a frame cost twice its CPU time in a worker, mostly in page faults, against the
-    same frame in a plain process. Raising both thresholds (64 MB mmap, 128 MB trim) brings the
-    worker back to the plain process's speed; the memory kept is bounded by a frame's peak.
-    Returns True where the thresholds were set."""
-    global _MALLOC_TUNED
-    if _MALLOC_TUNED is None:
-        _MALLOC_TUNED = False
-        try:
-            import ctypes
-
-            libc = ctypes.CDLL("libc.so.6")
-            m_trim_threshold, m_mmap_threshold = -1, -3
-            _MALLOC_TUNED = bool(libc.mallopt(m_mmap_threshold, 64 << 20) and libc.mallopt(m_trim_threshold, 128 << 20))
-        except (OSError, AttributeError):  # not glibc: its allocator has its own rules
-            pass
-    return _MALLOC_TUNED
-
-
 def _worker_model(path: str, variant: str, threads: int):
     """The model, loaded once per worker process (keyed by path and variant); torch set to
-    `threads` threads for the task that asks; the process's allocator tuned (`_roomy_malloc`)."""
+    `threads` threads for the task that asks; the process's allocator tuned (`roomy_malloc`)."""
     import torch
 
-    _roomy_malloc()
+    from ..recon.device import roomy_malloc
+
+    roomy_malloc()
 
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)

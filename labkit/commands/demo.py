@@ -49,6 +49,9 @@ MIN_FRAMES = FULL["pre_trigger_frames"] + MIN_AFTER_CONTACT
 def demo_cmd(out, quick, case, alpha, frames, resolution, variant, model):
     """The main job on the embedded default: simulated rig, bundled model, no hardware."""
     from ..demo import run_demo
+    from ..recon.device import roomy_malloc
+
+    roomy_malloc()  # this process reconstructs: keep freed memory for the next frame
 
     t0 = time.perf_counter()
     settings = QUICK if quick else FULL

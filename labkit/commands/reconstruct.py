@@ -79,6 +79,9 @@ def reconstruct_cmd(target, model, variant, resolution, frames, out, mm_per_px, 
     from ..analysis.reconstruct import RunInterrupted, count_frames, reconstruct
     from ..analysis.session_ops import session_for
     from ..fileutil import check_output_folder
+    from ..recon.device import roomy_malloc
+
+    roomy_malloc()  # this process reconstructs: keep freed memory for the next frame
 
     if out is not None:
         check_output_folder(out, "--out folder")  # before minutes of work, not after
