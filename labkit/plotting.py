@@ -264,6 +264,8 @@ def contour_plot(session: Session, rec_id: str, run: str, path: Path, count: int
         c = session.sections(f"reconstruction/{rec_id}/{run}", int(arrays["frame"][k])) or {}
         colour = cmap(n / max(len(pick) - 1, 1))
         for ax, key in zip(axes, ("in_plane_xz", "out_of_plane_yz")):
+            if key not in c:  # a frame stored without this section (session check names it)
+                continue
             seg = c[key].reshape(-1, 2, 2)  # line segments (a, b) of the section
             for a, b in seg:
                 ax.plot([a[0], b[0]], [a[1], b[1]], color=colour, lw=0.8)

@@ -156,6 +156,49 @@ def test_a_frame_stored_again_flagged_loses_its_sections_and_shapes_are_checked(
     assert s.frame_status(w).complete == {0, 1, 2}  # the refused frame left nothing behind
 
 
+def test_values_that_do_not_fit_a_column_are_refused_and_nothing_is_stored(tmp_path):
+    w = "reconstruction/rec_00001/run"
+    s = Session.create(tmp_path / "s.h5")
+    s.store_frame(w, {"frame": 0, "ok": True, "reason": "", "queries": 10}, {"in_plane_xz": np.ones((2, 2))})
+    for row, says in (({"frame": 1, "ok": True, "reason": None}, "reason holds text"),
+                      ({"frame": 1, "ok": True, "reason": "", "queries": np.nan}, "queries holds whole numbers"),
+                      ({"frame": 1, "ok": True, "reason": "", "queries": None}, "queries holds int64")):
+        with pytest.raises(SessionError, match=says):
+            s.store_frame(w, row, {"in_plane_xz": np.ones((2, 2))})
+    assert s.read_group(w)[0]["frame"].tolist() == [0] and s.frame_status(w).clean
+
+
+def test_sections_of_no_rows_and_a_file_of_format_2_taking_a_ragged_run(tmp_path):
+    """An empty first section does not fix the section's shape; a format 2 file whose run has an
+    empty `_contours` group (its only frame stored again flagged) becomes format 3 when ragged
+    sections go in, so that a format 2 labkit refuses it rather than misreads it."""
+    w = "reconstruction/rec_00001/run"
+    s = Session.create(tmp_path / "s.h5")
+    s.store_frame(w, {"frame": 0, "ok": True, "reason": ""}, {"in_plane_xz": np.zeros(0)})
+    s.store_frame(w, {"frame": 1, "ok": True, "reason": ""}, {"in_plane_xz": np.ones((3, 2))})
+    assert s.sections(w, 0)["in_plane_xz"].shape[0] == 0 and s.sections(w, 1)["in_plane_xz"].shape == (3, 2)
+    with pytest.raises(SessionError, match="single number"):
+        s.store_frame(w, {"frame": 2, "ok": True, "reason": ""}, {"in_plane_xz": 1.0})
+    with h5py.File(s.path, "r+") as f:  # what format 2 left
+        f.attrs["format_version"] = 2
+        f.create_group("reconstruction/rec_00002/run_contours")
+        f.create_group("reconstruction/rec_00002/run")
+    s = Session(s.path)
+    s.store_frame("reconstruction/rec_00002/run", {"frame": 0, "ok": True, "reason": ""}, {"in_plane_xz": np.ones((2, 2))})
+    assert s.info["format_version"] == 3
+
+
+def test_damaged_ragged_points_are_refused_in_one_line(tmp_path):
+    w = "reconstruction/rec_00001/run"
+    s = Session.create(tmp_path / "s.h5")
+    s.store_frame(w, {"frame": 0, "ok": True, "reason": ""}, {"in_plane_xz": np.ones((2, 2))})
+    with h5py.File(s.path, "r+") as f:
+        del f[w + "_contours/in_plane_xz"]
+        f[w + "_contours/in_plane_xz"] = 1.0
+    with pytest.raises(SessionError, match="in_plane_xz"):
+        Session(s.path).sections(w, 0)
+
+
 def test_a_run_begun_in_format_2_keeps_its_layout(tmp_path):
     """A run whose frames' sections are groups (format 2, written here with h5py's high-level
     calls, as format 2 wrote them) gets its next frames in that layout, their attributes of the

@@ -231,6 +231,9 @@ def _check_ragged(s: Session, cg: h5py.Group, where: str, out: list) -> None:
         if ds.shape[0] != n:
             out.append(Problem("error", cw, "'frame' and 'mesh' differ in length"))
             return
+    for k, obj in cg.items():
+        if isinstance(obj, h5py.Group):
+            out.append(Problem("warning", f"{cw}/{k}", "a group among a format 3 run's sections (not read)"))
     frames = cg["frame"][()].astype(int)
     if len(set(frames.tolist())) != len(frames):
         out.append(Problem("error", f"{cw}/frame", "a frame has more than one entry"))
@@ -239,13 +242,18 @@ def _check_ragged(s: Session, cg: h5py.Group, where: str, out: list) -> None:
         if not isinstance(pts, h5py.Dataset):
             out.append(Problem("error", f"{cw}/{name}", "the index names points that are not stored"))
             continue
+        if pts.ndim < 1 or pts.dtype.kind != "f":
+            out.append(Problem("error", f"{cw}/{name}", f"is a {pts.ndim}-D dataset of {pts.dtype}, expected rows "
+                                                         "of numbers"))
+            continue
         if not isinstance(ix, h5py.Dataset) or ix.shape != (n, 2):
             out.append(Problem("error", f"{cw}/{name}_index", f"expected ({n}, 2) [start, stop) rows"))
             continue
         spans = ix[()]
         if len(spans) and ((spans[:, 0] > spans[:, 1]).any() or spans.min() < 0 or spans.max() > pts.shape[0]):
             out.append(Problem("error", f"{cw}/{name}_index", f"rows outside the {pts.shape[0]} points of {name}"))
-    missing = sum(1 for m in cg["mesh"].asstr()[()] if m and not s.resolve(m).exists())
+    meshes = [m.decode("utf-8", errors="replace") if isinstance(m, bytes) else str(m) for m in cg["mesh"][()]]
+    missing = sum(1 for m in meshes if m and not s.resolve(m).exists())
     if missing:
         out.append(Problem("warning", where, f"{missing} mesh file(s) named by its frames are missing"))
 

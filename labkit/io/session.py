@@ -468,9 +468,13 @@ def _ragged_problems(gid: h5py.h5g.GroupID, where: str) -> list[tuple[str, str]]
         bad = _member(gid, where, name, D) or _member(gid, where, name[:-len(_INDEX)], D)
         if bad is None:
             ds = h5py.h5d.open(gid, name.encode())
+            pts = h5py.h5d.open(gid, name[:-len(_INDEX)].encode())
             if ds.shape != (lengths["frame"], 2) or ds.dtype.kind not in "iu":
                 bad = (f"'{where}/{name}' is a dataset of shape {ds.shape} and {ds.dtype}, expected "
                        f"({lengths['frame']}, 2) integers ([start, stop) rows per entry)")
+            elif len(pts.shape) < 1 or pts.dtype.kind != "f":
+                bad = (f"'{where}/{name[:-len(_INDEX)]}' is a {len(pts.shape)}-D dataset of {pts.dtype}, "
+                       "expected rows of numbers (the points its index names)")
         if bad:
             out.append((f"{where}/{name}", bad))
     return out
@@ -923,9 +927,7 @@ class Session:
             elif layout == "ragged" or any(c is not None for _, c, _ in frames):
                 if cg is None:
                     cg = f.create_group(cw)
-                    if _format_version(f.attrs.get("format_version")) != FORMAT_VERSION:
-                        f.attrs["format_version"] = FORMAT_VERSION  # it now holds a format 3 run
-                _put_sections(cw, cg, [(int(row["frame"]), contours, self.relpath(mesh) if mesh else "")
+                _put_sections(where, cg, [(int(row["frame"]), contours, self.relpath(mesh) if mesh else "")
                                        for row, contours, mesh in frames])
             return n
 
@@ -1050,22 +1052,43 @@ def _append(ds: h5py.Dataset, values: Any) -> tuple[int, int]:
     dataset, and a commit appends to about 40."""
     n, rest = ds.shape[0], ds.shape[1:]
     dtype = ds.dtype
-    text = h5py.check_string_dtype(dtype) is not None
-    arr = (np.array([str(v) for v in values], dtype=object) if text else
-           np.ascontiguousarray(values, dtype=dtype) if dtype.kind in "fb" else
-           np.ascontiguousarray(np.asarray(values).astype(dtype)))
+    arr = _converted(ds.name, dtype, values)
     m = len(arr)
     if not m:
         return n, n
     if arr.shape[1:] != rest:
-        raise SessionError(f"{ds.file.filename}: {ds.name} holds rows of shape {rest}, "
-                           f"not {arr.shape[1:]}")
+        raise SessionError(f"{ds.name} holds rows of shape {rest}, not {arr.shape[1:]}")
     did = ds.id
     did.set_extent((n + m,) + rest)
     fspace = did.get_space()
     fspace.select_hyperslab((n,) + (0,) * len(rest), (m,) + rest)
+    text = h5py.check_string_dtype(dtype) is not None
     did.write(h5py.h5s.create_simple(arr.shape), fspace, arr, mtype=_VSTR_MEM if text else h5py.h5t.py_create(dtype))
     return n, n + m
+
+
+def _converted(name: str, dtype: np.dtype, values: Any) -> np.ndarray:
+    """`values` as an array of a dataset's `dtype`, or SessionError naming what does not fit:
+    text must be str (bytes are decoded as UTF-8), integers whole numbers (no NaN, no None)."""
+    if h5py.check_string_dtype(dtype) is not None:
+        out = []
+        for v in values:
+            if isinstance(v, (bytes, np.bytes_)):
+                v = bytes(v).decode("utf-8", errors="replace")
+            if not isinstance(v, str):
+                raise SessionError(f"{name} holds text; {v!r} ({type(v).__name__}) is not")
+            out.append(v)
+        return np.array(out, dtype=object)
+    try:
+        if dtype.kind in "fb":
+            return np.ascontiguousarray(values, dtype=dtype)
+        raw = np.asarray(values)
+        if raw.dtype.kind == "f" and raw.size and not (np.isfinite(raw).all() and (raw == np.round(raw)).all()):
+            raise SessionError(f"{name} holds whole numbers; {raw[~(np.isfinite(raw) & (raw == np.round(raw)))][0]!r} "
+                               "is not")
+        return np.ascontiguousarray(raw.astype(dtype, casting="unsafe" if raw.dtype.kind in "biuf" else "same_kind"))
+    except (TypeError, ValueError) as exc:
+        raise SessionError(f"{name} holds {dtype} values; {exc}") from None
 
 
 _INDEX = "_index"  # suffix of a section's (entries, 2) [start, stop) rows
@@ -1087,11 +1110,14 @@ def _section_names(cg: h5py.Group) -> list[str]:
 
 
 def _put_sections(where: str, cg: h5py.Group, items: list[tuple[int, dict | None, str]]) -> None:
-    """Store frames' sections in the ragged layout (module docstring): `items` (frame, {name:
-    array} or None for a frame stored without sections, mesh path as stored). A frame stored
-    before gets its new sections (its index rows point at them; the old points stay until
-    `compact`), one now without sections loses its entry."""
+    """Store frames' sections in run `where`'s ragged layout (module docstring): `items` (frame,
+    {name: array of rows} or None for a frame stored without sections, mesh path as stored). A
+    frame stored before gets its new sections (its index rows point at them; the old points stay
+    in the file), one now without sections loses its entry. An empty array stores no rows."""
     if "frame" not in cg:
+        f = cg.file
+        if _format_version(f.attrs.get("format_version")) != FORMAT_VERSION:
+            f.attrs["format_version"] = FORMAT_VERSION  # the file now holds a format 3 run
         for k, dtype in (("frame", np.int64), ("mesh", _STR)):
             _label(cg.create_dataset(k, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(1024,)),
                    {"description": "frame index of each entry" if k == "frame" else
@@ -1114,28 +1140,31 @@ def _put_sections(where: str, cg: h5py.Group, items: list[tuple[int, dict | None
     new = [it for it in items if it[0] not in at]
     old = [it for it in items if it[0] in at]
     for name in names:
-        arrays = [np.asarray(sec[name], float) if name in sec else None for _, sec, _ in items]
+        arrays = [_rows(where, name, sec[name]) if name in sec else None for _, sec, _ in items]
+        shaped = [a for a in arrays if a is not None and a.size] or [a for a in arrays if a is not None]
+        if name in cg and cg[name].shape[0] == 0 and shaped and cg[name].shape[1:] != shaped[0].shape[1:]:
+            del cg[name]  # it holds no rows yet: it takes the shape of the first that has some
         if name not in cg:
-            first = next(a for a in arrays if a is not None)
-            rest = first.shape[1:]
+            rest = shaped[0].shape[1:]
             _label(cg.create_dataset(name, shape=(0,) + rest, maxshape=(None,) + rest, dtype=float,
                                      chunks=(max(1, 1024 // max(1, int(np.prod(rest)))),) + rest))
+        if name + _INDEX not in cg:
             _label(cg.create_dataset(name + _INDEX, data=np.zeros((n, 2), np.int64), maxshape=(None, 2),
                                      chunks=(512, 2)),
                    {"columns": np.array(["start", "stop"], dtype=object), "units": np.array(["1", "1"], dtype=object),
                     "description": f"rows [start, stop) of {name} holding each entry's {name}"})
         ds, ix = cg[name], cg[name + _INDEX]
         end = ds.shape[0]
-        present = [a for a in arrays if a is not None]
+        present = [a for a in arrays if a is not None and a.size]
+        for a in present:
+            if a.shape[1:] != ds.shape[1:]:
+                raise SessionError(f"{where}_contours/{name} holds rows of shape {ds.shape[1:]}; a frame's "
+                                   f"{name} has rows of shape {a.shape[1:]}")
         if present:
-            try:
-                _append(ds, np.concatenate(present) if len(present) > 1 else present[0])
-            except (ValueError, SessionError) as exc:
-                raise SessionError(f"{where}_contours/{name}: a frame's {name} does not match the "
-                                   f"{ds.shape[1:]}-shaped rows stored ({exc})") from None
+            _append(ds, np.concatenate(present) if len(present) > 1 else present[0])
         spans, pos = [], end
         for a in arrays:
-            k = len(a) if a is not None else 0
+            k = len(a) if a is not None and a.size else 0
             spans.append((pos, pos + k))
             pos += k
         by_frame = dict(zip([it[0] for it in items], spans))
@@ -1148,6 +1177,17 @@ def _put_sections(where: str, cg: h5py.Group, items: list[tuple[int, dict | None
         _append(cg["mesh"], [mesh for _, _, mesh in new])
     for fr, _, mesh in old:
         cg["mesh"][at[fr]] = mesh
+
+
+def _rows(where: str, name: str, value: Any) -> np.ndarray:
+    """A frame's section as a float array of rows (at least 1-D), or SessionError."""
+    try:
+        a = np.asarray(value, float)
+    except (TypeError, ValueError) as exc:
+        raise SessionError(f"{where}: section {name!r} is not an array of numbers ({exc})") from None
+    if a.ndim == 0:
+        raise SessionError(f"{where}: section {name!r} is a single number, expected an array of rows")
+    return a
 
 
 def _drop_entries(cg: h5py.Group, drop: list[int]) -> None:
@@ -1201,9 +1241,10 @@ def _section_meshes(cg: h5py.Group | None) -> dict[int, str]:
     layout = _sections_layout(cg)
     out: dict[int, str] = {}
     if layout == "ragged":
-        for fr, mesh in zip(cg["frame"][()], cg["mesh"].asstr()[()]):
+        for fr, mesh in zip(cg["frame"][()], cg["mesh"][()]):
+            mesh = mesh.decode("utf-8", errors="replace") if isinstance(mesh, bytes) else str(mesh)
             if mesh:
-                out[int(fr)] = str(mesh)
+                out[int(fr)] = mesh
     elif layout == "groups":
         for k, g in cg.items():
             if k.startswith("frame_") and isinstance(g, h5py.Group):
