@@ -207,5 +207,9 @@ def test_flight_crop_and_frame_to_world_agree_on_a_tilted_line():
     col, row = crop.matrix @ np.array([31.5, 31.5, 1.0])  # the view's centre in the frame
     x, z = frame_to_world(line, 100.0, 0.01, col, row)
     assert x == pytest.approx(0.3, abs=1e-9) and z == pytest.approx(view.z_center, abs=1e-9)
-    # the drop's centre (z 2.0 mm) lies (1/3 + 1/2) D0 above where the standing view has z = 0
-    assert 2.0 - view.z_bottom_mm == pytest.approx((1 / 3 + 0.5) * 0.5 + 0.075, abs=1e-9)
+    # the drop's centre (z 2.0 mm) lies (1/3 + 1/2) D0 above where the standing view has z = 0, to
+    # the nearest view pixel (1.2 / 64 mm), so that the substrate line stays on a row's edge
+    assert 2.0 - view.z_bottom_mm == pytest.approx((1 / 3 + 0.5) * 0.5 + 0.075, abs=0.5 * 1.2 / 64 + 1e-9)
+    for z in np.linspace(0.6, 3.0, 37):
+        row = flight_view(View(1.2, -0.075, 64), 0.5, Flight(0.0, float(z), float(z) - 0.25)).substrate_row
+        assert row == pytest.approx(round(row), abs=1e-6), z

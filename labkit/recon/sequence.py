@@ -273,8 +273,12 @@ def find_flight(signal: np.ndarray, line: SubstrateLine, axis_col: float, mm_per
 
 def flight_view(view: View, D0_mm: float, flight: Flight) -> View:
     """The sequence's view lifted so the flying drop's centre is (FLIGHT_GAP_D0 + 1/2) D0 above its
-    z = 0 (never lowered below the standing view)."""
-    lift = max(0.0, flight.z_mm - (FLIGHT_GAP_D0 + 0.5) * D0_mm)
+    z = 0 (never lowered below the standing view), to the nearest whole view pixel: the substrate
+    line then stays on a pixel row's edge, as in the standing view and the training views. (A
+    line across the middle of a row left that row half dark; the drop's mask took it in and
+    touched the view's sides, and such frames were flagged.)"""
+    px = view.fov_mm / view.size_px
+    lift = px * round(max(0.0, flight.z_mm - (FLIGHT_GAP_D0 + 0.5) * D0_mm) / px)
     return View(view.fov_mm, view.z_bottom_mm + lift, view.size_px)
 
 
