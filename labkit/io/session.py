@@ -901,7 +901,7 @@ class Session:
         """`store_frame` for several frames (row, contours, mesh) in one transaction (all or none).
 
         Costs about what one frame's commit does plus the frames' data: each column and each
-        section gets one append for all the frames (measured: 25 ms for 10 frames, 22 ms for one;
+        section gets one append for all the frames (measured: 34 ms for 28 frames, 22 ms for one;
         BENCHMARKS.md "Session store")."""
         for row, _, _ in frames:
             if "frame" not in row:
