@@ -21,7 +21,7 @@ The scaling model printed at the end is what `labkit reprocess --dry-run` assume
 its start-up (interpreter, torch, model) once and `s/frame` per frame, the single writer in the
 client costs `writer s/frame` per stored frame (measured here around RunWriter.store and
 surface_of; with several workers the workers measure the surfaces and the writer only stores,
-beside a lone worker the client measures them), and the frames are read by the workers (read
+beside a lone worker of fewer threads than the cores the client measures them), and the frames are read by the workers (read
 s/frame, measured on the export alone). N workers deliver min(N / worker s/frame, 1 / writer
 s/frame) frames per second, the writer's cost taken from the 2-worker run.
 Writes benchmarks/results/reprocess.json.

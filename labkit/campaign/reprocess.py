@@ -386,8 +386,10 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
             if threads is None:
                 threads = max(1, (os.cpu_count() or 1) // nworkers) if local else 1
             # the workers measure their frames' surfaces, so the single writer only stores; beside a
-            # lone worker the client has time to spare, and measuring there runs in parallel
-            measure = nworkers > 1
+            # lone worker of fewer threads than this machine has cores the client has time to spare,
+            # and measuring there runs in parallel (a lone worker given every core measures itself,
+            # as `labkit reconstruct` does, rather than share its cores with the client)
+            measure = nworkers > 1 or threads >= (os.cpu_count() or 1)
             size = chunk or max(1, min(16, math.ceil(total / (4 * nworkers))))
             futures = {}
             for k, j in enumerate(jobs):
