@@ -57,6 +57,7 @@ from scipy.integrate import odeint
 from scipy.spatial import cKDTree
 
 from ..errors import CalibrationError
+from .drop import fill_holes
 from .substrate import GREY_EDGE_MAX, SubstrateLine, band_level, detect_substrate_line, robust_line_fit
 
 METHODS = ("tangent", "circle", "ellipse", "young-laplace")
@@ -219,7 +220,7 @@ def drop_profile(frame, line: SubstrateLine, exclude_px: float | None = None) ->
     thr = 0.5 * (bg + dark)
     work = g.copy()
     work[below] = bg
-    sil = ndimage.binary_fill_holes(work < thr)
+    sil = fill_holes(work < thr)
     lab, n = ndimage.label(sil)
     if n == 0:
         raise CalibrationError("no drop above the baseline (nothing darker than midway to the background)")
@@ -518,7 +519,7 @@ def fit_sessile_mirror(frame, rows: tuple[float, float] | None = None) -> Substr
     if bg - dark < 0.1 * max(bg, 1e-9):
         raise CalibrationError("no mirror line: the frame has no contrast")
     thr = 0.5 * (bg + dark)
-    sil = ndimage.binary_fill_holes(g < thr)
+    sil = fill_holes(g < thr)
     lab, n = ndimage.label(sil)
     best, size = None, 0
     for k, sl in enumerate(ndimage.find_objects(lab), start=1):

@@ -253,11 +253,13 @@ def mirror_pairs(gray: np.ndarray, background: float | None = None, below_row: f
     """
     from scipy import ndimage
 
+    from .drop import fill_holes
+
     g = np.asarray(gray, np.float64)
     H, W = g.shape
     bg = _background(g) if background is None else float(background)
     thr = 0.5 * bg
-    dark = ndimage.binary_fill_holes(g < thr)
+    dark = fill_holes(g < thr)
     lab, n = ndimage.label(dark)
     bodies = []
     for k, sl in enumerate(ndimage.find_objects(lab), start=1):

@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from ..calib.drop import fill_holes
 from ..errors import CalibrationError, ModelError
 from . import families
 from .families import E_INPUTS  # noqa: F401 (part of this module's API)
@@ -72,7 +73,7 @@ def shadow_mask(blue: np.ndarray, background: float, substrate_row: float | None
     downwards) are removed; specks smaller than `min_area_px` are dropped; several bodies are kept.
     """
     dark = np.asarray(blue, np.float32) < level * background
-    filled = ndimage.binary_fill_holes(dark)
+    filled = fill_holes(dark)
     if substrate_row is not None:
         filled[int(np.ceil(substrate_row)):] = False
     lab, n = ndimage.label(filled)
