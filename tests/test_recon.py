@@ -550,6 +550,70 @@ def test_coarse_to_fine_gives_the_dense_occupancy(name):
     assert nb.queries * 8 < dense.queries
 
 
+def _whole_grid_band(field, resolution, coarse, level=0.5):
+    """The narrow band's refinement over the whole grid at every level (no boxes): the reference
+    the boxed extraction must match node for node."""
+    first = infer.extract_dense(field, coarse)
+    vals, n = first.values, coarse
+    known = np.ones(vals.shape, bool)
+    while n < resolution:
+        t = torch.from_numpy(vals)[None, None]
+        fine = torch.nn.functional.interpolate(t, size=(2 * n + 1,) * 3, mode="trilinear",
+                                               align_corners=True)[0, 0].numpy()
+        nf = 2 * n
+        kf = np.zeros(fine.shape, bool)
+        kf[::2, ::2, ::2] = known
+        inside = fine > level
+        idx = np.argwhere(infer._crossing_corners(inside) & ~kf)
+        while len(idx):
+            at = tuple(idx.T)
+            new = field(infer._grid_coords(idx, nf))
+            now = new > level
+            flipped = idx[now != inside[at]]
+            fine[at], kf[at], inside[at] = new, True, now
+            cells = (flipped[:, None, :] - infer._CORNERS[None]).reshape(-1, 3)
+            cells = cells[((cells >= 0) & (cells < nf)).all(1)]
+            corner = cells[:, None, :] + infer._CORNERS[None]
+            ci = inside[corner[..., 0], corner[..., 1], corner[..., 2]]
+            cand = corner[ci.any(1) & ~ci.all(1)].reshape(-1, 3)
+            cand = cand[~kf[tuple(cand.T)]]
+            idx = np.unique(cand, axis=0) if len(cand) else cand
+        vals, n, known = fine, nf, kf
+    return vals, known
+
+
+def test_narrow_band_box_grows_along_a_sheet_and_matches_the_whole_grid(monkeypatch):
+    """A thin sheet the coarse grid does not see reaches far beyond the box of the coarse nodes
+    inside (the cap's): the band's closure traces it, the box grows, and every node's side, every
+    evaluated value and the mesh are those of the refinement over the whole grid."""
+    def f(points):
+        p = np.asarray(points, np.float64)
+        r = np.hypot(p[:, 0], p[:, 1])
+        cap = np.linalg.norm(p - (0.0, 0.0, -0.55), axis=1) - 0.3
+        sheet = np.maximum(np.abs(p[:, 2] + 0.72) - 0.0175, r - 0.8)
+        return _smooth(np.minimum(cap, sheet))
+
+    calls = []
+    box = infer._Pyramid.box
+    monkeypatch.setattr(infer._Pyramid, "box", lambda self, lv, lo, hi: calls.append(lv) or box(self, lv, lo, hi))
+    nb = infer.extract_narrow_band(f, 128, coarse=32)
+    ref, known = _whole_grid_band(f, 128, 32)
+    assert calls.count(1) + calls.count(2) > 2  # a level's box was grown (each is built once otherwise)
+    assert np.array_equal(nb.values > 0.5, ref > 0.5)
+    np.testing.assert_array_equal(nb.box[known[nb.box_slices]], ref[nb.box_slices][known[nb.box_slices]])
+    outside = np.ones(ref.shape, bool)
+    outside[nb.box_slices] = False
+    assert (ref > 0.5).any() and not (ref[outside] > 0.5).any()  # every node above the level is in the box
+    view = View(4.8, -0.3, 128)
+    whole = infer.mesh_from_field(infer.FieldResult(ref, 0, 128), view)
+    m = infer.mesh_from_field(nb, view)
+    assert len(m.faces) == len(whole.faces) and m.volume == pytest.approx(whole.volume, rel=1e-6)
+    assert np.ptp(m.vertices[:, 0]) > 1.8  # the sheet, 1.6 of the 2 normalised units wide, is in the mesh
+    empty = infer.extract_narrow_band(lambda p: np.zeros(len(p), np.float32), 64, coarse=16)
+    assert empty.values.shape == (65, 65, 65) and not (empty.values > 0.5).any()
+    assert len(infer.mesh_from_field(empty, view).faces) == 0
+
+
 def test_marching_cubes_on_the_box_is_the_whole_grid():
     """The mesh from the box around the inside nodes equals the whole grid's, also where the
     shape touches the grid's faces (closed there by the layer of 0)."""

@@ -23,11 +23,15 @@ MAX_VOLUME_ERROR = 0.15
 CHECK_BITS = {"reprojection": 1, "depth": 2, "volume": 4}
 
 
-def check_frame(res, mesh, sil_field: Callable, V_GT: float | None) -> tuple[dict, int, str]:
-    """Reprojection IoU, depth/width ratio and V/V_GT of one reconstruction; (values, check bits, reason)."""
-    occ = res.values > 0.5
-    proj = occ.any(axis=1)  # (x, z) nodes: anything along the camera axis
+def check_frame(res, mesh, sil_field: Callable, V_GT: float | None,
+                volume_mm3: float | None = None) -> tuple[dict, int, str]:
+    """Reprojection IoU, depth/width ratio and V/V_GT of one reconstruction; (values, check bits, reason).
+
+    `volume_mm3`: the mesh's volume when the caller has it (else the mesh's own)."""
     n = res.resolution
+    proj = np.zeros((n + 1, n + 1), bool)  # (x, z) nodes: anything along the camera axis
+    sx, _, sz = res.box_slices
+    proj[sx, sz] = (res.box > 0.5).any(axis=1)  # outside the box every node is below 0.5
     ax = np.arange(n + 1) / n * 2.0 - 1.0
     X, Z = np.meshgrid(ax, ax, indexing="ij")
     seen = sil_field(np.stack([X.ravel(), np.zeros(X.size), Z.ravel()], 1)).reshape(X.shape) > 0.5
@@ -47,7 +51,7 @@ def check_frame(res, mesh, sil_field: Callable, V_GT: float | None) -> tuple[dic
                 bits |= CHECK_BITS["depth"]
                 why.append(f"depth extent {ext[1]:.2f} mm vs in-plane width {ext[0]:.2f} mm (ratio {r:.2f})")
     if V_GT and np.isfinite(V_GT) and len(mesh.faces):
-        q = float(mesh.volume) / V_GT
+        q = float(mesh.volume if volume_mm3 is None else volume_mm3) / V_GT
         vals["volume_ratio"] = q
         if abs(q - 1) > MAX_VOLUME_ERROR:
             bits |= CHECK_BITS["volume"]

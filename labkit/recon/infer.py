@@ -80,7 +80,8 @@ def load_model(name: str | Path | None = None, variant: str = "C", device: torch
     path = resolve_model(name, variant)
     device = device or pick_device()
     mf = validate_model_file(path)
-    net = mf.net.to(device).eval()
+    # channels-last: the image filter's convolutions run 10-25 % faster on the CPU (same results to 1e-6)
+    net = mf.net.to(device).eval().to(memory_format=torch.channels_last)
     return LoadedModel(net, mf.view, mf.variant, mf.meta, path, mf.sha256, device)
 
 
@@ -115,6 +116,7 @@ class NetworkField:
         self.evaluations = 0
         with torch.inference_mode(), denormals_flushed():
             img = torch.from_numpy(np.ascontiguousarray(net_input))[None].float().to(dev)
+            img = img.contiguous(memory_format=torch.channels_last)  # the filter's layout (load_model)
             feats = net.features(img)[-1]  # (1, C, h, w)
             logit = net.turn_logit(img)
             layers = net.mlp.layers
@@ -185,7 +187,7 @@ class NetworkField:
             a = pre[:, s[i]:s[i + 1]]
             if i:
                 a = torch.addmm(a, y, self.hidden[i])
-            y = F.leaky_relu(a) if i < len(self.widths) - 1 else torch.sigmoid(a)
+            y = F.leaky_relu_(a) if i < len(self.widths) - 1 else torch.sigmoid(a)  # a is this pass's own
         return y[:, 0]
 
     def _outside(self, points: torch.Tensor) -> torch.Tensor:
@@ -328,9 +330,29 @@ def _grid_coords(idx: np.ndarray, n: int) -> np.ndarray:
 
 @dataclass
 class FieldResult:
-    values: np.ndarray  # (R+1, R+1, R+1) occupancy on the final grid (x, y, z index order)
+    """Occupancy on the (R+1)^3 grid of an extraction (x, y, z index order), kept as the box of
+    nodes that holds the surface: `box` (a, b, c) float32 covers nodes `origin` + [0, a) x [0, b)
+    x [0, c), and every node outside it lies below the level (it reads 0 in `values`)."""
+
+    box: np.ndarray
     queries: int  # network queries made
     resolution: int
+    origin: tuple = (0, 0, 0)
+
+    @property
+    def values(self) -> np.ndarray:
+        """The whole (R+1)^3 grid: the box, 0 elsewhere."""
+        n = self.resolution + 1
+        if self.box.shape == (n, n, n):
+            return self.box
+        out = np.zeros((n, n, n), np.float32)
+        out[self.box_slices] = self.box
+        return out
+
+    @property
+    def box_slices(self) -> tuple:
+        """Where `box` lies in the whole grid."""
+        return tuple(slice(o, o + s) for o, s in zip(self.origin, self.box.shape))
 
 
 def _evaluate(field: Callable, idx: np.ndarray, n: int) -> np.ndarray:
@@ -350,9 +372,10 @@ def extract_dense(field: Callable, resolution: int) -> FieldResult:
 
 
 def _upsample(vals: np.ndarray) -> np.ndarray:
+    """Trilinear upsampling of nodes (a, b, c) to the grid of half the spacing, (2a-1, 2b-1, 2c-1)."""
     t = torch.from_numpy(vals)[None, None]
-    n = vals.shape[0] - 1
-    return F.interpolate(t, size=(2 * n + 1,) * 3, mode="trilinear", align_corners=True)[0, 0].numpy()
+    return F.interpolate(t, size=tuple(2 * d - 1 for d in vals.shape), mode="trilinear",
+                         align_corners=True)[0, 0].numpy()
 
 
 #: the 8 corners of a grid cell, as offsets from its lowest node
@@ -392,31 +415,99 @@ def _unique_nodes(idx: np.ndarray, n: int) -> np.ndarray:
     return np.stack([key // (n + 1) // (n + 1), key // (n + 1) % (n + 1), key % (n + 1)], 1)
 
 
+#: coarse nodes a refinement box grows by beyond the nodes the band needs
+_BOX_MARGIN = 2
+
+
+class _Pyramid:
+    """The levels of a coarse-to-fine extraction, each finer level held only in a box.
+
+    Level 0 is the dense coarse grid. A finer level keeps its values and `known` flags (evaluated
+    rather than interpolated) in a box that covers every node of it that was evaluated or lies
+    above the level; outside its box a level is exactly the trilinear upsampling of the level
+    below, which `box` recomputes on demand, so no level is ever built whole.
+    """
+
+    def __init__(self, coarse: np.ndarray, n: int):
+        self.levels = [(n, np.zeros(3, np.int64), coarse, np.ones(coarse.shape, bool))]
+
+    def box(self, lv: int, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Values and known flags of level `lv` on nodes lo..hi (inclusive, (3,) each)."""
+        n, o, vals, known = self.levels[lv]
+        shape = tuple(hi - lo + 1)
+        if (o <= lo).all() and (hi < o + np.asarray(vals.shape)).all():  # wholly inside the stored box
+            sl = tuple(slice(a - b, c - b + 1) for a, b, c in zip(lo, o, hi))
+            return vals[sl].copy(), known[sl].copy()
+        if lv == 0:
+            raise ValueError("nodes outside the coarse grid")
+        clo, chi = lo // 2, -(-hi // 2)
+        cv, ck = self.box(lv - 1, clo, chi)
+        out = _upsample(np.ascontiguousarray(cv))
+        kn = np.zeros(out.shape, bool)
+        kn[::2, ::2, ::2] = ck
+        crop = tuple(slice(a - 2 * c, a - 2 * c + s) for a, c, s in zip(lo, clo, shape))
+        out, kn = np.ascontiguousarray(out[crop]), np.ascontiguousarray(kn[crop])
+        # the stored box where it overlaps
+        a = np.maximum(lo, o)
+        b = np.minimum(hi, o + np.asarray(vals.shape) - 1)
+        if (a <= b).all():
+            dst = tuple(slice(x - y, z - y + 1) for x, y, z in zip(a, lo, b))
+            src = tuple(slice(x - y, z - y + 1) for x, y, z in zip(a, o, b))
+            out[dst], kn[dst] = vals[src], known[src]
+        return out, kn
+
+
+def _above_box(vals: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Index range (lo, hi inclusive, (3,) each) of the nodes of `vals` above `level`; None if none."""
+    above = vals > level
+    lo, hi = [], []
+    for ax in range(3):
+        w = np.flatnonzero(above.any(axis=tuple(a for a in range(3) if a != ax)))
+        if not len(w):
+            return None
+        lo.append(int(w[0]))
+        hi.append(int(w[-1]))
+    return np.asarray(lo, np.int64), np.asarray(hi, np.int64)
+
+
 def extract_narrow_band(field: Callable, resolution: int, coarse: int = 32, level: float = 0.5,
                         dilate: int = 0) -> FieldResult:
     """Coarse-to-fine evaluation near the surface (see module docstring).
 
     `resolution` must be `coarse` times a power of two. `dilate` widens each level's first
     selection of nodes by that many nodes (0: the corners of the crossing cells, then the closure).
+
+    Each finer level is worked on in the box of the coarser level's nodes above `level`, a few
+    nodes wider (grown when the band's closure reaches its side): outside that box every node is
+    an interpolation of nodes below the level, so no cell there crosses, and the nodes evaluated,
+    their values and every node's side are the same as over the whole grid.
     """
     steps = math.log2(resolution / coarse)
     if steps < 0 or steps != int(steps):
         raise ValueError(f"resolution {resolution} must be coarse ({coarse}) times a power of two")
     first = extract_dense(field, coarse)
-    vals, queries, n = first.values, first.queries, coarse
-    known = np.ones(vals.shape, bool)
-    for _ in range(int(steps)):
-        fine = _upsample(vals)
+    queries, n = first.queries, coarse
+    pyr = _Pyramid(first.box, n)
+    margin = _BOX_MARGIN + (dilate + 1) // 2
+    for lv in range(1, int(steps) + 1):
+        _, o_prev, prev, _ = pyr.levels[lv - 1]
         nf = 2 * n
-        kf = np.zeros(fine.shape, bool)
-        kf[::2, ::2, ::2] = known
+        where = _above_box(prev, level)
+        if where is None:  # nothing above the level: no cell crosses at any finer level
+            n = resolution
+            return FieldResult(np.zeros((1, 1, 1), np.float32), queries, n)
+        lo = np.maximum(2 * (where[0] + o_prev - margin), 0)
+        hi = np.minimum(2 * (where[1] + o_prev + margin), nf)
+        pyr.levels.append((nf, lo, np.zeros((0, 0, 0), np.float32), np.zeros((0, 0, 0), bool)))
+        fine, kf = pyr.box(lv, lo, hi)
+        o = lo
         inside = fine > level
         sel = _crossing_corners(inside)
         if dilate:
             sel = ndimage.binary_dilation(sel, iterations=dilate)
-        idx = np.argwhere(sel & ~kf)
+        idx = np.argwhere(sel & ~kf) + o
         while len(idx):
-            at = tuple(idx.T)
+            at = tuple((idx - o).T)
             new = _evaluate(field, idx, nf)
             queries += len(idx)
             now = new > level
@@ -429,12 +520,24 @@ def extract_narrow_band(field: Callable, resolution: int, coarse: int = 32, leve
             cells = (flipped[:, None, :] - _CORNERS[None]).reshape(-1, 3)
             cells = _unique_nodes(cells[((cells >= 0) & (cells < nf)).all(1)], nf)
             corner = cells[:, None, :] + _CORNERS[None]  # (m, 8, 3)
-            ci = inside[corner[..., 0], corner[..., 1], corner[..., 2]]
+            flat = corner.reshape(-1, 3)
+            top = o + np.asarray(fine.shape) - 1
+            if (flat.min(0) < o).any() or (flat.max(0) > top).any():  # the band leaves the box: grow it
+                pyr.levels[lv] = (nf, o, fine, kf)
+                lo = np.maximum(np.minimum(o, flat.min(0) - 2 * margin), 0)
+                hi = np.minimum(np.maximum(top, flat.max(0) + 2 * margin), nf)
+                fine, kf = pyr.box(lv, lo, hi)
+                o = lo
+                inside = fine > level
+            loc = corner - o
+            ci = inside[loc[..., 0], loc[..., 1], loc[..., 2]]
             cand = corner[ci.any(1) & ~ci.all(1)].reshape(-1, 3)
-            cand = cand[~kf[tuple(cand.T)]]
+            cand = cand[~kf[tuple((cand - o).T)]]
             idx = _unique_nodes(cand, nf) if len(cand) else cand
-        vals, n, known = fine, nf, kf
-    return FieldResult(vals, queries, n)
+        pyr.levels[lv] = (nf, o, fine, kf)
+        n = nf
+    _, o, vals, _ = pyr.levels[-1]
+    return FieldResult(vals, queries, n, tuple(int(v) for v in o))
 
 
 def mesh_from_field(res: FieldResult, view: View, level: float = 0.5) -> trimesh.Trimesh:
@@ -442,29 +545,46 @@ def mesh_from_field(res: FieldResult, view: View, level: float = 0.5) -> trimesh
 
     The grid is closed with a layer of 0 on every side, and only the box around its nodes at or
     above `level`, one node wider, is given to marching cubes: no cell outside it has corners on
-    both sides, so the mesh is the whole grid's.
+    both sides, so the mesh is the whole grid's. (Every corner of a crossing cell lies in the
+    result's `box`: outside it the nodes read 0.)
     """
-    v = res.values
-    if not len(v) or v.max() <= level:
+    v, origin = res.box, np.asarray(res.origin)
+    if not v.size or v.max() <= level:
         return trimesh.Trimesh()
     above = v >= level
     lo, hi = [], []
     for ax in range(3):
         w = np.flatnonzero(above.any(axis=tuple(a for a in range(3) if a != ax)))
-        lo.append(int(w[0]) - 1)  # one node wider; -1 and v.shape are the closing layer of 0
+        lo.append(int(w[0]) - 1)  # one node wider; outside the box (and the grid) the nodes are 0
         hi.append(int(w[-1]) + 2)
     box = tuple(slice(max(a, 0), min(b, d)) for a, b, d in zip(lo, hi, v.shape))
     pad = [(max(a, 0) - a, b - min(b, d)) for a, b, d in zip(lo, hi, v.shape)]
     sub = np.pad(v[box], pad, constant_values=0.0)
+    lo = np.asarray(lo) + origin
     verts, faces, _, _ = measure.marching_cubes(sub, level=level)
     verts = verts + np.asarray(lo, verts.dtype)
     norm = verts / res.resolution * 2.0 - 1.0
     mm = view.denormalise(norm)
     # process=False: merging near-duplicate vertices (mm-scale tolerance) breaks the closed surface
     m = trimesh.Trimesh(mm, faces[:, ::-1], process=False)
-    if m.volume < 0:
+    if _signed_volume(m.vertices, m.faces) < 0:
         m.invert()
     return m
+
+
+def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Volume enclosed by a closed triangle mesh (vertex units cubed), positive for outward faces:
+    the sum of the signed tetrahedra from the origin (divergence theorem)."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    cross = np.stack([b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1], b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2],
+                      b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]], 1)
+    return float(np.einsum("ij,ij->", a, cross)) / 6.0
+
+
+def mesh_volume(mesh: trimesh.Trimesh) -> float:
+    """Volume of a closed mesh (mm^3 for labkit's meshes; 0 for an empty one), as trimesh's
+    `volume` gives it without its mass properties (inertia and all), which cost a frame 5-10 ms."""
+    return abs(_signed_volume(np.asarray(mesh.vertices), np.asarray(mesh.faces))) if len(mesh.faces) else 0.0
 
 
 def occupancy_iou(res: FieldResult, view: View, truth_contains: Callable, stride: int = 2, level: float = 0.5) -> float:

@@ -40,8 +40,8 @@ from .checks import CHECK_BITS, MAX_DEPTH_RATIO, MAX_VOLUME_ERROR, MIN_REPROJECT
 from .data import View
 from .evaluate import FrameEvaluator
 from .gating import SATURATION_MARGIN, gate_frame
-from .infer import BUNDLED, LoadedModel, carve_field, contours, extract_narrow_band, mesh_from_field, network_field, \
-    occupancy_iou, silhouette_field
+from .infer import BUNDLED, LoadedModel, carve_field, contours, extract_narrow_band, mesh_from_field, mesh_volume, \
+    network_field, occupancy_iou, silhouette_field
 from .levels import TRAINING_BACKGROUND, CameraLevels, camera_levels, estimate_dark, is_mono  # noqa: F401
 from .options import ReconOptions
 from .preprocess import input_options, network_input, unmix
@@ -131,10 +131,10 @@ def reconstruct_frame(raw: np.ndarray, prep: PreparedSequence, model: LoadedMode
         mesh.apply_translation((place.x_mm, 0.0, 0.0))  # the view's centre is off the axis
     fr.ok = True
     fr.queries = res.queries
-    fr.volume_mm3 = float(mesh.volume) if len(mesh.faces) else 0.0
+    fr.volume_mm3 = mesh_volume(mesh)
     fr.area_mm2 = float(mesh.area) if len(mesh.faces) else 0.0
     fr.contours = contours(mesh)
-    fr.checks_values, fr.checks, fr.reason = check_frame(res, mesh, sil, prep.V_GT_mm3)
+    fr.checks_values, fr.checks, fr.reason = check_frame(res, mesh, sil, prep.V_GT_mm3, fr.volume_mm3)
     if evaluator is not None:
         fr.true_volume_mm3 = evaluator.true_volume_mm3(fr.index)
         inside = evaluator.contains(fr.index) if place.x_mm else None
