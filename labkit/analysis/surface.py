@@ -65,7 +65,8 @@ def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
 def _signed_volumes(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     """(F,) signed volume of each face's tetrahedron with the origin, mm^3 (sums to a closed body's volume)."""
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    return np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+    return (a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1]) + a[:, 1] * (b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2])
+            + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])) / 6.0
 
 
 def voxel_size_mm(mesh) -> float:
@@ -80,25 +81,26 @@ def voxel_size_mm(mesh) -> float:
 def components(mesh, min_fraction: float = MIN_COMPONENT_FRACTION) -> list[np.ndarray]:
     """The mesh's connected bodies (faces sharing vertices) holding at least `min_fraction` of its
     volume, largest first, as arrays of face indices."""
+    v, f = _mesh_arrays(mesh)
+    return _components(v, f, _signed_volumes(v, f), min_fraction) if len(f) else []
+
+
+def _components(v: np.ndarray, f: np.ndarray, vol: np.ndarray, min_fraction: float) -> list[np.ndarray]:
+    """`components` of the mesh (v, f) with its faces' signed volumes `vol` (F,)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    v, f = _mesh_arrays(mesh)
-    if not len(f):
-        return []
     n = len(v)
     rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
     cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
     graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
     _, label = connected_components(graph, directed=False)
     face_label = label[f[:, 0]]
-    vol = _signed_volumes(v, f)
     total = abs(vol.sum())
-    parts = []
-    for k in np.unique(face_label):
-        idx = np.flatnonzero(face_label == k)
-        parts.append((abs(vol[idx].sum()), idx))
-    parts.sort(key=lambda p: -p[0])
+    order = np.argsort(face_label, kind="stable")
+    labels, start = np.unique(face_label[order], return_index=True)
+    groups = np.split(order, start[1:])
+    parts = sorted(((abs(vol[idx].sum()), idx) for idx in groups), key=lambda p: -p[0])
     return [idx for vk, idx in parts if total == 0 or vk >= min_fraction * total]
 
 
@@ -201,10 +203,11 @@ def contact_angles(v: np.ndarray, f: np.ndarray, z_base: float, centroid: np.nda
     from the outward normals of the faces cut by planes in ANGLE_BAND_CELLS above it (see the
     module docstring). Returns ((bins,) bin centres deg, (bins,) angles deg, NaN where empty)."""
     lo, hi = ANGLE_BAND_CELLS
-    faces = []
-    for c in np.arange(lo, hi + 1e-9, 0.5):
-        faces.append(section(v, f, z_base + c * voxel_mm)[1])
-    idx = np.unique(np.concatenate(faces)) if faces else np.zeros(0, np.int64)
+    planes = z_base + np.arange(lo, hi + 1e-9, 0.5) * voxel_mm
+    # the faces `section` cuts at any of the planes: a vertex above a plane and one at or below it
+    fz = v[:, 2][f]
+    zmin, zmax = fz.min(axis=1), fz.max(axis=1)
+    idx = np.flatnonzero(((zmin[:, None] <= planes) & (planes < zmax[:, None])).any(axis=1))
     centres = (np.arange(bins) + 0.5) * 360.0 / bins - 180.0
     out = np.full(bins, np.nan)
     if not len(idx) or not np.all(np.isfinite(centroid)):
@@ -219,19 +222,18 @@ def contact_angles(v: np.ndarray, f: np.ndarray, z_base: float, centroid: np.nda
     dz = c[:, 2] - z_base
     phi = np.degrees(np.arctan2(c[:, 1] - centroid[1], c[:, 0] - centroid[0]))
     k = np.clip(((phi + 180.0) / (360.0 / bins)).astype(int), 0, bins - 1)
-    for b in range(bins):
-        sel = k == b
-        if not sel.any():
-            continue
-        ww, zz, tt = w[sel], dz[sel], theta[sel]
-        zm = np.average(zz, weights=ww)
-        var = np.average((zz - zm) ** 2, weights=ww)
-        tm = np.average(tt, weights=ww)
-        if var > (0.05 * voxel_mm) ** 2:  # heights spread enough for a slope: read the fit at z_base
-            slope = np.average((zz - zm) * (tt - tm), weights=ww) / var
-            out[b] = tm - slope * zm
-        else:
-            out[b] = tm
+    # per bin, weighted by face area: mean height and angle, the heights' variance, their covariance
+    W = np.bincount(k, w, bins)
+    has = W > 0
+    Wd = np.where(has, W, 1.0)
+    zm = np.bincount(k, w * dz, bins) / Wd
+    tm = np.bincount(k, w * theta, bins) / Wd
+    ez, et = dz - zm[k], theta - tm[k]
+    var = np.bincount(k, w * ez * ez, bins) / Wd
+    cov = np.bincount(k, w * ez * et, bins) / Wd
+    sloped = var > (0.05 * voxel_mm) ** 2  # heights spread enough for a slope: read the fit at z_base
+    fit = tm - np.divide(cov, var, out=np.zeros(bins), where=sloped) * zm
+    out[has] = np.where(sloped, fit, tm)[has]
     return centres, np.clip(out, 0.0, 180.0)
 
 
@@ -251,10 +253,12 @@ def frame_surface(mesh, D0_mm: float, voxel_mm: float | None = None, alpha_deg: 
     h = float(voxel_mm) if voxel_mm else voxel_size_mm(mesh)
     if not (math.isfinite(h) and h > 0):
         raise LabkitError(f"surface: the grid cell must be a positive length in mm, got {voxel_mm!r}")
-    if _signed_volumes(v, f).sum() < 0:  # outward normals throughout
-        f = f[:, ::-1]
-    parts = components(mesh)
-    touching = [p for p in parts if v[f[p]][..., 2].min() <= CONTACT_CELLS * h]
+    vol = _signed_volumes(v, f)
+    if vol.sum() < 0:  # outward normals throughout
+        f, vol = f[:, ::-1], -vol
+    parts = _components(v, f, vol, MIN_COMPONENT_FRACTION)
+    face_zmin = v[:, 2][f].min(axis=1)
+    touching = [p for p in parts if face_zmin[p].min() <= CONTACT_CELLS * h]
     values = empty_row()
     values.update(apex_height_mm=float(v[:, 2].max()), components=len(parts),
                   airborne=len(parts) - len(touching), detached=not touching)
@@ -266,7 +270,7 @@ def frame_surface(mesh, D0_mm: float, voxel_mm: float | None = None, alpha_deg: 
             values.update(footprint_along_mm=0.0, footprint_across_mm=0.0)
         return FrameSurface(values)
     fw = f[np.concatenate(touching)]
-    z_base = float(v[fw][..., 2].min())
+    z_base = float(face_zmin[np.concatenate(touching)].min())
     z_f = z_base + FOOTPRINT_CELLS * h
     seg, _ = section(v, fw, z_f)
     A, cen = _area_centroid(seg)
