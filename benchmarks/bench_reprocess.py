@@ -5,28 +5,30 @@ file per configuration, and the same frames are reconstructed with the bundled C
 
 - `reconstruct`: labkit.analysis.reconstruct in a process of its own, torch on every core (what
   `labkit reconstruct` does);
-- `reprocess 1 worker`: a LocalCluster of one worker given every core (`reprocess --workers 1`'s
-  default: the cores are shared among the local workers);
-- `reprocess 1 worker, 1 thread` and `reprocess 2 workers` (one thread each, the default for 2
-  workers on 2 cores): the scaling pair.
+- `reprocess --workers 1`: one local worker, whose tasks run in the calling process on every core
+  (no cluster: labkit.campaign.reprocess.in_process), and the same with one thread;
+- a Dask LocalCluster of one worker of one thread (its client measures the frames' surfaces on
+  the other core) and of two such workers (`--workers 2` on 2 cores): the scaling pair.
 
 Throughput is frames per hour of wall time over the frame phase (first frame started or first task
 submitted, to the last frame stored); the cluster's start-up and model load are reported apart.
-Targets: `reprocess 1 worker` within 10 % of `reconstruct`, 2 workers >= 1.8x one worker of one
+Targets: `reprocess --workers 1` within 10 % of `reconstruct`, 2 workers >= 1.8x one worker of one
 thread. All runs must store the same volumes. The reference for the second: two plain loops of
 one thread side by side against one alone, what two processes of this work get from this
-machine at all.
+machine at all. The machine's speed drifts by 20-40 % over minutes, so every configuration is run
+once per round (`--repeats` rounds) and the ratios are taken within a round; the medians and
+ranges are reported.
 
 The scaling model printed at the end is what `labkit reprocess --dry-run` assumes: a worker costs
 its start-up (interpreter, torch, model) once and `s/frame` per frame, the single writer in the
-client costs `writer s/frame` per stored frame (measured here around RunWriter.store and
-surface_of; with several workers the workers measure the surfaces and the writer only stores,
-beside a lone worker of fewer threads than the cores the client measures them), and the frames are read by the workers (read
-s/frame, measured on the export alone). N workers deliver min(N / worker s/frame, 1 / writer
-s/frame) frames per second, the writer's cost taken from the 2-worker run.
+client costs `writer s/frame` per stored frame (measured here around RunWriter.store; with
+several workers the workers measure the surfaces and the writer only stores), and the frames are
+read by the workers (read s/frame, measured on the export alone). N workers deliver
+min(N / worker s/frame, 1 / writer s/frame) frames per second, the writer's cost taken from the
+2-worker run of the last round.
 Writes benchmarks/results/reprocess.json.
 
-    python benchmarks/bench_reprocess.py [--frames 24] [--resolution 128] [--chunk 4]
+    python benchmarks/bench_reprocess.py [--frames 24] [--resolution 128] [--chunk 4] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -149,6 +151,43 @@ def cluster_run(session_path: Path, workers: int, threads: int, resolution: int,
             "writer_store_s_per_frame": sum(store_s) / res.stored}
 
 
+def in_process_run(session_path: Path, threads: int, resolution: int, frames: tuple[int, int], chunk: int) -> dict:
+    """`labkit reprocess --workers 1`: one local worker's tasks run in this process (no cluster)."""
+    import importlib
+    import resource
+
+    from labkit.analysis import runs
+    from labkit.recon.infer import resolve_model
+
+    rp = importlib.import_module("labkit.campaign.reprocess")
+    t0 = time.perf_counter()
+    rp._worker_model(str(resolve_model(None, "C")), "C", threads)  # the model's load: start-up, as for a cluster
+    startup = time.perf_counter() - t0
+    stamps, store_s = [], []
+    original = runs.RunWriter.store
+
+    def timed_store(self, frames_, surfaces=None):
+        t = time.perf_counter()
+        original(self, frames_, surfaces)
+        store_s.append(time.perf_counter() - t)
+
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
+    runs.RunWriter.store = timed_store
+    try:
+        t_submit = time.perf_counter()
+        res = rp.reprocess([session_path], None, "C", resolution, workers=1, frames=frames, chunk=chunk,
+                           mesh_root=None, threads=threads, progress=lambda d, n: stamps.append(time.perf_counter()))
+    finally:
+        runs.RunWriter.store = original
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    phase = stamps[-1] - t_submit
+    return {"config": f"reprocess --workers 1 in process x {threads} thread(s)", "workers": 1, "threads": threads,
+            "frames": res.stored, "run": res.jobs[0].run, "startup_s": startup, "frame_phase_s": phase,
+            "frames_per_hour": 3600 * res.stored / phase, "worker_cpu_s_per_frame": cpu / res.stored,
+            "writer_store_s_per_frame": sum(store_s) / res.stored}
+
+
 def _cpu_seconds() -> float:
     """CPU time (user + system) of the calling worker process so far."""
     import resource
@@ -175,6 +214,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=24, help="Frames per run (from the contact frame on).")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--chunk", type=int, default=4, help="Frames per Dask task.")
+    ap.add_argument("--repeats", type=int, default=3, help="Rounds of every configuration, interleaved (the "
+                    "machine's speed drifts; ratios are taken within a round).")
     a = ap.parse_args()
     cores = os.cpu_count() or 1
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -194,37 +235,62 @@ def main() -> None:
         s.add_recording(hp)
         return s.path
 
-    results = [plain_loop(session("plain.h5"), a.resolution, frames, cores)]
-    for workers, threads, name in ((1, cores, "w1.h5"), (1, 1, "w1t1.h5"), (2, 1, "w2.h5")):
-        r = cluster_run(session(name), workers, threads, a.resolution, frames, a.chunk)
-        r["session"] = name
-        results.append(r)
-    alone = plain_loop(session("alone.h5"), a.resolution, frames, 1)
-    alone["config"] = "reconstruct (1 thread)"
-    pair = plain_pair((session("pair_a.h5"), session("pair_b.h5")), a.resolution, frames)
-    ceiling = pair["frames_per_hour"] / alone["frames_per_hour"]
-    vols = []
-    for r, name in zip(results, ["plain.h5"] + [r.get("session") for r in results[1:]]):
-        with Session(tmp / name).read() as f:
+    import torch
+
+    def one_repeat(k: int) -> dict:
+        torch.set_num_threads(cores)
+        r = {"plain": plain_loop(session(f"plain{k}.h5"), a.resolution, frames, cores)}
+        r["inproc"] = in_process_run(session(f"ip{k}.h5"), cores, a.resolution, frames, a.chunk)
+        r["inproc1"] = in_process_run(session(f"ip1{k}.h5"), 1, a.resolution, frames, a.chunk)
+        torch.set_num_threads(cores)
+        for workers, key in ((1, "dask1"), (2, "dask2")):
+            r[key] = cluster_run(session(f"{key}_{k}.h5"), workers, 1, a.resolution, frames, a.chunk)
+        r["alone"] = plain_loop(session(f"alone{k}.h5"), a.resolution, frames, 1)
+        r["alone"]["config"] = "reconstruct (1 thread)"
+        r["pair"] = plain_pair((session(f"pa{k}.h5"), session(f"pb{k}.h5")), a.resolution, frames)
+        fph = {key: v["frames_per_hour"] for key, v in r.items()}
+        r["ratios"] = {"workers1_over_reconstruct": fph["inproc"] / fph["plain"],
+                       "two_workers_over_one": fph["dask2"] / fph["inproc1"],
+                       "two_workers_over_one_dask_worker": fph["dask2"] / fph["dask1"],
+                       "two_processes_ceiling": fph["pair"] / fph["alone"]}
+        return r
+
+    reps = [one_repeat(k) for k in range(a.repeats)]
+    with Session(tmp / "plain0.h5").read() as f:
+        g = next(iter(f["reconstruction/rec_00001"].values()))
+        ref = g["volume_mm3"][()][np.argsort(g["frame"][()])]
+    same = True
+    for p in tmp.glob("*.h5"):
+        with Session(p).read() as f:
             g = next(iter(f["reconstruction/rec_00001"].values()))
-            o = np.argsort(g["frame"][()])
-            vols.append(g["volume_mm3"][()][o])
-    same = all(np.allclose(v, vols[0], rtol=1e-4, equal_nan=True) for v in vols[1:])
+            v = g["volume_mm3"][()][np.argsort(g["frame"][()])]
+            same &= bool(np.allclose(v, ref, rtol=1e-4, equal_nan=True))
     read_s = read_cost(hp, frames)
-    plain, w1, w1t1, w2 = results
-    vs_plain = w1["frames_per_hour"] / plain["frames_per_hour"]
-    scaling = w2["frames_per_hour"] / w1t1["frames_per_hour"]
-    print(f"{a.frames} frames at {a.resolution}^3, chunk {a.chunk}, bundled C model; {cores} cores "
-          f"(load average {os.getloadavg()[0]:.1f} at the end)")
-    print(f"{'configuration':<34} {'startup s':>9} {'frames s':>9} {'frames/h':>9} {'worker CPU s/frame':>18} "
+    med = {k: float(np.median([r["ratios"][k] for r in reps])) for k in reps[0]["ratios"]}
+    print(f"{a.frames} frames at {a.resolution}^3, chunk {a.chunk}, bundled C model; {cores} cores; {a.repeats} "
+          f"repeat(s), the configurations interleaved (load average {os.getloadavg()[0]:.1f} at the end)")
+    print(f"{'configuration':<44} {'startup s':>9} {'frames s':>9} {'frames/h':>9} {'CPU s/frame':>11} "
           f"{'writer s/frame':>14}")
-    for r in results + [alone, pair]:
-        print(f"{r['config']:<34} {r['startup_s']:>9.1f} {r['frame_phase_s']:>9.1f} {r['frames_per_hour']:>9.0f} "
-              f"{r.get('worker_cpu_s_per_frame', float('nan')):>18.3f} {r.get('writer_store_s_per_frame', float('nan')):>14.4f}")
-    print(f"reprocess 1 worker / reconstruct: {vs_plain:.2f} (target >= 0.90)")
-    print(f"2 workers / 1 worker of 1 thread: {scaling:.2f} (target >= 1.8); two plain 1-thread loops side by "
-          f"side / one alone: {ceiling:.2f} (this machine's ceiling for two processes of this work)")
+    for k, r in enumerate(reps):
+        print(f"repeat {k + 1}")
+        for key in ("plain", "inproc", "inproc1", "dask1", "dask2", "alone", "pair"):
+            x = r[key]
+            print(f"  {x['config']:<42} {x['startup_s']:>9.1f} {x['frame_phase_s']:>9.1f} {x['frames_per_hour']:>9.0f} "
+                  f"{x.get('worker_cpu_s_per_frame', float('nan')):>11.3f} "
+                  f"{x.get('writer_store_s_per_frame', float('nan')):>14.4f}")
+
+    def span(key):
+        v = [r["ratios"][key] for r in reps]
+        return f"median {med[key]:.2f} ({min(v):.2f}-{max(v):.2f})"
+    print(f"reprocess --workers 1 / reconstruct: {span('workers1_over_reconstruct')} (target >= 0.90)")
+    print(f"2 workers / 1 worker of 1 thread (in process): {span('two_workers_over_one')} (target >= 1.8)")
+    print(f"2 workers / 1 Dask worker of 1 thread (the client measuring its surfaces on the other core): "
+          f"{span('two_workers_over_one_dask_worker')}")
+    print(f"two plain 1-thread loops side by side / one alone: {span('two_processes_ceiling')} "
+          f"(this machine's ceiling for two processes of this work)")
     print(f"same volumes in every session: {same}; frame read {1e3 * read_s:.1f} ms/frame")
+
+    w1t1, w2 = reps[-1]["inproc1"], reps[-1]["dask2"]
     t_worker = w1t1["frame_phase_s"] / w1t1["frames"]
     t_writer = w2["writer_store_s_per_frame"]  # with several workers they measure, the writer only stores
     print("scaling model (1-thread workers of this machine's speed, one writer): frames per hour")
@@ -233,10 +299,8 @@ def main() -> None:
         fph = 3600 * min(n / t_worker, 1 / t_writer)
         model[n] = fph
         print(f"  {n:>4} workers: {fph:>10.0f}" + ("  (writer-bound)" if n / t_worker > 1 / t_writer else ""))
-    out = {"frames": a.frames, "resolution": a.resolution, "chunk": a.chunk, "cores": cores, "runs": results,
-           "reprocess_1_worker_over_reconstruct": vs_plain, "two_workers_over_one": scaling,
-           "plain_alone_1_thread": alone, "plain_pair_1_thread": pair, "two_processes_ceiling": ceiling,
-           "read_s_per_frame": read_s, "worker_s_per_frame_1_thread": t_worker, "writer_s_per_frame": t_writer,
+    out = {"frames": a.frames, "resolution": a.resolution, "chunk": a.chunk, "cores": cores, "repeats": reps,
+           "median_ratios": med, "read_s_per_frame": read_s, "worker_s_per_frame_1_thread": t_worker, "writer_s_per_frame": t_writer,
            "model_frames_per_hour": model, "load_average_1min": os.getloadavg()[0], "same_volumes": same,
            "machine": f"{cores} cores, shared with other work (ratios only)"}
     (HERE / "results").mkdir(exist_ok=True)

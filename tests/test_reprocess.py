@@ -186,15 +186,21 @@ def test_reconstruct_repairs_a_partial_frame_and_report_says_so(export, tiny_mod
     assert collect(s)[0]["complete"]
 
 
-def test_reprocess_stores_what_reconstruct_stores(export, tiny_model, tmp_path, client):
+@pytest.mark.parametrize("where", ["dask workers", "in process"])
+def test_reprocess_stores_what_reconstruct_stores(export, tiny_model, tmp_path, client, where):
     """The same recording and settings through both commands: the same run name, rows (timing aside),
-    set-up, geometry and summary, and the carve and view settings honoured by the workers."""
+    set-up, geometry and summary, and the carve and view settings honoured by the workers; one
+    local worker runs its tasks in this process and stores the same."""
     from labkit.analysis.reconstruct import reconstruct
+    from labkit.campaign.reprocess import in_process
 
     frames = (50, 53)
     a, b = _session(tmp_path, export, "a.h5"), _session(tmp_path, export, "b.h5")
     ra = reconstruct(a, ["rec_00001"], tiny_model, "C", RES, frames=frames, carve=False)["rec_00001"]
-    res = reprocess([b.path], tiny_model, "C", RES, frames=frames, client=client, mesh_root=None, carve=False)
+    kw = {"client": client} if where == "dask workers" else {"workers": 1}
+    assert in_process(kw.get("workers"), None, kw.get("client")) == (where == "in process")
+    res = reprocess([b.path], tiny_model, "C", RES, frames=frames, mesh_root=None, carve=False, **kw)
+    assert res.workers == 1 if where == "in process" else res.workers == 2
     rb = res.summaries[str(b.path)]["rec_00001"]
     assert rb["run"] == ra["run"] and res.jobs[0].options.carve is False
     rows_a, attrs_a = a.read_group(ra["where"])
@@ -241,7 +247,7 @@ main(sys.argv[1:])
 """
 
 
-@pytest.mark.parametrize("args", [["--dry-run"], ["--workers", "1"], ["--dry-run", "--json"]])
+@pytest.mark.parametrize("args", [["--dry-run"], ["--workers", "2"], ["--dry-run", "--json"]])
 def test_without_dask_one_line_names_the_extra_before_any_work(tmp_path, args):
     import subprocess
     import sys
@@ -256,6 +262,30 @@ def test_without_dask_one_line_names_the_extra_before_any_work(tmp_path, args):
     assert r.stderr.startswith("error: labkit reprocess runs on Dask's distributed scheduler")
     assert r.stderr.strip().endswith('pip install "labkit[dask]"')
     assert s.path.read_bytes() == before  # nothing planned, repaired or written
+
+
+def test_one_local_worker_needs_no_dask(export, tiny_model, tmp_path):
+    """`--workers 1` after the plain install (no Dask): the frames are reconstructed and stored in
+    this process, a second call finds nothing to do, and the dry run estimates without a cluster."""
+    import json
+    import subprocess
+    import sys
+
+    s = _session(tmp_path, export)
+    cmd = [sys.executable, "-c", _NO_DASK, "reprocess", str(s.path), "--workers", "1", "--model", str(tiny_model),
+           "--variant", "C", "--resolution", str(RES), "--frames", "50:53", "--no-meshes", "--json"]
+    dry = subprocess.run(cmd + ["--dry-run"], capture_output=True, text=True, timeout=300)
+    assert dry.returncode == 0, dry.stderr
+    est = json.loads(dry.stdout)["estimate"]
+    assert est["frames"] == 3 and est["seconds"] < 3 * est["seconds_per_frame"] + 1.0  # no cluster's start-up
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["stored"] == 3 and out["workers"] == 1
+    assert _frames(s, f"reconstruction/rec_00001/{next(iter(out['summaries'].values()))['rec_00001']['run']}") == \
+        [50, 51, 52]
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and json.loads(again.stdout)["stored"] == 0
 
 
 def test_a_second_reprocess_of_a_session_is_refused_not_run_twice(export, tiny_model, tmp_path, client):

@@ -16,7 +16,8 @@ does) and reconstructs its frames, so a larger chunk spends less on calibration 
 loses less when a worker dies.
 
 The default cluster is a `distributed.LocalCluster` of `workers` processes with one thread each
-(and one torch thread each). Any running scheduler works by address (`scheduler="tcp://host:8786"`),
+(and one torch thread each). One local worker needs no cluster: its tasks run in the calling
+process (`in_process`), one after the other, and Dask need not be installed. Any running scheduler works by address (`scheduler="tcp://host:8786"`),
 e.g. one started by dask-jobqueue on a SLURM cluster (README.md, "Scaling out"); its workers must see
 the exports, the model file and the mesh folder at the same paths.
 """
@@ -44,6 +45,7 @@ DEFAULT_SECONDS_PER_FRAME_128 = 1.0  # s per frame at 128^3, one core, when no e
 # torch, model load) before its first frame.
 WRITER_SECONDS_PER_FRAME = 0.012
 WORKER_STARTUP_S = 4.0
+IN_PROCESS_STARTUP_S = 0.5  # one local worker: the model's load in the calling process
 
 
 @dataclass
@@ -151,10 +153,11 @@ def plan(sessions: list[str | Path], model: str | Path | None = None, variant: s
     return jobs
 
 
-def estimate(jobs: list[Job], resolution: int, workers: int) -> dict[str, float]:
+def estimate(jobs: list[Job], resolution: int, workers: int, in_process: bool = False) -> dict[str, float]:
     """Rough wall time of a plan on `workers` workers, from the scaling model of
-    benchmarks/bench_reprocess.py: a worker's start-up once, then per frame the larger of a
-    worker's share (s/frame / workers) and the single writer's cost (`WRITER_SECONDS_PER_FRAME`).
+    benchmarks/bench_reprocess.py: a worker's start-up once (the model's load alone when the
+    tasks run `in_process`), then per frame the larger of a worker's share (s/frame / workers)
+    and the single writer's cost (`WRITER_SECONDS_PER_FRAME`).
     s/frame is the median of earlier ok frames at this resolution, else a default.
 
     Returns {"seconds_per_frame", "frames", "seconds", "source", "writer_bound"}; flagged frames
@@ -176,7 +179,8 @@ def estimate(jobs: list[Job], resolution: int, workers: int) -> dict[str, float]
     n = sum(len(j.todo) for j in jobs)
     share = spf / max(workers, 1)
     per_frame = max(share, WRITER_SECONDS_PER_FRAME)
-    return {"seconds_per_frame": spf, "frames": n, "seconds": (WORKER_STARTUP_S + n * per_frame) if n else 0.0,
+    startup = IN_PROCESS_STARTUP_S if in_process else WORKER_STARTUP_S
+    return {"seconds_per_frame": spf, "frames": n, "seconds": (startup + n * per_frame) if n else 0.0,
             "source": source, "writer_bound": share < WRITER_SECONDS_PER_FRAME}
 
 
@@ -301,6 +305,15 @@ def require_distributed() -> None:
                           f"{DASK_EXTRA}") from None
 
 
+def in_process(workers: int | None, scheduler: str | None, client=None) -> bool:
+    """Whether a reprocess runs its tasks in the calling process: one local worker (`workers` 1, or
+    None on a one-core machine) and no scheduler or client given. A cluster of one worker would
+    only add its start-up (3-5 s: a scheduler, a nanny, a worker process importing torch) and
+    its event loops, which interrupt a worker using every core; the tasks, the single writer and
+    resuming are the same, and Dask is not needed."""
+    return client is None and not scheduler and (workers or os.cpu_count() or 1) == 1
+
+
 def _client(workers: int | None, scheduler: str | None):
     require_distributed()
     from distributed import Client, LocalCluster
@@ -334,7 +347,8 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
     a local cluster shares this machine's cores among its workers (2 cores, 1 worker: 2 threads,
     as `labkit reconstruct` uses them) and a given client or scheduler gets 1 per task.
     """
-    require_distributed()
+    if not in_process(workers, scheduler, client):
+        require_distributed()
     if threads is not None and threads < 1:
         raise LabkitError(f"threads {threads}: must be at least 1")
     with contextlib.ExitStack() as claims:  # a second reprocess of a session is refused, not run twice
@@ -348,8 +362,6 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
 def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames, chunk, mesh_root, progress, client,
                carve, scale_free, mesh_format, threads) -> ReprocessResult:
     """`reprocess` with its sessions claimed."""
-    from distributed import as_completed
-
     from ..analysis.reconstruct import RunInterrupted
     from ..analysis.runs import RunWriter
 
@@ -374,8 +386,39 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
     nworkers = workers or 1
     if progress:
         progress(0, total)
+
+    def store_task(k: int, out: dict) -> None:
+        nonlocal stored
+        w = writers[k]
+        if k not in described:
+            described.add(k)
+            w.describe(out["described"])
+        # one transaction for the task's frames, each frame whole, measured by the worker
+        w.notes += out.get("notes") or []
+        if "surfaces" in out:
+            surfaces = [out["surfaces"].get(fr.index) for fr in out["frames"]]
+        else:
+            surfaces = [w.surface_of(fr, mesh=out["meshes"].get(fr.index)) for fr in out["frames"]]
+        w.store(out["frames"], surfaces)
+        stored += len(out["frames"])
+        if progress:
+            progress(stored, total)
+
+    def tasks(size: int):
+        for k, j in enumerate(jobs):
+            cal = j.calibration
+            ct = None if j.spec.crosstalk is None else cal.crosstalk
+            for part in _chunks(j.todo, size):
+                yield k, (str(j.header), str(j.model_path), j.variant, j.options, cal.mm_per_px, ct, part,
+                          str(j.mesh_dir) if j.mesh_dir else None)
+
     try:
-        if total:
+        if total and in_process(workers, scheduler, client):
+            # one local worker: its tasks run here, one after the other, on every core
+            threads = threads or os.cpu_count() or 1
+            for k, args in tasks(chunk or 16):
+                store_task(k, reconstruct_chunk(*args, threads, writers[k].alpha_deg, True))
+        elif total:
             if client is None:
                 client, cluster = _client(workers, scheduler)
                 opened = [client] + ([cluster] if cluster is not None else [])
@@ -390,33 +433,13 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
             # and measuring there runs in parallel (a lone worker given every core measures itself,
             # as `labkit reconstruct` does, rather than share its cores with the client)
             measure = nworkers > 1 or threads >= (os.cpu_count() or 1)
+            from distributed import as_completed
+
             size = chunk or max(1, min(16, math.ceil(total / (4 * nworkers))))
-            futures = {}
-            for k, j in enumerate(jobs):
-                cal = j.calibration
-                ct = None if j.spec.crosstalk is None else cal.crosstalk
-                for part in _chunks(j.todo, size):
-                    fut = client.submit(reconstruct_chunk, str(j.header), str(j.model_path), j.variant, j.options,
-                                        cal.mm_per_px, ct, part, str(j.mesh_dir) if j.mesh_dir else None,
-                                        threads, writers[k].alpha_deg, measure, pure=False, retries=2)
-                    futures[fut] = k
+            futures = {client.submit(reconstruct_chunk, *args, threads, writers[k].alpha_deg, measure, pure=False,
+                                     retries=2): k for k, args in tasks(size)}
             for fut in as_completed(list(futures)):
-                k = futures[fut]
-                out = fut.result()
-                w = writers[k]
-                if k not in described:
-                    described.add(k)
-                    w.describe(out["described"])
-                # one transaction for the task's frames, each frame whole, measured by the worker
-                w.notes += out.get("notes") or []
-                if "surfaces" in out:
-                    surfaces = [out["surfaces"].get(fr.index) for fr in out["frames"]]
-                else:
-                    surfaces = [w.surface_of(fr, mesh=out["meshes"].get(fr.index)) for fr in out["frames"]]
-                w.store(out["frames"], surfaces)
-                stored += len(out["frames"])
-                if progress:
-                    progress(stored, total)
+                store_task(futures[fut], fut.result())
     except KeyboardInterrupt:
         interrupted = True
     finally:

@@ -14,8 +14,8 @@ from .params import FRAME_RANGE, RESOLUTION, SCHEDULER, ModelFamily
 
 @click.command("reprocess")
 @click.argument("session_paths", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("--workers", type=click.IntRange(1, 1024), help="Local worker processes, one thread each "
-              "(default: one per core).")
+@click.option("--workers", type=click.IntRange(1, 1024), help="Local worker processes (default: one per core); "
+              "1 runs the tasks in this process on every core, without a Dask cluster.")
 @click.option("--scheduler", type=SCHEDULER, help="A running Dask scheduler, e.g. tcp://host:8786 (instead of "
               "local workers).")
 @click.option("--model", "model", help="Model file, or bundled-FAMILY (bundled-C = bundled-glare-points, bundled-E = "
@@ -47,14 +47,16 @@ def reprocess_cmd(session_paths, workers, scheduler, model, variant, resolution,
     """Reconstruct every frame of SESSION... not yet stored (resumable, idempotent, one writer per file).
 
     Each recording is reconstructed with its stored settings, exactly as `labkit reconstruct`
-    would, into the same run. Needs Dask's distributed scheduler (pip install "labkit[dask]"),
-    also for one local worker; `labkit reconstruct` works on the plain install.
+    would, into the same run. Several workers or a --scheduler need Dask's distributed scheduler
+    (pip install "labkit[dask]"); one local worker (--workers 1) runs its tasks in this process
+    and works on the plain install.
     """
     from ..analysis.reconstruct import RunInterrupted
-    from ..campaign.reprocess import estimate, plan, reprocess, require_distributed
+    from ..campaign.reprocess import estimate, in_process, plan, reprocess, require_distributed
 
     # before any work, the dry run included: its plan is for workers that could not be started
-    require_distributed()
+    if not in_process(workers, scheduler):
+        require_distributed()
     if workers and scheduler:
         raise LabkitError("--workers and --scheduler exclude each other (the scheduler's cluster has its own workers)")
     mesh_root = None if no_meshes else (meshes or "auto")
@@ -65,7 +67,7 @@ def reprocess_cmd(session_paths, workers, scheduler, model, variant, resolution,
         jobs = plan(list(session_paths), model, variant, resolution, frames, mesh_root, repair=False, carve=carve,
                     scale_free=scale_free, mesh_format=mesh_format)
         n_workers = workers or (os.cpu_count() or 1)
-        est = estimate(jobs, resolution, n_workers)
+        est = estimate(jobs, resolution, n_workers, in_process(workers, scheduler))
         if as_json:
             print_json({"jobs": [{"session": str(j.session), "recording": j.rec_id, "run": j.run, "frames": j.frames,
                                   "todo": len(j.todo), "partial": j.partial} for j in jobs], "estimate": est,
