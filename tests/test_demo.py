@@ -86,7 +86,7 @@ def test_quick_option_runs_the_demo_with_the_quick_settings(tiny_demo, monkeypat
     assert calls == [{"out": Path("labkit_demo_quick"), **QUICK}]
     assert QUICK == {"frames": 30, "pre_trigger_frames": 12, "resolution": 64}  # as the README says
     assert "quick demo done in" in r.output and "(30 frames at 64^3)" in r.output
-    assert "the full demo (110 frames at 128^3, several minutes): labkit demo" in r.output
+    assert "the full demo (110 frames at 128^3, about a minute on 2 cores): labkit demo" in r.output
     r = CliRunner().invoke(cli, ["demo", "--quick", "--resolution", "32", "--frames", "24", "--out", "q"])
     assert r.exit_code == 0, r.output
     assert calls[-1] == {"out": Path("q"), "frames": 24, "resolution": 32, "pre_trigger_frames": 12}

@@ -83,5 +83,5 @@ def demo_cmd(out, quick, case, alpha, frames, resolution, variant, model):
     console.print(f"{'quick demo' if quick else 'demo'} done in {took:.0f} s ({frames} frames at {resolution}^3)",
                   markup=False, highlight=False)
     if quick:
-        console.print(f"the full demo ({FULL['frames']} frames at {FULL['resolution']}^3, several minutes): "
+        console.print(f"the full demo ({FULL['frames']} frames at {FULL['resolution']}^3, about a minute on 2 cores): "
                       "labkit demo", markup=False, highlight=False)
