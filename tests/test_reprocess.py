@@ -187,13 +187,20 @@ def test_reconstruct_repairs_a_partial_frame_and_report_says_so(export, tiny_mod
 
 
 @pytest.mark.parametrize("where", ["dask workers", "in process"])
-def test_reprocess_stores_what_reconstruct_stores(export, tiny_model, tmp_path, client, where):
+def test_reprocess_stores_what_reconstruct_stores(export, tiny_model, tmp_path, client, where, monkeypatch):
     """The same recording and settings through both commands: the same run name, rows (timing aside),
     set-up, geometry and summary, and the carve and view settings honoured by the workers; one
-    local worker runs its tasks in this process and stores the same."""
+    local worker runs its tasks in this process and stores the same. Without mesh folders the
+    frames are measured from their meshes in memory: no mesh file is written, not even a temporary one."""
+    import trimesh
+
     from labkit.analysis.reconstruct import reconstruct
     from labkit.campaign.reprocess import in_process
 
+    def no_file(*args, **kw):
+        raise AssertionError("a mesh file was written")
+
+    monkeypatch.setattr(trimesh.Trimesh, "export", no_file)  # in this process: reconstruct, in-process tasks
     frames = (50, 53)
     a, b = _session(tmp_path, export, "a.h5"), _session(tmp_path, export, "b.h5")
     ra = reconstruct(a, ["rec_00001"], tiny_model, "C", RES, frames=frames, carve=False)["rec_00001"]
@@ -214,6 +221,7 @@ def test_reprocess_stores_what_reconstruct_stores(export, tiny_model, tmp_path, 
     from labkit.quantities import FRAME_QUANTITIES
 
     assert np.isfinite(rows_b["apex_height_mm"]).all()  # the workers' frames are measured too
+    assert np.isfinite(rows_a["apex_height_mm"]).all()
     for k in rows_a:
         if k != "seconds" and rows_a[k].dtype.kind == "f":
             np.testing.assert_allclose(rows_a[k], rows_b[k], rtol=1e-4 if k in FRAME_QUANTITIES else 1e-6,

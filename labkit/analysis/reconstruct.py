@@ -11,7 +11,7 @@ apex height, contact angles around the contact line, detached / break-up flags) 
 and out-of-plane sections, footprint and contact angle per azimuth; per run its spec, set-up,
 geometry and summary (with the per-recording surface quantities: beta_max, t_max, contact-line
 speed, advancing and receding angles, outcome, time to rest). The surface quantities are measured
-on each frame's mesh; without `out_dir` the mesh goes to a temporary file, deleted once measured.
+on each frame's mesh in memory; without `out_dir` no mesh file is written.
 The run is named by its spec, so resuming with other settings starts a new run.
 
 What a command is given (`--mm-per-px`, `--dark`, substrate kind and line, liquid) is stored with
@@ -25,8 +25,6 @@ read from beside the export.
 
 from __future__ import annotations
 
-import contextlib
-import tempfile
 from pathlib import Path
 from typing import Callable
 
@@ -148,26 +146,19 @@ def _reconstruct_one(session, rid, rec, model, options, inp, frames, out_dir, tr
     writer = RunWriter(session, rid, spec, (a, min(b, n)))
     done = writer.begin()
     mesh_dir = Path(out_dir) / rid if out_dir else None
-    scratch = contextlib.ExitStack()
-    # without out_dir the meshes are measured from temporary files, deleted once measured
-    work_dir = mesh_dir or Path(scratch.enter_context(tempfile.TemporaryDirectory(prefix="labkit_mesh_")))
 
     def store(fr):
-        surface = writer.surface_of(fr)  # from the frame's mesh file
-        if mesh_dir is None and fr.mesh_path:
-            Path(fr.mesh_path).unlink(missing_ok=True)
-            fr.mesh_path = ""  # the session names no temporary file
+        surface = writer.surface_of(fr, mesh=fr.mesh)  # the mesh in memory, written or not
         writer.add(fr, surface)  # committed with the frames of the last COMMIT_EVERY_S, each whole
         if on_frame:
             on_frame(rid, fr)
 
     interrupted = False
     try:
-        with scratch:
-            reconstruct_recording(rec, model, inp.calibration.mm_per_px, options,
-                                  crosstalk=inp.calibration.crosstalk, frames=frames,
-                                  out_dir=work_dir, evaluator=evaluator, done=done, on_frame=store,
-                                  on_setup=lambda prep: writer.describe(prep.describe()))
+        reconstruct_recording(rec, model, inp.calibration.mm_per_px, options,
+                              crosstalk=inp.calibration.crosstalk, frames=frames,
+                              out_dir=mesh_dir, evaluator=evaluator, done=done, on_frame=store,
+                              on_setup=lambda prep: writer.describe(prep.describe()))
     except KeyboardInterrupt:
         interrupted = True
     finally:  # the summary of what is stored, also after Ctrl-C

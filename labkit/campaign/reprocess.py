@@ -230,15 +230,12 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_pe
     The sequence's preparation (calibration, drop measurement, view: about two frames' work) is
     kept per worker and reused by its next tasks of the same recording and settings. Writes
     nothing but the meshes under `mesh_dir` (one file per frame, named by frame, so a redone
-    frame overwrites its own file); without `mesh_dir` they go to a temporary folder, deleted
-    here, and the session names no mesh file. With `measure` False the frames are not measured
-    here: "surfaces" is absent and "meshes" holds {frame: trimesh.Trimesh} of the temporary
-    meshes, for a client that measures them itself (beside a lone worker the client is
-    otherwise idle).
+    frame overwrites its own file); without `mesh_dir` no file at all (the frames are measured
+    from their meshes in memory). With `measure` False the frames are not measured here:
+    "surfaces" is absent and "meshes" holds {frame: trimesh.Trimesh}, for a client that
+    measures them itself (beside a lone worker the client is otherwise idle).
     """
-    import tempfile
-
-    from ..analysis.runs import load_mesh, measure_surface
+    from ..analysis.runs import measure_surface
     from ..recon.pipeline import reconstruct_recording
 
     model = _worker_model(model_path, variant, threads)
@@ -246,6 +243,7 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_pe
     skip = set(range(a, b)) - set(frames)
     described: dict = {}
     surfaces: dict[int, Any] = {}
+    meshes: dict[int, Any] = {}
     notes: list[str] = []
     key = _prepared_key(header, model, options, mm_per_px, crosstalk)
 
@@ -256,22 +254,16 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_pe
         while len(_PREPARED) > _PREPARED_KEEP:
             _PREPARED.pop(next(iter(_PREPARED)))
 
-    with contextlib.ExitStack() as stack:
-        out_dir = mesh_dir or stack.enter_context(tempfile.TemporaryDirectory(prefix="labkit_mesh_"))
-        res = reconstruct_recording(header, model, mm_per_px, options, crosstalk=crosstalk, frames=(a, b),
-                                    out_dir=out_dir, done=skip, prepared=_PREPARED.get(key), on_setup=keep)
-        setup = described.get("setup") or {}
-        meshes: dict[int, Any] = {}
-        for fr in res.frames:
-            if measure:
-                surfaces[fr.index] = measure_surface(fr, None, setup, options.resolution, alpha_deg, notes)
-            elif mesh_dir is None and fr.mesh_path:
-                try:
-                    meshes[fr.index] = load_mesh(fr.mesh_path)
-                except (OSError, ValueError):
-                    pass  # measured as a frame without a mesh
-            if mesh_dir is None:
-                fr.mesh_path = ""  # the session names no temporary file
+    def measured(fr):  # each frame's mesh is in memory during this call only
+        if measure:
+            surfaces[fr.index] = measure_surface(fr, fr.mesh, described.get("setup") or {}, options.resolution,
+                                                 alpha_deg, notes)
+        elif fr.mesh is not None and len(fr.mesh.faces):
+            meshes[fr.index] = fr.mesh
+
+    res = reconstruct_recording(header, model, mm_per_px, options, crosstalk=crosstalk, frames=(a, b),
+                                out_dir=mesh_dir, done=skip, prepared=_PREPARED.get(key), on_setup=keep,
+                                on_frame=measured)
     out = {"frames": res.frames, "described": described, "pid": os.getpid(), "notes": notes}
     return {**out, "surfaces": surfaces} if measure else {**out, "meshes": meshes}
 

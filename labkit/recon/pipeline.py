@@ -28,7 +28,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -70,6 +70,9 @@ class FrameResult:
     contours: dict = field(default_factory=dict)
     checks: int = 0  # CHECK_BITS of the failed checks (0: the reconstruction agrees with the camera)
     checks_values: dict = field(default_factory=dict)  # reproj_iou, depth_ratio, volume_ratio
+    # the frame's mesh (trimesh, world mm) while `reconstruct_recording`'s on_frame runs; None
+    # after it, so a recording's meshes are never all held, and never stored or sent anywhere
+    mesh: Any = field(default=None, repr=False, compare=False)
 
 
 @dataclass
@@ -135,6 +138,7 @@ def reconstruct_frame(raw: np.ndarray, prep: PreparedSequence, model: LoadedMode
     fr.area_mm2 = float(mesh.area) if len(mesh.faces) else 0.0
     fr.contours = contours(mesh)
     fr.checks_values, fr.checks, fr.reason = check_frame(res, mesh, sil, prep.V_GT_mm3, fr.volume_mm3)
+    fr.mesh = mesh
     if evaluator is not None:
         fr.true_volume_mm3 = evaluator.true_volume_mm3(fr.index)
         inside = evaluator.contains(fr.index) if place.x_mm else None
@@ -167,7 +171,8 @@ def reconstruct_recording(source, model: LoadedModel, mm_per_px: float, options:
     `source`: an open recording (labkit.io) or its path. `crosstalk`: (3, 3) matrix the frames
     are unmixed with (None: the model's training matrix). `evaluator`: a ground truth to compare
     with (labkit.recon.evaluate), or None. `on_setup(PreparedSequence)` is called once the
-    sequence is prepared, `on_frame(FrameResult)` after each frame. `prepared`: the result of
+    sequence is prepared, `on_frame(FrameResult)` after each frame, with the frame's mesh in
+    `FrameResult.mesh` for that call only (to measure it without a file). `prepared`: the result of
     `prepare_sequence` for this recording, model, scale, crosstalk and options, made earlier
     (the caller vouches for that); the preparation is then skipped.
     """
@@ -204,6 +209,7 @@ def reconstruct_recording(source, model: LoadedModel, mm_per_px: float, options:
         results.append(fr)
         if on_frame:
             on_frame(fr)
+        fr.mesh = None
     result = SequenceResult(results, prep.measurement, prep.line, model.sha256, options.resolution, crop=prep.crop,
                             view=prep.view, levels=prep.levels, setup=prep.setup)
     finish_metrics(result)
