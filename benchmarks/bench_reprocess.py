@@ -214,6 +214,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=24, help="Frames per run (from the contact frame on).")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--chunk", type=int, default=4, help="Frames per Dask task.")
+    ap.add_argument("--out", type=Path, default=HERE / "results" / "reprocess.json", help="The JSON written.")
     ap.add_argument("--repeats", type=int, default=3, help="Rounds of every configuration, interleaved (the "
                     "machine's speed drifts; ratios are taken within a round).")
     a = ap.parse_args()
@@ -303,8 +304,8 @@ def main() -> None:
            "median_ratios": med, "read_s_per_frame": read_s, "worker_s_per_frame_1_thread": t_worker, "writer_s_per_frame": t_writer,
            "model_frames_per_hour": model, "load_average_1min": os.getloadavg()[0], "same_volumes": same,
            "machine": f"{cores} cores, shared with other work (ratios only)"}
-    (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / "reprocess.json").write_text(json.dumps(out, indent=1))
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":
