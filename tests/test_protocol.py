@@ -98,22 +98,27 @@ def test_led_limits_refuse_the_protocol(tmp_path):
     rig.close()
 
 
-def test_simulated_campaign_of_108_drops(tmp_path):
-    proto = _protocol(tmp_path, """
+@pytest.mark.parametrize("repetitions, drops", [pytest.param(1, 2, id="18 drops"),
+                                                 pytest.param(3, 4, id="108 drops", marks=pytest.mark.slow)])
+def test_simulated_campaign(tmp_path, repetitions, drops):
+    """Every substrate x azimuth group, its repetitions and drops recorded and registered (the
+    full 108-drop campaign, 70 s, runs with -m slow)."""
+    proto = _protocol(tmp_path, f"""
         name: big campaign
         steps:
-          - campaign: {substrates: [SiOx, PLA, PDMS], alphas_deg: [0, 45, 90], repetitions: 3, drops: 4}
+          - campaign: {{substrates: [SiOx, PLA, PDMS], alphas_deg: [0, 45, 90], repetitions: {repetitions}, drops: {drops}}}
     """)
+    n = 9 * repetitions * drops
     runner, rig, s = _runner(tmp_path, proto)
     rep = runner.run()
     rig.close()
     recs = s.recordings()
-    assert rep.done == 108 + 9 and len(recs) == 108
-    assert len(capture.find_headers(rig.export_folder)) == 108  # every export registered
+    assert rep.done == n + 9 and len(recs) == n
+    assert len(capture.find_headers(rig.export_folder)) == n  # every export registered
     assert {(r["substrate"], r["alpha_deg"]) for r in recs} == {(a, b) for a in ("SiOx", "PLA", "PDMS") for b in (0, 45, 90)}
-    assert sorted(r["drop_index"] for r in recs if r["substrate"] == "PDMS") == list(range(36))
+    assert sorted(r["drop_index"] for r in recs if r["substrate"] == "PDMS") == list(range(n // 3))
     assert not rig.simulation.pulsegen.running  # LEDs off at the end
-    assert rig.simulation.grbl.syringe.drops == 108
+    assert rig.simulation.grbl.syringe.drops == n
 
 
 @pytest.mark.parametrize("fault", FAULT_KINDS)
