@@ -6,12 +6,14 @@ file per configuration, and the same frames are reconstructed with the bundled C
 - `reconstruct`: labkit.analysis.reconstruct in a process of its own, torch on every core (what
   `labkit reconstruct` does);
 - `reprocess --workers 1`: one local worker, whose tasks run in the calling process on every core
-  (no cluster: labkit.campaign.reprocess.in_process), and the same with one thread;
+  (no cluster: labkit.campaign.reprocess.in_process), and the same with one thread; each in a
+  fresh process, as the plain loop, so that neither starts warmer;
 - a Dask LocalCluster of one worker of one thread (its client measures the frames' surfaces on
   the other core) and of two such workers (`--workers 2` on 2 cores): the scaling pair.
 
 Throughput is frames per hour of wall time over the frame phase (first frame started or first task
-submitted, to the last frame stored); the cluster's start-up and model load are reported apart.
+submitted, to the command's return: the last commit and the summary written); the cluster's
+start-up and model load are reported apart.
 Targets: `reprocess --workers 1` within 10 % of `reconstruct`, 2 workers >= 1.8x one worker of one
 thread. All runs must store the same volumes. The reference for the second: two plain loops of
 one thread side by side against one alone, what two processes of this work get from this
@@ -64,7 +66,8 @@ s = Session(sys.argv[1])
 stamps = [time.perf_counter()]
 reconstruct(s, ["rec_00001"], model, "C", int(sys.argv[2]), frames=tuple(json.loads(sys.argv[3])),
             on_frame=lambda rid, fr: stamps.append(time.perf_counter()))
-print(json.dumps({"startup_s": startup, "stamps": stamps}))
+end = time.perf_counter()  # the last commit and the summary written
+print(json.dumps({"startup_s": startup, "stamps": stamps, "end": end}))
 """
 
 
@@ -77,7 +80,7 @@ def plain_loop(session_path: Path, resolution: int, frames: tuple[int, int], thr
     d = json.loads(r.stdout.strip().splitlines()[-1])
     st = d["stamps"]
     n = len(st) - 1
-    phase = st[-1] - st[0]
+    phase = d["end"] - st[0]
     return {"config": f"reconstruct ({threads} threads)", "workers": 0, "threads": threads, "frames": n,
             "startup_s": d["startup_s"], "frame_phase_s": phase, "frames_per_hour": 3600 * n / phase}
 
@@ -95,8 +98,9 @@ def plain_pair(paths: tuple[Path, Path], resolution: int, frames: tuple[int, int
         raise RuntimeError("a plain loop of the side-by-side pair failed")
     rates, n = [], 0
     for out in outs:
-        st = json.loads(out.strip().splitlines()[-1])["stamps"]
-        rates.append(3600 * (len(st) - 1) / (st[-1] - st[0]))
+        d = json.loads(out.strip().splitlines()[-1])
+        st = d["stamps"]
+        rates.append(3600 * (len(st) - 1) / (d["end"] - st[0]))
         n += len(st) - 1
     return {"config": "2 x reconstruct (1 thread) side by side", "workers": 0, "threads": 1, "frames": n,
             "startup_s": float("nan"), "frame_phase_s": float("nan"), "frames_per_hour": sum(rates)}
@@ -139,6 +143,7 @@ def cluster_run(session_path: Path, workers: int, threads: int, resolution: int,
         t_submit = time.perf_counter()
         res = reprocess([session_path], None, "C", resolution, frames=frames, chunk=chunk, client=client,
                         mesh_root=None, threads=threads, progress=lambda d, n: stamps.append(time.perf_counter()))
+        stamps.append(time.perf_counter())  # the last commit and the summaries written
         cpu = sum(client.run(_cpu_seconds).values()) - cpu0
     finally:
         runs.RunWriter.store, runs.RunWriter.surface_of = original, surface
@@ -151,41 +156,51 @@ def cluster_run(session_path: Path, workers: int, threads: int, resolution: int,
             "writer_store_s_per_frame": sum(store_s) / res.stored}
 
 
+IN_PROCESS = r"""
+import importlib, json, resource, sys, time
+from pathlib import Path
+import torch
+from labkit.analysis import runs
+from labkit.recon.infer import resolve_model
+rp = importlib.import_module("labkit.campaign.reprocess")
+threads = int(sys.argv[4])
+t0 = time.perf_counter()
+rp._worker_model(str(resolve_model(None, "C")), "C", threads)  # the model's load: start-up, as for a cluster
+startup = time.perf_counter() - t0
+stamps, store_s = [], []
+original = runs.RunWriter.store
+def timed_store(self, frames_, surfaces=None):
+    t = time.perf_counter()
+    original(self, frames_, surfaces)
+    store_s.append(time.perf_counter() - t)
+runs.RunWriter.store = timed_store
+r0 = resource.getrusage(resource.RUSAGE_SELF)
+t_submit = time.perf_counter()
+res = rp.reprocess([Path(sys.argv[1])], None, "C", int(sys.argv[2]), workers=1, frames=tuple(json.loads(sys.argv[3])),
+                   chunk=int(sys.argv[5]), mesh_root=None, threads=threads,
+                   progress=lambda d, n: stamps.append(time.perf_counter()))
+end = time.perf_counter()  # the last commit and the summaries written
+r1 = resource.getrusage(resource.RUSAGE_SELF)
+cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+print(json.dumps({"startup_s": startup, "phase": end - t_submit, "stored": res.stored, "run": res.jobs[0].run,
+                  "cpu": cpu, "store_s": sum(store_s)}))
+"""
+
+
 def in_process_run(session_path: Path, threads: int, resolution: int, frames: tuple[int, int], chunk: int) -> dict:
-    """`labkit reprocess --workers 1`: one local worker's tasks run in this process (no cluster)."""
-    import importlib
-    import resource
-
-    from labkit.analysis import runs
-    from labkit.recon.infer import resolve_model
-
-    rp = importlib.import_module("labkit.campaign.reprocess")
-    t0 = time.perf_counter()
-    rp._worker_model(str(resolve_model(None, "C")), "C", threads)  # the model's load: start-up, as for a cluster
-    startup = time.perf_counter() - t0
-    stamps, store_s = [], []
-    original = runs.RunWriter.store
-
-    def timed_store(self, frames_, surfaces=None):
-        t = time.perf_counter()
-        original(self, frames_, surfaces)
-        store_s.append(time.perf_counter() - t)
-
-    r0 = resource.getrusage(resource.RUSAGE_SELF)
-    runs.RunWriter.store = timed_store
-    try:
-        t_submit = time.perf_counter()
-        res = rp.reprocess([session_path], None, "C", resolution, workers=1, frames=frames, chunk=chunk,
-                           mesh_root=None, threads=threads, progress=lambda d, n: stamps.append(time.perf_counter()))
-    finally:
-        runs.RunWriter.store = original
-    r1 = resource.getrusage(resource.RUSAGE_SELF)
-    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-    phase = stamps[-1] - t_submit
+    """`labkit reprocess --workers 1`: one local worker's tasks run in the calling process (no
+    cluster), a fresh process as the plain loop's, so neither is warmer than the other."""
+    env = dict(os.environ)
+    env.pop("OMP_NUM_THREADS", None)
+    cmd = [sys.executable, "-c", IN_PROCESS, str(session_path), str(resolution), json.dumps(list(frames)),
+           str(threads), str(chunk)]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, check=True)
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    n = d["stored"]
     return {"config": f"reprocess --workers 1 in process x {threads} thread(s)", "workers": 1, "threads": threads,
-            "frames": res.stored, "run": res.jobs[0].run, "startup_s": startup, "frame_phase_s": phase,
-            "frames_per_hour": 3600 * res.stored / phase, "worker_cpu_s_per_frame": cpu / res.stored,
-            "writer_store_s_per_frame": sum(store_s) / res.stored}
+            "frames": n, "run": d["run"], "startup_s": d["startup_s"], "frame_phase_s": d["phase"],
+            "frames_per_hour": 3600 * n / d["phase"], "worker_cpu_s_per_frame": d["cpu"] / n,
+            "writer_store_s_per_frame": d["store_s"] / n}
 
 
 def _cpu_seconds() -> float:

@@ -354,8 +354,8 @@ class RunWriter:
         self._last_commit = time.monotonic()
 
     def add(self, fr, surface=None) -> bool:
-        """Buffer one FrameResult (with its `surface_of`, computed by the caller while its mesh file
-        exists) and commit the buffer once `commit_every_s` has passed since the last commit.
+        """Buffer one FrameResult (with its `surface_of`, computed by the caller from the frame's
+        mesh) and commit the buffer once `commit_every_s` has passed since the last commit.
         Returns True when this call committed."""
         self._pending.append((fr, surface))
         if time.monotonic() - self._last_commit < self.commit_every_s:

@@ -3,7 +3,8 @@
     result = reprocess(["a.h5", "b.h5"], model=None, variant="C", resolution=128, workers=2)
 
 Workers read the exports and return per-frame results; the calling process (the Dask client) is
-the only one that writes session files, one `Session.store_frames` transaction per finished task,
+the only one that writes session files, buffering the finished tasks' frames as `labkit
+reconstruct` does (`RunWriter.add`: one transaction per `COMMIT_EVERY_S` of results, each frame whole),
 so HDF5 is never written concurrently and a frame is either wholly stored or not at all. What a session
 holds complete is skipped (partial frames of format 1 files are dropped first and redone), so a
 second call does nothing and an interrupted one continues where it stopped. A worker that dies
@@ -385,13 +386,15 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
         if k not in described:
             described.add(k)
             w.describe(out["described"])
-        # one transaction for the task's frames, each frame whole, measured by the worker
+        # buffered: committed with the frames of the last COMMIT_EVERY_S (a commit's fixed part,
+        # 20-25 ms, would otherwise be paid per task), each frame whole, measured by the worker
         w.notes += out.get("notes") or []
         if "surfaces" in out:
             surfaces = [out["surfaces"].get(fr.index) for fr in out["frames"]]
         else:
             surfaces = [w.surface_of(fr, mesh=out["meshes"].get(fr.index)) for fr in out["frames"]]
-        w.store(out["frames"], surfaces)
+        for fr, surface in zip(out["frames"], surfaces):
+            w.add(fr, surface)
         stored += len(out["frames"])
         if progress:
             progress(stored, total)
