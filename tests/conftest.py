@@ -28,7 +28,7 @@ def tiny_dataset(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("ds")
     cfg = DatasetConfig(cases=[{"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 0.0}], time_steps=10, rotations=2,
-                        size_px=64, points=512, grid=32)
+                        size_px=64, points=512, grid=32, spp=4, aperture="overlap")
     build_dataset(out, cfg, workers=1)
     return out
 

@@ -15,7 +15,7 @@ from labkit.synth.optics import Sensor
 
 def _tiny(**kw):
     base = dict(cases=[{"case": "flat", "U0_m_s": 0.7, "alpha_deg": 0.0}], time_steps=1, t_min_s=2e-3,
-                t_max_s=2e-3, rotations=2, rotations_axisymmetric=2, size_px=48, points=64, grid=16)
+                t_max_s=2e-3, rotations=2, rotations_axisymmetric=2, size_px=48, points=64, grid=16, spp=4, aperture="overlap")
     base.update(kw)
     return DatasetConfig(**base)
 

@@ -147,7 +147,7 @@ def test_dataset_resume_skips_existing(tiny_dataset):
     before = {p.name: p.stat().st_mtime for p in tiny_dataset.glob("shard_*.h5")}
     (tiny_dataset / "shard_00003.h5").unlink()
     cfg = DatasetConfig(cases=[{"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 0.0}], time_steps=10, rotations=2,
-                        size_px=64, points=512, grid=32)
+                        size_px=64, points=512, grid=32, spp=4, aperture="overlap")
     build_dataset(tiny_dataset, cfg, workers=1)
     after = {p.name: p.stat().st_mtime for p in tiny_dataset.glob("shard_*.h5")}
     assert set(after) == set(before)
@@ -351,7 +351,7 @@ def test_denormals_are_flushed_inside_inference_only(keep_flush_denormal, monkey
 def test_dataset_parts_are_disjoint_and_complete(tmp_path):
     """--part K/N: N builders of one folder write disjoint shards whose union is the dataset."""
     cfg = DatasetConfig(cases=[{"case": "flat", "U0_m_s": 0.7, "alpha_deg": 0.0}], time_steps=4, rotations=1,
-                        size_px=32, points=64, grid=16)
+                        size_px=32, points=64, grid=16, spp=4, aperture="overlap")
     before: set = set()
     for k in range(3):
         calls = []
@@ -436,7 +436,8 @@ def test_canonical_turn_training_mirrors_the_turned_views(tmp_path):
     turn classifier is part of the saved model, and inference reports its decision."""
     ds = tmp_path / "ds"
     build_dataset(ds, DatasetConfig(cases=[{"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 45.0}], time_steps=8,
-                                    rotations=4, size_px=64, points=512, grid=32), workers=1)
+                                    rotations=4, size_px=64, points=512, grid=32, spp=4,
+                                    aperture="overlap"), workers=1)
     logs = []
     model_path = train(ds, tmp_path / "run", TrainConfig(epochs=1, milestones=[1], batch=4, points_per_sample=256,
                                                           eval_samples=2, threads=1, canonical_turn=True),

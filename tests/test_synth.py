@@ -257,7 +257,30 @@ def test_synth_dataset_cli_takes_a_cases_file(tmp_path):
     assert r.exit_code == 0, r.output
     man = json.loads((tmp_path / "ds" / "manifest.json").read_text())
     assert man["config"]["cases"] == [{"case": "PDMS", "U0_m_s": 0.8, "alpha_deg": 0.0, "aspect_eq": 1.3}]
+    # the training images' camera: thin-lens rays at 16 samples per pixel
+    assert (man["config"]["aperture"], man["config"]["spp"]) == ("traced", 16)
     import h5py
 
     with h5py.File(tmp_path / "ds" / man["shards"][0]["file"]) as f:
         assert f.attrs["aspect_eq"] == 1.3 and f["counts_C"].shape == (2, 32, 32, 3)
+
+
+def test_manifest_without_camera_keys_reads_as_the_old_renders(tmp_path):
+    """A dataset rendered before the jittered samples and the traced aperture says neither in its
+    manifest: it reads as what it was (the pixel centre, the overlap camera), so resuming it with
+    today's defaults is refused rather than mixing two cameras in one folder."""
+    from labkit.errors import ModelError
+    from labkit.synth.dataset import DatasetConfig, build_dataset, load_manifest
+
+    cfg = DatasetConfig(cases=[{"case": "flat", "U0_m_s": 0.7, "alpha_deg": 0.0}], time_steps=1, t_min_s=2e-3,
+                        t_max_s=2e-3, rotations_axisymmetric=1, size_px=32, points=64, grid=16, spp=1,
+                        aperture="overlap")
+    build_dataset(tmp_path, cfg, workers=1)
+    man = json.loads((tmp_path / "manifest.json").read_text())
+    del man["config"]["spp"], man["config"]["aperture"]
+    (tmp_path / "manifest.json").write_text(json.dumps(man))
+    got = load_manifest(tmp_path)["config"]
+    assert (got["spp"], got["aperture"]) == (1, "overlap")
+    build_dataset(tmp_path, cfg, workers=1)  # the same options resume
+    with pytest.raises(ModelError, match="another configuration"):
+        build_dataset(tmp_path, DatasetConfig(**{**got, "aperture": "traced", "spp": 16}), workers=1)

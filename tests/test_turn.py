@@ -21,7 +21,8 @@ def grooved(tmp_path_factory):
     root = tmp_path_factory.mktemp("turn")
     ds = root / "ds"
     build_dataset(ds, DatasetConfig(cases=[{"case": "PLA", "U0_m_s": 0.7, "alpha_deg": 45.0}], time_steps=10,
-                                    rotations=4, size_px=64, points=512, grid=32), workers=1)
+                                    rotations=4, size_px=64, points=512, grid=32, spp=4,
+                                    aperture="overlap"), workers=1)
     model = train(ds, root / "run", TrainConfig(epochs=1, milestones=[1], batch=4, points_per_sample=256,
                                                 eval_samples=2, threads=1, canonical_turn=True), log=lambda m: None)
     return ds, model

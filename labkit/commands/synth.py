@@ -22,15 +22,19 @@ def synth():
 @click.option("--fov", default=4.8, show_default=True, help="Field of view in mm.")
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Output PNG.")
 @click.option("--no-lateral", is_flag=True, help="Shadowgraph only (no red/green glare-point LEDs).")
-@click.option("--spp", type=click.Choice(["1", "4", "16", "64"]), default="4", show_default=True,
-              help="Samples per pixel (stratified).")
+@click.option("--spp", type=click.Choice(["1", "4", "16", "64"]), default="16", show_default=True,
+              help="Samples per pixel (stratified; 16 is the training images' setting).")
+@click.option("--aperture", type=click.Choice(["traced", "overlap"]), default="traced", show_default=True,
+              help="Camera model: thin-lens rays through the lens's cone (traced, the training images'), or one "
+                   "ray per sample with the cone's overlap of each source (overlap: faster, misplaces the glare "
+                   "points of thin lamellae).")
 @click.option("--scattering", default=95.6, show_default=True, help="Scattering angle of the LEDs, deg.")
 @click.option("--elevation", default=45.0, show_default=True, help="Elevation of the LEDs, deg.")
 @click.option("--substrate", "material", default=None,
               help="Substrate material (labkit.synth.substrates: SiOx, PLA, PDMS, glass, black) "
                    "[default: a CASE@T_MS shape's own, else black].")
 @click.option("--json", "as_json", is_flag=True, help="Write a sidecar OUT.json with the camera and lights.")
-def synth_render(shape, size, fov, out, no_lateral, spp, scattering, elevation, material, as_json):
+def synth_render(shape, size, fov, out, no_lateral, spp, aperture, scattering, elevation, material, as_json):
     """Render one image of SHAPE (sphere, spheroid, cap, CASE@T_MS or a mesh file)."""
     from ..errors import LabkitError
     from ..synth.files import shape_from_spec, write_png
@@ -45,7 +49,7 @@ def synth_render(shape, size, fov, out, no_lateral, spp, scattering, elevation, 
         raise LabkitError(f"--substrate {material!r}: unknown; known: {', '.join(sorted(MATERIALS))}")
     optics = RigOptics.paper(camera=Camera.square(size, fov), lateral=not no_lateral,
                              scattering_deg=scattering, elevation_deg=elevation, substrate_material=material)
-    r = render(sh, optics, spp=int(spp))
+    r = render(sh, optics, spp=int(spp), aperture=aperture)
     write_png(r.counts, optics.sensor.bits, out)
     if as_json:
         side = out.with_suffix(".json")
@@ -128,13 +132,16 @@ def _augmentation(preset_or_file: str, overrides: dict) -> dict:
 @click.option("--substrate-reflectance", type=RANGE,
               help="A constant substrate reflectance, LOW:HIGH, in place of Fresnel's (0:0 Fresnel).")
 @click.option("--spp", type=click.Choice(["1", "4", "16"]), default=None,
-              help="Samples per pixel of the renders [default: labkit.synth.dataset.TRAIN_SPP, 4].")
+              help="Samples per pixel of the renders [default: labkit.synth.dataset.TRAIN_SPP, 16].")
+@click.option("--aperture", type=click.Choice(["traced", "overlap"]), default=None,
+              help="Camera model of the renders (see `labkit synth render --help`) "
+                   "[default: labkit.synth.dataset.TRAIN_APERTURE, traced].")
 @click.option("--D0-range", "d0_range", type=RANGE,
               help="Drop diameters in mm, LOW:HIGH (log-uniform); the view follows the drop.")
 @click.option("--mono-fraction", type=float, help="Share of images from a mono camera.")
 def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick, part, cases_file, augment,
                   backlight_level, backlight_profile, blur_px, noise, bits, diffuse_fraction, substrate_index,
-                  substrate_reflectance, spp, d0_range, mono_fraction):
+                  substrate_reflectance, spp, aperture, d0_range, mono_fraction):
     """Render a labelled training dataset into folder OUT (resumable: run again to continue)."""
     from ..errors import LabkitError
     from ..synth.dataset import DatasetConfig, build_dataset
@@ -152,13 +159,15 @@ def synth_dataset(out, size, time_steps, rotations, points, seed, workers, quick
         "mono_fraction": mono_fraction})
     cfg = DatasetConfig(size_px=size, time_steps=time_steps, rotations=rotations, points=points, seed=seed,
                         augment=aug)
-    if spp is not None:
-        cfg.spp = int(spp)
     if cases_file is not None:
         cfg.cases = load_cases(cases_file)
     if quick:
         cfg = DatasetConfig(cases=cfg.cases[:2], time_steps=10, rotations=4, size_px=64, points=1024, grid=32,
                             seed=seed, augment=aug)
+    if spp is not None:
+        cfg.spp = int(spp)
+    if aperture is not None:
+        cfg.aperture = aperture
     with progress_bar() as bar:
         task = bar.add_task("render", total=None)
         build_dataset(out, cfg, workers, progress=lambda d, n: bar.update(task, completed=d, total=n), part=part)

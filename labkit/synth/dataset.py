@@ -59,10 +59,17 @@ from .substrates import material_name_for
 
 SPLITS = ("train", "val", "test")
 
-#: Samples per pixel of the training images (jittered 2 x 2 grid): a contact-line glare point a
-#: fraction of a pixel wide is counted by its area, not as a single-pixel spike (BENCHMARKS.md,
-#: "Synthetic datasets", gives the cost).
-TRAIN_SPP = 4
+#: Samples per pixel of the training images (jittered 4 x 4 grid, refined where the samples disagree
+#: and at the contact line): a contact-line glare point a fraction of a pixel wide is counted by its
+#: area, not as a single-pixel spike, and the traced aperture's cone is sampled densely enough that
+#: its noise does not make glare points of its own (BENCHMARKS.md, "Synthetic datasets", gives the
+#: cost).
+TRAIN_SPP = 16
+
+#: The camera model of the training images (labkit.synth.render.APERTURES): thin-lens rays through
+#: the lens's cone, which put the glare points of thin lamellae where an independent path tracer
+#: puts them (BENCHMARKS.md, "Renderer against Mitsuba 3"); datasets from before record "overlap".
+TRAIN_APERTURE = "traced"
 
 
 @dataclass
@@ -94,6 +101,7 @@ class DatasetConfig:
     D0_mm: float = 2.1  # the reference drop diameter: the view (fov_mm, z_bottom_mm) is for this D0
     augment: dict = field(default_factory=lambda: Augment().to_dict())  # see labkit.synth.augment
     spp: int = TRAIN_SPP  # samples per pixel of the renders (labkit.synth.render.render)
+    aperture: str = TRAIN_APERTURE  # the renders' camera model (labkit.synth.render.APERTURES)
 
     def split_of(self, k: int) -> str:
         r = k % self.val_every
@@ -248,7 +256,7 @@ def build_shard(job: dict, cfg: DatasetConfig, out: Path) -> str:
         opt.alpha_deg = (seq.alpha_deg + a) % 180.0
         p = aug.draw(np.random.default_rng(_seed_of(seed, f"aug:{r}")))
         aug_mod.apply_optics(opt, p)
-        ren = render(mesh, opt, spp=cfg.spp, noise=False, counts=False, seed=seed + r)
+        ren = render(mesh, opt, spp=cfg.spp, noise=False, counts=False, seed=seed + r, aperture=cfg.aperture)
         rad = aug_mod.radiance_for(ren.radiance, p)
         opt.sensor = aug_mod.sensor_for(p)
         arr["counts_C"][r] = aug_mod.to_reference_counts(sensor_counts(rad, opt, noise=True, seed=seed + r),
@@ -349,6 +357,8 @@ def load_manifest(folder: str | Path) -> dict:
     man["config"].setdefault("sigmas", [0.05])  # datasets from before the two-scale sampling
     man["config"].setdefault("D0_mm", 2.1)  # datasets from before the augmentation options
     man["config"].setdefault("augment", Augment().to_dict())
+    man["config"].setdefault("spp", 1)  # datasets from before the jittered samples
+    man["config"].setdefault("aperture", "overlap")  # datasets from before the traced aperture
     return man
 
 
