@@ -399,3 +399,33 @@ def test_a_task_measured_here_or_by_the_client_gives_the_same_surfaces(export, t
             measured += 1
             assert a.row() == pytest.approx(b.row(), rel=1e-9, nan_ok=True)
     assert measured  # the drop is in view: some frames have surfaces
+
+
+def test_one_local_worker_uses_the_plans_model(export, tiny_model, tmp_path, monkeypatch):
+    """In process, the tasks reuse the model the plan loaded and checked: one load per call."""
+    import importlib
+
+    from labkit.recon import infer
+
+    rp = importlib.import_module("labkit.campaign.reprocess")
+    monkeypatch.setattr(rp, "_MODELS", {})
+    loads = []
+    real = infer.load_model
+    monkeypatch.setattr(infer, "load_model", lambda *a, **k: loads.append(a) or real(*a, **k))
+    s = _session(tmp_path, export)
+    res = reprocess([s.path], tiny_model, "C", RES, workers=1, frames=(50, 52), chunk=1, mesh_root=None)
+    assert res.stored == 2 and len(loads) == 1
+
+
+def test_local_cluster_workers_run_without_the_profiler():
+    """The cluster `reprocess --workers N` starts: its workers' statistical profiler is off."""
+    import importlib
+
+    rp = importlib.import_module("labkit.campaign.reprocess")
+    c, cluster = rp._client(1, None)
+    try:
+        got = c.run(lambda: importlib.import_module("dask").config.get("distributed.worker.profile.enabled"))
+        assert list(got.values()) == [False]
+    finally:
+        c.close()
+        cluster.close()

@@ -66,6 +66,7 @@ class Job:
     first: int = 0                  # first frame of the requested range
     calibration: Any = None         # analysis.session_ops.Calibration: scale, crosstalk, sources
     dark_source: str = ""
+    model: Any = field(default=None, repr=False, compare=False)  # the plan's loaded model (not sent to workers)
 
     @property
     def run(self) -> str:
@@ -150,7 +151,7 @@ def plan(sessions: list[str | Path], model: str | Path | None = None, variant: s
             elif mesh_root is not None:
                 mesh_dir = Path(mesh_root) / s.path.stem / rid / spec.name
             jobs.append(Job(s.path, rid, Path(rec.header_path), spec, options, Path(m.path), b - a, todo, partial,
-                            mesh_dir, a, inp.calibration, inp.dark_source))
+                            mesh_dir, a, inp.calibration, inp.dark_source, m))
     return jobs
 
 
@@ -316,9 +317,14 @@ def _client(workers: int | None, scheduler: str | None):
             return Client(scheduler, timeout="10s"), None
         except (OSError, TimeoutError, ValueError) as exc:
             raise LabkitError(f"--scheduler {scheduler}: no Dask scheduler answers there ({exc})") from None
+    import dask
+
     n = workers or max(1, (os.cpu_count() or 1))
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                           silence_logs=40, env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
+    # a worker's statistical profiler takes the GIL every 10 ms to walk the task's stack: time taken
+    # from a task that uses its core fully (the nannies pass this setting on to their workers)
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=40, env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
     return Client(cluster), cluster
 
 
@@ -411,6 +417,9 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
         if total and in_process(workers, scheduler, client):
             # one local worker: its tasks run here, one after the other, on every core
             threads = threads or os.cpu_count() or 1
+            for j in jobs:  # the plan has loaded and checked the models: the tasks use them
+                if j.model is not None:
+                    _MODELS.setdefault((str(j.model_path), j.variant), j.model)
             for k, args in tasks(chunk or 16):
                 store_task(k, reconstruct_chunk(*args, threads, writers[k].alpha_deg, True))
         elif total:
