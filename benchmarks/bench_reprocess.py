@@ -108,15 +108,11 @@ def plain_pair(paths: tuple[Path, Path], resolution: int, frames: tuple[int, int
 
 def cluster_run(session_path: Path, workers: int, threads: int, resolution: int, frames: tuple[int, int],
                 chunk: int) -> dict:
-    from distributed import Client, LocalCluster
-
     from labkit.analysis import runs
-    from labkit.campaign.reprocess import reprocess
+    from labkit.campaign.reprocess import local_cluster, reprocess
 
     t0 = time.perf_counter()
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                           silence_logs=50, env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
-    client = Client(cluster)
+    client, cluster = local_cluster(workers)
     from labkit.recon.infer import resolve_model
 
     model = str(resolve_model(None, "C"))
@@ -150,10 +146,10 @@ def cluster_run(session_path: Path, workers: int, threads: int, resolution: int,
         client.close()
         cluster.close()
     phase = stamps[-1] - t_submit
-    return {"config": f"reprocess {workers} worker(s) x {threads} thread(s)", "workers": workers, "threads": threads,
-            "frames": res.stored, "run": res.jobs[0].run, "startup_s": startup, "frame_phase_s": phase,
-            "frames_per_hour": 3600 * res.stored / phase, "worker_cpu_s_per_frame": cpu / res.stored,
-            "writer_store_s_per_frame": sum(store_s) / res.stored}
+    return {"config": f"Dask LocalCluster, {workers} worker(s) x {threads} thread", "workers": workers,
+            "threads": threads, "frames": res.stored, "run": res.jobs[0].run, "startup_s": startup,
+            "frame_phase_s": phase, "frames_per_hour": 3600 * res.stored / phase,
+            "worker_cpu_s_per_frame": cpu / res.stored, "writer_store_s_per_frame": sum(store_s) / res.stored}
 
 
 IN_PROCESS = r"""
@@ -163,9 +159,10 @@ import torch
 from labkit.analysis import runs
 from labkit.recon.infer import resolve_model
 rp = importlib.import_module("labkit.campaign.reprocess")
-threads = int(sys.argv[4])
+threads, workers = int(sys.argv[4]), int(sys.argv[6])
 t0 = time.perf_counter()
-rp._worker_model(str(resolve_model(None, "C")), "C", threads)  # the model's load: start-up, as for a cluster
+if workers == 1:  # the model's load: start-up, as for a cluster (a pool's workers load theirs in its phase)
+    rp._worker_model(str(resolve_model(None, "C")), "C", threads)
 startup = time.perf_counter() - t0
 stamps, store_s = [], []
 original = runs.RunWriter.store
@@ -175,31 +172,42 @@ def timed_store(self, frames_, surfaces=None):
     store_s.append(time.perf_counter() - t)
 runs.RunWriter.store = timed_store
 r0 = resource.getrusage(resource.RUSAGE_SELF)
-t_submit = time.perf_counter()
-res = rp.reprocess([Path(sys.argv[1])], None, "C", int(sys.argv[2]), workers=1, frames=tuple(json.loads(sys.argv[3])),
+t_submit, wall_submit = time.perf_counter(), time.time()
+res = rp.reprocess([Path(sys.argv[1])], None, "C", int(sys.argv[2]), workers=workers, frames=tuple(json.loads(sys.argv[3])),
                    chunk=int(sys.argv[5]), mesh_root=None, threads=threads,
                    progress=lambda d, n: stamps.append(time.perf_counter()))
 end = time.perf_counter()  # the last commit and the summaries written
 r1 = resource.getrusage(resource.RUSAGE_SELF)
 cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 print(json.dumps({"startup_s": startup, "phase": end - t_submit, "stored": res.stored, "run": res.jobs[0].run,
-                  "cpu": cpu, "store_s": sum(store_s)}))
+                  "cpu": cpu, "store_s": sum(store_s), "stamps": stamps, "t_submit": t_submit, "end": end,
+                  "first_started": t_submit + min(res.first_started.values()) - wall_submit}))
 """
 
 
-def in_process_run(session_path: Path, threads: int, resolution: int, frames: tuple[int, int], chunk: int) -> dict:
-    """`labkit reprocess --workers 1`: one local worker's tasks run in the calling process (no
-    cluster), a fresh process as the plain loop's, so neither is warmer than the other."""
+def in_process_run(session_path: Path, threads: int, resolution: int, frames: tuple[int, int], chunk: int,
+                   workers: int = 1) -> dict:
+    """`labkit reprocess --workers N` in a fresh process, as the plain loop's, so neither is warmer
+    than the other. N = 1: the tasks run in that process (no pool, the model loaded before the
+    phase as start-up); N > 1: a pool of N one-thread processes (labkit.campaign.pool), whose
+    start-up (interpreter, torch, the model) is inside the phase. "steady_frames_per_hour" counts
+    every frame from the moment the first task's frames began (the first worker ready; a later
+    one's start-up stays inside) to the return: what a long campaign gets once started."""
     env = dict(os.environ)
     env.pop("OMP_NUM_THREADS", None)
     cmd = [sys.executable, "-c", IN_PROCESS, str(session_path), str(resolution), json.dumps(list(frames)),
-           str(threads), str(chunk)]
+           str(threads), str(chunk), str(workers)]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, check=True)
     d = json.loads(r.stdout.strip().splitlines()[-1])
     n = d["stored"]
-    return {"config": f"reprocess --workers 1 in process x {threads} thread(s)", "workers": 1, "threads": threads,
-            "frames": n, "run": d["run"], "startup_s": d["startup_s"], "frame_phase_s": d["phase"],
-            "frames_per_hour": 3600 * n / d["phase"], "worker_cpu_s_per_frame": d["cpu"] / n,
+    first = d["first_started"]
+    kind = "in process" if workers == 1 else "local pool"
+    return {"config": f"reprocess --workers {workers}, {kind}, {threads} thread(s)", "workers": workers,
+            "threads": threads, "frames": n, "run": d["run"], "startup_s": d["startup_s"],
+            "frame_phase_s": d["phase"], "frames_per_hour": 3600 * n / d["phase"],
+            "steady_frames_per_hour": 3600 * n / (d["end"] - first), "startup_in_phase_s": first - d["t_submit"],
+            # a pool's workers are not this process's children (the fork server's): their CPU is not counted
+            "worker_cpu_s_per_frame": d["cpu"] / n if workers == 1 else float("nan"),
             "writer_store_s_per_frame": d["store_s"] / n}
 
 
@@ -258,6 +266,7 @@ def main() -> None:
         r = {"plain": plain_loop(session(f"plain{k}.h5"), a.resolution, frames, cores)}
         r["inproc"] = in_process_run(session(f"ip{k}.h5"), cores, a.resolution, frames, a.chunk)
         r["inproc1"] = in_process_run(session(f"ip1{k}.h5"), 1, a.resolution, frames, a.chunk)
+        r["pool2"] = in_process_run(session(f"pool2{k}.h5"), 1, a.resolution, frames, a.chunk, workers=2)
         torch.set_num_threads(cores)
         for workers, key in ((1, "dask1"), (2, "dask2")):
             r[key] = cluster_run(session(f"{key}_{k}.h5"), workers, 1, a.resolution, frames, a.chunk)
@@ -266,8 +275,11 @@ def main() -> None:
         r["pair"] = plain_pair((session(f"pa{k}.h5"), session(f"pb{k}.h5")), a.resolution, frames)
         fph = {key: v["frames_per_hour"] for key, v in r.items()}
         r["ratios"] = {"workers1_over_reconstruct": fph["inproc"] / fph["plain"],
-                       "two_workers_over_one": fph["dask2"] / fph["inproc1"],
-                       "two_workers_over_one_dask_worker": fph["dask2"] / fph["dask1"],
+                       "two_workers_over_one": fph["pool2"] / fph["inproc1"],
+                       "two_workers_over_one_steady": r["pool2"]["steady_frames_per_hour"]
+                       / r["inproc1"]["steady_frames_per_hour"],
+                       "two_dask_workers_over_one": fph["dask2"] / fph["dask1"],
+                       "two_dask_workers_over_one_in_process": fph["dask2"] / fph["inproc1"],
                        "two_processes_ceiling": fph["pair"] / fph["alone"]}
         return r
 
@@ -285,28 +297,35 @@ def main() -> None:
     med = {k: float(np.median([r["ratios"][k] for r in reps])) for k in reps[0]["ratios"]}
     print(f"{a.frames} frames at {a.resolution}^3, chunk {a.chunk}, bundled C model; {cores} cores; {a.repeats} "
           f"repeat(s), the configurations interleaved (load average {os.getloadavg()[0]:.1f} at the end)")
-    print(f"{'configuration':<44} {'startup s':>9} {'frames s':>9} {'frames/h':>9} {'CPU s/frame':>11} "
-          f"{'writer s/frame':>14}")
+    print(f"{'configuration':<50} {'startup s':>9} {'frames s':>9} {'in it':>6} {'frames/h':>9} {'steady':>7} "
+          f"{'CPU s/frame':>11} {'writer s/frame':>14}")
     for k, r in enumerate(reps):
         print(f"repeat {k + 1}")
-        for key in ("plain", "inproc", "inproc1", "dask1", "dask2", "alone", "pair"):
+        for key in ("plain", "inproc", "inproc1", "pool2", "dask1", "dask2", "alone", "pair"):
             x = r[key]
-            print(f"  {x['config']:<42} {x['startup_s']:>9.1f} {x['frame_phase_s']:>9.1f} {x['frames_per_hour']:>9.0f} "
+            print(f"  {x['config']:<48} {x['startup_s']:>9.1f} {x['frame_phase_s']:>9.1f} "
+                  f"{x.get('startup_in_phase_s', float('nan')):>6.1f} {x['frames_per_hour']:>9.0f} "
+                  f"{x.get('steady_frames_per_hour', float('nan')):>7.0f} "
                   f"{x.get('worker_cpu_s_per_frame', float('nan')):>11.3f} "
                   f"{x.get('writer_store_s_per_frame', float('nan')):>14.4f}")
+    print("(startup s: before the phase; in it: start-up inside the phase, to the first task's frames; steady: "
+          "frames per hour from then on)")
 
     def span(key):
         v = [r["ratios"][key] for r in reps]
         return f"median {med[key]:.2f} ({min(v):.2f}-{max(v):.2f})"
     print(f"reprocess --workers 1 / reconstruct: {span('workers1_over_reconstruct')} (target >= 0.90)")
-    print(f"2 workers / 1 worker of 1 thread (in process): {span('two_workers_over_one')} (target >= 1.8)")
-    print(f"2 workers / 1 Dask worker of 1 thread (the client measuring its surfaces on the other core): "
-          f"{span('two_workers_over_one_dask_worker')}")
+    print(f"--workers 2 (local pool) / --workers 1 of 1 thread (in process), once started: "
+          f"{span('two_workers_over_one_steady')} (target >= 1.8)")
+    print(f"  the same over the whole phase, the pool's start-up included: {span('two_workers_over_one')}")
+    print(f"Dask LocalCluster, 2 workers / 1 worker (the client measuring its surfaces on the other core): "
+          f"{span('two_dask_workers_over_one')}; 2 Dask workers / 1 worker in process: "
+          f"{span('two_dask_workers_over_one_in_process')}")
     print(f"two plain 1-thread loops side by side / one alone: {span('two_processes_ceiling')} "
           f"(this machine's ceiling for two processes of this work)")
     print(f"same volumes in every session: {same}; frame read {1e3 * read_s:.1f} ms/frame")
 
-    w1t1, w2 = reps[-1]["inproc1"], reps[-1]["dask2"]
+    w1t1, w2 = reps[-1]["inproc1"], reps[-1]["pool2"]
     t_worker = w1t1["frame_phase_s"] / w1t1["frames"]
     t_writer = w2["writer_store_s_per_frame"]  # with several workers they measure, the writer only stores
     print("scaling model (1-thread workers of this machine's speed, one writer): frames per hour")

@@ -72,10 +72,9 @@ def test_reprocess_two_sessions_resumable_and_idempotent(export, tiny_model, tmp
         assert all((r != "") == bool(c) for r, ok, c in zip(arrays["reason"], arrays["ok"], arrays["checks"]) if ok)
         assert all(r for r, ok in zip(arrays["reason"], arrays["ok"]) if not ok)
         assert np.isfinite(attrs["delta_V"]) and attrs["resolution"] == RES
-        with h5py.File(s.path, "r") as f:  # every ok frame has its contours and an existing mesh
-            for fr in arrays["frame"][arrays["ok"]]:
-                cg = f[f"{where}_contours/frame_{fr:05d}"]
-                assert (s.path.parent / cg.attrs["mesh"]).exists()
+        meshes = s.section_meshes(where)  # every ok frame has its sections and an existing mesh
+        for fr in arrays["frame"][arrays["ok"]]:
+            assert (s.path.parent / meshes[int(fr)]).exists()
     # nothing left: a second call stores nothing and changes no row
     before = a.read_group(res.jobs[0].where)[0]["volume_mm3"]
     again = reprocess([a.path, b.path], tiny_model, "C", RES, frames=FRAMES, client=client)
@@ -86,21 +85,25 @@ def test_reprocess_two_sessions_resumable_and_idempotent(export, tiny_model, tmp
 @pytest.mark.slow
 def test_partial_frame_is_redone_and_dry_run_counts_it(export, tiny_model, tmp_path, client):
     s = _session(tmp_path, export)
-    res = reprocess([s.path], tiny_model, "C", RES, frames=FRAMES, client=client, mesh_root=None)
+    victim = FRAMES[1] - 1
+    res = reprocess([s.path], tiny_model, "C", RES, frames=(FRAMES[0], victim), client=client, mesh_root=None)
     where = res.jobs[0].where
     arrays, _ = s.read_group(where)
-    victim = int(arrays["frame"][arrays["ok"]][0])
-    with h5py.File(s.path, "r+") as f:  # what a kill between row and contours did to format 1 files
-        del f[f"{where}_contours/frame_{victim:05d}"]
+    row = {k: v[int(np.flatnonzero(arrays["ok"])[0])] for k, v in arrays.items()}
+    # an ok row without its sections: what a kill between the two did to format 1 files
+    s.append_rows(where, {**row, "frame": victim})
     jobs = plan([s.path], tiny_model, "C", RES, FRAMES)
     assert jobs[0].todo == [victim] and jobs[0].partial == [victim]
     est = estimate(jobs, RES, 2)
     assert est["frames"] == 1 and est["seconds"] > 0 and "earlier frames" in est["source"]
     # the scaling model: past the writer's rate, more workers do not shorten the plan
-    from labkit.campaign.reprocess import WORKER_STARTUP_S, WRITER_SECONDS_PER_FRAME
+    from labkit.campaign.reprocess import POOL_STARTUP_S, WORKER_STARTUP_S, WRITER_SECONDS_PER_FRAME
 
-    many = estimate(jobs, RES, 10 ** 6)
+    many = estimate(jobs, RES, 10 ** 6, "cluster")
     assert many["writer_bound"] and many["seconds"] == pytest.approx(WORKER_STARTUP_S + WRITER_SECONDS_PER_FRAME)
+    assert estimate(jobs, RES, 10 ** 6)["seconds"] == pytest.approx(POOL_STARTUP_S + WRITER_SECONDS_PER_FRAME)
+    with pytest.raises(ValueError, match="where must be one of"):
+        estimate(jobs, RES, 2, "moon")
     assert not est["writer_bound"] or est["seconds_per_frame"] / 2 < WRITER_SECONDS_PER_FRAME
     assert s.frame_status(where).partial == {victim}  # the dry run changed nothing
     res2 = reprocess([s.path], tiny_model, "C", RES, frames=FRAMES, client=client, mesh_root=None)
@@ -255,21 +258,47 @@ main(sys.argv[1:])
 """
 
 
-@pytest.mark.parametrize("args", [["--dry-run"], ["--workers", "2"], ["--dry-run", "--json"]])
-def test_without_dask_one_line_names_the_extra_before_any_work(tmp_path, args):
+@pytest.mark.parametrize("args", [["--dry-run"], [], ["--dry-run", "--json"]])
+def test_without_dask_a_scheduler_gets_one_line_naming_the_extra_before_any_work(tmp_path, args):
     import subprocess
     import sys
 
     s = Session.create(tmp_path / "s.h5")
     before = s.path.read_bytes()
-    r = subprocess.run([sys.executable, "-c", _NO_DASK, "reprocess", str(s.path), *args], capture_output=True,
+    r = subprocess.run([sys.executable, "-c", _NO_DASK, "reprocess", str(s.path), "--scheduler", "tcp://127.0.0.1:1",
+                        *args], capture_output=True,
                        text=True, timeout=120, env={**os.environ, "COLUMNS": "60"})
     assert r.returncode == 1, r.stderr
     assert "Traceback" not in r.stderr and r.stdout == ""
     assert r.stderr.strip().count("\n") == 0, r.stderr  # one line, not wrapped
-    assert r.stderr.startswith("error: labkit reprocess runs on Dask's distributed scheduler")
+    assert r.stderr.startswith("error: labkit reprocess --scheduler needs Dask's distributed scheduler")
     assert r.stderr.strip().endswith('pip install "labkit[dask]"')
     assert s.path.read_bytes() == before  # nothing planned, repaired or written
+
+
+def test_local_workers_need_no_dask(export, tiny_model, tmp_path):
+    """`--workers 2` after the plain install: a pool of two processes reconstructs, this process
+    stores each frame once, and the frames are those of one worker in process."""
+    import json
+    import subprocess
+    import sys
+
+    s, one = _session(tmp_path, export), _session(tmp_path, export, "one.h5")
+    common = ["--model", str(tiny_model), "--variant", "C", "--resolution", str(RES), "--frames", "50:54", "--no-meshes",
+              "--json", "--chunk", "1"]
+    r = subprocess.run([sys.executable, "-c", _NO_DASK, "reprocess", str(s.path), "--workers", "2", *common],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["stored"] == 4 and out["workers"] == 2
+    ref = subprocess.run([sys.executable, "-c", _NO_DASK, "reprocess", str(one.path), "--workers", "1", *common],
+                         capture_output=True, text=True, timeout=300)
+    assert ref.returncode == 0, ref.stderr
+    where = f"reconstruction/rec_00001/{next(iter(out['summaries'].values()))['rec_00001']['run']}"
+    assert _frames(s, where) == [50, 51, 52, 53]
+    got, want = s.read_group(where)[0], one.read_group(where)[0]  # rows in the order the tasks finished
+    np.testing.assert_allclose(got["volume_mm3"][np.argsort(got["frame"])],
+                               want["volume_mm3"][np.argsort(want["frame"])], rtol=1e-5)
 
 
 def test_one_local_worker_needs_no_dask(export, tiny_model, tmp_path):
@@ -417,12 +446,12 @@ def test_one_local_worker_uses_the_plans_model(export, tiny_model, tmp_path, mon
     assert res.stored == 2 and len(loads) == 1
 
 
-def test_local_cluster_workers_run_without_the_profiler():
-    """The cluster `reprocess --workers N` starts: its workers' statistical profiler is off."""
+def test_a_local_clusters_workers_run_without_the_profiler():
+    """labkit's LocalCluster (for the cluster path on one machine): its workers' profiler is off."""
     import importlib
 
     rp = importlib.import_module("labkit.campaign.reprocess")
-    c, cluster = rp._client(1, None)
+    c, cluster = rp.local_cluster(1)
     try:
         got = c.run(lambda: importlib.import_module("dask").config.get("distributed.worker.profile.enabled"))
         assert list(got.values()) == [False]

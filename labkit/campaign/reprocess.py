@@ -1,26 +1,30 @@
-"""Reprocess the recordings of many session files on a Dask cluster, frame by frame and resumably.
+"""Reprocess the recordings of many session files on local worker processes or a Dask cluster,
+frame by frame and resumably.
 
     result = reprocess(["a.h5", "b.h5"], model=None, variant="C", resolution=128, workers=2)
 
-Workers read the exports and return per-frame results; the calling process (the Dask client) is
-the only one that writes session files, buffering the finished tasks' frames as `labkit
-reconstruct` does (`RunWriter.add`: one transaction per `COMMIT_EVERY_S` of results, each frame whole),
-so HDF5 is never written concurrently and a frame is either wholly stored or not at all. What a session
+Workers read the exports and return per-frame results; the calling process is the only one that
+writes session files, buffering the finished tasks' frames as `labkit reconstruct` does
+(`RunWriter.add`: one transaction per `COMMIT_EVERY_S` of results, each frame whole), so HDF5 is
+never written concurrently and a frame is either wholly stored or not at all. What a session
 holds complete is skipped (partial frames of format 1 files are dropped first and redone), so a
 second call does nothing and an interrupted one continues where it stopped. A worker that dies
-mid-task loses nothing: the scheduler hands its tasks to another worker and the client stores
-each frame once when its result arrives (storing is idempotent besides).
+mid-task loses nothing: its tasks are run again (a new local pool, or another Dask worker) and
+the caller stores each frame once when its result arrives (storing is idempotent besides).
 
 Work is cut into tasks of `chunk` consecutive frames of one recording: each task calibrates the
 sequence (substrate line, drop axis, crop: the same for every frame, as `reconstruct_recording`
 does) and reconstructs its frames, so a larger chunk spends less on calibration and a smaller one
 loses less when a worker dies.
 
-The default cluster is a `distributed.LocalCluster` of `workers` processes with one thread each
-(and one torch thread each). One local worker needs no cluster: its tasks run in the calling
-process (`in_process`), one after the other, and Dask need not be installed. Any running scheduler works by address (`scheduler="tcp://host:8786"`),
-e.g. one started by dask-jobqueue on a SLURM cluster (README.md, "Scaling out"); its workers must see
-the exports, the model file and the mesh folder at the same paths.
+Where the tasks run:
+- one local worker (`workers` 1): in the calling process, one after the other, on every core
+  (`in_process`);
+- several local workers: a pool of `workers` processes (labkit.campaign.pool), the machine's cores
+  shared among them; neither needs Dask;
+- a running Dask scheduler by address (`scheduler="tcp://host:8786"`), e.g. one started by
+  dask-jobqueue on a SLURM cluster (README.md, "Scaling out"), or a `distributed.Client` given;
+  its workers must see the exports, the model file and the mesh folder at the same paths.
 """
 
 from __future__ import annotations
@@ -45,8 +49,13 @@ DEFAULT_SECONDS_PER_FRAME_128 = 1.0  # s per frame at 128^3, one core, when no e
 # workers measure the surfaces when there are several), and a worker's start-up (interpreter,
 # torch, model load) before its first frame.
 WRITER_SECONDS_PER_FRAME = 0.012
-WORKER_STARTUP_S = 4.0
+WORKER_STARTUP_S = 4.0  # a Dask worker (interpreter, torch, model)
+POOL_STARTUP_S = 3.0  # the local pool: its fork server's imports, then each worker's model and sequence
 IN_PROCESS_STARTUP_S = 0.5  # one local worker: the model's load in the calling process
+#: `estimate`'s start-up per place the tasks run
+STARTUP_S = {"in_process": IN_PROCESS_STARTUP_S, "pool": POOL_STARTUP_S, "cluster": WORKER_STARTUP_S}
+#: What the local pool's fork server imports once, so that its workers start without importing torch.
+POOL_PRELOAD = ("torch", "labkit.campaign.reprocess", "labkit.recon.pipeline", "labkit.analysis.runs")
 
 
 @dataclass
@@ -89,6 +98,9 @@ class ReprocessResult:
     summaries: dict[str, dict[str, dict]]   # session path -> rec_id -> run summary (runs.summarize_run)
     workers: int
     notes: list[str] = field(default_factory=list)  # runs started beside runs of other settings
+    # time.time() at which each worker process (by pid) began the frames of its first task: what
+    # the call spent before is start-up (plan, processes, torch, model)
+    first_started: dict[int, float] = field(default_factory=dict)
 
 
 def plan(sessions: list[str | Path], model: str | Path | None = None, variant: str | None = None,
@@ -155,11 +167,12 @@ def plan(sessions: list[str | Path], model: str | Path | None = None, variant: s
     return jobs
 
 
-def estimate(jobs: list[Job], resolution: int, workers: int, in_process: bool = False) -> dict[str, float]:
+def estimate(jobs: list[Job], resolution: int, workers: int, where: str = "pool") -> dict[str, float]:
     """Rough wall time of a plan on `workers` workers, from the scaling model of
-    benchmarks/bench_reprocess.py: a worker's start-up once (the model's load alone when the
-    tasks run `in_process`), then per frame the larger of a worker's share (s/frame / workers)
-    and the single writer's cost (`WRITER_SECONDS_PER_FRAME`).
+    benchmarks/bench_reprocess.py: the start-up once (`STARTUP_S[where]`, `where` one of
+    "in_process", "pool", "cluster": the model's load alone when the tasks run in process), then
+    per frame the larger of a worker's share (s/frame / workers) and the single writer's cost
+    (`WRITER_SECONDS_PER_FRAME`).
     s/frame is the median of earlier ok frames at this resolution, else a default.
 
     Returns {"seconds_per_frame", "frames", "seconds", "source", "writer_bound"}; flagged frames
@@ -181,7 +194,9 @@ def estimate(jobs: list[Job], resolution: int, workers: int, in_process: bool = 
     n = sum(len(j.todo) for j in jobs)
     share = spf / max(workers, 1)
     per_frame = max(share, WRITER_SECONDS_PER_FRAME)
-    startup = IN_PROCESS_STARTUP_S if in_process else WORKER_STARTUP_S
+    if where not in STARTUP_S:
+        raise ValueError(f"where must be one of {', '.join(STARTUP_S)}, got {where!r}")
+    startup = STARTUP_S[where]
     return {"seconds_per_frame": spf, "frames": n, "seconds": (startup + n * per_frame) if n else 0.0,
             "source": source, "writer_bound": share < WRITER_SECONDS_PER_FRAME}
 
@@ -226,6 +241,7 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_pe
     (labkit.recon.options.ReconOptions); returns plain results.
 
     Returns {"frames": [FrameResult, ...], "described": PreparedSequence.describe(), "pid": int,
+    "started": time.time() when the frames' work began (the model loaded),
     "surfaces": {frame: FrameSurface or None}, "notes": [str]}: each frame's surface quantities
     measured here from its mesh (labkit.analysis.runs.measure_surface, `alpha_deg` the grooves'
     azimuth), exactly as `labkit reconstruct` measures them, so the single writer only stores.
@@ -241,6 +257,7 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_pe
     from ..recon.pipeline import reconstruct_recording
 
     model = _worker_model(model_path, variant, threads)
+    started = time.time()  # the worker's start-up (interpreter, torch, model) is behind it
     a, b = min(frames), max(frames) + 1
     skip = set(range(a, b)) - set(frames)
     described: dict = {}
@@ -266,7 +283,7 @@ def reconstruct_chunk(header: str, model_path: str, variant: str, options, mm_pe
     res = reconstruct_recording(header, model, mm_per_px, options, crosstalk=crosstalk, frames=(a, b),
                                 out_dir=mesh_dir, done=skip, prepared=_PREPARED.get(key), on_setup=keep,
                                 on_frame=measured)
-    out = {"frames": res.frames, "described": described, "pid": os.getpid(), "notes": notes}
+    out = {"frames": res.frames, "described": described, "pid": os.getpid(), "notes": notes, "started": started}
     return {**out, "surfaces": surfaces} if measure else {**out, "meshes": meshes}
 
 
@@ -286,14 +303,15 @@ DASK_EXTRA = 'pip install "labkit[dask]"'
 
 def require_distributed() -> None:
     """Raise a one-line LabkitError naming the extra to install when dask.distributed cannot be
-    imported (the plain `pip install labkit` leaves it out); every reprocess needs its scheduler,
-    one local worker included."""
+    imported (the plain `pip install labkit` leaves it out): a reprocess on a scheduler needs it,
+    local workers do not."""
     try:
         import distributed  # noqa: F401
     except ImportError as exc:
         if isinstance(exc, ModuleNotFoundError) and (exc.name or "").split(".")[0] in ("distributed", "dask"):
-            raise LabkitError(f"labkit reprocess runs on Dask's distributed scheduler, which is not installed "
-                              f"(the plain install leaves it out): {DASK_EXTRA}") from None
+            raise LabkitError(f"labkit reprocess --scheduler needs Dask's distributed scheduler, which is not "
+                              f"installed (the plain install leaves it out; local --workers do not need it): "
+                              f"{DASK_EXTRA}") from None
         # installed but broken: a dependency missing, dask and distributed of different releases
         raise LabkitError(f"labkit reprocess: Dask's distributed does not import ({exc}); reinstall it: "
                           f"{DASK_EXTRA}") from None
@@ -308,22 +326,37 @@ def in_process(workers: int | None, scheduler: str | None, client=None) -> bool:
     return client is None and not scheduler and (workers or os.cpu_count() or 1) == 1
 
 
-def _client(workers: int | None, scheduler: str | None):
+def needs_dask(scheduler: str | None, client=None) -> bool:
+    """Whether a reprocess runs on Dask: on a scheduler's cluster, or on a client given. Local
+    workers are a process pool (labkit.campaign.pool) and one local worker runs in process, so
+    neither needs Dask installed."""
+    return client is not None or bool(scheduler)
+
+
+def _client(scheduler: str):
+    """A Dask client of the running scheduler at `scheduler` (an address)."""
     require_distributed()
+    from distributed import Client
+
+    try:
+        return Client(scheduler, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise LabkitError(f"--scheduler {scheduler}: no Dask scheduler answers there ({exc})") from None
+
+
+def local_cluster(workers: int):
+    """(client, cluster): a Dask LocalCluster of `workers` one-thread processes on this machine,
+    set up for reconstruction tasks; for trying the cluster path without a cluster (a client to
+    pass to `reprocess`, benchmarks/bench_reprocess.py). `reprocess` itself runs local workers
+    as a process pool."""
+    require_distributed()
+    import dask
     from distributed import Client, LocalCluster
 
-    if scheduler:
-        try:
-            return Client(scheduler, timeout="10s"), None
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise LabkitError(f"--scheduler {scheduler}: no Dask scheduler answers there ({exc})") from None
-    import dask
-
-    n = workers or max(1, (os.cpu_count() or 1))
     # a worker's statistical profiler takes the GIL every 10 ms to walk the task's stack: time taken
     # from a task that uses its core fully (the nannies pass this setting on to their workers)
     with dask.config.set({"distributed.worker.profile.enabled": False}):
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                silence_logs=40, env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
     return Client(cluster), cluster
 
@@ -334,19 +367,20 @@ def reprocess(sessions: list[str | Path], model: str | Path | None = None, varia
               mesh_root: str | Path | None = "auto", progress: Callable[[int, int], None] | None = None,
               client=None, carve: bool = True, scale_free: bool = True,
               mesh_format: str = "ply", threads: int | None = None) -> ReprocessResult:
-    """Reconstruct every frame not yet stored in `sessions` on a Dask cluster (see the module docstring).
+    """Reconstruct every frame not yet stored in `sessions` (see the module docstring).
 
     Each run is stored through labkit.analysis.runs.RunWriter, as `labkit reconstruct` stores it:
     the same spec gives the same run, rows, attributes and summary. `progress(done, total)` is
     called as frames are stored (total over all sessions). `client`: an existing
     `distributed.Client` to use (then `workers`/`scheduler` are ignored and it is kept open).
     Ctrl-C stores what had arrived, writes every touched run's summary and raises
-    labkit.analysis.reconstruct.RunInterrupted. Without dask.distributed installed it raises a
-    LabkitError naming the extra, before any work. `threads`: torch threads per task; by default
-    a local cluster shares this machine's cores among its workers (2 cores, 1 worker: 2 threads,
-    as `labkit reconstruct` uses them) and a given client or scheduler gets 1 per task.
+    labkit.analysis.reconstruct.RunInterrupted. On a scheduler without dask.distributed it raises a
+    LabkitError naming the extra, before any work (local workers do not need it). `threads`:
+    torch threads per task; by default local workers share this machine's cores (2 cores, 1
+    worker: 2 threads, as `labkit reconstruct` uses them) and a given client or scheduler gets 1
+    per task.
     """
-    if not in_process(workers, scheduler, client):
+    if needs_dask(scheduler, client):
         require_distributed()
     if threads is not None and threads < 1:
         raise LabkitError(f"threads {threads}: must be at least 1")
@@ -365,6 +399,10 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
     from ..analysis.runs import RunWriter
 
     t0 = time.perf_counter()
+    if client is None and not scheduler and not in_process(workers, scheduler, client):
+        from .pool import start_server
+
+        start_server(POOL_PRELOAD)  # the local pool's imports of torch run beside the plan
     jobs = plan(sessions, model, variant, resolution, frames, mesh_root, repair=True, carve=carve,
                 scale_free=scale_free, mesh_format=mesh_format)
     total = sum(len(j.todo) for j in jobs)
@@ -383,12 +421,15 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
     described: set[int] = set()
     interrupted = False
     nworkers = workers or 1
+    first_started: dict[int, float] = {}
     if progress:
         progress(0, total)
 
     def store_task(k: int, out: dict) -> None:
         nonlocal stored
         w = writers[k]
+        if "started" in out:
+            first_started[out["pid"]] = min(first_started.get(out["pid"], math.inf), out["started"])
         if k not in described:
             described.add(k)
             w.describe(out["described"])
@@ -422,16 +463,22 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
                     _MODELS.setdefault((str(j.model_path), j.variant), j.model)
             for k, args in tasks(chunk or 16):
                 store_task(k, reconstruct_chunk(*args, threads, writers[k].alpha_deg, True))
+        elif total and client is None and not scheduler:
+            # local workers: a pool of processes, each measuring its own frames (labkit.campaign.pool)
+            from .pool import run_tasks
+
+            nworkers = workers or os.cpu_count() or 1
+            threads = threads or max(1, (os.cpu_count() or 1) // nworkers)
+            size = chunk or max(1, min(16, math.ceil(total / (4 * nworkers))))
+            todo = list(tasks(size))
+            run_tasks(reconstruct_chunk, [(*args, threads, writers[k].alpha_deg, True) for k, args in todo], nworkers,
+                      lambda i, out: store_task(todo[i][0], out), preload=POOL_PRELOAD)
         elif total:
             if client is None:
-                client, cluster = _client(workers, scheduler)
-                opened = [client] + ([cluster] if cluster is not None else [])
-                local = cluster is not None
-            else:
-                local = False
+                client = _client(scheduler)
+                opened = [client]
             nworkers = len(client.scheduler_info()["workers"]) or 1
-            if threads is None:
-                threads = max(1, (os.cpu_count() or 1) // nworkers) if local else 1
+            threads = threads or 1
             # the workers measure their frames' surfaces, so the single writer only stores; beside a
             # lone worker of fewer threads than this machine has cores the client has time to spare,
             # and measuring there runs in parallel (a lone worker given every core measures itself,
@@ -468,4 +515,4 @@ def _reprocess(sessions, model, variant, resolution, workers, scheduler, frames,
             summaries.setdefault(str(j.session), {})[j.rec_id] = summary
     if interrupted:
         raise RunInterrupted({f"{Path(sp).name} {rid}": d for sp, recs in summaries.items() for rid, d in recs.items()})
-    return ReprocessResult(jobs, stored, time.perf_counter() - t0, summaries, nworkers, notes)
+    return ReprocessResult(jobs, stored, time.perf_counter() - t0, summaries, nworkers, notes, first_started)

@@ -1,4 +1,4 @@
-"""`labkit reprocess`: reconstruct the frames of many sessions on a Dask cluster, resumably."""
+"""`labkit reprocess`: reconstruct the frames of many sessions on local workers or a Dask cluster, resumably."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from .params import FRAME_RANGE, RESOLUTION, SCHEDULER, ModelFamily
 @click.command("reprocess")
 @click.argument("session_paths", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--workers", type=click.IntRange(1, 1024), help="Local worker processes (default: one per core); "
-              "1 runs the tasks in this process on every core, without a Dask cluster.")
+              "1 runs the tasks in this process on every core, without a pool (neither needs Dask).")
 @click.option("--scheduler", type=SCHEDULER, help="A running Dask scheduler, e.g. tcp://host:8786 (instead of "
               "local workers).")
 @click.option("--model", "model", help="Model file, or bundled-FAMILY (bundled-C = bundled-glare-points, bundled-E = "
@@ -47,15 +47,15 @@ def reprocess_cmd(session_paths, workers, scheduler, model, variant, resolution,
     """Reconstruct every frame of SESSION... not yet stored (resumable, idempotent, one writer per file).
 
     Each recording is reconstructed with its stored settings, exactly as `labkit reconstruct`
-    would, into the same run. Several workers or a --scheduler need Dask's distributed scheduler
-    (pip install "labkit[dask]"); one local worker (--workers 1) runs its tasks in this process
-    and works on the plain install.
+    would, into the same run. Local workers are processes of this machine (--workers 1: the tasks
+    run in this process on every core) and work on the plain install; a --scheduler needs Dask's
+    distributed scheduler (pip install "labkit[dask]").
     """
     from ..analysis.reconstruct import RunInterrupted
     from ..campaign.reprocess import estimate, in_process, plan, reprocess, require_distributed
 
     # before any work, the dry run included: its plan is for workers that could not be started
-    if not in_process(workers, scheduler):
+    if scheduler:
         require_distributed()
     if workers and scheduler:
         raise LabkitError("--workers and --scheduler exclude each other (the scheduler's cluster has its own workers)")
@@ -67,7 +67,8 @@ def reprocess_cmd(session_paths, workers, scheduler, model, variant, resolution,
         jobs = plan(list(session_paths), model, variant, resolution, frames, mesh_root, repair=False, carve=carve,
                     scale_free=scale_free, mesh_format=mesh_format)
         n_workers = workers or (os.cpu_count() or 1)
-        est = estimate(jobs, resolution, n_workers, in_process(workers, scheduler))
+        est = estimate(jobs, resolution, n_workers,
+                       "cluster" if scheduler else "in_process" if in_process(workers, scheduler) else "pool")
         if as_json:
             print_json({"jobs": [{"session": str(j.session), "recording": j.rec_id, "run": j.run, "frames": j.frames,
                                   "todo": len(j.todo), "partial": j.partial} for j in jobs], "estimate": est,
