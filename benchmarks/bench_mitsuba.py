@@ -5,8 +5,9 @@ What it does
 For each scene (a drop shape from `labkit.synth.impact.sequence_for` at one time, on one
 substrate) it renders the drop twice with Mitsuba 3's `scalar_rgb` path tracer (two independent
 seeds of `--spp` samples per pixel each: their difference is the Monte-Carlo noise) and with
-labkit's `render` at the dataset's training spp (`labkit.synth.dataset.TRAIN_SPP`, 4 when absent)
-and at the CLI's 4 spp. Each channel holds one light: red LED, green LED, blue backlight. Glare
+labkit's `render` at the training images' setting (`labkit.synth.dataset.TRAIN_SPP` samples per
+pixel with `TRAIN_APERTURE`'s camera model; `labkit synth render` defaults to the same). Each
+channel holds one light: red LED, green LED, blue backlight. Glare
 points are detected per channel with this file's own code (`glare_points`), each Mitsuba point is
 paired with labkit's nearest and each of labkit's with Mitsuba's nearest (`pair_points`), and a
 table (scene, channel, point, positions, distance, paired within 1 px) is printed; the JSON goes to
@@ -85,8 +86,9 @@ Run (needs `pip install mitsuba==3.6.4`, the `mitsuba` extra; `scalar_rgb` needs
     nice -n 19 python benchmarks/bench_mitsuba.py [--scenes sioX_thick,...] [--spp 512] [--size 256]
         [--labkit-spp 16,4] [--roi-factor 16] [--labkit-aperture overlap,traced]
 
-`--labkit-aperture` picks labkit's camera model(s) (`render(aperture=...)`: "overlap", the default,
-or "traced", the thin-lens rays through the 2.2 deg cone); each labkit spp is rendered with each.
+`--labkit-aperture` picks labkit's camera model(s) (`render(aperture=...)`: "overlap", or "traced",
+the thin-lens rays through the 2.2 deg cone; default: the training images'); each labkit spp is
+rendered with each.
 Results of the traced mode are keyed "<spp>t" (e.g. "16t"), of the overlap mode "<spp>".
 
 `--spp` is per half (two halves). Mitsuba renders are cached under `--cache` (keyed by scene,
@@ -543,6 +545,14 @@ def train_spp() -> int:
         return 4
 
 
+def train_aperture() -> str:
+    try:
+        from labkit.synth.dataset import TRAIN_APERTURE
+        return str(TRAIN_APERTURE)
+    except ImportError:  # a labkit before the option: the overlap camera
+        return "overlap"
+
+
 # ---------------------------------------------------------------- images
 def side_by_side(ours: np.ndarray, ref: np.ndarray, mask: np.ndarray, points: dict) -> np.ndarray:
     """BGR uint8: labkit | Mitsuba over the drop's box down to the view's bottom (the substrate's
@@ -683,11 +693,11 @@ def main(argv=None):
     ap.add_argument("--spp", type=int, default=512, help="Mitsuba samples per pixel per half (two halves, seeds 0, 1)")
     ap.add_argument("--size", type=int, default=256, help="image side, px")
     ap.add_argument("--labkit-spp", default=None,
-                    help="labkit spp values, comma-separated (default: TRAIN_SPP and the CLI's 4)")
+                    help="labkit spp values, comma-separated (default: TRAIN_SPP)")
     ap.add_argument("--roi-factor", type=int, default=ROI_FACTOR,
                     help="LED glare regions rendered again at this many times --spp (1: off)")
-    ap.add_argument("--labkit-aperture", default="overlap",
-                    help="labkit's camera model(s), comma-separated: overlap (default), traced")
+    ap.add_argument("--labkit-aperture", default=None,
+                    help="labkit's camera model(s), comma-separated: overlap, traced (default: TRAIN_APERTURE)")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "labkit_bench_mitsuba"))
     ap.add_argument("--out", default=str(HERE / "results" / "mitsuba.json"))
     args = ap.parse_args(argv)
@@ -696,8 +706,8 @@ def main(argv=None):
     if unknown:
         raise SystemExit(f"unknown scene(s) {', '.join(unknown)}; known: {', '.join(scenes())}")
     lspps = ([int(v) for v in args.labkit_spp.split(",")] if args.labkit_spp
-             else sorted({train_spp(), 4}, reverse=True))
-    apertures = [a for a in args.labkit_aperture.split(",") if a]
+             else [train_spp()])
+    apertures = [a for a in (args.labkit_aperture or train_aperture()).split(",") if a]
     if not apertures or any(a not in ("overlap", "traced") for a in apertures):
         raise SystemExit(f"--labkit-aperture takes overlap and/or traced, got {args.labkit_aperture!r}")
     keys = [run_key(v, a) for v in lspps for a in apertures]
