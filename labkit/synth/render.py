@@ -19,7 +19,7 @@ noise, bit depth and saturation. Shading normals are interpolated from per-corne
 smooth across the free surface (so glare points do not jump between facets) but creased at the
 contact line: the wetted base keeps its exact normal -z (`crease_normals`).
 
-Aperture models (`render(aperture=...)`): "overlap" (the default, above) traces one orthographic
+Aperture models (`render(aperture=...)`): "overlap" (this function's default, above) traces one orthographic
 ray per sample and weights each source by the overlap of the lens's cone with its disc, then blurs
 the image by depth (the small-aperture limit: every ray of the cone is assumed to be bent like the
 chief ray). "traced" makes each sample a thin-lens ray instead: through a point of the focal plane
@@ -34,8 +34,9 @@ bends differently, and the substrate's mirror images come out of the tracing; no
 added on top.
 
 Pixels are sampled on a jittered k x k grid (`render(spp=k*k)`); the training datasets use
-labkit.synth.dataset.TRAIN_SPP samples so that glare points thinner than a pixel (at the contact
-line) are counted by their area rather than as single-pixel spikes.
+labkit.synth.dataset.TRAIN_SPP samples through the traced aperture (TRAIN_APERTURE) so that glare
+points thinner than a pixel (at the contact line) are counted by their area rather than as
+single-pixel spikes, and thin lamellae's glare points sit where a path tracer puts them.
 
 Measured cost: benchmarks/bench_synth.py, figures in BENCHMARKS.md.
 """
@@ -654,14 +655,15 @@ def render(shape_or_mesh, optics: RigOptics, spp: int = 1, noise: bool = True, s
         sampled again with REFINE_K^2 jittered samples ("overlap": they replace the pixel's value;
         "traced": they are added to its samples).
     aperture : {"overlap", "traced"}
-        The camera model (module docstring). "overlap" (default; the training datasets and the
-        bundled models were made with it): one orthographic ray per sample, sources weighted by the
+        The camera model (module docstring). "overlap" (default here and in the simulated camera:
+        the fastest, and good at spp 1): one orthographic ray per sample, sources weighted by the
         overlap of the lens's cone with their discs, then the depth blur (`Camera.blur_px_per_mm`).
-        "traced": thin-lens rays through the focal plane y = `Camera.focus_y_mm` in directions
+        "traced" (the training images', labkit.synth.dataset.TRAIN_APERTURE, and `labkit synth
+        render`'s): thin-lens rays through the focal plane y = `Camera.focus_y_mm` in directions
         stratified over the cone of half-angle `Camera.acceptance_deg`, sources as plain discs, the
         substrate's mirror images and front face; no depth blur on top (defocus is traced). Noisier
         per sample: the LEDs' glare points are lit by the share of the cone that meets the LED's
-        disc (about (1 deg / 2.2 deg)^2 of the samples).
+        disc (about (1 deg / 2.2 deg)^2 of the samples), so it wants 16 samples or more.
     """
     mesh = shape_or_mesh if isinstance(shape_or_mesh, trimesh.Trimesh) else shape_or_mesh.mesh()
     cam = optics.camera
