@@ -103,7 +103,7 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], workers: int, on_result: Cal
             fruitless = 0 if arrived else fruitless + 1
             if fruitless > max_fruitless_restarts:
                 raise LabkitError(f"a worker process died {fruitless} times in a row before any task finished "
-                                  f"({len(left)} task(s) left undone); the frames stored so far are kept") from None
+                                  f"({len(left)} task(s) left undone); the results handed over so far stand") from None
             continue
         except BaseException:
             _stop(pool)
