@@ -226,13 +226,15 @@ def main():
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--only", help="run only the sequences whose name contains this")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "foreign_frames.json")
+    ap.add_argument("--model-C", default="bundled-C", help="model file (or bundled-C) for the colour frames")
+    ap.add_argument("--model-E", default="bundled-E", help="model file (or bundled-E) for the mono frames")
     args = ap.parse_args()
     import torch
 
     torch.set_num_threads(1)
     from labkit.recon.infer import load_model
 
-    models = {"C": load_model("bundled-C"), "E": load_model("bundled-E")}
+    models = {"C": load_model(args.model_C), "E": load_model(args.model_E)}
     results, lines = [], []
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
@@ -253,7 +255,8 @@ def main():
         print(f"{ln['substrate'] + ' ' + ln['camera']:<30} {ln['kind_found']:<8} {ln['error_px']:>+9.3f} "
               f"{ln['confidence']:>10.2f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"resolution": args.resolution, "sequences": results, "lines": lines},
+    args.out.write_text(json.dumps({"resolution": args.resolution, "models": {"C": args.model_C, "E": args.model_E},
+                                    "sequences": results, "lines": lines},
                                    indent=1, default=str))
     print(f"wrote {args.out}")
 
