@@ -10,7 +10,9 @@ and a converged reference of the same camera model: the mean of two 256-sample r
 different seeds. Glare points
 are found per channel (labkit.synth.glare, 10 % of the channel's peak on both sides, both images
 smoothed by 0.7 px, the backlight's only inside the silhouette less its edge) and each reference
-point is paired with the nearest point of the setting under test. Printed per scene and setting:
+point is paired with the nearest point of the setting under test. A last row per scene pairs the
+reference's two 256-sample halves with each other: the benchmark's own noise floor (a weak point
+lit by a rare path comes and goes between them too). Printed per scene and setting:
 the largest distance (px), points farther than 1 px, unpaired points (none within 3 px), the
 peak ratio setting / reference per channel (spikes show as ratios far above 1), and seconds per
 image. Everything here is labkit's own renderer: this checks sampling, not physics (for that,
@@ -62,22 +64,29 @@ def main():
         case, t_ms = spec.split("@")
         mesh = sequence_for(case).shape_at(float(t_ms) * 1e-3).mesh()
         opt = RigOptics.paper(camera=Camera.square(a.size), substrate_material=case)
-        ref = sum(render(mesh, opt, spp=256, noise=False, counts=False, seed=s, aperture=a.aperture).radiance
-                  for s in (11, 12)) / 2
+        t_ref = time.perf_counter()
+        halves = [render(mesh, opt, spp=256, noise=False, counts=False, seed=s, aperture=a.aperture).radiance
+                  for s in (11, 12)]
+        t_ref = (time.perf_counter() - t_ref) / 2
+        ref = (halves[0] + halves[1]) / 2
         region = ndimage.binary_erosion(render(mesh, opt, spp=1, noise=False, counts=False).mask, iterations=1)
-        for name, spp, refine in settings:
+        for name, spp, refine in settings + [("ref half/half", 256, True)]:
             t0 = time.perf_counter()
-            r = render(mesh, opt, spp=spp, noise=False, counts=False, seed=1, refine=refine,
-                       aperture=a.aperture).radiance
-            dt = time.perf_counter() - t0
+            if spp == 256:  # the reference's noise floor: its one half against the other
+                r, ref_cmp = halves
+            else:
+                r = render(mesh, opt, spp=spp, noise=False, counts=False, seed=1, refine=refine,
+                           aperture=a.aperture).radiance
+                ref_cmp = ref
+            dt = t_ref if spp == 256 else time.perf_counter() - t0
             dists, n_ref = [], 0
             for ch in range(3):
-                theirs = _points(ref, ch, region)
+                theirs = _points(ref_cmp, ch, region)
                 n_ref += len(theirs)
                 dists += [m["distance_px"] for m in match(_points(r, ch, region), theirs, max_px=3.0)]
             got = [d for d in dists if d is not None]
             peaks = [float(r[..., ch][region if ch == 2 else slice(None)].max()
-                           / max(ref[..., ch][region if ch == 2 else slice(None)].max(), 1e-12)) for ch in range(3)]
+                           / max(ref_cmp[..., ch][region if ch == 2 else slice(None)].max(), 1e-12)) for ch in range(3)]
             row = {"scene": spec, "setting": name, "spp": spp, "refine": refine, "aperture": a.aperture,
                    "points": n_ref,
                    "worst_px": max(got) if got else None, "over_1px": sum(d > 1.0 for d in got),
