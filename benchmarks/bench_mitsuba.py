@@ -512,8 +512,10 @@ def compare_channel(ref: np.ndarray, ours: np.ndarray, region: np.ndarray | None
 
 
 # ---------------------------------------------------------------- labkit's side
-def labkit_render(mesh, material: str, size: int, spp: int, aperture: str = "overlap") -> tuple[np.ndarray, dict]:
-    """labkit's noise-free radiance (size, size, 3) of the mesh on `material` and what its optics were."""
+def labkit_render(mesh, material: str, size: int, spp: int, aperture: str = "overlap",
+                  seed: int = 0) -> tuple[np.ndarray, dict]:
+    """labkit's noise-free radiance (size, size, 3) of the mesh on `material` and what its optics were;
+    `seed` picks labkit's sample positions and directions (spp > 1)."""
     from labkit.synth.optics import Camera, RigOptics
     from labkit.synth.render import render
 
@@ -526,8 +528,10 @@ def labkit_render(mesh, material: str, size: int, spp: int, aperture: str = "ove
         api = "legacy (no substrate_material)"
     t = time.perf_counter()
     kw = {} if aperture == "overlap" else {"aperture": aperture}  # a labkit before the option: overlap
+    if seed:
+        kw["seed"] = seed
     r = render(mesh, opt, spp=spp, noise=False, counts=False, **kw)
-    info = {"api": api, "aperture": aperture, "seconds": time.perf_counter() - t,
+    info = {"api": api, "aperture": aperture, "seed": seed, "seconds": time.perf_counter() - t,
             "acceptance_deg": getattr(cam, "acceptance_deg", None),
             "blur_px_per_mm": getattr(cam, "blur_px_per_mm", None),
             "backlight": getattr(opt, "backlight", None),
@@ -590,7 +594,7 @@ def _git(*args) -> str:
 
 # ---------------------------------------------------------------- main
 def run_scene(name: str, size: int, spp: int, labkit_spps: list, cache: Path, outdir: Path,
-              roi_factor: int = ROI_FACTOR, apertures=("overlap",)) -> dict:
+              roi_factor: int = ROI_FACTOR, apertures=("overlap",), labkit_seed: int = 0) -> dict:
     from scipy import ndimage
     import cv2
 
@@ -625,7 +629,7 @@ def run_scene(name: str, size: int, spp: int, labkit_spps: list, cache: Path, ou
            "mc_noise": noise, "labkit": {}}
     for lspp, aperture in [(v, a) for v in labkit_spps for a in apertures]:
         key = run_key(lspp, aperture)
-        ours, info = labkit_render(mesh, material, size, lspp, aperture)
+        ours, info = labkit_render(mesh, material, size, lspp, aperture, labkit_seed)
         chans = {ch: compare_channel(ref[..., k], ours[..., k], regions[k]) for k, ch in enumerate(CHANNELS)}
         # blue in units of each image's direct backlight (its median in the view's top rows, off the drop)
         top = np.zeros(mask.shape, bool)
@@ -698,6 +702,8 @@ def main(argv=None):
                     help="LED glare regions rendered again at this many times --spp (1: off)")
     ap.add_argument("--labkit-aperture", default=None,
                     help="labkit's camera model(s), comma-separated: overlap, traced (default: TRAIN_APERTURE)")
+    ap.add_argument("--labkit-seed", type=int, default=0,
+                    help="seed of labkit's samples (another seed shows what is labkit's sampling noise)")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "labkit_bench_mitsuba"))
     ap.add_argument("--out", default=str(HERE / "results" / "mitsuba.json"))
     args = ap.parse_args(argv)
@@ -714,7 +720,8 @@ def main(argv=None):
     outdir = Path(args.out).parent / "mitsuba"
     results = []
     for name in names:
-        r = run_scene(name, args.size, args.spp, lspps, Path(args.cache), outdir, args.roi_factor, apertures)
+        r = run_scene(name, args.size, args.spp, lspps, Path(args.cache), outdir, args.roi_factor, apertures,
+                      args.labkit_seed)
         results.append(r)
         ts = "; ".join(f"{k} " + ", ".join("?" if t is None else f"{t:.1f} s" for t in v)
                        for k, v in r["mitsuba_s"].items())
@@ -748,7 +755,8 @@ def main(argv=None):
                           "edge_px": EDGE_PX, "pair_px": PAIR_PX},
             "command": "python benchmarks/bench_mitsuba.py --scenes " + ",".join(names)
             + f" --spp {args.spp} --size {args.size} --labkit-spp {','.join(map(str, lspps))}"
-            + f" --roi-factor {args.roi_factor} --labkit-aperture {','.join(apertures)}"}
+            + f" --roi-factor {args.roi_factor} --labkit-aperture {','.join(apertures)}"
+            + (f" --labkit-seed {args.labkit_seed}" if args.labkit_seed else "")}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"meta": meta, "summary": summary, "scenes": results}, indent=1))
 
