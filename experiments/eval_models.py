@@ -29,7 +29,7 @@ import numpy as np
 from labkit.recon.data import load_split
 from labkit.recon.infer import extract_narrow_band, load_model, network_field, occupancy_iou
 from labkit.recon.preprocess import input_options
-from labkit.synth.dataset import DatasetConfig, grid_points, sequence_of, view_scale
+from labkit.synth.dataset import TRAIN_SPP, DatasetConfig, grid_points, sequence_of, view_scale
 
 HERE = Path(__file__).parent
 
@@ -176,9 +176,11 @@ def surface_against_truth(session, rid: str, run: str, truth_file: Path, alpha_d
 
 
 def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tuple | None = None,
-              only: list | None = None) -> list[dict]:
+              only: list | None = None, aperture: str = "overlap") -> list[dict]:
     """Simulated recordings at U0 = 0.7 m/s: flat, PLA and PDMS at alpha 0/45/90 with the contact-angle
-    anisotropy, and with `aspects` = (aspect_eq, aspect_spread) the grooved ones once more at that."""
+    anisotropy, and with `aspects` = (aspect_eq, aspect_spread) the grooved ones once more at that.
+    `aperture` "traced" records them with the training images' camera (TRAIN_SPP samples through the
+    traced aperture, ~12x the render time) instead of the simulated camera's default."""
     from labkit.analysis.reconstruct import reconstruct
     from labkit.io.session import Session
     from labkit.synth.camera import CameraSettings, record_impact, truth_path_for
@@ -211,7 +213,8 @@ def sequences(out: Path, models: dict, resolution: int, frames: int, aspects: tu
         header = folder / "drop.cihx"
         if not header.exists():
             record_impact(header, sequence_for(case, U0_m_s=0.7, alpha_deg=alpha, **extra),
-                          CameraSettings(frames=frames))
+                          CameraSettings(frames=frames, aperture=aperture,
+                                         spp=TRAIN_SPP if aperture == "traced" else 1))
         s = Session.create(folder / "session.h5", exist_ok=True)
         s.write_group("calibration/scale", {}, {"mm_per_px": 0.02, "source": "simulated camera"})
         rid, _ = s.add_recording(header, {"substrate": case, "alpha_deg": alpha})
@@ -243,6 +246,9 @@ def main():
                     help="only these simulated sequences, e.g. flat:0,PLA:45,PDMS:90 (default: all seven)")
     ap.add_argument("--sequence-aspects", metavar="EQ,SPREAD",
                     help="also simulate the grooved sequences with this footprint anisotropy (e.g. 1.4,1.5)")
+    ap.add_argument("--sequence-aperture", default="overlap", choices=["overlap", "traced"],
+                    help="the simulated camera's model: its default (one ray per pixel) or the training "
+                         "images' (traced aperture, TRAIN_SPP samples; ~12x the render time)")
     ap.add_argument("--variants", nargs="+", default=["C", "E"], choices=["C", "E"],
                     help="evaluate only these; the results of the others are kept from the last run")
     ap.add_argument("--model-C", dest="model_C", help="model file for C (default: the bundled one)")
@@ -293,7 +299,7 @@ def main():
         aspects = tuple(float(v) for v in args.sequence_aspects.split(",")) if args.sequence_aspects else None
         only = ([(c.split(":")[0], float(c.split(":")[1])) for c in args.sequence_cases.split(",")]
                 if args.sequence_cases else None)
-        rows = sequences(args.out, models, args.resolution, args.frames, aspects, only)
+        rows = sequences(args.out, models, args.resolution, args.frames, aspects, only, args.sequence_aperture)
         result["sequences"] = [r for r in result.get("sequences", []) if r["variant"] not in models] + rows
     result.setdefault("seconds", {})
     if not isinstance(result["seconds"], dict):

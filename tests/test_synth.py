@@ -284,3 +284,23 @@ def test_manifest_without_camera_keys_reads_as_the_old_renders(tmp_path):
     build_dataset(tmp_path, cfg, workers=1)  # the same options resume
     with pytest.raises(ModelError, match="another configuration"):
         build_dataset(tmp_path, DatasetConfig(**{**got, "aperture": "traced", "spp": 16}), workers=1)
+
+
+def test_simulated_camera_records_through_the_traced_aperture(tmp_path):
+    """CameraSettings.aperture reaches the renders: same drop, same noise seed, the two camera models
+    give the same silhouette but not the same pixels, and the truth sidecar says which was used."""
+    from labkit.io import photron
+    from labkit.synth.camera import CameraSettings, record_impact, truth_path_for
+
+    frames = {}
+    for ap in ("overlap", "traced"):  # same spp and seeds: only the camera model differs
+        st = CameraSettings(width=96, height=80, mm_per_px=0.04, substrate_row=70.0, frames=1,
+                            pre_trigger_frames=0, aperture=ap, spp=4)
+        hp = record_impact(tmp_path / ap, impact.sequence_for("flat"), st)
+        assert json.loads(truth_path_for(hp).read_text())["camera"]["aperture"] == ap
+        frames[ap] = np.asarray(photron.open(hp)[0], np.float64)
+    blue = {k: f[..., 2] for k, f in frames.items()}
+    dark = {k: b < 0.5 * np.median(b) for k, b in blue.items()}  # the drop's shadow
+    assert dark["overlap"].sum() > 200
+    assert (dark["overlap"] ^ dark["traced"]).sum() < 0.1 * dark["overlap"].sum()
+    assert not np.array_equal(frames["overlap"], frames["traced"])

@@ -32,10 +32,11 @@ class CameraSettings:
     """Frame geometry and timing of the simulated camera.
 
     The world origin (drop axis on the substrate) is at column `width/2` and at row
-    `substrate_row`; `mm_per_px` is the object-side pixel size. `spp`: samples per pixel of the
-    renders (labkit.synth.render.render): 1, the pixel centre, keeps simulated recordings fast;
-    4 (jittered, refined, as the training images: labkit.synth.dataset.TRAIN_SPP) integrates
-    over the pixel as a sensor does, at about 3x the render time.
+    `substrate_row`; `mm_per_px` is the object-side pixel size. `spp` and `aperture`: samples per
+    pixel and camera model of the renders (labkit.synth.render.render). The default, one
+    "overlap" ray at the pixel centre, keeps simulated recordings fast (about 0.2 s a frame);
+    the training images' setting (labkit.synth.dataset: TRAIN_SPP 16 through the "traced"
+    aperture) integrates over the pixel and the lens as a real camera does, at 20-40x the time.
     """
 
     width: int = 320
@@ -50,6 +51,7 @@ class CameraSettings:
     bits: int = 12
     blur_mm_per_mm: float = 0.044
     spp: int = 1
+    aperture: str = "overlap"
 
     def camera(self) -> Camera:
         return Camera(self.width, self.height, self.mm_per_px, -self.width / 2 * self.mm_per_px,
@@ -88,7 +90,7 @@ def record_impact(path: str | Path, seq: ImpactSequence, settings: CameraSetting
             shape = seq.shape_at(t)
             visible = float(shape.bounds()[0, 2]) < top_mm + 0.5
             if visible:
-                ren = render(shape, optics, spp=st.spp, noise=True, seed=seed * 100003 + i)
+                ren = render(shape, optics, spp=st.spp, noise=True, seed=seed * 100003 + i, aperture=st.aperture)
                 counts = ren.counts
             else:  # the drop is still above the view: render the empty scene
                 from .shapes import Sphere
