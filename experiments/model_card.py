@@ -41,6 +41,25 @@ def _turn_refit(variant: str, run_sha: str, dname: str) -> list[str]:
             f"- command: `{_relative_runs(tt.get('command'), variant) or 'labkit train-turn ...'}`"]
 
 
+def _card(run: Path) -> dict:
+    return json.loads((run / "model.json").read_text())
+
+
+def _stages(runs: list[Path]) -> list[str]:
+    """Card lines for a model trained in several runs, each `--init` from the one before (the last
+    one's own details follow in the card)."""
+    if len(runs) < 2:
+        return []
+    out = [f"- trained in {len(runs)} stages on the same data, each started from the one before:"]
+    for k, run in enumerate(runs, 1):
+        c = _card(run)
+        tc, h = c["train_config"], c["history"][-1]
+        out.append(f"  {k}. `runs/{run.name}`: {tc['epochs']} epochs, lr {tc['lr']:g} x0.1 after epochs "
+                   f"{tc['milestones']}, {c['training_time_s'] / 60:.1f} min, last epoch val 3D-IoU {h['iou_val']:.4f}; "
+                   f"from `{tc.get('init') or 'scratch'}`")
+    return out
+
+
 def _relative_runs(command: str | None, variant: str) -> str | None:
     """The recorded command with this machine's absolute run folder written as ``runs/`` (as the card's
     training commands are), so a reader can type it in a checkout. A refit started from the bundled file
@@ -71,12 +90,18 @@ def main():
     lines = ["# Bundled models: small PIFu, variants C (glare points) and E (shadowgraph only)", "",
              "Files: `pifu_small_C.pt`, `pifu_small_E.pt` (float32 state dicts with their config, view, "
              "preprocessing and training history; load with `labkit.recon.infer.load_model`).", ""]
-    for run in args.runs:
+    stages: dict[str, list[Path]] = {}
+    for run in args.runs:  # several runs of one variant: stages, each started from the one before
+        v = json.loads((run / "model.json").read_text())["train_config"]["variant"]
+        stages.setdefault(v, []).append(run)
+    for v, runs in stages.items():
+        run = runs[-1]
         card = json.loads((run / "model.json").read_text())
         obj = torch.load(run / "model.pt", map_location="cpu", weights_only=True)
         cfg, tc, pre = obj["config"], card["train_config"], obj["preprocess"]
-        v = tc["variant"]
         h = card["history"][-1]
+        first = json.loads((runs[0] / "model.json").read_text())["train_config"]
+        first_obj = torch.load(runs[0] / "model.pt", map_location="cpu", weights_only=True) if len(runs) > 1 else obj
         lines += [f"## Variant {v}", "",
                   f"- network: {cfg['stacks']} hourglass stacks x {cfg['hg_channels']} channels (stem {cfg['stem_channels']}, "
                   f"hourglass depth {cfg.get('hg_depth', 2)}), MLP {cfg['mlp']}, {cfg['in_channels']} input channels, "
@@ -95,10 +120,11 @@ def main():
                   f"(rotation stride), seed {tc['seed']}",
                   *([f"- input: {'the silhouette alone (the mask; no glare point of any kind, as the paper' + chr(39) + 's E)' if pre['e_input'] == 'silhouette' else 'the masked backlight and the mask'} "
                      f"(`--e-input {pre['e_input']}`)"] if "e_input" in pre else []),
-                  *([f"- initialised from `{tc['init']}` (sha256 `{obj.get('init_sha256') or '?'}`): the weights of "
-                     "the model bundled before, fine-tuned on this dataset (`labkit train --init`); its own "
-                     "training is in the git history of this card"] if tc.get("init") else []),
-                  f"- training time: {card['training_time_s'] / 60:.1f} min on {card['device']} "
+                  *([f"- initialised from `{first['init']}` (sha256 `{first_obj.get('init_sha256') or '?'}`): the "
+                     "weights of the model bundled before, fine-tuned on this dataset (`labkit train --init`); its "
+                     "own training is in the git history of this card"] if first.get("init") else []),
+                  *_stages(runs),
+                  f"- training time: {sum(_card(r)['training_time_s'] for r in runs) / 60:.1f} min on {card['device']} "
                   "(2 shared cores, 1 torch thread, other jobs alongside)",
                   f"- last epoch: loss {h['loss']:.4f}, 3D-IoU train {h['iou_train']:.4f}, val {h['iou_val']:.4f} "
                   "(32^3 grid, 48 samples" + ("; with the turn classifier of the training run, not the refitted one "
