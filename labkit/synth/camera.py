@@ -36,7 +36,7 @@ class CameraSettings:
     pixel and camera model of the renders (labkit.synth.render.render). The default, one
     "overlap" ray at the pixel centre, keeps simulated recordings fast (about 0.2 s a frame);
     the training images' setting (labkit.synth.dataset: TRAIN_SPP 16 through the "traced"
-    aperture) integrates over the pixel and the lens as a real camera does, at 20-40x the time.
+    aperture) integrates over the pixel and the lens as a real camera does, at about 12x the time.
     """
 
     width: int = 320
